@@ -1,0 +1,31 @@
+# Set-up is part of every target: a bare machine with Python needs nothing else.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+CONFIG  ?= configs/cartpole.toml
+
+.PHONY: run test lint bench falsify clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# Exactly this torch first: a CPU build lies on disk; any other pulls CUDA.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev,ray]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/shieldkit run --config $(CONFIG)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n 2 tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	$(BIN)/python -m bench.run_all
+
+clean:
+	rm -rf $(VENV) artifacts runs .pytest_cache

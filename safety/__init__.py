@@ -1,0 +1,1 @@
+"""Certificates and the runtime shield: GP band, grid certification, artifact, shield."""

@@ -1,0 +1,1 @@
+"""Judging trained policies and certificates: falsification, robustness, reports."""
