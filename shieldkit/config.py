@@ -1,0 +1,187 @@
+"""Configuration: TOML files validated by pydantic, with messages that name the field.
+
+Every section and field has a default, so an empty file (or no file) is the
+built-in cart-pole job. Unknown fields are refused, so a typo cannot silently
+fall back to a default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.lqr import PAPER_Q, PAPER_R, SAMPLED_LOOP_Q, SAMPLED_LOOP_R
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Interval = tuple[float, float]
+
+
+def _check_interval(v: Interval | None, name: str) -> Interval | None:
+    if v is None:
+        return v
+    lo, hi = v
+    if not lo <= hi:
+        raise ValueError(f"empty interval [{lo}, {hi}] for {name}: need lo <= hi")
+    return v
+
+
+class PlantConfig(_Section):
+    """Nominal plant: Gymnasium ``CartPole-v1`` constants (SI units)."""
+
+    name: Literal["cartpole"] = "cartpole"
+    gravity: float = Field(9.8, gt=0)
+    masscart: float = Field(1.0, gt=0)
+    masspole: float = Field(0.1, gt=0)
+    length: float = Field(0.5, gt=0, description="pole half-length (m)")
+    force_mag: float = Field(10.0, gt=0)
+    tau: float = Field(0.02, gt=0, description="Euler step (s)")
+
+
+class UncertaintyConfig(_Section):
+    """What the certificate must cover: parameter intervals and sensor noise."""
+
+    masspole: Interval = (0.08, 0.12)
+    length: Interval | None = None
+    force_gain: Interval | None = None
+    noise: tuple[float, float, float, float] = Field(
+        (0.0, 0.0, 0.01, 0.01), description="uniform sensor-noise bound per state component"
+    )
+
+    @field_validator("masspole", "length", "force_gain")
+    @classmethod
+    def _interval(cls, v, info):
+        v = _check_interval(v, info.field_name)
+        if v is not None and v[0] <= 0:
+            raise ValueError(f"{info.field_name} must be positive, got {v}")
+        return v
+
+    @field_validator("noise")
+    @classmethod
+    def _noise(cls, v):
+        if any(x < 0 for x in v):
+            raise ValueError("noise bounds must be >= 0")
+        return v
+
+
+class LMIConfig(_Section):
+    """IT2 T-S model and sub-FOU LMI synthesis (DESIGN §5)."""
+
+    tau: int = Field(3, ge=0, le=63, description="sub-FOU count is tau + 1")
+    theta_max: float = Field(0.3, gt=0, lt=1.5, description="premise region |theta| <= theta_max")
+    model_rules: int = Field(2, ge=2, le=3)
+    decay: float = Field(0.0, ge=0)
+    u_max: float | None = Field(None, gt=0, description="input bound on the ellipsoid (N)")
+    solver: Literal["CLARABEL", "SCS"] = "CLARABEL"
+    n_recheck: int = Field(1000, ge=1000, description="random membership vectors per sub-region")
+
+
+class LQRConfig(_Section):
+    """LQR alternative; ``weights`` picks a preset or the custom q/r below."""
+
+    weights: Literal["sampled-loop", "paper", "custom"] = "sampled-loop"
+    q: tuple[float, float, float, float] | None = None
+    r: float | None = Field(None, gt=0)
+
+    @model_validator(mode="after")
+    def _custom(self):
+        if self.weights == "custom" and (self.q is None or self.r is None):
+            raise ValueError("weights = 'custom' needs both q and r")
+        return self
+
+    def resolved(self) -> tuple[tuple[float, ...], float]:
+        if self.weights == "paper":
+            return PAPER_Q, PAPER_R
+        if self.weights == "sampled-loop":
+            return SAMPLED_LOOP_Q, SAMPLED_LOOP_R
+        return tuple(self.q), float(self.r)
+
+
+class LyapunovConfig(_Section):
+    """How P of the discrete certificate is chosen (DESIGN §7, item 2)."""
+
+    source: Literal["lqr", "search"] = "lqr"
+    search_budget: int = Field(24, ge=1)
+
+
+class GPConfig(_Section):
+    """GP model-error band (DESIGN §6)."""
+
+    enabled: bool = True
+    n_transitions: int = Field(3000, ge=50)
+    max_points: int = Field(400, ge=20)
+    exploration: float = Field(0.2, ge=0, le=1, description="probability of the other action")
+    beta: float | None = Field(None, gt=0, description="fixed beta; None = from confidence")
+    confidence: float = Field(0.99, gt=0, lt=1)
+    feature_index: tuple[int, ...] = (2, 3, 4)
+
+
+class CertifyConfig(_Section):
+    """Grid certification (DESIGN §7, §11)."""
+
+    cells: tuple[int, int, int, int] = (24, 24, 24, 24)
+    refine: int = Field(1, ge=0, le=3)
+    backend: Literal["local", "ray"] = "local"
+    workers: int = Field(2, ge=1)
+    ray_address: str | None = None
+    chunk_size: int = Field(65536, ge=256)
+
+
+class FalsifyConfig(_Section):
+    n_starts: int = Field(10_000, ge=1)
+    horizon: int = Field(500, ge=1)
+
+
+class RunConfig(_Section):
+    """The whole job."""
+
+    name: str = Field("cartpole", pattern=r"^[A-Za-z0-9_.-]+$")
+    seed: int = 0
+    plant: PlantConfig = PlantConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
+    lmi: LMIConfig = LMIConfig()
+    lqr: LQRConfig = LQRConfig()
+    lyapunov: LyapunovConfig = LyapunovConfig()
+    gp: GPConfig = GPConfig()
+    certify: CertifyConfig = CertifyConfig()
+    falsify: FalsifyConfig = FalsifyConfig()
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown field (typo?)"
+        lines.append(f"  {loc}: {msg}")
+    return f"invalid configuration {source}:\n" + "\n".join(lines)
+
+
+def parse_config(data: dict, source: str = "<dict>") -> RunConfig:
+    """Validate a config mapping; raise :class:`ConfigError` naming each bad field."""
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(err, source)) from None
+
+
+def load_config(path: str | Path | None) -> RunConfig:
+    """Read and validate a TOML config; ``None`` gives the built-in defaults."""
+    if path is None:
+        return RunConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"config {p} is not valid TOML: {err}") from None
+    return parse_config(data, source=str(p))
