@@ -9,7 +9,6 @@ CONFIG  ?= configs/cartpole.toml
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
 	# Exactly this torch first: a CPU build lies on disk; any other pulls CUDA.
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev,ray]'

@@ -1,0 +1,151 @@
+"""Command line: ``shieldkit synthesize | inspect | falsify | run | schema``.
+
+Every user error (bad config, infeasible LMI, tampered artifact, GP that will
+not fit) is printed as a short message with exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from enum import Enum
+from functools import wraps
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from shieldkit.synthesis.errors import InfeasibleError, ShieldkitError
+
+app = typer.Typer(
+    help="shieldkit: certified backup controllers, safe sets and runtime shields for learning agents.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+
+DEFAULT_CONFIG = Path("configs/cartpole.toml")
+
+
+class Stage(str, Enum):
+    lmi = "lmi"
+    gp = "gp"
+    certify = "certify"
+    artifact = "artifact"
+    all = "all"
+
+
+def _user_errors(fn: Callable) -> Callable:
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except ShieldkitError as exc:
+            err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+            diag = getattr(exc, "diagnostic", None)
+            if isinstance(exc, InfeasibleError) and diag:
+                err_console.print(json.dumps(diag, indent=2, default=str), highlight=False)
+            raise typer.Exit(code=2) from None
+        except KeyboardInterrupt:
+            err_console.print("interrupted")
+            raise typer.Exit(code=130) from None
+
+    return wrapper
+
+
+def _config_path(config: Path | None) -> Path | None:
+    if config is not None:
+        return config
+    return DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None
+
+
+@app.command()
+@_user_errors
+def synthesize(
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="TOML config (default: configs/cartpole.toml, else built-ins)."
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Artifact directory (default: artifacts/<name>)."
+    ),
+    stage: Stage = typer.Option(
+        Stage.all,
+        "--stage",
+        help="Run one offline step (lmi, gp, certify, artifact) or all four. "
+        "A later step reads the earlier steps' outputs from --out.",
+    ),
+) -> None:
+    """Synthesize the backup controller, GP band and certificate; write the artifact."""
+    from shieldkit.config import load_config
+    from shieldkit.pipeline import synthesize as run_synthesis
+
+    cfg = load_config(_config_path(config))
+    out_dir = out or Path("artifacts") / cfg.name
+    run_synthesis(cfg, out_dir, stage=stage.value, console=console)
+
+
+@app.command()
+@_user_errors
+def inspect(
+    artifact: Path = typer.Argument(..., help="Artifact directory (manifest.json + arrays.npz)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the manifest as JSON."),
+) -> None:
+    """Validate an artifact (schema, hashes) and print a human summary."""
+    from shieldkit.pipeline import inspect_artifact
+
+    inspect_artifact(artifact, console=console, as_json=as_json)
+
+
+@app.command()
+@_user_errors
+def falsify(
+    artifact: Path = typer.Option(..., "--artifact", "-a", help="Artifact directory."),
+    n_starts: int = typer.Option(10_000, help="Starts sampled uniformly in the certified set."),
+    horizon: int = typer.Option(500, help="Steps per start."),
+    seed: int = typer.Option(0, help="RNG seed."),
+    masspole: tuple[float, float] | None = typer.Option(
+        None, help="Pole-mass interval of the plant under test (default: the certified one)."
+    ),
+    adversarial: bool = typer.Option(True, help="Also run the adversarial worst-start search."),
+) -> None:
+    """Try to break the certificate: simulate the backup from many starts on the true plant."""
+    from shieldkit.pipeline import falsify_artifact
+
+    falsify_artifact(
+        artifact,
+        n_starts=n_starts,
+        horizon=horizon,
+        seed=seed,
+        masspole=masspole,
+        adversarial=adversarial,
+        console=console,
+    )
+
+
+@app.command()
+@_user_errors
+def run(
+    config: Path | None = typer.Option(None, "--config", "-c", help="TOML config."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Artifact directory."),
+) -> None:
+    """The main job, as far as the pipeline exists: synthesize -> certify -> falsify -> summary."""
+    from shieldkit.config import load_config
+    from shieldkit.pipeline import main_job
+
+    cfg = load_config(_config_path(config))
+    main_job(cfg, out or Path("artifacts") / cfg.name, console=console)
+
+
+@app.command()
+def schema() -> None:
+    """Print the artifact manifest's JSON Schema."""
+    from shieldkit.safety.artifact import Manifest
+
+    sys.stdout.write(json.dumps(Manifest.model_json_schema(), indent=2) + "\n")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()
