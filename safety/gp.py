@@ -51,6 +51,7 @@ import numpy as np
 from scipy.linalg import cholesky, solve_triangular
 from scipy.spatial.distance import pdist, squareform
 from scipy.stats import norm
+from threadpoolctl import threadpool_limits
 
 from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
 
@@ -414,6 +415,7 @@ def fit_gp_band(
     n_restarts: int = 2,
     exact_outputs: Sequence[int] = (0, 2),
     zero_tol: float = 1e-12,
+    blas_threads: int | None = 1,
 ) -> GPBand:
     """Fit the model-error band.
 
@@ -430,6 +432,9 @@ def fit_gp_band(
         n_restarts: scikit-learn ``n_restarts_optimizer``.
         exact_outputs: outputs the nominal structure says are exact (see module doc).
         zero_tol: all-|targets| bound for the exact-zero model of those outputs.
+        blas_threads: BLAS threads during the fit (``None``: library default).  The
+            fit is many small O(n³) factorizations, for which one thread is
+            several times faster than two on a shared machine.
 
     Raises:
         GPFitError: bad data (shapes, NaN/inf, too few points, constant or
@@ -538,7 +543,7 @@ def fit_gp_band(
         gpr = GaussianProcessRegressor(kernel=kern, alpha=JITTER, normalize_y=True,
                                        n_restarts_optimizer=n_restarts, random_state=seed)
         t1 = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, threadpool_limits(blas_threads):
             warnings.simplefilter("always", ConvergenceWarning)
             try:
                 gpr.fit(xs, yj)

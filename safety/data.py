@@ -1,0 +1,213 @@
+"""Safe transition collection on a true-plant variant, and model-error targets (DESIGN §6).
+
+Data are collected with the backup policy plus bounded exploration, from starts
+inside the ellipsoid ``E = {x : xᵀ P x ≤ c}``.  The recorded states are the
+*true* states (``env.unwrapped.state``, float64) before and after each step,
+whatever sensor noise the policy sees.
+
+**Which force goes into ``Z``.**  ``force="commanded"`` (default) records the
+force the controller commands through the nominal action map: ``±10 N`` for a
+discrete action (``action_to_force`` at the nominal parameters) or the clipped
+continuous action.  ``force="applied"`` records the force that actually entered
+the dynamics (``sign × env.unwrapped.force_mag``, i.e. including a force-gain
+mismatch).  The certificate evaluates the band at the commanded forces
+(``certify_discrete(forces=(-10, 10))``), so only the commanded convention puts
+a force-gain error into the model error ``g``; with ``"applied"`` a pure
+force-gain mismatch gives ``g ≡ 0`` and the band is blind to it.  Both agree
+when ``force_gain = 1``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from shieldkit.synthesis import plant
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
+
+__all__ = ["collect_transitions", "model_error_targets", "linear_backup",
+           "sample_in_ellipsoid"]
+
+
+def linear_backup(K, continuous: bool = False, max_force: float = 10.0) -> Callable:
+    """Backup policy from a linear law ``u = K x``.
+
+    Discrete: action 1 (push +x) when ``K x > 0`` else 0 (the bang-bang ``sign(Kx)``).
+    Continuous: ``clip(K x, −max_force, max_force)`` as a ``(1,)`` float32 action.
+    """
+    k = np.asarray(K, dtype=float).reshape(-1)
+    if k.shape != (4,):
+        raise ConfigError(f"backup.K: expected 4 gains, got shape {np.shape(K)}")
+
+    if continuous:
+        def policy(obs):
+            u = float(k @ np.asarray(obs, float))
+            return np.array([np.clip(u, -max_force, max_force)], dtype=np.float32)
+    else:
+        def policy(obs):
+            return int(k @ np.asarray(obs, float) > 0)
+    return policy
+
+
+def sample_in_ellipsoid(P, c: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points uniform in ``{x : xᵀ P x ≤ c}`` (P symmetric positive definite)."""
+    pm = np.asarray(P, float)
+    if pm.shape != (4, 4) or not np.allclose(pm, pm.T, atol=1e-10 * max(1.0, np.abs(pm).max())):
+        raise ConfigError(f"collect.ellipsoid.P: must be a symmetric (4, 4) matrix, got {pm.shape}")
+    if not (np.isfinite(c) and c > 0):
+        raise ConfigError(f"collect.ellipsoid.c: must be positive, got {c!r}")
+    try:
+        low = np.linalg.cholesky(pm)
+    except np.linalg.LinAlgError:
+        raise ConfigError("collect.ellipsoid.P: must be positive definite") from None
+    y = rng.normal(size=(n, 4))
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    y *= rng.uniform(size=(n, 1)) ** 0.25
+    # P = L Lᵀ, x = sqrt(c) L⁻ᵀ y  =>  xᵀ P x = c |y|²
+    return np.sqrt(c) * np.linalg.solve(low.T, y.T).T
+
+
+def _observation_of(env: gym.Env, state: np.ndarray):
+    """The observation the wrapper chain would emit for ``state`` (after a state override)."""
+    chain = []
+    e = env
+    while isinstance(e, gym.Wrapper):
+        chain.append(e)
+        e = e.env
+    obs = np.array(state, dtype=np.float32)
+    for w in reversed(chain):  # innermost first
+        if isinstance(w, gym.ObservationWrapper):
+            obs = w.observation(obs)
+    return obs
+
+
+def collect_transitions(
+    env_factory: Callable[[], gym.Env] | gym.Env,
+    policy: Callable,
+    n_steps: int,
+    starts_in_ellipsoid: tuple | None = None,
+    exploration: float = 0.1,
+    seed: int = 0,
+    force: str = "commanded",
+    policy_input: str = "observation",
+    return_info: bool = False,
+):
+    """Collect ``n_steps`` transitions from a true-plant variant.
+
+    Args:
+        env_factory: a callable returning the env (or an env instance).
+        policy: ``policy(obs) -> action`` (the backup); sees the observation
+            (noisy if the env has :class:`SensorNoise`) or, with
+            ``policy_input="state"``, the true state.
+        n_steps: number of transitions.
+        starts_in_ellipsoid: ``(P, c)``: every episode starts at a point drawn
+            uniformly in ``{xᵀ P x ≤ c}`` (non-terminal), set through
+            ``env.unwrapped.state`` after ``reset``; the episode is reset as soon
+            as the true state leaves the ellipsoid.  ``None``: Gymnasium's own
+            initial states, reset only on termination / truncation.
+        exploration: in [0, 1].  Discrete actions: probability of taking the
+            other action.  Continuous: uniform force noise of at most
+            ``exploration × max_force``, then clipped to the action box.
+        seed: seeds the env (first reset) and the exploration / start draws.
+        force: ``"commanded"`` (default) or ``"applied"``; see the module doc.
+        return_info: also return ``{"episode": (N,), "params": {name: (N,)}, "n_episodes"}``.
+
+    Returns:
+        ``Z`` (N, 5) = ``[x, u]`` with x the true state, and ``X_next`` (N, 4) true
+        next states (float64).  Transitions that end in termination or outside
+        the ellipsoid are kept (they are valid dynamics samples).
+    """
+    if not (isinstance(n_steps, int | np.integer) and n_steps > 0):
+        raise ConfigError(f"collect.n_steps: must be a positive integer, got {n_steps!r}")
+    if not (0.0 <= float(exploration) <= 1.0):
+        raise ConfigError(f"collect.exploration: must lie in [0, 1], got {exploration!r}")
+    if force not in ("commanded", "applied"):
+        raise ConfigError(f"collect.force: 'commanded' or 'applied', got {force!r}")
+    if policy_input not in ("observation", "state"):
+        raise ConfigError(f"collect.policy_input: 'observation' or 'state', got {policy_input!r}")
+    env = env_factory if isinstance(env_factory, gym.Env) else env_factory()
+    base = env.unwrapped
+    continuous = isinstance(env.action_space, spaces.Box)
+    if continuous:
+        max_force = float(np.asarray(env.action_space.high).reshape(-1)[0])
+    rng = np.random.default_rng(seed)
+    ell = None
+    if starts_in_ellipsoid is not None:
+        P, c = starts_in_ellipsoid
+        P = np.asarray(P, float)
+        c = float(c)
+        sample_in_ellipsoid(P, c, 1, np.random.default_rng(0))  # validates P, c
+        ell = (P, c)
+    thresholds = CartPoleParams(x_threshold=float(base.x_threshold),
+                                theta_threshold=float(base.theta_threshold_radians))
+
+    def start(first: bool):
+        obs, _ = env.reset(seed=int(seed) if first else None)
+        if ell is None:
+            return obs
+        for _ in range(1000):
+            x0 = sample_in_ellipsoid(ell[0], ell[1], 1, rng)[0]
+            if not plant.is_terminal(x0, thresholds):
+                base.state = x0.astype(np.float64)
+                return _observation_of(env, base.state)
+        raise ConfigError("collect.ellipsoid: no non-terminal start found in 1000 draws; "
+                          "the ellipsoid lies outside the state constraints")
+
+    Z = np.empty((n_steps, 5))
+    X_next = np.empty((n_steps, 4))
+    episode = np.empty(n_steps, dtype=np.int64)
+    pnames = ("masspole", "length", "masscart", "force_mag")
+    params = {k: np.empty(n_steps) for k in pnames}
+    ep = 0
+    obs = start(True)
+    for t in range(n_steps):
+        s = np.array(base.state, dtype=np.float64)
+        a = policy(s.copy() if policy_input == "state" else obs)
+        if continuous:
+            a = np.asarray(a, dtype=np.float64).reshape(-1)
+            if exploration > 0:
+                a = a + rng.uniform(-exploration * max_force, exploration * max_force, a.shape)
+            a = np.clip(a, -max_force, max_force).astype(np.float32)
+            commanded = float(a[0])
+            applied = float(base.applied_force(a)) if hasattr(base, "applied_force") else commanded
+        else:
+            a = int(a)
+            if exploration > 0 and rng.uniform() < exploration:
+                a = 1 - a
+            commanded = float(plant.action_to_force(a, NOMINAL))
+            applied = float(base.force_mag if a == 1 else -base.force_mag)
+        for k in pnames:
+            params[k][t] = float(getattr(base, k))
+        obs, _, terminated, truncated, _ = env.step(a)
+        s_next = np.array(base.state, dtype=np.float64)
+        Z[t, :4] = s
+        Z[t, 4] = commanded if force == "commanded" else applied
+        X_next[t] = s_next
+        episode[t] = ep
+        left = ell is not None and float(s_next @ ell[0] @ s_next) > ell[1]
+        if terminated or truncated or left:
+            ep += 1
+            if t + 1 < n_steps:
+                obs = start(False)
+    if return_info:
+        return Z, X_next, {"episode": episode, "params": params, "n_episodes": int(np.unique(episode).size)}
+    return Z, X_next
+
+
+def model_error_targets(
+    Z: np.ndarray, X_next: np.ndarray, nominal_params: CartPoleParams = NOMINAL
+) -> np.ndarray:
+    """``G = x⁺ − h(x, u)`` with ``h = plant.step`` at the nominal parameters: (N, 4)."""
+    z = np.asarray(Z, dtype=float)
+    xn = np.asarray(X_next, dtype=float)
+    if z.ndim != 2 or z.shape[1] != 5:
+        raise ConfigError(f"model_error_targets: Z must be (N, 5) = [x, u], got {z.shape}")
+    if xn.shape != (z.shape[0], 4):
+        raise ConfigError(
+            f"model_error_targets: X_next must be ({z.shape[0]}, 4), got {xn.shape}"
+        )
+    return xn - plant.step(z[:, :4], z[:, 4], nominal_params)
