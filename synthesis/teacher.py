@@ -51,7 +51,14 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.fuzzy import (
@@ -151,6 +158,11 @@ class TeacherConfig(BaseModel):
 class FuzzyTeacher:
     """The 9-rule IT2 fuzzy teacher.
 
+    ``FuzzyTeacher(config, **overrides)``: keyword overrides are validated as a
+    :class:`TeacherConfig` and a bad value raises :class:`ConfigError` naming the
+    field (constructing ``TeacherConfig`` directly raises pydantic's
+    ``ValidationError``).
+
     ``force_level(states)`` maps ``(N, 4)`` states ``[x, x_dot, theta, theta_dot]``
     to ``(N,)`` levels in ``[-1, 1]`` (+1 = full push toward +x); ``act(states)``
     to ``(N,)`` discrete actions (1 = push +x).  A single state ``(4,)`` gives a
@@ -160,7 +172,11 @@ class FuzzyTeacher:
     def __init__(self, config: TeacherConfig | None = None, **overrides):
         cfg = config if config is not None else TeacherConfig()
         if overrides:
-            cfg = TeacherConfig(**{**cfg.model_dump(), **overrides})
+            try:
+                cfg = TeacherConfig(**{**cfg.model_dump(), **overrides})
+            except ValidationError as e:
+                fields = ", ".join(".".join(map(str, err["loc"])) for err in e.errors())
+                raise ConfigError(f"invalid teacher configuration ({fields}): {e}") from e
         self.config = cfg
         angle, velocity = cfg.rulebase_sets()
         self.rulebase = IT2RuleBase(
