@@ -77,6 +77,7 @@ class LMIConfig(_Section):
     tau: int = Field(3, ge=0, le=63, description="sub-FOU count is tau + 1")
     theta_max: float = Field(0.3, gt=0, lt=1.5, description="premise region |theta| <= theta_max")
     model_rules: int = Field(2, ge=2, le=3)
+    controller_rules: int = Field(2, ge=1, le=5)
     decay: float = Field(0.0, ge=0)
     u_max: float | None = Field(None, gt=0, description="input bound on the ellipsoid (N)")
     solver: Literal["CLARABEL", "SCS"] = "CLARABEL"

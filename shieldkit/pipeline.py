@@ -1,0 +1,530 @@
+"""The offline pipeline: LMI/LQR → GP band → grid certificate → artifact.
+
+Each step reads only what the earlier steps wrote (``<out>/stages/``), so
+``shieldkit synthesize --stage X`` can run one step alone. The final artifact
+(``<out>/manifest.json`` + ``<out>/arrays.npz``) is the only thing the online
+side reads.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from shieldkit import __version__
+from shieldkit.config import RunConfig
+from shieldkit.stages import read_stage, write_stage
+from shieldkit.synthesis import plant
+from shieldkit.synthesis.errors import CertificationError, ConfigError
+
+# --------------------------------------------------------------------------- helpers
+
+
+def plant_params(cfg: RunConfig) -> plant.CartPoleParams:
+    p = cfg.plant
+    return plant.CartPoleParams(
+        gravity=p.gravity,
+        masscart=p.masscart,
+        masspole=p.masspole,
+        length=p.length,
+        force_mag=p.force_mag,
+        tau=p.tau,
+    )
+
+
+def param_box(cfg: RunConfig) -> dict[str, tuple[float, float]]:
+    """Certified parameter intervals, as ``{name: (lo, hi)}``."""
+    u = cfg.uncertainty
+    box = {"masspole": tuple(u.masspole)}
+    if u.length is not None:
+        box["length"] = tuple(u.length)
+    if u.force_gain is not None:
+        box["force_gain"] = tuple(u.force_gain)
+    return box
+
+
+def largest_box_level(P: np.ndarray, params: plant.CartPoleParams) -> float:
+    """Largest c with the bounding box of {xᵀPx ≤ c} inside |x| ≤ 2.4, |θ| ≤ 0.2095."""
+    Xinv = np.linalg.inv(P)
+    return float(
+        min(params.x_threshold**2 / Xinv[0, 0], params.theta_threshold**2 / Xinv[2, 2])
+    )
+
+
+@contextmanager
+def _step(console: Console, text: str):
+    """A progress line for one long step (spinner + elapsed time)."""
+    with Progress(
+        SpinnerColumn(),
+        TextColumn("[bold]{task.description}"),
+        BarColumn(bar_width=None),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as prog:
+        task = prog.add_task(text, total=None)
+        yield prog
+        prog.update(task, total=1, completed=1)
+
+
+# --------------------------------------------------------------------------- step 1: LMI + LQR
+
+
+def stage_lmi(cfg: RunConfig, out: Path, console: Console) -> dict:
+    """IT2 T-S model + sub-FOU LMIs (re-checked), and the LQR alternative."""
+    from shieldkit.synthesis.lmi import synthesize_it2_lmi
+    from shieldkit.synthesis.lqr import lqr_design
+    from shieldkit.synthesis.ts_model import (
+        cartpole_ts_model,
+        default_cartpole_controller,
+        model_residual,
+    )
+
+    params = plant_params(cfg)
+    lc = cfg.lmi
+    with _step(console, f"IT2 T-S model + sub-FOU LMIs (tau = {lc.tau})"):
+        model = cartpole_ts_model(
+            params,
+            theta_max=lc.theta_max,
+            masspole_interval=tuple(cfg.uncertainty.masspole),
+            rules=lc.model_rules,
+        )
+        controller = default_cartpole_controller(lc.theta_max, c=lc.controller_rules)
+        res = synthesize_it2_lmi(
+            model,
+            controller,
+            tau=lc.tau,
+            decay=lc.decay,
+            u_max=lc.u_max,
+            solver=lc.solver,
+            n_random=lc.n_recheck,
+            rng=cfg.seed,
+        )
+        lo, hi = cfg.uncertainty.masspole
+        region = np.array([[-1.0, 1.0], [-1.5, 1.5], [-lc.theta_max, lc.theta_max], [-2.0, 2.0]])
+        residual = model_residual(
+            model,
+            [params.with_(masspole=m) for m in np.linspace(lo, hi, 5)],
+            region,
+            u_max=params.force_mag,
+            rng=cfg.seed,
+        )
+    A, B = plant.linearize_upright(params)
+    q, r = cfg.lqr.resolved()
+    lq = lqr_design(A, B, q, r)
+    k_lmi = res.blended_gain(controller, 0.0)
+    meta = {
+        "lmi": {
+            "status": res.status,
+            "solver": res.solver,
+            "certified": bool(res.certified),
+            "tau": res.tau,
+            "decay": res.decay,
+            "solve_time_s": res.solve_time,
+            "recheck_time_s": res.recheck_time,
+            "recheck": res.recheck.summary() if res.recheck is not None else None,
+            "gains": res.G.tolist(),
+            "model_residual": residual,
+            "theta_max": lc.theta_max,
+            "model_rules": lc.model_rules,
+            "controller_rules": lc.controller_rules,
+        },
+        "lqr": {
+            "Q": list(q),
+            "R": r,
+            "weights": cfg.lqr.weights,
+            "K": lq.K.tolist(),
+            "poles": [[float(p.real), float(p.imag)] for p in lq.poles],
+            "stable": lq.stable,
+        },
+    }
+    ctrl_arrays = controller.to_arrays()
+    arrays = {
+        "X_lmi": res.X,
+        "P_lmi": res.P,
+        "G": res.G,
+        "K_lmi": k_lmi,
+        "K_lqr": lq.K,
+        "P_lqr": lq.P,
+        **ctrl_arrays,
+    }
+    write_stage(out, "lmi", meta, arrays)
+    return meta
+
+
+# --------------------------------------------------------------------------- step 2: GP band
+
+
+def choose_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """P and K of the discrete certificate (DESIGN §7 item 2)."""
+    if cfg.lyapunov.source == "lqr":
+        return (
+            lmi_arrays["P_lqr"],
+            lmi_arrays["K_lqr"],
+            {"source": "lqr", "weights": cfg.lqr.weights, "Q": list(cfg.lqr.resolved()[0]),
+             "R": cfg.lqr.resolved()[1]},
+        )
+    from shieldkit.safety.certify import select_sampled_loop_lyapunov
+
+    sel = select_sampled_loop_lyapunov(
+        params=plant_params(cfg),
+        param_box=param_box(cfg),
+        noise=np.asarray(cfg.uncertainty.noise, float),
+        budget=cfg.lyapunov.search_budget,
+        seed=cfg.seed,
+    )
+    return sel.P, sel.K, {"source": "search", **sel.record}
+
+
+def stage_gp(cfg: RunConfig, out: Path, console: Console) -> dict:
+    """Safe data on the true plant variant → GP model-error band."""
+    from shieldkit.safety.data import collect_transitions, linear_backup, model_error_targets
+    from shieldkit.safety.gp import fit_gp_band
+    from shieldkit.safety.variants import make_true_plant
+
+    _, lmi_arrays = read_stage(out, "lmi")
+    P, K, _ = choose_lyapunov(cfg, lmi_arrays)
+    params = plant_params(cfg)
+    c_box = largest_box_level(P, params)
+    gc = cfg.gp
+    if not gc.enabled:
+        write_stage(out, "gp", {"enabled": False}, {})
+        return {"enabled": False}
+    with _step(console, f"safe data: {gc.n_transitions} transitions on the true plant"):
+        Z, Xn = collect_transitions(
+            lambda: make_true_plant({"masspole": list(cfg.uncertainty.masspole)}),
+            linear_backup(K),
+            gc.n_transitions,
+            starts_in_ellipsoid=(P, c_box),
+            exploration=gc.exploration,
+            seed=cfg.seed,
+            policy_input="state",
+        )
+        G = model_error_targets(Z, Xn, params)
+    with _step(console, f"GP model-error band ({min(gc.max_points, len(Z))} points x 4 outputs)"):
+        band = fit_gp_band(
+            Z,
+            G,
+            feature_index=gc.feature_index,
+            beta=gc.beta,
+            confidence=None if gc.beta is not None else gc.confidence,
+            seed=cfg.seed,
+            max_points=gc.max_points,
+        )
+    meta = {"enabled": True, "n_transitions": int(len(Z)), **band.hyperparameters()}
+    write_stage(out, "gp", meta, band.to_arrays(prefix="gp_"))
+    return meta
+
+
+def load_gp(out: Path):
+    from shieldkit.safety.gp import GPBand
+
+    meta, arrays = read_stage(out, "gp")
+    if not meta.get("enabled", False):
+        return None
+    return GPBand.from_arrays(arrays, prefix="gp_")
+
+
+# --------------------------------------------------------------------------- step 3: certificate
+
+
+def certification_grid(cfg: RunConfig, P: np.ndarray):
+    """Grid box: the bounding box of the largest in-constraint ellipsoid, inflated by δ."""
+    from shieldkit.safety.grid import Grid
+
+    params = plant_params(cfg)
+    c_box = largest_box_level(P, params)
+    half = np.sqrt(c_box * np.diag(np.linalg.inv(P)))
+    noise = np.asarray(cfg.uncertainty.noise, float)
+    # one spare cell of margin so the level search is never limited by the grid edge
+    cells = np.asarray(cfg.certify.cells)
+    span = half + noise
+    span = span * cells / np.maximum(cells - 2, 1)
+    return Grid(lo=-span, hi=span, shape=cells), c_box
+
+
+def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
+    from shieldkit.safety.certify import certify_discrete
+
+    _, lmi_arrays = read_stage(out, "lmi")
+    P, K, how = choose_lyapunov(cfg, lmi_arrays)
+    band = load_gp(out)
+    params = plant_params(cfg)
+    grid, c_box = certification_grid(cfg, P)
+    cc = cfg.certify
+    with _step(console, f"grid certification ({grid.n_cells:,} cells x 2 actions)"):
+        t0 = time.perf_counter()
+        res = certify_discrete(
+            P,
+            grid,
+            forces=(-params.force_mag, params.force_mag),
+            plant=params,
+            param_box=param_box(cfg),
+            gp=band,
+            noise=np.asarray(cfg.uncertainty.noise, float),
+            refine=cc.refine,
+            backend=cc.backend,
+            n_workers=cc.workers,
+            ray_address=cc.ray_address,
+            chunk_size=cc.chunk_size,
+        )
+        elapsed = time.perf_counter() - t0
+    meta = {
+        "lyapunov": how,
+        "c_box": c_box,
+        "c_n": float(res.c_n),
+        "c_0": float(res.c_0),
+        "n_cells": int(res.n_cells),
+        "n_inside": int(res.n_inside),
+        "n_failing": int(res.n_failing),
+        "worst_margin": float(res.worst_margin),
+        "lipschitz": {k: float(v) for k, v in res.lipschitz.items() if np.ndim(v) == 0},
+        "failures": [[list(map(float, s)), float(m)] for s, m in list(res.failures)[:10]],
+        "time_s": elapsed,
+    }
+    arrays = {**res.to_arrays(), "P": P, "K": np.atleast_2d(K)}
+    if "J_bar" in res.lipschitz:
+        arrays["J_bar"] = np.asarray(res.lipschitz["J_bar"], float)
+    write_stage(out, "certify", meta, arrays)
+    return meta
+
+
+# --------------------------------------------------------------------------- step 4: artifact
+
+
+def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> Path:
+    from shieldkit.safety.artifact import write_artifact
+
+    lmi_meta, lmi_arrays = read_stage(out, "lmi")
+    gp_meta, gp_arrays = read_stage(out, "gp")
+    cert_meta, cert_arrays = read_stage(out, "certify")
+    params = plant_params(cfg)
+    if cert_meta["c_n"] <= 0:
+        raise CertificationError(
+            "the certified safe set is empty (c_n = 0): "
+            f"{cert_meta['n_failing']} needed cells fail, worst margin {cert_meta['worst_margin']:.3g}. "
+            "Try a finer grid (certify.cells), more refinement (certify.refine), a smaller "
+            "uncertainty or noise, or lyapunov.source = 'search'."
+        )
+    arrays = {
+        "P": cert_arrays["P"],
+        "K": cert_arrays["K"],
+        "noise_bound": np.asarray(cfg.uncertainty.noise, float),
+        **{k: v for k, v in cert_arrays.items() if k.startswith(("grid_", "cell_"))},
+        **({"J_bar": cert_arrays["J_bar"]} if "J_bar" in cert_arrays else {}),
+        **gp_arrays,
+    }
+    if lmi_meta["lmi"]["certified"]:
+        arrays.update(
+            G=lmi_arrays["G"],
+            ctrl_breakpoints=lmi_arrays["ctrl_breakpoints"],
+            ctrl_lower=lmi_arrays["ctrl_lower"],
+            ctrl_upper=lmi_arrays["ctrl_upper"],
+        )
+    fm = params.force_mag
+    fields = dict(
+        plant={"name": "cartpole", "parameters": params.as_dict()},
+        uncertainty={k: list(v) for k, v in param_box(cfg).items()},
+        ts_model={
+            "kind": "cartpole-sector",
+            "premise": "theta",
+            "theta_max": cfg.lmi.theta_max,
+            "rules": cfg.lmi.model_rules,
+            "tau": cfg.lmi.tau,
+            "lmi_certified": lmi_meta["lmi"]["certified"],
+            "model_residual": lmi_meta["lmi"]["model_residual"],
+        },
+        backup={
+            "kind": "table",
+            "gain": "K",
+            "table": "cell_backup",
+            "action_map": {"0": -fm, "1": fm},
+            "design": cert_meta["lyapunov"],
+        },
+        action_space={"kind": "discrete", "n": 2},
+        c_n=cert_meta["c_n"],
+        c_0=cert_meta["c_0"],
+        lipschitz=cert_meta["lipschitz"],
+        beta=gp_meta.get("beta"),
+        confidence=gp_meta.get("confidence"),
+        gp_hyperparameters=gp_meta,
+        solver={
+            "name": lmi_meta["lmi"]["solver"],
+            "status": lmi_meta["lmi"]["status"],
+            "recheck_margins": {
+                k: float(v)
+                for k, v in (lmi_meta["lmi"]["recheck"] or {}).items()
+                if isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
+            },
+            "details": {"lmi": lmi_meta["lmi"], "lqr": lmi_meta["lqr"]},
+        },
+        certificate={k: v for k, v in cert_meta.items() if k not in ("lyapunov",)},
+    )
+    if lmi_meta["lmi"]["certified"]:
+        fields["controller"] = {
+            "premise_index": 2,
+            "gains": "G",
+            "breakpoints": "ctrl_breakpoints",
+            "lower": "ctrl_lower",
+            "upper": "ctrl_upper",
+        }
+    path = write_artifact(out, arrays, **fields)
+    return path
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def synthesize(cfg: RunConfig, out: Path, stage: str = "all", console: Console | None = None):
+    """Run one offline step or all four; print what was certified."""
+    console = console or Console()
+    out = Path(out)
+    steps = ["lmi", "gp", "certify", "artifact"] if stage == "all" else [stage]
+    for s in steps:
+        if s == "lmi":
+            meta = stage_lmi(cfg, out, console)
+            print_lmi_summary(meta, console)
+        elif s == "gp":
+            meta = stage_gp(cfg, out, console)
+            print_gp_summary(meta, console)
+        elif s == "certify":
+            meta = stage_certify(cfg, out, console)
+            print_certificate_summary(meta, console)
+        elif s == "artifact":
+            path = stage_artifact(cfg, out, console)
+            console.print(f"[green]artifact written:[/] {path}")
+        else:  # pragma: no cover - typer restricts the choices
+            raise ConfigError(f"--stage: unknown step {s!r}")
+    return out
+
+
+def print_lmi_summary(meta: dict, console: Console) -> None:
+    lm = meta["lmi"]
+    rc = lm["recheck"] or {}
+    t = Table(title=f"IT2 sub-FOU LMI (tau = {lm['tau']}, {lm['solver']})", show_header=False)
+    t.add_row("solver status", lm["status"])
+    verdict = "[green]CERTIFIED[/]" if lm["certified"] else "[red]NOT certified[/]"
+    t.add_row("independent re-check", verdict)
+    for key in ("min_eig_X", "block_min_margin", "sum_max", "random_worst_overall",
+                "sim_fraction_pass", "sim_worst_v_ratio"):
+        if rc.get(key) is not None:
+            t.add_row(f"  {key}", f"{rc[key]:.4g}")
+    for msg in rc.get("messages", []):
+        t.add_row("  note", str(msg))
+    t.add_row("solve / re-check time", f"{lm['solve_time_s']:.2f} s / {lm['recheck_time_s']:.2f} s")
+    for j, g in enumerate(lm["gains"]):
+        t.add_row(f"G_{j + 1}", np.array2string(np.asarray(g).ravel(), precision=3))
+    t.add_row("model residual", json.dumps({k: round(v, 4) for k, v in lm["model_residual"].items()
+                                            if isinstance(v, float)}))
+    lq = meta["lqr"]
+    t.add_row(f"LQR K ({lq['weights']})", np.array2string(np.asarray(lq["K"]).ravel(), precision=3))
+    t.add_row("LQR closed loop stable", str(lq["stable"]))
+    console.print(t)
+
+
+def print_gp_summary(meta: dict, console: Console) -> None:
+    if not meta.get("enabled"):
+        console.print("GP band disabled: model error covered by the robust worst case.")
+        return
+    console.print(
+        f"GP band: {meta.get('n_train', '?')} training points of {meta['n_transitions']}, "
+        f"beta = {meta['beta']:.3f} (confidence {meta['confidence']:.3f})"
+    )
+
+
+def print_certificate_summary(meta: dict, console: Console) -> None:
+    t = Table(title="Grid certificate (invariance of V <= c_n under the per-cell backup)",
+              show_header=False)
+    t.add_row("P from", json.dumps(meta["lyapunov"]))
+    t.add_row("c_n / c_box", f"{meta['c_n']:.5g} / {meta['c_box']:.5g} "
+              f"({meta['c_n'] / meta['c_box']:.1%} of the largest in-box level)")
+    t.add_row("c_0 (decrease outside)", f"{meta['c_0']:.5g}")
+    t.add_row("cells: total / needed / failing",
+              f"{meta['n_cells']:,} / {meta['n_inside']:,} / {meta['n_failing']:,}")
+    t.add_row("worst margin (U* - c_n, needed cells)", f"{meta['worst_margin']:.4g}")
+    t.add_row("time", f"{meta['time_s']:.1f} s")
+    for k, v in meta["lipschitz"].items():
+        t.add_row(f"  {k}", f"{v:.4g}")
+    console.print(t)
+
+
+def inspect_artifact(path: Path, console: Console | None = None, as_json: bool = False) -> None:
+    from shieldkit.safety.artifact import read_artifact
+
+    console = console or Console()
+    art = read_artifact(path)
+    m = art.manifest
+    if as_json:
+        console.print_json(m.model_dump_json())
+        return
+    t = Table(title=f"artifact {path}", show_header=False)
+    t.add_row("schema / toolkit", f"v{m.schema_version} / {m.toolkit_version}")
+    t.add_row("plant", f"{m.plant.name} {json.dumps(m.plant.parameters)}")
+    t.add_row("uncertainty", json.dumps(m.uncertainty))
+    t.add_row("noise bound", str(m.noise_bound))
+    t.add_row("backup", f"{m.backup.kind} (action map {m.backup.action_map})")
+    t.add_row("c_n / c_0", f"{m.c_n:.5g} / {m.c_0:.5g}")
+    t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
+              f"{np.round(m.grid.hi, 3).tolist()}")
+    cert = m.certificate
+    if cert:
+        t.add_row("cells needed / failing", f"{cert.get('n_inside')} / {cert.get('n_failing')}")
+    t.add_row("beta / confidence", f"{m.beta} / {m.confidence}")
+    t.add_row("LMI", f"{m.solver.name}: {m.solver.status}, certified="
+              f"{m.ts_model.get('lmi_certified')}")
+    t.add_row("arrays", ", ".join(f"{k}{tuple(v.shape)}" for k, v in m.arrays.items()))
+    console.print(t)
+    console.print("[green]hashes and schema verified[/]")
+
+
+def falsify_artifact(
+    path: Path,
+    n_starts: int = 10_000,
+    horizon: int = 500,
+    seed: int = 0,
+    masspole=None,
+    adversarial: bool = True,
+    console: Console | None = None,
+) -> dict:
+    from shieldkit.safety.artifact import read_artifact
+    from shieldkit.verify.falsify import adversarial_search, falsify_artifact_backup
+
+    console = console or Console()
+    art = read_artifact(path)
+    box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()}
+    if masspole is not None:
+        box["masspole"] = tuple(masspole)
+    with _step(console, f"falsification: {n_starts:,} starts x {horizon} steps"):
+        rep = falsify_artifact_backup(art, param_box=box, n_starts=n_starts, horizon=horizon,
+                                      seed=seed)
+    out = {"falsification": rep.summary()}
+    if adversarial:
+        with _step(console, "adversarial worst-start search"):
+            adv = adversarial_search_artifact(art, box, seed, adversarial_search)
+        out["adversarial"] = adv
+    console.print_json(json.dumps(out, default=float))
+    return out
+
+
+def adversarial_search_artifact(art, box, seed, search_fn) -> dict:
+    rep = search_fn(art, param_box=box, seed=seed)
+    return rep.summary() if hasattr(rep, "summary") else dict(rep)
+
+
+def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
+    """``make run``: synthesize → certify → artifact → falsify, as far as the pipeline exists."""
+    console = console or Console()
+    t0 = time.perf_counter()
+    synthesize(cfg, out, "all", console)
+    inspect_artifact(out, console)
+    result = falsify_artifact(out, n_starts=cfg.falsify.n_starts, horizon=cfg.falsify.horizon,
+                              seed=cfg.seed, console=console)
+    console.print(f"[bold]main job finished in {time.perf_counter() - t0:.1f} s[/]")
+    return {"artifact": str(out), **result, "version": __version__}
