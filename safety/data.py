@@ -175,7 +175,7 @@ def collect_transitions(
             commanded = float(a[0])
             applied = float(base.applied_force(a)) if hasattr(base, "applied_force") else commanded
         else:
-            a = int(a)
+            a = int(np.asarray(a).reshape(-1)[0])
             if exploration > 0 and rng.uniform() < exploration:
                 a = 1 - a
             commanded = float(plant.action_to_force(a, NOMINAL))

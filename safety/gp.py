@@ -129,7 +129,7 @@ class _OutputModel:
     lml: float = float("nan")
 
 
-@dataclass
+@dataclass(eq=False)
 class GPBand:
     """Model-error band ``|g − μ(z)| ≤ β σ(z)`` (build with :func:`fit_gp_band`).
 
@@ -248,16 +248,35 @@ class GPBand:
             if mod.exact_zero:
                 continue
             for s in range(0, m, chunk):
-                q = xf[s:s + chunk] / mod.length_scale
-                d2 = (q * q).sum(1)[:, None] + mod.xs_sq[None, :] - 2.0 * (q @ mod.xs.T)
-                np.maximum(d2, 0.0, out=d2)
-                kt = mod.constant * np.exp(-0.5 * d2)  # (c, n) cross-kernel (white part is 0)
+                kt = self._cross(mod, xf[s:s + chunk])  # (c, n)
                 mu[s:s + chunk, j] = mod.y_std * (kt @ mod.alpha) + mod.y_mean
                 v = kt @ mod.low_inv.T  # rows are (L⁻¹ k*)ᵀ
                 var = (mod.constant + mod.noise) - np.einsum("ij,ij->i", v, v)
                 np.maximum(var, 0.0, out=var)
                 sd[s:s + chunk, j] = np.sqrt(var) * mod.y_std
         return mu, sd
+
+    def predict_mean(self, Z: np.ndarray, chunk: int = 8192) -> np.ndarray:
+        """Posterior mean only, ``(M, d)``: O(n_train) per point instead of O(n_train²)."""
+        xf = self.features(Z)
+        m = xf.shape[0]
+        mu = np.zeros((m, self.n_outputs))
+        chunk = max(1, int(chunk))
+        for j, mod in enumerate(self._models):
+            if mod.exact_zero:
+                continue
+            for s in range(0, m, chunk):
+                mu[s:s + chunk, j] = mod.y_std * (self._cross(mod, xf[s:s + chunk]) @ mod.alpha) \
+                    + mod.y_mean
+        return mu
+
+    @staticmethod
+    def _cross(mod: _OutputModel, xf: np.ndarray) -> np.ndarray:
+        """Cross-kernel ``k(x, X_train)`` (c, n); the white-noise part is 0 off the diagonal."""
+        q = xf / mod.length_scale
+        d2 = (q * q).sum(1)[:, None] + mod.xs_sq[None, :] - 2.0 * (q @ mod.xs.T)
+        np.maximum(d2, 0.0, out=d2)
+        return mod.constant * np.exp(-0.5 * d2)
 
     def predictive_bound(self, Z: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
         """``(μ, β σ)``: the band is ``|g − μ| ≤ β σ`` componentwise."""

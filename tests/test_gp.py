@@ -151,6 +151,7 @@ def test_fast_predict_equals_sklearn(band, mismatch_data):
         np.testing.assert_allclose(sd[:, j], s, rtol=1e-7)
         np.testing.assert_allclose(mu[:, j], m, rtol=1e-7, atol=1e-14)
     assert np.all(mu[:, [0, 2]] == 0) and np.all(sd[:, [0, 2]] == 0)
+    np.testing.assert_allclose(band.predict_mean(Zq, chunk=77), mu, rtol=1e-12, atol=1e-18)
     mu2, sd2 = band.predict(Zq, chunk=100000)
     np.testing.assert_allclose(mu2, mu, rtol=1e-12, atol=1e-18)
     np.testing.assert_allclose(sd2, sd, rtol=1e-12, atol=1e-18)
