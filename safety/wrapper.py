@@ -1,0 +1,165 @@
+"""Gymnasium wrapper that runs every action through the certified shield.
+
+``ShieldWrapper(env, artifact)`` filters the agent's action with the env's last
+observation (under a ``SensorNoise`` wrapper inside it, that is the *measured*
+state, which is what the certificate's δ margin is for), executes the filtered
+action, and reports the :class:`~shieldkit.safety.shield.ShieldRecord` in
+``info["shield"]`` (and the executed action in ``info["executed_action"]`` with
+``expose_executed=True``).
+
+A third-party agent (e.g. Stable-Baselines3) stores the action it *proposed* in its
+replay buffer; read ``info["executed_action"]`` (or ``info["shield"].executed``) to
+get what the plant actually received.  See ``docs/shield.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+
+from shieldkit.safety.artifact import Artifact, read_artifact
+from shieldkit.safety.shield import ShieldFilter
+from shieldkit.synthesis.errors import ArtifactError
+
+# Physical constants of the plant that the wrapper checks against the artifact when the
+# unwrapped env exposes them (CartPole does).  Masses/length are deliberately not
+# compared to the nominal values: a "true" plant may differ inside the certified box.
+_EXACT_ATTRS = ("tau", "gravity")
+_BOXED_ATTRS = ("masspole", "masscart", "length")
+
+
+class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Shield a Gymnasium env with the certificate in ``artifact``.
+
+    Args:
+        env: the environment (discrete ``CartPole-v1`` or a continuous-force variant).
+        artifact: artifact directory or :class:`Artifact`.
+        mode: ``"invariance"`` or ``"decrease"`` (see :class:`ShieldFilter`).
+        expose_executed: also put the executed action in ``info["executed_action"]``.
+        check_plant: refuse an env whose exposed physical constants (tau, gravity,
+            force magnitude; masses and length against the certified intervals) do not
+            match the artifact.  Turn off to study plants outside the certificate.
+
+    Raises:
+        ArtifactError: corrupted artifact, or one that does not fit the env (action
+            space kind or size, observation dimension, force magnitude, plant constants).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        artifact: str | os.PathLike | Artifact,
+        mode: str = "invariance",
+        expose_executed: bool = False,
+        check_plant: bool = True,
+    ):
+        gym.utils.RecordConstructorArgs.__init__(
+            self, artifact=artifact, mode=mode, expose_executed=expose_executed,
+            check_plant=check_plant,
+        )
+        gym.Wrapper.__init__(self, env)
+        art = artifact if isinstance(artifact, Artifact) else read_artifact(artifact)
+        _check_compatible(env, art, check_plant)
+        self.artifact = art
+        self.shield = ShieldFilter(art, mode=mode)
+        self.expose_executed = bool(expose_executed)
+        self._obs = None
+        self.n_steps = 0
+        self.n_interventions = 0
+        self.n_backup = 0
+
+    @property
+    def intervention_rate(self) -> float:
+        return self.n_interventions / self.n_steps if self.n_steps else 0.0
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action):
+        obs_prev = self._obs if self._obs is not None else np.full(self.artifact.state_dim, np.nan)
+        executed, record = self.shield.filter(obs_prev, action)
+        if isinstance(self.action_space, gym.spaces.Box):
+            executed = np.asarray(executed, dtype=self.action_space.dtype).reshape(self.action_space.shape)
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        self._obs = obs
+        self.n_steps += 1
+        self.n_interventions += bool(record.intervened)
+        self.n_backup += bool(record.backup_used)
+        info = dict(info)
+        info["shield"] = record
+        if self.expose_executed:
+            info["executed_action"] = executed
+        return obs, reward, terminated, truncated, info
+
+
+def _check_compatible(env: gym.Env, art: Artifact, check_plant: bool) -> None:
+    osp, asp = env.observation_space, env.action_space
+    if not isinstance(osp, gym.spaces.Box) or osp.shape != (art.state_dim,):
+        raise ArtifactError(
+            f"observation space {osp} does not match the artifact's {art.state_dim}-d state "
+            "(manifest.grid)"
+        )
+    m = art.manifest
+    if art.discrete:
+        if not isinstance(asp, gym.spaces.Discrete):
+            raise ArtifactError(
+                f"manifest.action_space.kind: artifact is 'discrete' but the env's action space is {asp}"
+            )
+        if int(asp.n) != art.n_actions:
+            raise ArtifactError(
+                f"manifest.action_space.n: artifact has {art.n_actions} actions, env has {int(asp.n)}"
+            )
+    else:
+        if not isinstance(asp, gym.spaces.Box):
+            raise ArtifactError(
+                f"manifest.action_space.kind: artifact is 'continuous' but the env's action space is {asp}"
+            )
+        if asp.shape != (art.action_dim,):
+            raise ArtifactError(
+                f"manifest.action_space.low: artifact has {art.action_dim} inputs, env has shape {asp.shape}"
+            )
+        if not (np.allclose(asp.low, art.low) and np.allclose(asp.high, art.high)):
+            raise ArtifactError(
+                f"manifest.action_space.low/high: artifact bounds [{art.low}, {art.high}] differ from "
+                f"the env's [{asp.low}, {asp.high}]"
+            )
+    if not check_plant:
+        return
+    u = env.unwrapped
+    prm = m.plant.parameters
+    for attr in _EXACT_ATTRS:
+        if hasattr(u, attr) and attr in prm and not np.isclose(float(getattr(u, attr)), prm[attr]):
+            raise ArtifactError(
+                f"manifest.plant.parameters.{attr}: artifact {prm[attr]} != env {getattr(u, attr)}"
+            )
+    if art.discrete and hasattr(u, "force_mag") and art.n_actions == 2:
+        fm = float(u.force_mag)
+        f0, f1 = art.forces
+        if not (f0 < 0 < f1 and np.isclose(-f0, f1)):
+            raise ArtifactError(
+                f"manifest.backup.action_map: forces {art.forces.tolist()} do not match a CartPole "
+                "(action 0 = -F, action 1 = +F)"
+            )
+        gain = fm / f1
+        glo, ghi = m.uncertainty.get("force_gain", (1.0, 1.0))
+        if not (glo - 1e-9 <= gain <= ghi + 1e-9):
+            raise ArtifactError(
+                f"manifest.backup.action_map: forces {art.forces.tolist()} do not match the env's "
+                f"force_mag {fm} (force gain {gain:.4g} outside the certified [{glo}, {ghi}])"
+            )
+    if getattr(u, "kinematics_integrator", "euler") != "euler":
+        raise ArtifactError("env kinematics_integrator is not 'euler'; the certificate assumes Euler")
+    for attr in _BOXED_ATTRS:
+        if not hasattr(u, attr) or attr not in prm:
+            continue
+        val = float(getattr(u, attr))
+        lo, hi = m.uncertainty.get(attr, (prm[attr], prm[attr]))
+        if not (lo - 1e-9 <= val <= hi + 1e-9):
+            raise ArtifactError(
+                f"manifest.uncertainty.{attr}: env value {val} is outside the certified interval "
+                f"[{lo}, {hi}] (pass check_plant=False to run it anyway)"
+            )
