@@ -71,12 +71,26 @@ TypeReduction = Literal["nie-tan", "exact", "sampled"]
 
 
 class MembershipFunction(Protocol):
-    """A continuous piecewise-linear type-1 MF with values in [0, 1]."""
+    """A continuous piecewise-linear type-1 MF with values in [0, 1].
+
+    ``edges = (a, wa, c, wc)`` means ``mu(v) = clip(min((v - a) / wa, (c - v) / wc), 0, 1)``
+    (a rising edge from ``a`` over width ``wa`` and a falling edge ending at ``c``
+    over width ``wc``; ``a = -inf`` / ``c = +inf`` for a shoulder).  All sets of a
+    rule base are evaluated together through this form.
+    """
 
     @property
     def breakpoints(self) -> tuple[float, ...]: ...
 
+    @property
+    def edges(self) -> tuple[float, float, float, float]: ...
+
     def __call__(self, v: np.ndarray) -> np.ndarray: ...
+
+
+def _edge_mf(v, a, wa, c, wc):
+    """``clip(min((v - a) / wa, (c - v) / wc), 0, 1)``; broadcasts over all arguments."""
+    return np.maximum(np.minimum(np.minimum((v - a) / wa, (c - v) / wc), 1.0), 0.0)
 
 
 def _check_increasing(name: str, *values: float) -> None:
@@ -102,11 +116,12 @@ class Tri:
     def breakpoints(self) -> tuple[float, ...]:
         return (self.a, self.b, self.c)
 
+    @property
+    def edges(self) -> tuple[float, float, float, float]:
+        return (self.a, self.b - self.a, self.c, self.c - self.b)
+
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        v = np.asarray(v, dtype=float)
-        rise = (v - self.a) / (self.b - self.a)
-        fall = (self.c - v) / (self.c - self.b)
-        return np.clip(np.minimum(rise, fall), 0.0, 1.0)
+        return _edge_mf(np.asarray(v, dtype=float), *self.edges)
 
 
 @dataclass(frozen=True)
@@ -123,9 +138,12 @@ class ShoulderLeft:
     def breakpoints(self) -> tuple[float, ...]:
         return (self.a, self.b)
 
+    @property
+    def edges(self) -> tuple[float, float, float, float]:
+        return (-np.inf, 1.0, self.b, self.b - self.a)
+
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        v = np.asarray(v, dtype=float)
-        return np.clip((self.b - v) / (self.b - self.a), 0.0, 1.0)
+        return _edge_mf(np.asarray(v, dtype=float), *self.edges)
 
 
 @dataclass(frozen=True)
@@ -142,9 +160,12 @@ class ShoulderRight:
     def breakpoints(self) -> tuple[float, ...]:
         return (self.a, self.b)
 
+    @property
+    def edges(self) -> tuple[float, float, float, float]:
+        return (self.a, self.b - self.a, np.inf, 1.0)
+
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        v = np.asarray(v, dtype=float)
-        return np.clip((v - self.a) / (self.b - self.a), 0.0, 1.0)
+        return _edge_mf(np.asarray(v, dtype=float), *self.edges)
 
 
 # --------------------------------------------------------------------------- IT2 sets
@@ -199,13 +220,25 @@ class IT2Set:
 # --------------------------------------------------------------------------- type reduction
 
 
-def _prep(f_lower, f_upper, y):
+# Internally the rule axis comes first ("rules-major", arrays (R, N)): cumulative
+# sums and reductions over a short rule axis then run as whole-row numpy ops over
+# the batch, which is much faster than reducing a short last axis N times.
+
+
+def _rules_major(f_lower, f_upper):
     fl = np.asarray(f_lower, dtype=float)
     fu = np.asarray(f_upper, dtype=float)
     if fl.shape != fu.shape or fl.ndim == 0:
         raise ValueError(f"f_lower {fl.shape} and f_upper {fu.shape} must have equal shape (..., R)")
-    yy = np.broadcast_to(np.asarray(y, dtype=float), fl.shape)
-    return fl, fu, yy
+    return np.moveaxis(fl, -1, 0), np.moveaxis(fu, -1, 0)
+
+
+def _y_rules_major(y, shape):
+    """Consequents as (R,) if shared by the batch, else (R, ...) for per-sample ones."""
+    y = np.asarray(y, dtype=float)
+    if y.ndim <= 1:
+        return np.broadcast_to(y, shape[:1])
+    return np.moveaxis(np.broadcast_to(y, shape[1:] + shape[:1]), -1, 0)
 
 
 def exact_interval(
@@ -224,46 +257,66 @@ def exact_interval(
         points of the sorted consequents (exact, vectorized).  Where every upper
         firing is 0 both are 0.
     """
-    fl, fu, yy = _prep(f_lower, f_upper, y)
-    order = np.argsort(yy, axis=-1, kind="stable")
-    ys = np.take_along_axis(yy, order, axis=-1)
-    ls = np.take_along_axis(fl, order, axis=-1)
-    us = np.take_along_axis(fu, order, axis=-1)
-    pad = [(0, 0)] * (ys.ndim - 1) + [(1, 0)]
+    fl, fu = _rules_major(f_lower, f_upper)
+    return _interval_rm(fl, fu, _y_rules_major(y, fl.shape))
 
-    def prefix(a):  # sum over i < k, k = 0..R
-        return np.pad(np.cumsum(a, axis=-1), pad)
 
-    def suffix(a):  # sum over i >= k, k = 0..R (computed directly: no cancellation)
-        return np.pad(np.cumsum(a[..., ::-1], axis=-1), pad)[..., ::-1]
+def _interval_rm(fl, fu, y):
+    """:func:`exact_interval` on rules-major arrays ``(R, ...)``; ``y`` is (R,) or (R, ...)."""
+    if y.ndim == 1:  # shared consequents: one sort for the whole batch
+        order = np.argsort(y, kind="stable")
+        return _sorted_interval_rm(fl[order], fu[order], y[order])
+    order = np.argsort(y, axis=0, kind="stable")
+    return _sorted_interval_rm(np.take_along_axis(fl, order, 0), np.take_along_axis(fu, order, 0),
+                               np.take_along_axis(y, order, 0))
 
-    yl_, yu_ = ys * ls, ys * us
-    # y_l: upper weights on the smallest consequents, lower on the rest.
-    num_l, den_l = prefix(yu_) + suffix(yl_), prefix(us) + suffix(ls)
-    # y_r: lower weights on the smallest consequents, upper on the rest.
-    num_r, den_r = prefix(yl_) + suffix(yu_), prefix(ls) + suffix(us)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cand_l = np.where(den_l > 0, num_l / den_l, np.inf)
-        cand_r = np.where(den_r > 0, num_r / den_r, -np.inf)
-    y_l, y_r = cand_l.min(axis=-1), cand_r.max(axis=-1)
-    fired = fu.sum(axis=-1) > 0
-    return np.where(fired, y_l, 0.0), np.where(fired, y_r, 0.0)
+
+def _sorted_interval_rm(ls, us, ys):
+    """Exact interval for rules-major firing ``(R, ...)`` with consequents sorted ascending."""
+    r = ls.shape[0]
+    if ys.ndim == 1:
+        ys = ys.reshape((r,) + (1,) * (ls.ndim - 1))
+    # a[0..3] = y*lower, y*upper, lower, upper;  switch point k = 0..R along axis 1
+    a = np.empty((4,) + ls.shape)
+    np.multiply(ys, ls, out=a[0])
+    np.multiply(ys, us, out=a[1])
+    a[2] = ls
+    a[3] = us
+    pre = np.zeros((4, r + 1) + ls.shape[1:])
+    suf = np.zeros_like(pre)
+    np.cumsum(a, axis=1, out=pre[:, 1:])  # pre[:, k] = sum over i < k
+    np.cumsum(a[:, ::-1], axis=1, out=suf[:, 1:])
+    suf = suf[:, ::-1]  # suf[:, k] = sum over i >= k (direct sums: no cancellation)
+    # y_l: upper weights on the smallest consequents, lower on the rest; y_r: the opposite.
+    den_l = pre[3] + suf[2]
+    den_r = pre[2] + suf[3]
+    # candidates with a zero denominator are excluded (+inf for the min, -inf for the max)
+    cand_l = np.divide(pre[1] + suf[0], den_l, out=np.full(den_l.shape, np.inf), where=den_l > 0)
+    cand_r = np.divide(pre[0] + suf[1], den_r, out=np.full(den_r.shape, -np.inf), where=den_r > 0)
+    fired = suf[3, 0] > 0
+    return np.where(fired, cand_l.min(axis=0), 0.0), np.where(fired, cand_r.max(axis=0), 0.0)
+
+
+def _wavg_rm(w, y):
+    """Weighted average over the leading rule axis; 0 where the weights sum to 0."""
+    den = w.sum(axis=0)
+    if y.ndim == 1:
+        num = np.tensordot(y, w, axes=(0, 0))
+    else:
+        num = (y * w).sum(axis=0)
+    return np.divide(num, den, out=np.zeros(den.shape), where=den > 0)
 
 
 def weighted_average(f: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Type-1 output ``sum f_k y_k / sum f_k`` over the last axis; 0 where ``sum f = 0``."""
-    f = np.asarray(f, dtype=float)
-    y = np.asarray(y, dtype=float)
-    den = f.sum(axis=-1)
-    num = (f * y).sum(axis=-1)
-    safe = np.where(den > 0, den, 1.0)
-    return np.where(den > 0, num / safe, 0.0)
+    f = np.moveaxis(np.asarray(f, dtype=float), -1, 0)
+    return _wavg_rm(f, _y_rules_major(y, f.shape))
 
 
 def nie_tan(f_lower: np.ndarray, f_upper: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Nie-Tan closed form ``sum y (f_l + f_u) / sum (f_l + f_u)``; 0 where nothing fires."""
-    fl, fu, yy = _prep(f_lower, f_upper, y)
-    return weighted_average(fl + fu, yy)
+    fl, fu = _rules_major(f_lower, f_upper)
+    return _wavg_rm(fl + fu, _y_rules_major(y, fl.shape))
 
 
 def sampled_offsets(
@@ -312,7 +365,7 @@ class IT2RuleBase:
     antecedents: np.ndarray
     consequents: np.ndarray
     delta: np.ndarray
-    _it2: tuple = field(init=False, repr=False, compare=False)
+    _c: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         sets = tuple(tuple(s) for s in self.sets)
@@ -333,9 +386,33 @@ class IT2RuleBase:
         for j in range(d):
             if ante.shape[0] and (ante[:, j].min() < 0 or ante[:, j].max() >= len(sets[j])):
                 raise ConfigError(f"antecedents[:, {j}] must index sets[{j}] (0..{len(sets[j]) - 1})")
-        it2 = tuple(tuple(IT2Set(mf, float(delta[j])) for mf in sets[j]) for j in range(d))
+        # Compile every (input, set) pair into flat arrays, so all memberships of a
+        # batch are evaluated with a handful of numpy calls (K = total number of sets).
+        flat = [(j, mf) for j in range(d) for mf in sets[j]]
+        offsets = np.cumsum([0] + [len(sv) for sv in sets])[:-1]
+        edges = np.array([mf.edges for _, mf in flat], dtype=float).reshape(-1, 4).T  # (4, K)
+        nbp = max((len(mf.breakpoints) for _, mf in flat), default=0)
+        bps = np.full((len(flat), nbp), np.nan)
+        bpv = np.zeros((len(flat), nbp))
+        for k, (_, mf) in enumerate(flat):
+            bp = np.asarray(mf.breakpoints, dtype=float)
+            bps[k, : bp.size] = bp
+            bpv[k, : bp.size] = mf(bp)
+        compiled = {
+            "input": np.array([j for j, _ in flat], dtype=np.intp),
+            "edges": tuple(e[:, None] for e in edges),  # (K, 1) columns
+            "delta": (delta[[j for j, _ in flat]] if flat else np.zeros(0))[:, None],
+            "bp": bps,
+            "bp_val": bpv,
+            "rule_sets": (ante + offsets[None, :]).T.copy(),  # (d, R) flat set index per input
+            "order": np.argsort(cons, kind="stable"),  # consequents sorted once, for "exact"
+        }
+        compiled["sorted_y"] = cons[compiled["order"]]
+        compiled["sorted_rule_sets"] = compiled["rule_sets"][:, compiled["order"]]
+        compiled["bp3"] = bps[:, :, None]  # (K, P, 1)
+        compiled["bpv3"] = bpv[:, :, None]
         for name, value in (("sets", sets), ("antecedents", ante), ("consequents", cons),
-                            ("delta", delta), ("_it2", it2)):
+                            ("delta", delta), ("_c", compiled)):
             object.__setattr__(self, name, value)
         for a in (ante, cons, delta):
             a.setflags(write=False)
@@ -354,35 +431,74 @@ class IT2RuleBase:
             raise ValueError(f"inputs must have shape (N, {self.n_inputs}), got {x.shape}")
         return x
 
-    def firing(self, x: np.ndarray) -> np.ndarray:
-        """Type-1 firing (no uncertainty), ``(N, R)``."""
-        x = self._as_batch(x)
-        f = np.ones((x.shape[0], self.n_rules))
-        for j, sets in enumerate(self.sets):
-            mu = np.stack([mf(x[:, j]) for mf in sets], axis=-1)
-            f = f * mu[:, self.antecedents[:, j]]
+    # ---- rules-major internals: memberships (K, N), firing (R, N)
+
+    def _values_rm(self, x: np.ndarray) -> np.ndarray:
+        return x.T[self._c["input"]]  # (K, N): the input value each set sees
+
+    def _mu_rm(self, x):
+        return _edge_mf(self._values_rm(x), *self._c["edges"])
+
+    def _bounds_rm(self, x):
+        c = self._c
+        v = self._values_rm(x)
+        d = c["delta"]
+        lo, hi = v - d, v + d
+        m = _edge_mf(np.stack((lo, hi)), *c["edges"])  # (2, K, N)
+        lower, upper = m.min(axis=0), m.max(axis=0)
+        if c["bp"].shape[1]:
+            bp = c["bp3"]  # (K, P, 1); NaN padding is never inside
+            inside = (lo[:, None, :] < bp) & (bp < hi[:, None, :])  # (K, P, N)
+            # mu is in [0, 1], so 0 / 1 are neutral fillers for max / min
+            upper = np.maximum(upper, np.where(inside, c["bpv3"], 0.0).max(axis=1))
+            lower = np.minimum(lower, np.where(inside, c["bpv3"], 1.0).min(axis=1))
+        return lower, upper
+
+    def _fire_rm(self, mu, sorted_rules: bool = False):
+        rs = self._c["sorted_rule_sets" if sorted_rules else "rule_sets"]
+        f = mu[rs[0]]
+        for j in range(1, rs.shape[0]):
+            f = f * mu[rs[j]]
         return f
 
+    def _firing_interval_rm(self, x):
+        lower, upper = self._bounds_rm(x)
+        return self._fire_rm(lower), self._fire_rm(upper)
+
+    # ---- public API, batch first
+
+    def memberships(self, x: np.ndarray) -> np.ndarray:
+        """Type-1 memberships of every set, ``(N, K)`` (sets of input 0 first, ...)."""
+        return self._mu_rm(self._as_batch(x)).T
+
+    def membership_bounds(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """IT2 ``(lower, upper)`` memberships of every set, each ``(N, K)``.
+
+        Exact: the extremum of each set over ``[v - delta, v + delta]`` is taken over
+        the two endpoints and every breakpoint strictly inside (as in :class:`IT2Set`).
+        """
+        lower, upper = self._bounds_rm(self._as_batch(x))
+        return lower.T, upper.T
+
+    def firing(self, x: np.ndarray) -> np.ndarray:
+        """Type-1 firing (no uncertainty), product t-norm, ``(N, R)``."""
+        return self._fire_rm(self._mu_rm(self._as_batch(x))).T
+
     def firing_interval(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """IT2 firing interval ``(f_lower, f_upper)``, each ``(N, R)``."""
-        x = self._as_batch(x)
-        fl = np.ones((x.shape[0], self.n_rules))
-        fu = np.ones_like(fl)
-        for j, sets in enumerate(self._it2):
-            lo = np.stack([s.lower(x[:, j]) for s in sets], axis=-1)
-            up = np.stack([s.upper(x[:, j]) for s in sets], axis=-1)
-            idx = self.antecedents[:, j]
-            fl = fl * lo[:, idx]
-            fu = fu * up[:, idx]
-        return fl, fu
+        """IT2 firing interval ``(f_lower, f_upper)``, product t-norm, each ``(N, R)``."""
+        fl, fu = self._firing_interval_rm(self._as_batch(x))
+        return fl.T, fu.T
 
     def interval(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact type-reduced interval ``(y_l, y_r)``, each ``(N,)``."""
-        return exact_interval(*self.firing_interval(x), self.consequents)
+        lower, upper = self._bounds_rm(self._as_batch(x))
+        # rules fired directly in consequent order: no per-call sort
+        fl, fu = self._fire_rm(lower, True), self._fire_rm(upper, True)
+        return _sorted_interval_rm(fl, fu, self._c["sorted_y"])
 
     def type1_output(self, x: np.ndarray) -> np.ndarray:
         """Output of the underlying type-1 system (``delta`` ignored), ``(N,)``."""
-        return weighted_average(self.firing(x), self.consequents)
+        return _wavg_rm(self._fire_rm(self._mu_rm(self._as_batch(x))), self.consequents)
 
     def output(
         self,
@@ -399,7 +515,8 @@ class IT2RuleBase:
         exact KM/EKM interval); ``"sampled"`` (see :func:`sampled_output`).
         """
         if method == "nie-tan":
-            return nie_tan(*self.firing_interval(x), self.consequents)
+            fl, fu = self._firing_interval_rm(self._as_batch(x))
+            return _wavg_rm(fl + fu, self.consequents)
         if method == "exact":
             y_l, y_r = self.interval(x)
             return 0.5 * (y_l + y_r)
@@ -450,12 +567,11 @@ def sampled_output(
         raise ValueError("offsets must lie within [-delta, delta]")
     m = off.shape[1]
     xp = (x[:, None, :] + off).reshape(n * m, d)
-    f = rulebase.firing(xp).reshape(n, m, rulebase.n_rules)
-    den = f.sum(axis=-1)
-    num = (f * rulebase.consequents).sum(axis=-1)
+    f = rulebase._fire_rm(rulebase._mu_rm(xp)).reshape(rulebase.n_rules, n, m)
+    den = f.sum(axis=0)
     fired = den > 0
+    vals = _wavg_rm(f, rulebase.consequents)  # (n, m), 0 where nothing fires
     count = fired.sum(axis=-1)
-    vals = np.where(fired, num / np.where(fired, den, 1.0), 0.0)
     mean = vals.sum(axis=-1) / np.maximum(count, 1)
     if np.all(count > 0):
         return mean

@@ -231,9 +231,11 @@ class FuzzyTeacher:
         """
         s, single = self._states(states)
         level = self._level(s)
-        tie = np.where(s[:, 3] != 0, s[:, 3], np.where(s[:, 2] != 0, s[:, 2], 1.0))
-        key = np.where(level != 0, level, tie)
-        a = (key > 0).astype(np.int64)
+        if np.all(level != 0):
+            a = (level > 0).astype(np.int64)
+        else:
+            tie = np.where(s[:, 3] != 0, s[:, 3], np.where(s[:, 2] != 0, s[:, 2], 1.0))
+            a = (np.where(level != 0, level, tie) > 0).astype(np.int64)
         return int(a[0]) if single else a
 
     def __call__(self, states):
