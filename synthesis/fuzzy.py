@@ -411,6 +411,15 @@ class IT2RuleBase:
         compiled["sorted_rule_sets"] = compiled["rule_sets"][:, compiled["order"]]
         compiled["bp3"] = bps[:, :, None]  # (K, P, 1)
         compiled["bpv3"] = bpv[:, :, None]
+        # plain-float tables for the single-input path (output_one)
+        compiled["py_sets"] = [
+            (j, float(e[0]), float(e[1]), float(e[2]), float(e[3]), float(delta[j]),
+             tuple((float(p), float(mf(np.array(p)))) for p in mf.breakpoints))
+            for (j, mf), e in zip(flat, edges.T)
+        ]
+        compiled["py_sorted_rules"] = [tuple(int(i) for i in col)
+                                       for col in compiled["sorted_rule_sets"].T]
+        compiled["py_sorted_y"] = [float(v) for v in compiled["sorted_y"]]
         for name, value in (("sets", sets), ("antecedents", ante), ("consequents", cons),
                             ("delta", delta), ("_c", compiled)):
             object.__setattr__(self, name, value)
@@ -499,6 +508,71 @@ class IT2RuleBase:
     def type1_output(self, x: np.ndarray) -> np.ndarray:
         """Output of the underlying type-1 system (``delta`` ignored), ``(N,)``."""
         return _wavg_rm(self._fire_rm(self._mu_rm(self._as_batch(x))), self.consequents)
+
+    def output_one(self, x: Sequence[float], method: TypeReduction = "nie-tan") -> float:
+        """Crisp output for one input vector ``(d,)``, as a float.
+
+        Same mathematics as :meth:`output` (``"nie-tan"`` or ``"exact"``), written
+        with Python floats: for a single decision this avoids numpy's per-call
+        overhead.  Agrees with the batched path to rounding (tested to 1e-12).
+        """
+        if method not in ("nie-tan", "exact"):
+            if method == "sampled":
+                return float(self.output(np.asarray(x, dtype=float)[None, :], "sampled")[0])
+            raise ConfigError(
+                f"type reduction method must be 'nie-tan', 'exact' or 'sampled', got {method!r}")
+        c = self._c
+        if len(x) != self.n_inputs:
+            raise ValueError(f"input must have {self.n_inputs} values, got {len(x)}")
+        xs = [float(v) for v in x]
+        lows, ups = [], []
+        for j, a, wa, cc, wc, d, bps in c["py_sets"]:
+            v = xs[j]
+            lo, hi = v - d, v + d
+            m1 = min(max(min((lo - a) / wa, (cc - lo) / wc), 0.0), 1.0)
+            m2 = min(max(min((hi - a) / wa, (cc - hi) / wc), 0.0), 1.0)
+            low, up = (m1, m2) if m1 <= m2 else (m2, m1)
+            for p, mp in bps:
+                if lo < p < hi:
+                    low, up = min(low, mp), max(up, mp)
+            lows.append(low)
+            ups.append(up)
+        fl, fu = [], []
+        for sets in c["py_sorted_rules"]:
+            lo_, up_ = 1.0, 1.0
+            for k in sets:
+                lo_ *= lows[k]
+                up_ *= ups[k]
+            fl.append(lo_)
+            fu.append(up_)
+        ys = c["py_sorted_y"]
+        if method == "nie-tan":
+            den = sum(fl) + sum(fu)
+            return sum(y * (a + b) for y, a, b in zip(ys, fl, fu)) / den if den > 0 else 0.0
+        if sum(fu) <= 0:
+            return 0.0
+        r = len(ys)
+        # suffix sums over i >= k of y*lower, y*upper, lower, upper (direct sums)
+        s_yl, s_yu, s_l, s_u = [0.0] * (r + 1), [0.0] * (r + 1), [0.0] * (r + 1), [0.0] * (r + 1)
+        for i in range(r - 1, -1, -1):
+            s_yl[i] = s_yl[i + 1] + ys[i] * fl[i]
+            s_yu[i] = s_yu[i + 1] + ys[i] * fu[i]
+            s_l[i] = s_l[i + 1] + fl[i]
+            s_u[i] = s_u[i + 1] + fu[i]
+        y_l, y_r = np.inf, -np.inf
+        p_yl = p_yu = p_l = p_u = 0.0  # prefix sums over i < k
+        for k in range(r + 1):
+            den_l, den_r = p_u + s_l[k], p_l + s_u[k]
+            if den_l > 0:
+                y_l = min(y_l, (p_yu + s_yl[k]) / den_l)
+            if den_r > 0:
+                y_r = max(y_r, (p_yl + s_yu[k]) / den_r)
+            if k < r:
+                p_yl += ys[k] * fl[k]
+                p_yu += ys[k] * fu[k]
+                p_l += fl[k]
+                p_u += fu[k]
+        return 0.5 * (y_l + y_r)
 
     def output(
         self,

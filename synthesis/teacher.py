@@ -217,11 +217,23 @@ class FuzzyTeacher:
                             -1.0, 1.0)
         return level
 
+    def _level_one(self, s: np.ndarray) -> float:
+        cfg = self.config
+        if cfg.method == "sampled":
+            return float(self._level(s[None, :])[0])
+        level = self.rulebase.output_one((s[2], s[3]), cfg.method)
+        if cfg.centering_x or cfg.centering_x_dot:
+            level = min(1.0, max(-1.0, level + cfg.centering_x * s[0] + cfg.centering_x_dot * s[1]))
+        return float(level)
+
     def force_level(self, states):
-        """Signed force level in ``[-1, 1]``: ``(N,)`` for ``(N, 4)``, float for ``(4,)``."""
+        """Signed force level in ``[-1, 1]``: ``(N,)`` for ``(N, 4)``, float for ``(4,)``.
+
+        A single state takes a plain-float path (same rules, no numpy overhead)."""
         s, single = self._states(states)
-        level = self._level(s)
-        return float(level[0]) if single else level
+        if single:
+            return self._level_one(s[0])
+        return self._level(s)
 
     def act(self, states):
         """Discrete action (1 = push +x, 0 = push -x): ``(N,)`` ints, or int for ``(4,)``.
@@ -230,6 +242,10 @@ class FuzzyTeacher:
         then to 1.
         """
         s, single = self._states(states)
+        if single:
+            lv, th, thd = self._level_one(s[0]), s[0, 2], s[0, 3]
+            key = lv if lv != 0 else (thd if thd != 0 else (th if th != 0 else 1.0))
+            return int(key > 0)
         level = self._level(s)
         if np.all(level != 0):
             a = (level > 0).astype(np.int64)

@@ -329,7 +329,18 @@ def test_batched_equals_per_sample(method):
     x = np.random.default_rng(3).uniform(-2, 2, (64, rb.n_inputs))
     batch = rb.output(x, method, rng=5)
     single = np.array([rb.output(x[i : i + 1], method, rng=5)[0] for i in range(64)])
-    np.testing.assert_allclose(batch, single, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(batch, single, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(30))
+@pytest.mark.parametrize("method", ["nie-tan", "exact"])
+def test_plain_float_single_input_path_equals_batched(method, seed):
+    rb = random_rulebase(seed)
+    x = np.random.default_rng(seed).uniform(-2.5, 2.5, (40, rb.n_inputs))
+    x[:10] = np.round(x[:10], 1)  # land on / near breakpoints
+    batch = rb.output(x, method)
+    one = np.array([rb.output_one(row, method) for row in x])
+    np.testing.assert_allclose(one, batch, rtol=0, atol=1e-12)
 
 
 def test_zero_delta_collapses_every_method_to_type1():

@@ -109,7 +109,7 @@ def test_batched_equals_per_sample(method):
     batch_level, batch_act = t.force_level(states), t.act(states)
     single_level = np.array([t.force_level(s) for s in states])
     single_act = np.array([t.act(s) for s in states])
-    np.testing.assert_allclose(batch_level, single_level, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(batch_level, single_level, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(batch_act, single_act)
     assert np.all(np.abs(batch_level) <= 1.0)
 
