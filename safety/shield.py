@@ -33,8 +33,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -52,9 +51,9 @@ REASONS = (
 REASON_CODE = {r: i for i, r in enumerate(REASONS)}
 
 
-@dataclass(frozen=True, slots=True)
-class ShieldRecord:
-    """What the shield did on one step.
+class ShieldRecord(NamedTuple):
+    """What the shield did on one step (immutable; a ``typing.NamedTuple`` because it is
+    created on every env step and that is 5× cheaper than a frozen dataclass).
 
     proposed: the agent's action as received (int, or tuple of floats for continuous;
         ``-1`` / NaN if it was malformed).
@@ -75,7 +74,7 @@ class ShieldRecord:
     reason: str
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return self._asdict()
 
 
 _NAN = float("nan")
@@ -276,6 +275,11 @@ class ShieldFilter:
             self._table1 = (self._table_np + 1).astype(np.uint8).tobytes()  # 0 = uncertified
             up = art.arrays.get("cell_upper_next_v")
             self._upper_np = None if up is None else np.asarray(up, float)
+            # flat memoryview: indexing gives a Python float directly
+            self._upper = None if up is None else memoryview(np.ascontiguousarray(self._upper_np).ravel())
+            self._decrease = mode == "decrease"
+            self._fast4 = self.n == 4
+            self._geom = (tuple(self._lo), tuple(self._span), tuple(self._shape), tuple(self._strides))
             self._K = tuple(float(v) for v in art.K[0])
             self._forces = tuple(float(f) for f in art.forces)
             self._linear_fast = art.manifest.backup.kind != "it2-lmi"
@@ -375,6 +379,48 @@ class ShieldFilter:
         return int(self.artifact.nearest_action(self.artifact.linear_law(np.asarray(xs, float)))[0])
 
     def _filter_discrete(self, x, proposed):
+        if self._fast4 and type(x) is np.ndarray and x.shape == (4,):
+            return self._filter_discrete4(x, proposed)
+        return self._filter_discrete_general(x, proposed)
+
+    def _filter_discrete4(self, x, proposed):
+        """Unrolled 4-d path (the cart-pole hot path); same arithmetic as Grid.cell_index."""
+        x0, x1, x2, x3 = x.tolist()
+        a = proposed if type(proposed) is int and 0 <= proposed < self.k else _as_int_action(proposed, self.k)
+        (l0, l1, l2, l3), (s0, s1, s2, s3), (n0, n1, n2, n3), (t0, t1, t2, t3) = self._geom
+        r0 = (x0 - l0) / s0
+        r1 = (x1 - l1) / s1
+        r2 = (x2 - l2) / s2
+        r3 = (x3 - l3) / s3
+        if not (0.0 <= r0 <= 1.0 and 0.0 <= r1 <= 1.0 and 0.0 <= r2 <= 1.0 and 0.0 <= r3 <= 1.0):
+            return self._filter_discrete_general(x, proposed)  # off-grid or NaN: rare path
+        j0 = int(r0 * n0)
+        j1 = int(r1 * n1)
+        j2 = int(r2 * n2)
+        j3 = int(r3 * n3)
+        cell = ((j0 if j0 < n0 else n0 - 1) * t0 + (j1 if j1 < n1 else n1 - 1) * t1
+                + (j2 if j2 < n2 else n2 - 1) * t2 + (j3 if j3 < n3 else n3 - 1) * t3)
+        (p00, p01, p02, p03), (p10, p11, p12, p13), (p20, p21, p22, p23), (p30, p31, p32, p33) = self._P
+        v = (x0 * (p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3)
+             + x1 * (p10 * x0 + p11 * x1 + p12 * x2 + p13 * x3)
+             + x2 * (p20 * x0 + p21 * x1 + p22 * x2 + p23 * x3)
+             + x3 * (p30 * x0 + p31 * x1 + p32 * x2 + p33 * x3))
+        t1 = self._table1[cell]
+        if t1 == 0 or v > self.v_outside:
+            ex = t1 - 1 if t1 else self._linear_action((x0, x1, x2, x3))
+            return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
+        bits = self._bits[cell]
+        if self._decrease and v <= self.c_0:
+            bits |= self._inv[cell]
+        if a >= 0 and (bits >> a) & 1:
+            return a, ShieldRecord(a, a, False, False, self._margin(cell, a), "admissible")
+        if bits:
+            ex = self._best_alternative(cell, bits, t1 - 1)
+            return ex, ShieldRecord(a, ex, True, False, self._margin(cell, ex), "alternative")
+        ex = t1 - 1
+        return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "backup")
+
+    def _filter_discrete_general(self, x, proposed):
         a = _as_int_action(proposed, self.k)
         prop_rec = a
         xs = self._state(x)
@@ -399,9 +445,9 @@ class ShieldFilter:
         return ex, ShieldRecord(prop_rec, ex, ex != a, True, self._margin(cell, ex), "backup")
 
     def _margin(self, cell, a) -> float:
-        if self._upper_np is None or cell < 0:
+        if self._upper is None or cell < 0:
             return _NAN
-        return self.c_n - float(self._upper_np[cell, a])
+        return self.c_n - self._upper[cell * self.k + a]
 
     def _best_alternative(self, cell, bits, table_action) -> int:
         cands = [i for i in range(self.k) if (bits >> i) & 1]

@@ -64,6 +64,7 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         _check_compatible(env, art, check_plant)
         self.artifact = art
         self.shield = ShieldFilter(art, mode=mode)
+        self._box = env.action_space if isinstance(env.action_space, gym.spaces.Box) else None
         self.expose_executed = bool(expose_executed)
         self._obs = None
         self.n_steps = 0
@@ -82,8 +83,8 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         obs_prev = self._obs if self._obs is not None else np.full(self.artifact.state_dim, np.nan)
         executed, record = self.shield.filter(obs_prev, action)
-        if isinstance(self.action_space, gym.spaces.Box):
-            executed = np.asarray(executed, dtype=self.action_space.dtype).reshape(self.action_space.shape)
+        if self._box is not None:
+            executed = np.asarray(executed, dtype=self._box.dtype).reshape(self._box.shape)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         self._obs = obs
         self.n_steps += 1
