@@ -75,6 +75,7 @@ class LMIResult:
     margin: float
     bounds: SubFOUBounds
     objective_value: float
+    shrink: float = 1.0  # post-solve scaling applied (1 = none)
     certified: bool = False
     recheck: RecheckReport | None = None
     recheck_time: float = 0.0
@@ -83,6 +84,14 @@ class LMIResult:
         """``sum_j m_j(z) G_j`` (m, n) at premise value z (e.g. K at z = 0)."""
         mj = controller.grades(np.array([z]))[0]
         return np.einsum("j,jmn->mn", mj, self.G)
+
+
+def _is_flat_vector(v, n: int) -> bool:
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return arr.shape == (n,)
 
 
 def _state_bound_rows(model: IT2TSModel, state_bounds) -> list[tuple[np.ndarray, float, str]]:
@@ -98,9 +107,7 @@ def _state_bound_rows(model: IT2TSModel, state_bounds) -> list[tuple[np.ndarray,
                 c = np.zeros(n)
                 c[int(k)] = 1.0
                 rows.append((c, float(b), f"state_bound[x{k}]"))
-        elif np.ndim(state_bounds) == 1 and len(state_bounds) == n and not isinstance(
-            state_bounds[0], (tuple, list, np.ndarray)
-        ):
+        elif _is_flat_vector(state_bounds, n):
             for k, b in enumerate(np.asarray(state_bounds, float)):
                 if np.isfinite(b):
                     c = np.zeros(n)
@@ -136,7 +143,7 @@ class _Problem:
     """Builds the cvxpy problem for a subset of regions and constraint groups."""
 
     def __init__(self, model, controller, bounds, decay, margin, u_max, rows, ball_radius,
-                 regions, with_input=True, with_state=True, objective="logdet"):
+                 regions, with_input=True, with_state=True, objective="logdet", backoff=0.0):
         import cvxpy as cp
 
         n, m, p, c = model.n, model.m, model.p, controller.c
@@ -160,8 +167,10 @@ class _Problem:
             S = -Ml
             for i in range(p):
                 for j in range(c):
-                    Wijl = cp.Variable((n, n), PSD=True, name=f"W{i}{j}{l}")
+                    Wijl = cp.Variable((n, n), symmetric=True, name=f"W{i}{j}{l}")
                     self.W[(l, i, j)] = Wijl
+                    cons.append(Wijl >> (eps if backoff > 0 else 0.0) * I)
+                    self.labels.append(f"region {l}: W_{i}{j}{l} >= 0")
                     T = Q[i][j] + Wijl + Ml
                     cons.append(0.5 * (T + T.T) >> eps * I)
                     self.labels.append(f"region {l}: Q_{i}{j} + W_{i}{j}{l} + M_{l} > 0")
@@ -171,12 +180,13 @@ class _Problem:
             self.labels.append(f"region {l}: sum-condition S_{l} < 0")
         if with_input and u_max is not None:
             for j in range(c):
-                blk = cp.bmat([[X, self.N[j].T], [self.N[j], float(u_max) ** 2 * np.eye(m)]])
+                ub = float(u_max) ** 2 * (1.0 - backoff)
+                blk = cp.bmat([[X, self.N[j].T], [self.N[j], ub * np.eye(m)]])
                 cons.append(0.5 * (blk + blk.T) >> 0)
                 self.labels.append(f"input bound |u| <= {u_max} on E (rule {j})")
         if with_state:
             for cvec, b, lab in rows:
-                cons.append(cvec @ X @ cvec <= b**2)
+                cons.append(cvec @ X @ cvec <= b**2 * (1.0 - backoff))
                 self.labels.append(f"{lab}: c^T X c <= {b}^2")
         obj = cp.Maximize(cp.log_det(X)) if objective == "logdet" else cp.Minimize(0)
         self.problem = cp.Problem(obj, cons)
@@ -187,7 +197,7 @@ class _Problem:
 
         kw = {}
         if solver == "SCS":
-            kw = dict(eps=1e-7, max_iters=50000)
+            kw = dict(eps_abs=1e-5, eps_rel=1e-5, max_iters=10000)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             try:
@@ -269,6 +279,7 @@ def synthesize_it2_lmi(
     simulate: Callable | None | str = "auto",
     rng: np.random.Generator | int | None = 0,
     diagnose: bool = True,
+    solver_margin: float | None = None,
 ) -> LMIResult:
     """Solve the sub-FOU LMIs; return gains, X, P and the numpy re-check.
 
@@ -288,6 +299,9 @@ def synthesize_it2_lmi(
         simulate: closed-loop simulator for the re-check; "auto" builds the cart-pole one
             for models from :func:`cartpole_ts_model`, ``None`` skips simulation.
         diagnose: on failure, solve per-region problems to name the failing part.
+        solver_margin: eps used inside the solver (default: ``margin`` for Clarabel,
+            ``max(margin, 1e-3)`` for SCS, which also backs off the input/state bounds by a
+            relative 1e-3 and asks ``W >= eps I``); the re-check uses ``margin``.
 
     Raises:
         ConfigError: wrong shapes, bad arguments, unknown solver.
@@ -326,8 +340,14 @@ def synthesize_it2_lmi(
 
     t0 = time.perf_counter()
     regions = list(range(tau + 1))
-    prob = _Problem(model, controller, bounds, decay, margin, u_max, rows, ball_radius, regions,
-                    objective=objective)
+    # SCS (first order) is accurate to ~1e-5 only: solve a tightened problem (larger strict
+    # margin, W >= eps I, input/state bounds backed off by a relative 1e-3) so that its
+    # solution still satisfies the stated margin; Clarabel solves the problem as stated.
+    if solver_margin is None:
+        solver_margin = margin if solver == "CLARABEL" else max(margin, 1e-3)
+    backoff = 0.0 if solver == "CLARABEL" else 1e-3
+    prob = _Problem(model, controller, bounds, decay, solver_margin, u_max, rows, ball_radius,
+                    regions, objective=objective, backoff=backoff)
     status = prob.solve(solver)
     solve_time = time.perf_counter() - t0
     X = None if prob.X.value is None else np.asarray(prob.X.value, float)
@@ -356,9 +376,21 @@ def synthesize_it2_lmi(
     W = np.zeros((tau + 1, model.p, controller.c, model.n, model.n))
     for (l, i, j), v in prob.W.items():
         W[l, i, j] = v.value
+    # Post-solve shrink: the stability LMIs are homogeneous in (X, N, M, W), the input,
+    # state and ball bounds are not.  Scaling everything by s <= 1 keeps the former (margins
+    # scale by s ~ 1) and restores the latter exactly where the solver's tolerance left a
+    # ~1e-6 relative violation (SCS especially).
+    ratios = [np.linalg.eigvalsh(Xs)[-1] / ball_radius**2]
+    if u_max is not None:
+        ratios += [np.linalg.eigvalsh(N[j] @ P @ N[j].T)[-1] / u_max**2 for j in range(controller.c)]
+    ratios += [float(cv @ Xs @ cv) / b**2 for cv, b, _ in rows]
+    shrink = min(1.0, (1.0 - 1e-7) / max(ratios))
+    if shrink < 1.0:
+        Xs, N, M, W = shrink * Xs, shrink * N, shrink * M, shrink * W
+        P = P / shrink
     res = LMIResult(X=Xs, P=P, N=N, G=G, M=M, W=W, status=status, solver=solver,
                     solve_time=solve_time, tau=tau, decay=float(decay), margin=float(margin),
-                    bounds=bounds, objective_value=float(prob.problem.value))
+                    bounds=bounds, objective_value=float(prob.problem.value), shrink=float(shrink))
     if recheck:
         t1 = time.perf_counter()
         sim = simulate

@@ -296,8 +296,14 @@ def cartpole_ts_model(
     * Local models: the ``a`` entry of ``A_i`` is ``s_i``; the ``b, c, d`` entries at the
       nodes are least-squares fitted so that ``sum_i w_i f_i`` best matches ``f`` over a
       dense (theta, m) sample (their leftover is model error, see :func:`model_residual`).
-    * Lower/upper grades: min/max of the grade over ``n_param_samples`` pole masses
-      spanning the interval (dense sample, evaluated, not derived by hand).
+    * Lower/upper grades: min/max of the grade over the pole-mass interval.  The range
+      ``[a_lo(th), a_hi(th)]`` of the scheduling term over the interval is evaluated on
+      ``n_param_samples`` pole masses (dense sample, not derived by hand; ``a`` is smooth
+      and, here, monotone in m, so the sampled extremes are the true ones); the grade's
+      min/max over that range is then exact because each hat is quasi-concave in ``a``
+      (min at an end point; max = 1 if its node lies inside, else at an end point).
+      Sampling the grade itself at finitely many masses would miss the hat peaks for
+      ``rules >= 3``.
     """
     if masspole_interval is None:
         masspole_interval = (0.8 * params.masspole, 1.2 * params.masspole)
@@ -335,16 +341,22 @@ def cartpole_ts_model(
         aa = _cartpole_terms(th, np.broadcast_to(np.asarray(mp, float), th.shape), params)[0]
         return _hat_weights(aa, nodes)
 
-    def _all(z: np.ndarray) -> np.ndarray:
+    def _a_range(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         th = np.clip(np.asarray(z, float).reshape(-1), -theta_max, theta_max)
         aa = _cartpole_terms(th[:, None], m_samples[None, :], params)[0]  # (N, S)
-        return _hat_weights(aa, nodes)  # (N, S, p)
+        return aa.min(axis=1), aa.max(axis=1)
 
     def lower(z: np.ndarray) -> np.ndarray:
-        return _all(z).min(axis=1)
+        # hats are quasi-concave in a: their min over [a_lo, a_hi] is at an end point
+        a_lo, a_hi = _a_range(z)
+        return np.minimum(_hat_weights(a_lo, nodes), _hat_weights(a_hi, nodes))
 
     def upper(z: np.ndarray) -> np.ndarray:
-        return _all(z).max(axis=1)
+        # ... and their max is 1 when the peak (node) lies inside, else at an end point
+        a_lo, a_hi = _a_range(z)
+        peak = (nodes[None, :] >= a_lo[:, None]) & (nodes[None, :] <= a_hi[:, None])
+        ends = np.maximum(_hat_weights(a_lo, nodes), _hat_weights(a_hi, nodes))
+        return np.where(peak, 1.0, ends)
 
     meta = {
         "producer": "cartpole_ts_model",
@@ -411,28 +423,33 @@ def model_residual(
 
 def textbook_model(
     a_param: float,
-    b_param: float = -2.0,
+    b_param: float = 2.0,
     x1_max: float = 10.0,
     shift_interval: tuple[float, float] = (-1.0, 1.0),
-    slope: float = 0.5,
+    slope: float = 0.2,
 ) -> IT2TSModel:
     """A 2-state, 2-rule IT2 T-S example in the style of Lam & Leung.
 
     ``A_1 = [[2, -10], [1, 0]]``, ``B_1 = [[1], [0]]``, ``A_2 = [[a, -10], [1, 0]]``,
-    ``B_2 = [[b], [0]]``; premise ``x_1`` on ``[-x1_max, x1_max]``.  Grade of rule 1 is a
-    sigmoid ``w_1 = 1 / (1 + exp(-slope (x_1 + s)))`` whose shift ``s`` is uncertain in
-    ``shift_interval``; ``w_2 = 1 - w_1``.  Lower/upper grades are min/max over a dense
-    sample of ``s``.  With ``b < 0`` the two rules push in opposite directions, so a
-    large ``a`` (rule 2 unstable and weakly controlled through the mismatch) makes the
-    LMIs infeasible: the feasible set in ``a`` is bounded, and it grows with tau.
+    ``B_2 = [[0], [b]]``; premise ``x_1`` on ``[-x1_max, x1_max]``.  The grade of rule 1
+    is a sigmoid ``w_1 = 1 / (1 + exp(-slope (x_1 + s)))`` whose shift ``s`` is uncertain
+    in ``shift_interval``; ``w_2 = 1 - w_1``.  Lower/upper grades are min/max over a
+    dense sample of ``s`` (the sigmoid is monotone in s, so the sampled extremes are
+    exact).  The two rules actuate different states, so the controller must know which
+    rule dominates; with the (mismatched) ramp controller of :func:`textbook_controller`
+    the LMIs are feasible only for ``a`` below a threshold that grows with tau (about
+    -1.2 at tau = 0 and +2 at tau = 3 for the defaults): a bounded feasibility set in
+    ``a`` that shows the sub-FOU effect.
     """
     s_lo, s_hi = (float(v) for v in shift_interval)
     if not (np.isfinite(s_lo) and np.isfinite(s_hi)) or s_hi < s_lo:
         raise ConfigError(f"textbook_model.shift_interval: empty or non-finite {shift_interval}")
     if not (np.isfinite(a_param) and np.isfinite(b_param)):
         raise ConfigError("textbook_model.a_param/b_param: must be finite")
+    if not (np.isfinite(x1_max) and x1_max > 0):
+        raise ConfigError(f"textbook_model.x1_max: need > 0, got {x1_max}")
     A = np.array([[[2.0, -10.0], [1.0, 0.0]], [[a_param, -10.0], [1.0, 0.0]]])
-    B = np.array([[[1.0], [0.0]], [[b_param], [0.0]]])
+    B = np.array([[[1.0], [0.0]], [[0.0], [b_param]]])
     shifts = np.linspace(s_lo, s_hi, 41)
 
     def grade(z, s):
