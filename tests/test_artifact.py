@@ -391,3 +391,65 @@ def test_doc_reader_matches_artifact(art_dir):
     np.testing.assert_array_equal(ns["cell"](arr, X), art.grid.cell_index(X))
     np.testing.assert_array_equal(ns["backup"](man, arr, X), art.backup_action(X).action)
     assert art.in_safe_set(X).any() and not art.in_safe_set(X).all()
+
+
+def _continuous(tmp_path, kind="lqr"):
+    arrays, fields = synthetic_discrete()
+    for k in ("cell_backup", "cell_admissible", "cell_admissible_decrease", "cell_upper_next_v"):
+        arrays.pop(k)
+    cells = int(np.prod(arrays["grid_shape"]))
+    arrays["cell_radius"] = np.full(cells, 0.1)
+    fields["backup"] = {"kind": kind}
+    fields["action_space"] = {"kind": "continuous", "low": [-10.0], "high": [10.0]}
+    if kind == "it2-lmi":
+        K = arrays["K"]
+        arrays["G"] = np.stack([K * 0.5, K * 1.5])  # (2, 1, 4)
+        arrays["ctrl_breakpoints"] = np.array([-0.2, 0.0, 0.2])
+        arrays["ctrl_lower"] = np.array([[0.8, 0.4, 0.0], [0.0, 0.4, 0.8]])
+        arrays["ctrl_upper"] = np.array([[1.0, 0.6, 0.2], [0.2, 0.6, 1.0]])
+        fields["controller"] = {"premise_index": 2, "gains": "G", "breakpoints": "ctrl_breakpoints",
+                                "lower": "ctrl_lower", "upper": "ctrl_upper", "lower_weight": 0.5}
+    return write_artifact(tmp_path / kind, arrays, **fields)
+
+
+def test_continuous_backup_is_clipped_linear_law_and_doc_reader(tmp_path):
+    d = _continuous(tmp_path)
+    art = read_artifact(d)
+    X = np.random.default_rng(3).uniform(-1, 1, (500, 4)) * [2, 2, 0.2, 2]
+    u = art.backup_action(X).action
+    np.testing.assert_allclose(u, np.clip(X @ art.K.T, -10, 10))
+    assert (np.abs(u) == 10).any() and (np.abs(u) < 10).any()
+    with pytest.raises(ArtifactError, match="continuous"):
+        art.admissible_mask(X)
+    text = (REPO / "docs" / "artifact.md").read_text()
+    code = re.search(r"<!-- numpy-reader -->\s*```python\n(.*?)```", text, re.S).group(1)
+    ns: dict = {}
+    exec(compile(code, "docs/artifact.md", "exec"), ns)
+    man, arr = ns["load"](str(d))
+    np.testing.assert_allclose(ns["backup"](man, arr, X), u)
+
+
+def test_it2_blended_backup(tmp_path):
+    art = read_artifact(_continuous(tmp_path, kind="it2-lmi"))
+    K = art.K[0]
+    for th, w0 in ((-0.3, 0.9), (-0.2, 0.9), (0.0, 0.5), (0.1, 0.3), (0.2, 0.1), (1.0, 0.1)):
+        x = np.array([[0.1, -0.2, th, 0.3]])
+        # m_0 ∝ (lower+upper)/2, normalized; gains 0.5 K and 1.5 K
+        expected = (w0 * 0.5 + (1 - w0) * 1.5) * float(K @ x[0])
+        np.testing.assert_allclose(art.linear_law(x)[0, 0], expected, rtol=1e-12)
+        np.testing.assert_allclose(art.memberships(np.array([th]))[0], [w0, 1 - w0], rtol=1e-12)
+
+
+def test_it2_arrays_validated(tmp_path):
+    arrays, fields = synthetic_discrete()
+    fields["backup"]["kind"] = "it2-lmi"
+    fields["controller"] = {"premise_index": 2, "gains": "G", "breakpoints": "bp",
+                            "lower": "lo", "upper": "up"}
+    arrays.update(G=np.zeros((2, 1, 4)), bp=np.array([0.0, -1.0]), lo=np.zeros((2, 2)),
+                  up=np.ones((2, 2)))
+    with pytest.raises(ArtifactError, match=r"array 'bp': must be 1-d and strictly increasing"):
+        write_artifact(tmp_path / "a", arrays, **fields)
+    arrays["bp"] = np.array([-1.0, 1.0])
+    arrays["lo"] = np.full((2, 2), 2.0)
+    with pytest.raises(ArtifactError, match=r"array 'lo': need 0 <= lower <= upper"):
+        write_artifact(tmp_path / "a", arrays, **fields)
