@@ -276,17 +276,23 @@ def _sorted_interval_rm(ls, us, ys):
     r = ls.shape[0]
     if ys.ndim == 1:
         ys = ys.reshape((r,) + (1,) * (ls.ndim - 1))
-    # a[0..3] = y*lower, y*upper, lower, upper;  switch point k = 0..R along axis 1
+    # a[:, i] = (y*lower, y*upper, lower, upper) of rule i
     a = np.empty((4,) + ls.shape)
     np.multiply(ys, ls, out=a[0])
     np.multiply(ys, us, out=a[1])
     a[2] = ls
     a[3] = us
-    pre = np.zeros((4, r + 1) + ls.shape[1:])
-    suf = np.zeros_like(pre)
-    np.cumsum(a, axis=1, out=pre[:, 1:])  # pre[:, k] = sum over i < k
-    np.cumsum(a[:, ::-1], axis=1, out=suf[:, 1:])
-    suf = suf[:, ::-1]  # suf[:, k] = sum over i >= k (direct sums: no cancellation)
+    # pre[:, k] = sum over i < k, suf[:, k] = sum over i >= k, for switch points k = 0..R.
+    # Suffixes are summed directly (not total - prefix), so an empty or all-zero sum is
+    # exactly 0.  Explicit loops over the short rule axis beat np.cumsum along axis 1.
+    pre = np.empty((4, r + 1) + ls.shape[1:])
+    suf = np.empty_like(pre)
+    pre[:, 0] = 0.0
+    suf[:, r] = 0.0
+    for k in range(r):
+        np.add(pre[:, k], a[:, k], out=pre[:, k + 1])
+    for k in range(r - 1, -1, -1):
+        np.add(suf[:, k + 1], a[:, k], out=suf[:, k])
     # y_l: upper weights on the smallest consequents, lower on the rest; y_r: the opposite.
     den_l = pre[3] + suf[2]
     den_r = pre[2] + suf[3]
@@ -391,31 +397,33 @@ class IT2RuleBase:
         flat = [(j, mf) for j in range(d) for mf in sets[j]]
         offsets = np.cumsum([0] + [len(sv) for sv in sets])[:-1]
         edges = np.array([mf.edges for _, mf in flat], dtype=float).reshape(-1, 4).T  # (4, K)
-        nbp = max((len(mf.breakpoints) for _, mf in flat), default=0)
-        bps = np.full((len(flat), nbp), np.nan)
-        bpv = np.zeros((len(flat), nbp))
-        for k, (_, mf) in enumerate(flat):
-            bp = np.asarray(mf.breakpoints, dtype=float)
-            bps[k, : bp.size] = bp
-            bpv[k, : bp.size] = mf(bp)
         compiled = {
             "input": np.array([j for j, _ in flat], dtype=np.intp),
             "edges": tuple(e[:, None] for e in edges),  # (K, 1) columns
             "delta": (delta[[j for j, _ in flat]] if flat else np.zeros(0))[:, None],
-            "bp": bps,
-            "bp_val": bpv,
             "rule_sets": (ante + offsets[None, :]).T.copy(),  # (d, R) flat set index per input
             "order": np.argsort(cons, kind="stable"),  # consequents sorted once, for "exact"
         }
         compiled["sorted_y"] = cons[compiled["order"]]
         compiled["sorted_rule_sets"] = compiled["rule_sets"][:, compiled["order"]]
-        compiled["bp3"] = bps[:, :, None]  # (K, P, 1)
-        compiled["bpv3"] = bpv[:, :, None]
+        # peak of g = where the two edges cross (Tri: its centre b, value 1); none for shoulders
+        peak = np.full(len(flat), np.nan)
+        peak_val = np.zeros(len(flat))
+        for k, (_, mf) in enumerate(flat):
+            a_, wa_, c_, wc_ = mf.edges
+            if isinstance(mf, Tri):
+                peak[k], peak_val[k] = mf.b, 1.0
+            elif np.isfinite(a_) and np.isfinite(c_):
+                peak[k] = (a_ * wc_ + c_ * wa_) / (wa_ + wc_)
+                peak_val[k] = float(mf(np.array(peak[k])))
+        compiled["peak"] = peak[:, None]
+        compiled["peak_val"] = peak_val[:, None]
+        compiled["has_peak"] = bool(np.isfinite(peak).any())
         # plain-float tables for the single-input path (output_one)
         compiled["py_sets"] = [
             (j, float(e[0]), float(e[1]), float(e[2]), float(e[3]), float(delta[j]),
-             tuple((float(p), float(mf(np.array(p)))) for p in mf.breakpoints))
-            for (j, mf), e in zip(flat, edges.T)
+             float(pk), float(pv))
+            for (j, _), e, pk, pv in zip(flat, edges.T, peak, peak_val)
         ]
         compiled["py_sorted_rules"] = [tuple(int(i) for i in col)
                                        for col in compiled["sorted_rule_sets"].T]
@@ -449,18 +457,19 @@ class IT2RuleBase:
         return _edge_mf(self._values_rm(x), *self._c["edges"])
 
     def _bounds_rm(self, x):
+        # Each set is mu = clip(g, 0, 1) with g = min(rising line, falling line) concave,
+        # so over an interval [lo, hi]: the min of mu is at an endpoint, and the max is at
+        # an endpoint unless g's peak (Tri: its centre) lies inside, where it is clip(g(peak)).
+        # This is the breakpoint rule of IT2Set specialised to this family.
         c = self._c
         v = self._values_rm(x)
         d = c["delta"]
         lo, hi = v - d, v + d
         m = _edge_mf(np.stack((lo, hi)), *c["edges"])  # (2, K, N)
-        lower, upper = m.min(axis=0), m.max(axis=0)
-        if c["bp"].shape[1]:
-            bp = c["bp3"]  # (K, P, 1); NaN padding is never inside
-            inside = (lo[:, None, :] < bp) & (bp < hi[:, None, :])  # (K, P, N)
-            # mu is in [0, 1], so 0 / 1 are neutral fillers for max / min
-            upper = np.maximum(upper, np.where(inside, c["bpv3"], 0.0).max(axis=1))
-            lower = np.minimum(lower, np.where(inside, c["bpv3"], 1.0).min(axis=1))
+        lower, upper = np.minimum(m[0], m[1]), np.maximum(m[0], m[1])
+        if c["has_peak"]:
+            pk = c["peak"]  # (K, 1); NaN for shoulders: never inside
+            upper = np.where((lo < pk) & (pk < hi), c["peak_val"], upper)
         return lower, upper
 
     def _fire_rm(self, mu, sorted_rules: bool = False):
@@ -526,15 +535,14 @@ class IT2RuleBase:
             raise ValueError(f"input must have {self.n_inputs} values, got {len(x)}")
         xs = [float(v) for v in x]
         lows, ups = [], []
-        for j, a, wa, cc, wc, d, bps in c["py_sets"]:
+        for j, a, wa, cc, wc, d, pk, pv in c["py_sets"]:
             v = xs[j]
             lo, hi = v - d, v + d
-            m1 = min(max(min((lo - a) / wa, (cc - lo) / wc), 0.0), 1.0)
-            m2 = min(max(min((hi - a) / wa, (cc - hi) / wc), 0.0), 1.0)
+            m1 = max(min(min((lo - a) / wa, (cc - lo) / wc), 1.0), 0.0)
+            m2 = max(min(min((hi - a) / wa, (cc - hi) / wc), 1.0), 0.0)
             low, up = (m1, m2) if m1 <= m2 else (m2, m1)
-            for p, mp in bps:
-                if lo < p < hi:
-                    low, up = min(low, mp), max(up, mp)
+            if lo < pk < hi:  # False for NaN (shoulders)
+                up = pv
             lows.append(low)
             ups.append(up)
         fl, fu = [], []

@@ -99,6 +99,26 @@ def test_it2_bounds_are_the_exact_extrema_over_the_interval(mf, delta, v):
     np.testing.assert_allclose(s.lower(v), dense_min, atol=1e-12)
 
 
+@FAST
+@given(mfs=st.lists(mfs(), min_size=1, max_size=4), delta=st.floats(0, 1.0),
+       v=st.lists(finite, min_size=1, max_size=20))
+def test_rulebase_compiled_bounds_equal_it2set(mfs, delta, v):
+    """The rule base's compiled membership bounds equal IT2Set's (breakpoint rule)."""
+    rb = IT2RuleBase(sets=(tuple(mfs),), antecedents=[[k] for k in range(len(mfs))],
+                     consequents=np.zeros(len(mfs)), delta=[delta])
+    x = np.array(v)[:, None]
+    lower, upper = rb.membership_bounds(x)
+    for k, mf in enumerate(mfs):
+        s = IT2Set(mf, delta)
+        np.testing.assert_allclose(lower[:, k], s.lower(x[:, 0]), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(upper[:, k], s.upper(x[:, 0]), rtol=0, atol=1e-15)
+    fl, fu = rb.firing_interval(x)
+    np.testing.assert_array_equal(fl, lower)
+    np.testing.assert_array_equal(fu, upper)
+    np.testing.assert_allclose(rb.memberships(x), np.stack([m(x[:, 0]) for m in mfs], 1),
+                               rtol=0, atol=1e-15)
+
+
 def test_it2_tri_by_hand():
     s = IT2Set(Tri(-1, 0, 1), 0.1)
     v = np.array([-1.2, -1.05, 0.0, 0.05, 0.5, 1.1])
