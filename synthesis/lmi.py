@@ -12,7 +12,10 @@ congruence by X gives ``X (dV/dt + 2 alpha V terms) X = sum_ij h_ij Q_ij`` for
 Exact conditions solved here (``eps`` = ``margin``; all matrices n x n):
 
 * ``X >= eps I``;
-* for every sub-region l and every i, j:    ``Q_ij + W_ijl + M_l >= eps I``,  ``W_ijl >= 0``;
+* for every sub-region l and every i, j:    ``Q_ij + W_ijl + M_l >= eps I``,  ``W_ijl >= eps I``
+  (``W >= 0`` suffices for the proof; the solver is asked for ``eps I`` so that its
+  tolerance cannot leave a slightly negative W; the solver's eps is ``solver_margin``,
+  by default twice the re-checked ``margin``);
 * for every sub-region l:  ``S_l = sum_ij [ du_ijl (Q_ij + W_ijl + M_l) - dl_ijl W_ijl ] - M_l <= -eps I``;
 
 where ``dl_ijl <= h_ij <= du_ijl`` in region l (:func:`sub_fou_bounds`).  ``S_l`` is DESIGN's
@@ -69,13 +72,15 @@ class LMIResult:
     W: np.ndarray  # (tau + 1, p, c, n, n)
     status: str
     solver: str
-    solve_time: float  # seconds: cvxpy build + solve (wall)
+    solve_time: float  # seconds: cvxpy build + solve (wall), summed over attempts
     tau: int
     decay: float
     margin: float
     bounds: SubFOUBounds
     objective_value: float
     shrink: float = 1.0  # post-solve scaling applied (1 = none)
+    solver_margin: float = 0.0  # eps used inside the solver for the returned solution
+    attempts: int = 1  # solves done (re-solves with a larger internal margin)
     certified: bool = False
     recheck: RecheckReport | None = None
     recheck_time: float = 0.0
@@ -169,7 +174,7 @@ class _Problem:
                 for j in range(c):
                     Wijl = cp.Variable((n, n), symmetric=True, name=f"W{i}{j}{l}")
                     self.W[(l, i, j)] = Wijl
-                    cons.append(Wijl >> (eps if backoff > 0 else 0.0) * I)
+                    cons.append(Wijl >> eps * I)
                     self.labels.append(f"region {l}: W_{i}{j}{l} >= 0")
                     T = Q[i][j] + Wijl + Ml
                     cons.append(0.5 * (T + T.T) >> eps * I)
@@ -280,6 +285,7 @@ def synthesize_it2_lmi(
     rng: np.random.Generator | int | None = 0,
     diagnose: bool = True,
     solver_margin: float | None = None,
+    max_resolves: int = 2,
 ) -> LMIResult:
     """Solve the sub-FOU LMIs; return gains, X, P and the numpy re-check.
 
@@ -299,9 +305,12 @@ def synthesize_it2_lmi(
         simulate: closed-loop simulator for the re-check; "auto" builds the cart-pole one
             for models from :func:`cartpole_ts_model`, ``None`` skips simulation.
         diagnose: on failure, solve per-region problems to name the failing part.
-        solver_margin: eps used inside the solver (default: ``margin`` for Clarabel,
-            ``max(margin, 1e-3)`` for SCS, which also backs off the input/state bounds by a
-            relative 1e-3 and asks ``W >= eps I``); the re-check uses ``margin``.
+        solver_margin: eps used inside the solver for the strict LMIs and ``W >= eps I``
+            (default: ``2 margin`` for Clarabel, ``max(2 margin, 1e-3)`` for SCS, which also
+            backs off the input/state bounds by a relative 1e-3); the re-check uses
+            ``margin``, so the solver's own tolerance has room.
+        max_resolves: when the re-check fails on a numerical check (not the simulation),
+            re-solve with a 10x larger ``solver_margin``, at most this many times.
 
     Raises:
         ConfigError: wrong shapes, bad arguments, unknown solver.
@@ -338,36 +347,77 @@ def synthesize_it2_lmi(
         raise ConfigError("synthesize_it2_lmi.bounds: delta_lower > delta_upper somewhere")
     rows = _state_bound_rows(model, state_bounds)
 
-    t0 = time.perf_counter()
     regions = list(range(tau + 1))
     # SCS (first order) is accurate to ~1e-5 only: solve a tightened problem (larger strict
-    # margin, W >= eps I, input/state bounds backed off by a relative 1e-3) so that its
-    # solution still satisfies the stated margin; Clarabel solves the problem as stated.
+    # margin, input/state bounds backed off by a relative 1e-3) so that its solution still
+    # satisfies the stated margin.
     if solver_margin is None:
-        solver_margin = margin if solver == "CLARABEL" else max(margin, 1e-3)
+        solver_margin = 2.0 * margin if solver == "CLARABEL" else max(2.0 * margin, 1e-3)
     backoff = 0.0 if solver == "CLARABEL" else 1e-3
-    prob = _Problem(model, controller, bounds, decay, solver_margin, u_max, rows, ball_radius,
-                    regions, objective=objective, backoff=backoff)
-    status = prob.solve(solver)
-    solve_time = time.perf_counter() - t0
+    sim = simulate
+    if isinstance(sim, str):
+        sim = None
+        if simulate == "auto" and model.meta.get("producer") == "cartpole_ts_model":
+            sim = make_cartpole_simulator(model, controller)
+
+    total_solve = 0.0
+    total_recheck = 0.0
+    res = None
+    # When the re-check finds that the solver's tolerance ate the stated margin (the LMI
+    # blocks are within ~1e-7 relative of it), re-solve with a 10x larger internal margin,
+    # at most ``max_resolves`` times.  The last re-checked solution is returned either way.
+    for attempt in range(max_resolves + 1):
+        t0 = time.perf_counter()
+        prob = _Problem(model, controller, bounds, decay, solver_margin, u_max, rows,
+                        ball_radius, regions, objective=objective, backoff=backoff)
+        status = prob.solve(solver)
+        total_solve += time.perf_counter() - t0
+        out = _extract(prob, status, model, controller, u_max, rows, ball_radius, regions, tau)
+        if out is None:
+            if res is not None:  # a larger margin made it infeasible: keep the previous one
+                break
+            diag = {"status": status, "solver": solver, "tau": tau}
+            if diagnose:
+                diag = _diagnose(model, controller, bounds, decay, margin, u_max, rows,
+                                 ball_radius, solver, status)
+            where = diag.get("failing_constraint", "unknown")
+            regs = [r["region"] for r in diag.get("failing_regions", [])]
+            msg = (f"IT2 sub-FOU LMIs not solved ({solver} status: {status}); failing: {where}"
+                   + (f" in sub-region(s) {regs}" if regs else "")
+                   + (f". Try: {'; '.join(diag['try'])}" if "try" in diag else ""))
+            raise InfeasibleError(msg, diag)
+        Xs, P, N, G, M, W, shrink = out
+        res = LMIResult(X=Xs, P=P, N=N, G=G, M=M, W=W, status=status, solver=solver,
+                        solve_time=total_solve, tau=tau, decay=float(decay),
+                        margin=float(margin), bounds=bounds,
+                        objective_value=float(prob.problem.value), shrink=float(shrink),
+                        solver_margin=float(solver_margin), attempts=attempt + 1)
+        if not recheck:
+            break
+        t1 = time.perf_counter()
+        rep = recheck_lmi(model, controller, bounds, Xs, N, decay, margin, n_random=n_random,
+                          rng=rng, simulate=sim, M=M, W=W, u_max=u_max,
+                          state_bounds=[(c, b) for c, b, _ in rows])
+        total_recheck += time.perf_counter() - t1
+        res = replace(res, certified=rep.certified, recheck=rep, recheck_time=total_recheck)
+        numeric = {"blocks_Q+W+M", "blocks_sum", "W_psd", "random_memberships",
+                   "pointwise_memberships", "input_bound", "state_bounds"}
+        failed = {k for k, v in rep.checks.items() if not v}
+        if rep.certified or not (failed & numeric) or "simulation" in failed:
+            break
+        solver_margin *= 10.0
+    return res
+
+
+def _extract(prob, status, model, controller, u_max, rows, ball_radius, regions, tau):
+    """Solution arrays, or None when the solve is unusable (no/invalid X)."""
     X = None if prob.X.value is None else np.asarray(prob.X.value, float)
-    usable = status in _OK and X is not None and np.all(np.isfinite(X))
-    if usable:
-        Xs = 0.5 * (X + X.T)
-        ev = np.linalg.eigvalsh(Xs)
-        usable = bool(ev.min() > 0 and ev.max() / ev.min() < 1e12)
-    if not usable:
-        diag = {"status": status, "solver": solver, "tau": tau}
-        if diagnose:
-            diag = _diagnose(model, controller, bounds, decay, margin, u_max, rows, ball_radius,
-                             solver, status)
-        where = diag.get("failing_constraint", "unknown")
-        regs = [r["region"] for r in diag.get("failing_regions", [])]
-        msg = (f"IT2 sub-FOU LMIs not solved ({solver} status: {status}); failing: {where}"
-               + (f" in sub-region(s) {regs}" if regs else "")
-               + (f". Try: {'; '.join(diag['try'])}" if "try" in diag else ""))
-        raise InfeasibleError(msg, diag)
+    if status not in _OK or X is None or not np.all(np.isfinite(X)):
+        return None
     Xs = 0.5 * (X + X.T)
+    ev = np.linalg.eigvalsh(Xs)
+    if not (ev.min() > 0 and ev.max() / ev.min() < 1e12):
+        return None
     N = np.stack([np.asarray(v.value, float) for v in prob.N])
     P = np.linalg.inv(Xs)
     P = 0.5 * (P + P.T)
@@ -379,8 +429,8 @@ def synthesize_it2_lmi(
     # Post-solve shrink: the stability LMIs are homogeneous in (X, N, M, W), the input,
     # state and ball bounds are not.  Scaling everything by s <= 1 keeps the former (margins
     # scale by s ~ 1) and restores the latter exactly where the solver's tolerance left a
-    # ~1e-6 relative violation (SCS especially).
-    ratios = [np.linalg.eigvalsh(Xs)[-1] / ball_radius**2]
+    # ~1e-6 relative violation (SCS especially).  G = N X^-1 is unchanged.
+    ratios = [ev[-1] / ball_radius**2]
     if u_max is not None:
         ratios += [np.linalg.eigvalsh(N[j] @ P @ N[j].T)[-1] / u_max**2 for j in range(controller.c)]
     ratios += [float(cv @ Xs @ cv) / b**2 for cv, b, _ in rows]
@@ -388,19 +438,4 @@ def synthesize_it2_lmi(
     if shrink < 1.0:
         Xs, N, M, W = shrink * Xs, shrink * N, shrink * M, shrink * W
         P = P / shrink
-    res = LMIResult(X=Xs, P=P, N=N, G=G, M=M, W=W, status=status, solver=solver,
-                    solve_time=solve_time, tau=tau, decay=float(decay), margin=float(margin),
-                    bounds=bounds, objective_value=float(prob.problem.value), shrink=float(shrink))
-    if recheck:
-        t1 = time.perf_counter()
-        sim = simulate
-        if isinstance(sim, str):
-            sim = None
-            if simulate == "auto" and model.meta.get("producer") == "cartpole_ts_model":
-                sim = make_cartpole_simulator(model, controller)
-        rep = recheck_lmi(model, controller, bounds, Xs, N, decay, margin, n_random=n_random,
-                          rng=rng, simulate=sim, M=M, W=W, u_max=u_max,
-                          state_bounds=[(c, b) for c, b, _ in rows])
-        res = replace(res, certified=rep.certified, recheck=rep,
-                      recheck_time=time.perf_counter() - t1)
-    return res
+    return Xs, P, N, G, M, W, shrink
