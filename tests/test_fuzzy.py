@@ -352,6 +352,18 @@ def test_batched_equals_per_sample(method):
     np.testing.assert_allclose(batch, single, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("method", ["nie-tan", "exact"])
+def test_large_batches_are_chunked_transparently(method):
+    rb = random_rulebase(21)
+    n = 2 * IT2RuleBase.CHUNK + 37
+    x = np.random.default_rng(6).uniform(-2, 2, (n, rb.n_inputs))
+    whole = rb.output(x, method)
+    pieces = np.concatenate([rb.output(x[i : i + 300], method) for i in range(0, n, 300)])
+    np.testing.assert_allclose(whole, pieces, rtol=0, atol=1e-15)
+    y_l, y_r = rb.interval(x)
+    assert y_l.shape == y_r.shape == (n,)
+
+
 @pytest.mark.parametrize("seed", range(30))
 @pytest.mark.parametrize("method", ["nie-tan", "exact"])
 def test_plain_float_single_input_path_equals_batched(method, seed):
