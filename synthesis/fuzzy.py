@@ -11,6 +11,10 @@ perturbation bound ``delta >= 0`` define the footprint of uncertainty (FOU)::
 All type-1 sets here are continuous and piecewise linear, so the extremum over
 an interval is attained at one of its two endpoints or at a breakpoint strictly
 inside it.  :class:`IT2Set` evaluates exactly those candidates (no sampling).
+:class:`IT2RuleBase` compiles all its sets into flat arrays and uses the same
+rule specialised to ``mu = clip(min(rising edge, falling edge), 0, 1)``: the
+min is at an endpoint and the max at an endpoint or at the peak (tested equal
+to :class:`IT2Set`).
 
 Rule firing uses the **product t-norm**: for a rule with antecedent sets
 ``A_1 .. A_d`` the firing interval is
@@ -30,6 +34,11 @@ Type reduction of a system with crisp consequents ``y_k`` and firing intervals
   ``sum y_k (f_lower_k + f_upper_k) / sum (f_lower_k + f_upper_k)``.
 * :func:`sampled_output` -- the paper's approximation: the mean type-1 output
   over ``n_samples = 20`` inputs perturbed uniformly within ``+-delta``.
+
+**Layout and speed.**  Batches are processed rules-major (``(R, N)``
+internally, in chunks of ``IT2RuleBase.CHUNK`` rows); the public API is batch
+first.  :meth:`IT2RuleBase.output_one` is a plain-float path for one input
+(same mathematics, used by the teacher for a single state).
 
 **Zero firing.**  If every rule's upper firing is 0 for a sample (the input is
 outside every support), the interval is ``[0, 0]`` and every crisp output is 0;
@@ -646,7 +655,11 @@ def sampled_output(
         shared: if True (default) one set of ``n_samples`` offsets is drawn and
             used for every row (common random numbers: the output is then a
             deterministic function of ``x``, and a batch equals its rows one by
-            one); if False, every row draws its own.
+            one); if False, every row draws its own.  Note that a fixed set of
+            offsets whose mean is not zero shifts the whole controller by that
+            mean (for the cart-pole teacher a 0.006 rad bias is enough to drive
+            the cart off the track); pass antithetic offsets from
+            :func:`sampled_offsets` (``antithetic=True``), as the teacher does.
 
     Perturbed inputs that fire no rule are left out of the mean; rows where none
     fires fall back to Nie-Tan (0 if nothing fires in the FOU at all).  The result
