@@ -657,7 +657,7 @@ def sampled_output(
             deterministic function of ``x``, and a batch equals its rows one by
             one); if False, every row draws its own.  Note that a fixed set of
             offsets whose mean is not zero shifts the whole controller by that
-            mean (for the cart-pole teacher a 0.006 rad bias is enough to drive
+            mean (for the cart-pole teacher, seed 0 gives a 0.01 rad bias, enough to drive
             the cart off the track); pass antithetic offsets from
             :func:`sampled_offsets` (``antithetic=True``), as the teacher does.
 
