@@ -31,8 +31,12 @@ swinging back); centered and still -> 0; centered and moving -> push toward the
 motion.  The table is mirror antisymmetric; any table may be configured.  These
 defaults were tuned on the numpy plant: with theta/theta_dot alone the teacher
 keeps 1000/1000 Gymnasium-style starts upright for 500 steps, with the cart's
-99th-percentile excursion about 0.6 m (a uniform 0.6 table drifts to about
-2.2 m, close to the 2.4 m termination).
+99th-percentile excursion about 0.6 m (the first table tried, with +-0.6 for
+"centered and moving" and +-0.3 for "leaning but swinging back", also balanced
+but drifted to about 2.2 m, close to the 2.4 m termination).  Under uniform
+sensor noise of 0.05 rad / 0.02 rad/s on the observation, about 95 % of starts
+survive 500 steps without centering and about 100 % with
+``centering_x = centering_x_dot = 0.02`` (numpy plant, 1000 starts).
 
 Optional cart-centering term (``centering_x``, ``centering_x_dot``): the level
 becomes ``clip(fuzzy + cx * x + cv * x_dot, -1, 1)``.  Note its sign: to bring
@@ -91,9 +95,9 @@ class TeacherConfig(BaseModel):
 
     ``method``: type reduction, ``"nie-tan"`` (default), ``"ekm"`` (the centre of
     the exact KM/EKM interval; also accepted as ``"exact"``/``"km"`` and stored
-    as ``"exact"``) or ``"sampled"`` (paper's 20-sample approximation, with the
-    offsets drawn once from ``seed`` and shared by every state, so the teacher
-    is a deterministic function of the state).
+    as ``"exact"``) or ``"sampled"`` (paper's 20-sample approximation, with
+    antithetic offsets drawn once from ``seed`` and shared by every state, so the
+    teacher is a deterministic, mirror-antisymmetric function of the state).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
