@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 import pyit2fls as p2
-
-from bench.common import write_result
 from shieldkit.synthesis.fuzzy import ShoulderLeft, ShoulderRight, Tri
 from shieldkit.synthesis.teacher import RULE_ANTECEDENTS, FuzzyTeacher, TeacherConfig
+
+from bench.common import write_result
 
 DOMAIN = np.linspace(-10, 10, 11)  # only used by pyit2fls for plotting; evaluate() ignores it
 
@@ -122,15 +122,16 @@ def main(argv=None) -> dict:
     # ---- timing (exact/KM is the headline: it is the more expensive type reduction)
     timing = {}
     for m in ours:
+        peer, teacher = peers[m], ours[m]
         peer_states = random_states(n_peer, seed=1)
-        best, med = per_call(lambda: pyit2fls_levels(peers[m], peer_states), reps=3)
+        best, med = per_call(lambda p=peer, x=peer_states: pyit2fls_levels(p, x), reps=3)
         peer_s = best / n_peer
         batch_states = random_states(n_batch, seed=2)
-        best_b, med_b = per_call(lambda: ours[m].force_level(batch_states), reps=7)
+        best_b, med_b = per_call(lambda t=teacher, x=batch_states: t.force_level(x), reps=7)
         batch_s = best_b / n_batch
         single_states = random_states(n_single, seed=3)
-        t = ours[m]
-        best_1, med_1 = per_call(lambda: [t.force_level(s) for s in single_states], reps=3)
+        best_1, med_1 = per_call(lambda t=teacher, xs=single_states: [t.force_level(s) for s in xs],
+                                 reps=3)
         single_s = best_1 / n_single
         timing[m] = {
             "pyit2fls_s_per_decision": peer_s,

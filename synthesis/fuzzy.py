@@ -55,7 +55,6 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
-
 from shieldkit.synthesis.errors import ConfigError
 
 __all__ = [
@@ -106,7 +105,7 @@ def _check_increasing(name: str, *values: float) -> None:
     vals = [float(x) for x in values]
     if not all(np.isfinite(vals)):
         raise ConfigError(f"{name}: parameters must be finite, got {vals}")
-    if any(b <= a for a, b in zip(vals, vals[1:])):
+    if any(b <= a for a, b in zip(vals, vals[1:], strict=False)):
         raise ConfigError(f"{name}: parameters must be strictly increasing, got {vals}")
 
 
@@ -208,7 +207,7 @@ class IT2Set:
         a, b = self.mf(lo), self.mf(hi)
         out = np.maximum(a, b) if upper else np.minimum(a, b)
         pick = np.maximum if upper else np.minimum
-        for p, mp in zip(self.mf.breakpoints, self._bp_values):
+        for p, mp in zip(self.mf.breakpoints, self._bp_values, strict=True):
             inside = (lo < p) & (p < hi)
             out = np.where(inside, pick(out, mp), out)
         return out
@@ -432,7 +431,7 @@ class IT2RuleBase:
         compiled["py_sets"] = [
             (j, float(e[0]), float(e[1]), float(e[2]), float(e[3]), float(delta[j]),
              float(pk), float(pv))
-            for (j, _), e, pk, pv in zip(flat, edges.T, peak, peak_val)
+            for (j, _), e, pk, pv in zip(flat, edges.T, peak, peak_val, strict=True)
         ]
         compiled["py_sorted_rules"] = [tuple(int(i) for i in col)
                                        for col in compiled["sorted_rule_sets"].T]
@@ -578,7 +577,7 @@ class IT2RuleBase:
         ys = c["py_sorted_y"]
         if method == "nie-tan":
             den = sum(fl) + sum(fu)
-            return sum(y * (a + b) for y, a, b in zip(ys, fl, fu)) / den if den > 0 else 0.0
+            return sum(y * (a + b) for y, a, b in zip(ys, fl, fu, strict=True)) / den if den > 0 else 0.0
         if sum(fu) <= 0:
             return 0.0
         r = len(ys)

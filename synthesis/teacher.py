@@ -63,7 +63,6 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.fuzzy import (
     IT2RuleBase,

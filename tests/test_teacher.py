@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
-
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.teacher import FuzzyTeacher, TeacherConfig
 
@@ -159,7 +158,7 @@ def run_cartpole(teacher: FuzzyTeacher, seeds=range(100), max_steps=500) -> np.n
     """Episode lengths in the real Gymnasium env, one env per seed stepped in lockstep
     (the teacher is called once per step on the batch of live observations)."""
     envs = [gym.make("CartPole-v1") for _ in seeds]
-    obs = np.array([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)], dtype=float)
+    obs = np.array([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)], dtype=float)
     alive = np.ones(len(envs), bool)
     lengths = np.zeros(len(envs), int)
     for _ in range(max_steps):
@@ -167,7 +166,7 @@ def run_cartpole(teacher: FuzzyTeacher, seeds=range(100), max_steps=500) -> np.n
         if idx.size == 0:
             break
         actions = teacher.act(obs[idx])
-        for i, a in zip(idx, actions):
+        for i, a in zip(idx, actions, strict=True):
             o, _, terminated, truncated, _ = envs[i].step(int(a))
             obs[i] = o
             lengths[i] += 1
