@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 import pyit2fls as p2
-from shieldkit.synthesis.fuzzy import ShoulderLeft, ShoulderRight, Tri
-from shieldkit.synthesis.teacher import RULE_ANTECEDENTS, FuzzyTeacher, TeacherConfig
 
 from bench.common import write_result
+from shieldkit.synthesis.fuzzy import ShoulderLeft, ShoulderRight, Tri
+from shieldkit.synthesis.teacher import RULE_ANTECEDENTS, FuzzyTeacher, TeacherConfig
 
 DOMAIN = np.linspace(-10, 10, 11)  # only used by pyit2fls for plotting; evaluate() ignores it
 

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+
 from shieldkit.synthesis.errors import ConfigError
 
 __all__ = [

@@ -63,6 +63,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.fuzzy import (
     IT2RuleBase,

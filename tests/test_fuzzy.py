@@ -8,6 +8,7 @@ import pyit2fls
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.fuzzy import (
     IT2RuleBase,

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
+
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.teacher import FuzzyTeacher, TeacherConfig
 
