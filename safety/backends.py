@@ -1,0 +1,71 @@
+"""Execution backends for chunked certification work: in-process, process pool, Ray.
+
+``map_chunks(fn, ctx, chunks, backend=..., n_workers=...)`` returns
+``[fn(ctx, chunk) for chunk in chunks]`` in order, whatever the backend, so the
+results are identical across backends (every chunk is computed by the same pure
+numpy function; only the place it runs changes).
+
+* ``"local"``: ``concurrent.futures.ProcessPoolExecutor`` (spawn context) with the
+  context shipped once per worker through the pool initializer; ``n_workers=1``
+  runs in-process without a pool.
+* ``"ray"``: plain ``ray.remote`` tasks, the context stored once with ``ray.put``.
+  Ray is imported lazily; ``ray_address`` connects to an existing cluster, else
+  a local instance is started (and shut down again if we started it).
+
+``fn`` must be a module-level function (picklable) for the pool and Ray.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+
+from shieldkit.synthesis.errors import ConfigError
+
+BACKENDS = ("local", "ray")
+
+_WORKER_CTX = None
+
+
+def _init_worker(ctx):
+    global _WORKER_CTX
+    _WORKER_CTX = ctx
+
+
+def _run_in_worker(fn, chunk):
+    return fn(_WORKER_CTX, chunk)
+
+
+def map_chunks(fn, ctx, chunks, backend: str = "local", n_workers: int = 2, ray_address: str | None = None):
+    chunks = list(chunks)
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if not isinstance(n_workers, int) or n_workers < 1:
+        raise ConfigError(f"n_workers: must be a positive integer, got {n_workers!r}")
+    if backend == "local":
+        if n_workers == 1 or len(chunks) <= 1:
+            return [fn(ctx, c) for c in chunks]
+        with ProcessPoolExecutor(
+            max_workers=n_workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(ctx,)
+        ) as ex:
+            return list(ex.map(_run_in_worker, [fn] * len(chunks), chunks))
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ConfigError(
+            "backend='ray' needs the optional dependency ray: pip install 'shieldkit[ray]'"
+        ) from exc
+    started = False
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address)
+        else:
+            ray.init(num_cpus=n_workers, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(fn)
+        ctx_ref = ray.put(ctx)
+        return ray.get([remote.remote(ctx_ref, c) for c in chunks])
+    finally:
+        if started:
+            ray.shutdown()

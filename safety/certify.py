@@ -1,0 +1,868 @@
+r"""Grid certification of a quadratic Lyapunov level set under a sampled backup.
+
+Certificate (discrete actions, e.g. CartPole-v1 with forces ±10 N · gain, Euler
+dt = 0.02): V(x) = xᵀPx.  The **safety statement is invariance** of the level set
+V(c_n) = {x : V(x) ≤ c_n} under a per-cell constant-action backup table that is
+looked up at the *measured* state m = x + n, |n| ≤ δ componentwise, for every
+true parameter vector in the uncertainty box (and, with a GP band, every model
+error |g − μ| ≤ βσ).  Decrease of V outside an inner level V(c_0) is the
+stability statement on top of it.
+
+Notation. A *true cell* C (center z, half widths h, from :class:`Grid`) holds the
+true state; a *measured cell* holds the measurement and carries the table entry.
+A true state in true cell t can produce a measurement in measured cell m only if
+m is a neighbour of t: |index offset_k| ≤ ceil(δ_k / s_k) in every dimension
+(s = cell widths; the half-open cell convention of :class:`Grid` makes this
+exact).  Certifying the table therefore means: for every measured cell m, its
+action a_m, and every neighbour true cell t that meets V(c), sup over x in
+t ∩ V(c) of V(f(x, a_m)) ≤ c.  This is the "inflated cell" condition (the true
+state is within δ of the measured cell) but evaluated on the small true cells
+instead of one big box of half width h + δ, which is much tighter.
+
+**Bounds on one true cell and one action** (all vectors componentwise, |P| the
+elementwise absolute value, ‖y‖_P = sqrt(yᵀPy)):
+
+1. Center prediction: f(z, a; p) ∈ [ŷ − ε, ŷ + ε] for every admissible truth.
+   * no GP (``gp=None``): robust worst case over the parameter box.  f is
+     evaluated at a regular sample grid of the box (corners included) at the cell
+     center; ŷ = mid-range, ε = half-range + Σ_j (s_j/2)·D̄_j where s_j is the
+     parameter sample spacing and D̄_j a sound bound of |∂f/∂p_j| over the block
+     (see :mod:`shieldkit.safety.lipschitz`): every parameter is within s_j/2 of
+     a sample, so the mean value theorem gives the margin;
+   * GP band: ŷ = h_nom(z, u_a) + μ(z, u_a), ε = β σ(z, u_a).
+2. Variation inside the cell: f(x) = f(z) + (x − z) + η with
+   |η| ≤ ē := Ā h, Ā a sound bound of |∂f/∂x − I| over the cell's
+   (θ, θ̇) block, all forces and parameters (mean value theorem per component).
+   Equivalently |f(x) − f(z)| ≤ J̄ h with J̄ = I + Ā.
+3. Absolute bound (the classic one): with e = ε + J̄ h,
+   U_abs = (‖ŷ‖_P + sqrt(eᵀ|P|e))²  ≥  sup_C V(f(x))   (‖e‖_P² ≤ |e|ᵀ|P||e|).
+4. Increment bound.  With d = x − z and f(z) = ŷ + ε',
+   V(f(x)) − V(x) = [V(f(z)) − V(z)] + 2(f(z) − z)ᵀPd + 2f(z)ᵀPη + 2dᵀPη + ηᵀPη, so
+   D = V(ŷ) + 2|Pŷ|ᵀε + εᵀ|P|ε − V(z) + 2(|P(ŷ−z)| + |P|ε)ᵀh
+       + 2(|Pŷ| + |P|ε)ᵀē + 2hᵀ|P|ē + ēᵀ|P|ē  ≥  sup_C [V(f(x)) − V(x)].
+   Every term except the first carries a factor dt (f − x = dt·φ), so unlike
+   U_abs this bound does not lose the cell's own size: it is what makes a
+   certificate possible at all for a one-step discrete loop.
+5. Cell values of V: with r = sqrt(hᵀ|P|h), V_min = max(0, ‖z‖_P − r)²,
+   V_max = (‖z‖_P + r)².
+6. Requirement.  For x in C ∩ V(c): V(f(x)) ≤ min(U_abs, min(c, V_max) + D).
+   Hence C passes at level c iff c ≥ req with
+   req = 0 if D ≤ 0 or U ≤ V_min  (V does not increase / lands below V_min ≤ c),
+   req = U := min(U_abs, V_max + D) otherwise.
+   Decrease on C (V(f(x)) < V(x) for all x in C): D < 0 or U_abs < V_min.
+
+**Adaptive refinement.**  A (true cell, action) pair that blocks the level is
+re-checked on its k^d sub-cells (k = 2, 4, … for refine levels 1, 2, …) with the
+same action: req = max over sub-cells (sound: the cell passes iff every sub-cell
+passes; sub-cells use the parent's block bound Ā).  The table stays one action
+per measured cell, so the shield stays a lookup.
+
+**Level search.**  A measured cell m is *needed* at c if some neighbour true cell
+has V_min ≤ c; its bound is R(m, a, c) = max over needed neighbours of req.  Level
+c is feasible iff (i) every needed measured cell has min_a R(m, a, c) ≤ c,
+(ii) V(c) lies in the state constraints (sqrt(c (P⁻¹)_kk) ≤ bound_k) and (iii)
+the grid box contains the bounding box of V(c) inflated by δ (so every possible
+measurement of a state in V(c) has a table entry).  For fixed R the largest
+feasible c is found exactly by sorting measured cells by V_min and a running
+max of min_a R (no bisection).  R grows with c, so we iterate
+c_{j+1} = sortsearch(R(·, ·, c_j)) from c_0 = c_cap: whenever c_{j+1} ≤ c_j it is
+feasible (R(c_{j+1}) ≤ R(c_j)); a larger value is accepted only after an exact
+feasibility check.  The returned c_n is always verified feasible; it is the
+largest feasible level found, not a proven global maximum.
+
+**c_0 and decrease tables.**  With the table fixed, every true cell t sees the
+action set A_t = {a_m : m needed neighbour of t}.  c_0 = max V_max over needed
+true cells where some a ∈ A_t is not decreasing (0 if none; ≤ c_n): every true
+x ∈ V(c_n) with V(x) > c_0 strictly decreases V in one step under the table.
+``admissible[m, a]``: R(m, a, c_n) ≤ c_n (invariance, the safety bit).
+``admissible_decrease[m, a]``: admissible and, for every needed neighbour t,
+decreasing on t or V_max(t) ≤ c_0 (inside the inner set invariance suffices).
+The certified table action always satisfies both.  ``cell_backup[m]`` = the
+admissible action with the smallest next-V bound, −1 where m is not needed or
+not certified.  ``v_min``/``v_max`` per measured cell are min/max over its
+neighbour true cells (so ``v_min[m] ≤ c_n`` ⇔ m is needed).
+
+**Continuous force** (:func:`certify_saturated_linear`, u = clip(K m, ±u_max)):
+one "action"; the input on true cell C is within du of u_c = clip(Kz) with
+du from clip(Kz ± |K|(h + δ)) (clip is monotone, the measurement is within
+h + δ of z), so ē = Ā h + B̄_u du, with B̄_u a sound bound of |∂f/∂u|; the
+measurement noise enters only through the input, no neighbour search needed.
+
+**Computation.**  Per-cell work is chunked (``chunk_size`` cells × actions at a
+time; the parameter-sample axis multiplies the temporary size) and mapped over
+:mod:`shieldkit.safety.backends`.  Outputs are per-cell arrays (a few float64 per
+cell and action); for very large grids they dominate memory — that is the
+output, not a temporary.  The GP is evaluated once per unique (θ, θ̇, u) when its
+features are a subset of (θ, θ̇, u) (the default), on the (θ, θ̇) axis grid ×
+actions, and broadcast.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shieldkit.safety.backends import map_chunks
+from shieldkit.safety.grid import Grid
+from shieldkit.safety.lipschitz import (
+    PARAM_NAMES,
+    _axis,
+    _param_intervals,
+    block_entry_bounds,
+    entries_to_abar,
+    entries_to_input_bound,
+    entries_to_param_bound,
+    global_derivative_bound,
+    lipschitz_constants,
+)
+from shieldkit.synthesis.errors import CertificationError, ConfigError
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, step
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True)
+class CertificateResult:
+    """Outcome of a grid certification (see the module docstring for the semantics)."""
+
+    c_n: float
+    c_0: float
+    cell_backup: np.ndarray  # (cells,) int8, -1 = not certified / not needed
+    admissible: np.ndarray  # (cells, k) bool, invariance
+    admissible_decrease: np.ndarray  # (cells, k) bool
+    upper_next_v: np.ndarray  # (cells, k) float, sup of V(x+) over true x in V(c_n) (inf if not needed)
+    v_min: np.ndarray  # (cells,)
+    v_max: np.ndarray  # (cells,)
+    lipschitz: dict
+    n_cells: int
+    n_inside: int
+    n_failing: int
+    worst_margin: float
+    failures: list
+    timing: dict
+    grid: Grid
+    P: np.ndarray
+    noise: np.ndarray
+    forces: np.ndarray
+    c_cap: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def empty(self) -> bool:
+        return not self.c_n > 0.0
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        k = self.admissible.shape[1]
+        if k > 8:
+            raise ConfigError(f"to_arrays: at most 8 actions fit the uint8 bit table, got {k}")
+        bits = (1 << np.arange(k)).astype(np.uint8)
+        out = {
+            "cell_backup": self.cell_backup.astype(np.int8),
+            "cell_admissible": (self.admissible.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "cell_admissible_decrease": (self.admissible_decrease.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "noise_bound": np.asarray(self.noise, float),
+            "P": np.asarray(self.P, float),
+        }
+        out.update(self.grid.to_arrays())
+        return out
+
+    def summary(self) -> dict:
+        return {
+            "c_n": self.c_n, "c_0": self.c_0, "c_cap": self.c_cap, "n_cells": self.n_cells,
+            "n_inside": self.n_inside, "n_failing": self.n_failing, "worst_margin": self.worst_margin,
+            "timing": self.timing, **{k: v for k, v in self.info.items() if np.isscalar(v)},
+        }
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+def _quad(P, x):
+    return np.einsum("...i,ij,...j->...", x, P, x)
+
+
+def cell_bounds(P, absP, z, h, yhat, eps, eta):
+    """Bounds of one action on cells (module docstring, items 3–5).
+
+    All arrays (N, d) (``h`` may be (d,)).  Returns U_abs, D, V_min, V_max (N,).
+    """
+    h = np.broadcast_to(h, z.shape)
+    nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
+    ny = np.sqrt(np.maximum(_quad(P, yhat), 0.0))
+    e = eps + h + eta
+    U_abs = (ny + np.sqrt(_quad(absP, e))) ** 2
+    Py = np.abs(yhat @ P)
+    Pe = eps @ absP
+    D = (
+        _quad(P, yhat) - _quad(P, z)
+        + 2 * np.sum(Py * eps, -1) + _quad(absP, eps)
+        + 2 * np.sum((np.abs((yhat - z) @ P) + Pe) * h, -1)
+        + 2 * np.sum((Py + Pe) * eta, -1)
+        + 2 * np.sum((h @ absP) * eta, -1)
+        + _quad(absP, eta)
+    )
+    r = np.sqrt(_quad(absP, h))
+    vmin = np.maximum(nz - r, 0.0) ** 2
+    vmax = (nz + r) ** 2
+    return U_abs, D, vmin, vmax
+
+
+def requirement(U_abs, D, vmin, vmax):
+    """(req, U, decreasing): level needed for invariance, next-V bound, decrease flag."""
+    U = np.minimum(U_abs, vmax + D)
+    req = np.where((D <= 0) | (U <= vmin), 0.0, U)
+    dec = (D < 0) | (U_abs < vmin)
+    return req, U, dec
+
+
+# --------------------------------------------------------------------------- context & workers
+
+
+@dataclass(frozen=True)
+class _Ctx:
+    kind: str  # "cartpole" | "saturated" | "generic"
+    P: np.ndarray
+    absP: np.ndarray
+    forces: np.ndarray  # (k,) nominal forces (cartpole/generic); unused for saturated
+    lo: np.ndarray
+    hi: np.ndarray
+    shape: np.ndarray
+    noise: np.ndarray
+    params: CartPoleParams | None = None
+    psamples: np.ndarray | None = None  # (Np, 4) over PARAM_NAMES
+    pspacing: np.ndarray | None = None  # (4,)
+    abar: np.ndarray | None = None  # (nth, nthd, d, d) blocks, or (1, 1, d, d) generic
+    dpar: np.ndarray | None = None  # (nth, nthd, 4, 4)
+    dinp: np.ndarray | None = None  # (nth, nthd, 4)
+    gp: object | None = None
+    gp_tables: dict | None = None  # refine factor -> (mu (nth*f, nthd*f, k, 4), sig)
+    step_fn: object | None = None
+    model_error: object | None = None
+    K: np.ndarray | None = None
+    u_max: float = 0.0
+
+
+def _grid_of(ctx):
+    return Grid(ctx.lo, ctx.hi, ctx.shape)
+
+
+def _gp_lookup(ctx, z, a_force, f, sub_idx):
+    """GP mean/std at centers z for one action force; ``sub_idx`` (N, 2) (θ, θ̇) indices at factor f."""
+    if ctx.gp_tables is not None and f in ctx.gp_tables:
+        mu_t, sig_t, forces = ctx.gp_tables[f]
+        ai = int(np.flatnonzero(np.isclose(forces, a_force))[0])
+        return mu_t[sub_idx[:, 0], sub_idx[:, 1], ai], sig_t[sub_idx[:, 0], sub_idx[:, 1], ai]
+    Z = np.column_stack([z, np.broadcast_to(a_force, z.shape[:1])])
+    feats = list(getattr(ctx.gp, "feature_index", range(Z.shape[1])))
+    uniq, inv = np.unique(Z[:, feats], axis=0, return_inverse=True)
+    Zu = np.zeros((uniq.shape[0], Z.shape[1]))
+    Zu[:, feats] = uniq
+    mu, sig = ctx.gp.predict(Zu)
+    inv = np.asarray(inv).ravel()
+    return np.asarray(mu)[inv], np.asarray(sig)[inv]
+
+
+def _center_prediction(ctx, z, force, blk, f=1, sub_idx=None):
+    """(ŷ, ε) at centers z (N, d) for per-row commanded forces ``force`` (N,)."""
+    if ctx.kind == "generic":
+        y = np.asarray(ctx.step_fn(z, force), float)
+        eps = np.zeros_like(y) if ctx.model_error is None else np.asarray(ctx.model_error(z, force), float)
+        return y, eps
+    p = ctx.params
+    if ctx.gp is not None or ctx.gp_tables is not None:
+        y = step(z, force, p)
+        # the GP band is per action force (discrete) or evaluated directly (continuous)
+        if ctx.kind == "cartpole":
+            mu = np.empty_like(y)
+            sig = np.empty_like(y)
+            for fv in np.unique(force):
+                sel = force == fv
+                mu[sel], sig[sel] = _gp_lookup(ctx, z[sel], fv, f, sub_idx[sel] if sub_idx is not None else None)
+        else:
+            Z = np.column_stack([z, force])
+            mu, sig = ctx.gp.predict(Z)
+        return y + mu, float(ctx.gp.beta if ctx.gp is not None else ctx.gp_tables["beta"]) * np.asarray(sig)
+    S = ctx.psamples  # (Np, 4)
+    zz = z[:, None, :]
+    ff = force[:, None] * S[None, :, 3]
+    ys = step(np.broadcast_to(zz, (z.shape[0], S.shape[0], z.shape[1])), ff, p,
+              masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    ymin, ymax = ys.min(axis=1), ys.max(axis=1)
+    dpar = ctx.dpar[blk[:, 0], blk[:, 1]]  # (N, 4, 4)
+    eps = (ymax - ymin) / 2 + (dpar * (ctx.pspacing / 2)[None, None, :]).sum(-1)
+    return (ymax + ymin) / 2, eps
+
+
+def _blocks_of(ctx, idx):
+    if ctx.kind == "generic":
+        return np.zeros((idx.shape[0], 2), np.int64)
+    return idx[:, [2, 3]]
+
+
+def _eval_cells(ctx, z, h, idx, actions, f=1, sub_idx=None):
+    """Bounds for centers z (N, d), half widths h (d,), grid multi-indices idx (parents), per action.
+
+    ``actions``: (N,) action index per row, or None for every action → arrays (N, k).
+    Returns req, U, D, dec, vmin, vmax.
+    """
+    blk = _blocks_of(ctx, idx)
+    abar = ctx.abar[blk[:, 0], blk[:, 1]]  # (N, d, d)
+    eta_x = np.einsum("nij,j->ni", abar, h)
+    if ctx.kind == "saturated":
+        K = ctx.K
+        kz = z @ K
+        w = np.abs(K) @ (h + ctx.noise)
+        uc = np.clip(kz, -ctx.u_max, ctx.u_max)
+        du = np.maximum(uc - np.clip(kz - w, -ctx.u_max, ctx.u_max), np.clip(kz + w, -ctx.u_max, ctx.u_max) - uc)
+        eta = eta_x + ctx.dinp[blk[:, 0], blk[:, 1]] * du[:, None]
+        y, eps = _center_prediction(ctx, z, uc, blk, f, sub_idx)
+        U_abs, D, vmin, vmax = cell_bounds(ctx.P, ctx.absP, z, h, y, eps, eta)
+        req, U, dec = requirement(U_abs, D, vmin, vmax)
+        return req[:, None], U[:, None], D[:, None], dec[:, None], vmin, vmax
+    k = ctx.forces.size
+    acts = range(k) if actions is None else [None]
+    outs = []
+    for a in acts:
+        force = ctx.forces[actions] if a is None else np.full(z.shape[0], ctx.forces[a])
+        y, eps = _center_prediction(ctx, z, force, blk, f, sub_idx)
+        U_abs, D, vmin, vmax = cell_bounds(ctx.P, ctx.absP, z, h, y, eps, eta_x)
+        outs.append((*requirement(U_abs, D, vmin, vmax), D))
+    req = np.stack([o[0] for o in outs], 1)
+    U = np.stack([o[1] for o in outs], 1)
+    dec = np.stack([o[2] for o in outs], 1)
+    D = np.stack([o[3] for o in outs], 1)
+    return req, U, D, dec, vmin, vmax
+
+
+def _true_chunk(ctx, flat):
+    g = _grid_of(ctx)
+    idx = g.unravel(flat)
+    z = g.centers(flat)
+    sub_idx = idx[:, [2, 3]] if ctx.kind == "cartpole" else None
+    req, U, D, dec, vmin, vmax = _eval_cells(ctx, z, g.half_widths, idx, None, 1, sub_idx)
+    return req, U, D, dec, vmin, vmax
+
+
+def _refine_chunk(ctx, job):
+    flat, act, kf = job
+    g = _grid_of(ctx)
+    d = g.dim
+    idx = g.unravel(flat)
+    z = g.centers(flat)
+    hs = g.half_widths / kf
+    offs = np.array(list(itertools.product(range(kf), repeat=d)))  # (S, d)
+    S = offs.shape[0]
+    zs = (z - g.half_widths)[:, None, :] + (2 * offs[None] + 1) * hs  # (N, S, d)
+    idx_s = np.repeat(idx, S, axis=0)
+    sub_idx = None
+    if ctx.kind == "cartpole":
+        sub_idx = (idx[:, None, [2, 3]] * kf + offs[None][:, :, [2, 3]]).reshape(-1, 2)
+    acts = None if act is None else np.repeat(act, S)
+    req, U, D, dec, vmin, vmax = _eval_cells(ctx, zs.reshape(-1, d), hs, idx_s, acts, kf, sub_idx)
+    n = flat.size
+    return req[:, 0].reshape(n, S).max(1), dec[:, 0].reshape(n, S).all(1)
+
+
+# --------------------------------------------------------------------------- neighbour filters
+
+
+def _shift_reduce(arr, shape, radius, op, fill):
+    """out[m] = op over neighbours t with |t_k - m_k| <= radius_k of arr[t] (out-of-grid ignored)."""
+    shape = tuple(int(s) for s in shape)
+    extra = arr.shape[1:]
+    a = arr.reshape(shape + extra)
+    if not np.any(np.asarray(radius) > 0):
+        return arr.copy()
+    out = np.full(a.shape, fill, dtype=a.dtype)
+    for off in itertools.product(*[range(-r, r + 1) for r in radius]):
+        dst, src = [], []
+        for o, n in zip(off, shape):
+            dst.append(slice(max(0, -o), n - max(0, o)))
+            src.append(slice(max(0, o), n - max(0, -o)))
+        dst, src = tuple(dst), tuple(src)
+        out[dst] = op(out[dst], a[src])
+    return out.reshape(arr.shape)
+
+
+# --------------------------------------------------------------------------- level search
+
+
+def _sortsearch(g, vmin_m, c_cap):
+    """Largest c <= c_cap with g[m] <= c for every m with vmin_m[m] <= c (g fixed). 0.0 if none."""
+    if not c_cap > 0:
+        return 0.0
+    o = np.argsort(vmin_m, kind="stable")
+    vs = vmin_m[o]
+    G = np.maximum.accumulate(g[o])
+    nxt = np.append(vs[1:], np.inf)
+    upper = np.minimum(c_cap, np.nextafter(nxt, -np.inf))
+    lower = np.maximum(G, vs)
+    valid = (lower <= upper) & np.isfinite(lower)
+    # prefix must be a real prefix: cells with equal vmin enter together
+    valid &= vs < nxt
+    if not valid.any():
+        return 0.0
+    return float(upper[valid].max())
+
+
+class _Level:
+    """Level-search state on the full arrays (main process)."""
+
+    def __init__(self, shape, radius, vmin_t, req, action_sets=None):
+        self.shape, self.radius = shape, radius
+        self.vmin_t = vmin_t
+        self.req = req
+        self.sets = action_sets  # None = table mode (min over actions), else (cells, k) bool
+        self.vmin_m = _shift_reduce(vmin_t, shape, radius, np.minimum, np.inf)
+
+    def R(self, c):
+        masked = np.where((self.vmin_t <= c)[:, None], self.req, -np.inf)
+        return _shift_reduce(masked, self.shape, self.radius, np.maximum, -np.inf)
+
+    def g(self, R):
+        if self.sets is None:
+            return R.min(axis=1)
+        return np.where(self.sets, R, -np.inf).max(axis=1)
+
+    def feasible(self, c, c_cap):
+        if c > c_cap:
+            return False
+        gg = self.g(self.R(c))
+        need = self.vmin_m <= c
+        return bool(np.all(gg[need] <= c))
+
+    def search(self, c_cap, max_iter=12):
+        best, c = 0.0, c_cap
+        for _ in range(max_iter):
+            cn = _sortsearch(self.g(self.R(c)), self.vmin_m, c_cap)
+            if cn <= c:
+                verified = True
+            else:
+                verified = self.feasible(cn, c_cap)
+            if not verified:
+                break
+            if cn > best:
+                best = cn
+            if cn == c:
+                break
+            c = cn
+        return best
+
+
+# --------------------------------------------------------------------------- public helpers
+
+
+def constraint_level(P, state_bounds: dict) -> float:
+    """Largest c with the bounding box of V(c) inside |x_k| <= bound_k (condition ii)."""
+    Pinv = np.linalg.inv(np.asarray(P, float))
+    cs = [b**2 / Pinv[k, k] for k, b in state_bounds.items()]
+    return float(min(cs)) if cs else np.inf
+
+
+def grid_level(P, grid: Grid, noise) -> float:
+    """Largest c with the bounding box of V(c), inflated by δ, inside the grid box (condition iii)."""
+    Pinv = np.linalg.inv(np.asarray(P, float))
+    room = np.minimum(grid.hi, -grid.lo) - np.asarray(noise, float)
+    if np.any(room <= 0):
+        return 0.0
+    return float(np.min(room**2 / np.diag(Pinv)))
+
+
+def cartpole_state_bounds(params: CartPoleParams = NOMINAL) -> dict:
+    return {0: params.x_threshold, 2: params.theta_threshold}
+
+
+def certification_grid(P, noise=None, cells=32, c_max=None, params: CartPoleParams = NOMINAL,
+                       state_bounds=None, pad: float = 1e-9) -> Grid:
+    """Grid box = bounding box of the candidate ellipsoid V(c_max) inflated by δ.
+
+    ``c_max`` defaults to the constraint level (ii); ``cells`` is an int or (d,) cells per dimension.
+    """
+    P = np.asarray(P, float)
+    d = P.shape[0]
+    noise = np.zeros(d) if noise is None else np.asarray(noise, float)
+    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
+    c = constraint_level(P, sb) if c_max is None else min(c_max, constraint_level(P, sb))
+    half = np.sqrt(c * np.diag(np.linalg.inv(P))) + noise
+    half = half * (1 + pad) + pad
+    shape = np.broadcast_to(np.asarray(cells, np.int64), (d,))
+    return Grid(-half, half, shape)
+
+
+def ellipsoid_volume(P, c: float) -> float:
+    """Volume of {xᵀPx <= c}."""
+    from math import gamma, pi
+
+    P = np.asarray(P, float)
+    d = P.shape[0]
+    if not c > 0:
+        return 0.0
+    return float(pi ** (d / 2) / gamma(d / 2 + 1) * c ** (d / 2) / np.sqrt(np.linalg.det(P)))
+
+
+def linear_policy_action_sets(K, grid: Grid) -> np.ndarray:
+    """Exact action sets of sign(Kx) per cell: (cells, 2) bool, action 1 = Kx >= 0 side.
+
+    Kx is linear, so its range over a cell is [Kz - |K|h, Kz + |K|h] — the values at
+    the 2^d corners.  Action 1 (push +x) is possible iff the max is >= 0, action 0
+    iff the min is <= 0 (both on the switching surface).
+    """
+    K = np.asarray(K, float).ravel()
+    z = grid.centers(np.arange(grid.n_cells))
+    kz = z @ K
+    w = np.abs(K) @ grid.half_widths
+    return np.column_stack([kz - w <= 0, kz + w >= 0])
+
+
+# --------------------------------------------------------------------------- drivers
+
+
+def _check_P(P, d):
+    P = np.asarray(P, float)
+    if P.shape != (d, d):
+        raise ConfigError(f"P: expected a ({d}, {d}) matrix, got {P.shape}")
+    if not np.allclose(P, P.T, rtol=1e-9, atol=1e-12):
+        raise ConfigError("P: must be symmetric")
+    P = (P + P.T) / 2
+    if np.linalg.eigvalsh(P).min() <= 0:
+        raise ConfigError("P: must be positive definite")
+    return P
+
+
+def _noise(noise, d):
+    n = np.zeros(d) if noise is None else np.asarray(noise, float).ravel()
+    if n.shape != (d,) or np.any(n < 0) or not np.all(np.isfinite(n)):
+        raise ConfigError(f"noise: expected ({d},) non-negative finite bounds, got {noise!r}")
+    return n
+
+
+def _params_of(plant):
+    if plant is None or plant is CartPoleParams:
+        return NOMINAL
+    if isinstance(plant, CartPoleParams):
+        return plant
+    raise ConfigError(f"plant: expected CartPoleParams (class or instance), got {plant!r}")
+
+
+def _param_samples(params, param_box, n_param):
+    pint = _param_intervals(params, param_box)
+    axes = [_axis(lo, hi, n_param) for lo, hi in pint]
+    S = np.array(list(itertools.product(*[a for a, _ in axes])))
+    return S, np.array([s for _, s in axes]), pint
+
+
+def _gp_tables(gp, grid, forces, factors):
+    feats = tuple(getattr(gp, "feature_index", (0, 1, 2, 3, 4)))
+    if not set(feats) <= {2, 3, 4}:
+        return None
+    tabs = {"beta": float(gp.beta)}
+    for f in factors:
+        th = grid.lo[2] + (np.arange(grid.shape[2] * f) + 0.5) * grid.spacing[2] / f
+        td = grid.lo[3] + (np.arange(grid.shape[3] * f) + 0.5) * grid.spacing[3] / f
+        T, D, F = np.meshgrid(th, td, forces, indexing="ij")
+        Z = np.zeros((T.size, 5))
+        Z[:, 2], Z[:, 3], Z[:, 4] = T.ravel(), D.ravel(), F.ravel()
+        mu, sig = gp.predict(Z)
+        sh = (th.size, td.size, len(forces), 4)
+        tabs[f] = (np.asarray(mu).reshape(sh), np.asarray(sig).reshape(sh), np.asarray(forces, float))
+    return tabs
+
+
+def _cartpole_blocks(grid, noise, forces_or_range, params, param_box, n_block=3, n_param_block=3, safety=2.0,
+                     continuous=False):
+    te = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
+    de = grid.lo[3] + np.arange(grid.shape[3] + 1) * grid.spacing[3]
+    if continuous:
+        forces = np.linspace(forces_or_range[0], forces_or_range[1], 9)
+    else:
+        forces = np.asarray(forces_or_range, float)
+    deriv = global_derivative_bound((te[0], te[-1]), (de[0], de[-1]), forces, params, param_box, safety=safety)
+    if continuous:
+        # u is a continuous coordinate: bound with a u-grid and the u-derivative margin
+        E = block_entry_bounds(te, de, forces, params, param_box, n_block, n_param_block, deriv)
+        E = E + (np.diff(forces)[0] / 2) * deriv.dE[:, 2][None, None, :]
+    else:
+        E = block_entry_bounds(te, de, forces, params, param_box, n_block, n_param_block, deriv)
+    return entries_to_abar(E, params.tau), entries_to_param_bound(E), entries_to_input_bound(E)
+
+
+def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
+                       require_nonempty, action_sets=None, max_refine=200_000, timing=None, L_pi=0.0,
+                       n_fail_report=10):
+    timing = {} if timing is None else timing
+    t0 = time.perf_counter()
+    k = 1 if ctx.kind == "saturated" else ctx.forces.size
+    chunks = list(grid.chunks(chunk_size // max(k, 1) or 1))
+    parts = map_chunks(_true_chunk, ctx, chunks, backend, n_workers, ray_address)
+    req = np.concatenate([p[0] for p in parts])
+    U = np.concatenate([p[1] for p in parts])
+    D = np.concatenate([p[2] for p in parts])
+    dec = np.concatenate([p[3] for p in parts])
+    vmin_t = np.concatenate([p[4] for p in parts])
+    vmax_t = np.concatenate([p[5] for p in parts])
+    timing["cells_s"] = time.perf_counter() - t0
+    n_evals = grid.n_cells * k
+
+    t1 = time.perf_counter()
+    lv = _Level(grid.shape, radius, vmin_t, req, action_sets)
+    c_n = lv.search(c_cap)
+    levels = [c_n]
+    refined = np.zeros(req.shape, bool)
+    n_ref_evals = 0
+    for level in range(1, refine + 1):
+        kf = 2**level
+        cand = (vmin_t[:, None] <= c_cap) & (req > c_n)
+        if action_sets is not None:
+            # only actions the policy may take somewhere next to the cell matter
+            near = _shift_reduce(action_sets, grid.shape, radius, np.logical_or, False)
+            cand &= near
+        ti, ai = np.nonzero(cand)
+        if ti.size == 0:
+            break
+        order = np.argsort(vmin_t[ti], kind="stable")[:max_refine]
+        ti, ai = ti[order], ai[order]
+        per = max(1, chunk_size // (kf**grid.dim))
+        jobs = [(ti[s : s + per], None if ctx.kind == "saturated" else ai[s : s + per], kf)
+                for s in range(0, ti.size, per)]
+        res = map_chunks(_refine_chunk, ctx, jobs, backend, n_workers, ray_address)
+        r_new = np.concatenate([r[0] for r in res])
+        d_new = np.concatenate([r[1] for r in res])
+        n_ref_evals += ti.size * kf**grid.dim
+        better = r_new < req[ti, ai]
+        req[ti, ai] = np.minimum(req[ti, ai], r_new)
+        dec[ti, ai] |= d_new
+        refined[ti[better], ai[better]] = True
+        # the refined requirement also bounds the next V (see _finish)
+        U[ti, ai] = np.where(better, np.minimum(U[ti, ai], np.maximum(r_new, 0.0)), U[ti, ai])
+        lv = _Level(grid.shape, radius, vmin_t, req, action_sets)
+        c_n = lv.search(c_cap)
+        levels.append(c_n)
+    timing["level_refine_s"] = time.perf_counter() - t1
+
+    if require_nonempty and not c_n > 0:
+        raise CertificationError(
+            f"empty certificate: no level c > 0 is invariant (c_cap = {c_cap:.4g}); "
+            "refine the grid, reduce the noise/uncertainty or choose P for the sampled loop"
+        )
+    t2 = time.perf_counter()
+    out = _finish(ctx, grid, lv, c_n, c_cap, U, D, dec, vmax_t, radius, action_sets, n_fail_report)
+    timing["finish_s"] = time.perf_counter() - t2
+    timing["total_s"] = time.perf_counter() - t0
+    info = {"levels_per_refine": levels, "n_cell_action_evals": n_evals, "n_refine_subcell_evals": n_ref_evals,
+            "n_refined_pairs": int(refined.sum()), "neighbour_radius": [int(r) for r in radius]}
+    return out, info, L_pi
+
+
+def _finish(ctx, grid, lv, c_n, c_cap, U, D, dec, vmax_t, radius, action_sets, n_fail_report):
+    shape = grid.shape
+    vmin_t = lv.vmin_t
+    need_t = vmin_t <= c_n
+    R = lv.R(c_n)
+    need_m = lv.vmin_m <= c_n
+    admissible = (R <= c_n) & need_m[:, None]
+    # next-V bound on true cells restricted to V(c_n): min(U, min(c_n, Vmax) + D), and <= c_n when req <= c_n
+    Ueff = np.minimum(U, np.minimum(c_n, vmax_t)[:, None] + D)
+    Ueff = np.where(lv.req <= c_n, np.minimum(Ueff, c_n), Ueff)
+    upper = _shift_reduce(np.where(need_t[:, None], Ueff, -np.inf), shape, radius, np.maximum, -np.inf)
+    upper = np.where(need_m[:, None], upper, np.inf)
+    if action_sets is None:
+        cand = np.where(admissible, upper, np.inf)
+        best = np.argmin(cand, axis=1)
+        ok = admissible.any(axis=1)
+    else:
+        ok = need_m & np.all(admissible | ~action_sets, axis=1) & action_sets.any(axis=1)
+        best = np.argmin(np.where(admissible & action_sets, upper, np.inf), axis=1)
+    backup = np.where(ok, best, -1).astype(np.int8)
+    # c_0: true cells whose possible actions are not all decreasing
+    k = U.shape[1]
+    if action_sets is None:
+        poss_m = np.zeros((grid.n_cells, k), bool)
+        poss_m[np.flatnonzero(ok), backup[ok]] = True
+    else:
+        poss_m = action_sets & need_m[:, None]
+    poss_t = _shift_reduce(poss_m, shape, radius, np.logical_or, False)
+    bad_t = need_t & np.any(poss_t & ~dec, axis=1)
+    c_0 = float(min(c_n, vmax_t[bad_t].max())) if bad_t.any() else 0.0
+    dec_ok_t = dec | (vmax_t <= c_0)[:, None]
+    dec_m = _shift_reduce(np.where(need_t[:, None], dec_ok_t, True), shape, radius, np.logical_and, True)
+    admissible_dec = admissible & dec_m
+    # margins and failures
+    g_n = lv.g(R)
+    worst_margin = float((g_n[need_m] - c_n).max()) if need_m.any() else float("nan")
+    Rcap = lv.R(c_cap)
+    g_cap = lv.g(Rcap)
+    need_cap = lv.vmin_m <= c_cap
+    fail = need_cap & (g_cap > c_cap)
+    fi = np.flatnonzero(fail)
+    margins = g_cap[fi] - c_cap
+    top = fi[np.argsort(-margins)[:n_fail_report]]
+    failures = [(grid.centers(np.array([i]))[0], float(g_cap[i] - c_cap)) for i in top]
+    return dict(c_n=float(c_n), c_0=c_0, cell_backup=backup, admissible=admissible,
+                admissible_decrease=admissible_dec, upper_next_v=upper, v_min=lv.vmin_m,
+                v_max=_shift_reduce(vmax_t, shape, radius, np.maximum, -np.inf),
+                n_inside=int(need_m.sum()), n_failing=int(fail.sum()), worst_margin=worst_margin,
+                failures=failures, c_cap=float(c_cap))
+
+
+def _result(P, grid, noise, forces, out, info, timing, L_pi, abar_blocks, P_kind="table"):
+    J_bar = np.eye(P.shape[0]) + abar_blocks.reshape(-1, P.shape[0], P.shape[0]).max(axis=0)
+    lip = lipschitz_constants(P, out["c_n"], J_bar, grid.half_widths, L_pi=L_pi)
+    return CertificateResult(
+        c_n=out["c_n"], c_0=out["c_0"], cell_backup=out["cell_backup"], admissible=out["admissible"],
+        admissible_decrease=out["admissible_decrease"], upper_next_v=out["upper_next_v"],
+        v_min=out["v_min"], v_max=out["v_max"], lipschitz=lip, n_cells=grid.n_cells,
+        n_inside=out["n_inside"], n_failing=out["n_failing"], worst_margin=out["worst_margin"],
+        failures=out["failures"], timing=timing, grid=grid, P=P, noise=noise,
+        forces=np.asarray(forces, float), c_cap=out["c_cap"], info={**info, "mode": P_kind},
+    )
+
+
+def _radius(grid, noise):
+    # measured cells reachable from a true cell: |offset_k| <= ceil(δ_k / s_k)
+    return tuple(int(np.ceil(n / s - 1e-12)) if n > 0 else 0 for n, s in zip(noise, grid.spacing))
+
+
+def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine, kind="cartpole",
+                  K=None, u_max=0.0, safety=2.0):
+    params = _params_of(plant)
+    if grid.dim != 4:
+        raise ConfigError(f"grid: the cart-pole certificate needs a 4-D grid, got {grid.dim}-D")
+    S, sp, _ = _param_samples(params, param_box, n_param)
+    if kind == "saturated":
+        gmax = _param_intervals(params, param_box)[3, 1]
+        abar, dpar, dinp = _cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box, safety=safety,
+                                            continuous=True)
+        del gmax
+    else:
+        abar, dpar, dinp = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety)
+    tables = None
+    if gp is not None and kind == "cartpole":
+        tables = _gp_tables(gp, grid, np.asarray(forces, float), [2**lv for lv in range(refine + 1)])
+    ctx = _Ctx(kind=kind, P=P, absP=np.abs(P), forces=np.asarray(forces, float), lo=grid.lo, hi=grid.hi,
+               shape=grid.shape, noise=noise, params=params, psamples=S, pspacing=sp, abar=abar, dpar=dpar,
+               dinp=dinp, gp=None if tables is not None else gp, gp_tables=tables,
+               K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max))
+    return ctx, params
+
+
+def certify_discrete(
+    P, grid: Grid, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None, noise=None,
+    c_max=None, refine: int = 2, backend: str = "local", n_workers: int = 2, ray_address: str | None = None,
+    chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
+    max_refine: int = 200_000, safety: float = 2.0,
+) -> CertificateResult:
+    """Certify invariance of V(c_n) under a per-cell constant-action table (module docstring).
+
+    Args:
+        P: (4, 4) Lyapunov matrix.  grid: the cell grid (see :func:`certification_grid`).
+        forces: nominal force of each discrete action (action a ↔ forces[a]; default 0 = −10 N).
+        plant: :class:`CartPoleParams` (class → nominal) — the nominal model h.
+        param_box: intervals of the true parameters, keys in ``PARAM_NAMES``
+            (``force_gain`` multiplies the force).  gp: band with ``predict``/``beta``/
+            ``feature_index`` or None (then the parameter worst case is the model error).
+        noise: (4,) sensor-noise bound δ.  c_max: optional cap on the level.
+        refine: adaptive refinement levels.  backend/n_workers/ray_address: see backends.
+        require_nonempty: raise :class:`CertificationError` instead of returning c_n = 0.
+    """
+    t0 = time.perf_counter()
+    P = _check_P(P, 4)
+    noise = _noise(noise, 4)
+    forces = np.asarray(forces, float).ravel()
+    if forces.size < 1 or forces.size > 8:
+        raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
+    ctx, params = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine, safety=safety)
+    timing = {"bounds_s": time.perf_counter() - t0}
+    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
+    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
+    radius = _radius(grid, noise)
+    out, info, L_pi = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size,
+                                         c_cap, require_nonempty, max_refine=max_refine, timing=timing)
+    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
+    return _result(P, grid, noise, forces, out, info, timing, 0.0, ctx.abar)
+
+
+def certify_policy(
+    P, grid: Grid, policy_action_sets, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None,
+    noise=None, c_max=None, refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None,
+    chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
+    L_pi: float = 0.0, max_refine: int = 200_000,
+) -> CertificateResult:
+    """Certify a given policy: measured cell m passes iff EVERY action in its set keeps V(c) invariant.
+
+    ``policy_action_sets``: (cells, k) bool, the actions the policy may take on measured states
+    in each cell (e.g. :func:`linear_policy_action_sets`).
+    """
+    t0 = time.perf_counter()
+    P = _check_P(P, 4)
+    noise = _noise(noise, 4)
+    forces = np.asarray(forces, float).ravel()
+    sets = np.asarray(policy_action_sets, bool)
+    if sets.shape != (grid.n_cells, forces.size):
+        raise ConfigError(f"policy_action_sets: expected shape {(grid.n_cells, forces.size)}, got {sets.shape}")
+    ctx, params = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine)
+    timing = {"bounds_s": time.perf_counter() - t0}
+    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
+    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
+    radius = _radius(grid, noise)
+    out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
+                                      require_nonempty, action_sets=sets, max_refine=max_refine, timing=timing)
+    return _result(P, grid, noise, forces, out, info, timing, L_pi, ctx.abar, P_kind="policy")
+
+
+def certify_saturated_linear(
+    P, K, u_max: float, grid: Grid, plant=CartPoleParams, param_box=None, gp=None, noise=None, c_max=None,
+    refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None, chunk_size: int = 65_536,
+    require_nonempty: bool = False, n_param: int = 5, state_bounds=None, max_refine: int = 200_000,
+) -> CertificateResult:
+    """Continuous-force variant: invariance of V(c_n) under u = clip(K m, ±u_max), m the measured state.
+
+    The result has one action column (index 0 = the saturated linear law).
+    """
+    t0 = time.perf_counter()
+    P = _check_P(P, 4)
+    noise = _noise(noise, 4)
+    if not u_max > 0:
+        raise ConfigError(f"u_max: must be positive, got {u_max}")
+    ctx, params = _cartpole_ctx(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine, kind="saturated",
+                                K=K, u_max=u_max)
+    timing = {"bounds_s": time.perf_counter() - t0}
+    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
+    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
+    radius = (0,) * 4
+    out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
+                                      require_nonempty, max_refine=max_refine, timing=timing)
+    return _result(P, grid, noise, (0.0,), out, info, timing, float(np.linalg.norm(np.asarray(K, float), 2)),
+                   ctx.abar, P_kind="saturated-linear")
+
+
+def certify_generic(
+    P, grid: Grid, step_fn, forces, abar, noise=None, model_error=None, state_bounds=None, c_max=None,
+    refine: int = 1, chunk_size: int = 65_536, require_nonempty: bool = False, action_sets=None,
+    backend: str = "local", n_workers: int = 1,
+) -> CertificateResult:
+    """Same certificate for any discrete system x⁺ = step_fn(x, u) (batch (N, d), (N,) → (N, d)).
+
+    ``abar``: (d, d) sound bound of |∂step/∂x − I| over the grid box; ``model_error``:
+    optional (states, forces) → (N, d) bound of |f_true − step_fn| at the given points.
+    Used by the exact small-case tests and by other plants.
+    """
+    t0 = time.perf_counter()
+    P = np.atleast_2d(np.asarray(P, float))
+    d = grid.dim
+    P = _check_P(P, d)
+    noise = _noise(noise, d)
+    forces = np.asarray(forces, float).ravel()
+    ab = np.asarray(abar, float).reshape(1, 1, d, d)
+    ctx = _Ctx(kind="generic", P=P, absP=np.abs(P), forces=forces, lo=grid.lo, hi=grid.hi, shape=grid.shape,
+               noise=noise, abar=ab, step_fn=step_fn, model_error=model_error)
+    timing = {"bounds_s": time.perf_counter() - t0}
+    sb = {} if state_bounds is None else state_bounds
+    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
+    radius = _radius(grid, noise)
+    sets = None if action_sets is None else np.asarray(action_sets, bool)
+    out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, None, chunk_size, c_cap,
+                                      require_nonempty, action_sets=sets, timing=timing)
+    return _result(P, grid, noise, forces, out, info, timing, 0.0, ab)

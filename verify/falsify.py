@@ -1,0 +1,262 @@
+"""Falsification of a grid certificate: Monte Carlo, adversarial search, bound checks.
+
+* :func:`falsify_backup` simulates many starts sampled uniformly in V(c_n) under
+  the certified per-cell backup, looked up at the *measured* state, with the true
+  parameters drawn per start from the certified box and sensor noise uniform in
+  ±δ at every step.  It counts exits from V(c_n), terminations and lookups that
+  found no certified action.  A sound certificate gives zero of all three.
+* :func:`adversarial_search` maximizes V(x_k)/c_n over starts in V(c_n),
+  parameters in the box and noise sequences in ±δ (batch random search, then a
+  vectorized hill climb, then scipy Powell polishing on the best candidates).
+* :func:`check_plant_within_bounds` tests whether a plant's transitions lie in
+  the model-error bound the certificate was built on (parameter box or GP
+  band): a certificate used on a plant outside its stated bounds is detected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.optimize as so
+
+from shieldkit.safety.lipschitz import PARAM_NAMES, _param_intervals
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, is_terminal, step
+
+
+@dataclass(frozen=True)
+class FalsificationReport:
+    n_starts: int
+    horizon: int
+    n_exits: int  # trajectories that left V(c_n) at some step
+    n_terminated: int  # trajectories that hit the Gymnasium termination test
+    n_uncertified_lookups: int  # steps whose measured state had no certified action
+    max_v_ratio: float  # max V(x_t) / c_n over all starts and steps
+    worst_start: np.ndarray
+    worst_params: dict
+    seconds: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def sound(self) -> bool:
+        return self.n_exits == 0 and self.n_terminated == 0 and self.n_uncertified_lookups == 0
+
+
+def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
+    if cert is not None:
+        grid = cert.grid if grid is None else grid
+        P = cert.P if P is None else P
+        c_n = cert.c_n if c_n is None else c_n
+        cell_backup = cert.cell_backup if cell_backup is None else cell_backup
+        forces = cert.forces if forces is None else forces
+        noise = cert.noise if noise is None else noise
+    if grid is None or P is None or c_n is None or cell_backup is None:
+        raise ConfigError("falsify: give a certificate or grid, P, c_n and cell_backup")
+    if not c_n > 0:
+        raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
+    forces = np.array([-10.0, 10.0]) if forces is None else np.asarray(forces, float)
+    noise = np.zeros(4) if noise is None else np.asarray(noise, float)
+    return grid, np.asarray(P, float), float(c_n), np.asarray(cell_backup), forces, noise
+
+
+def sample_ellipsoid(P, c, n, rng):
+    """Uniform samples in {xᵀPx <= c}: uniform in the unit ball mapped by sqrt(c) P^{-1/2}."""
+    d = P.shape[0]
+    u = rng.normal(size=(n, d))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u *= rng.random((n, 1)) ** (1.0 / d)
+    L = np.linalg.cholesky(P)  # P = L Lᵀ, x = sqrt(c) L^{-T} u has xᵀPx = c |u|²
+    return np.sqrt(c) * np.linalg.solve(L.T, u.T).T
+
+
+def _sample_params(params, param_box, n, rng):
+    pint = _param_intervals(params, param_box)
+    return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint)}
+
+
+def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv):
+    m = x + noise_t
+    cell = grid.cell_index(m)
+    a = np.where(cell >= 0, cell_backup[np.maximum(cell, 0)], -1)
+    missing = a < 0
+    a_used = np.where(missing, 0, a)
+    force = forces[a_used] * pv["force_gain"]
+    xn = step(x, force, params, masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
+    return xn, missing
+
+
+def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
+                   params: CartPoleParams = NOMINAL, param_box=None, noise=None, n_starts: int = 10_000,
+                   horizon: int = 500, seed: int = 0) -> FalsificationReport:
+    """Monte Carlo falsification of the certified backup (see module docstring)."""
+    import time
+
+    t0 = time.perf_counter()
+    grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
+    if param_box is None and cert is not None:
+        param_box = cert.info.get("param_box") or None
+    rng = np.random.default_rng(seed)
+    x = sample_ellipsoid(P, c_n, n_starts, rng)
+    x0 = x.copy()
+    pv = _sample_params(params, param_box, n_starts, rng)
+    exited = np.zeros(n_starts, bool)
+    term = np.zeros(n_starts, bool)
+    n_missing = 0
+    vmax = np.einsum("ni,ij,nj->n", x, P, x)
+    for _ in range(horizon):
+        nt = rng.uniform(-1, 1, x.shape) * noise
+        x, missing = _lookup_step(x, nt, grid, backup, forces, params, pv)
+        n_missing += int(missing.sum())
+        v = np.einsum("ni,ij,nj->n", x, P, x)
+        vmax = np.maximum(vmax, v)
+        exited |= v > c_n
+        term |= is_terminal(x, params)
+    i = int(np.argmax(vmax))
+    return FalsificationReport(
+        n_starts=n_starts, horizon=horizon, n_exits=int(exited.sum()), n_terminated=int(term.sum()),
+        n_uncertified_lookups=n_missing, max_v_ratio=float(vmax.max() / c_n), worst_start=x0[i],
+        worst_params={k: float(v[i]) for k, v in pv.items()}, seconds=time.perf_counter() - t0,
+    )
+
+
+@dataclass(frozen=True)
+class AdversarialReport:
+    worst_v_ratio: float
+    worst_k: int
+    worst_start: np.ndarray
+    worst_params: dict
+    per_k: dict  # k -> worst V/c_n found
+    n_evaluations: int
+
+
+def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n):
+    """z (N, 4 + 4 + 4k) in [-1, 1]: start (unit-ball coords), params, noise seq → V(x_k)/c_n (N,)."""
+    n = z.shape[0]
+    u = z[:, :4]
+    nu = np.linalg.norm(u, axis=1, keepdims=True)
+    u = np.where(nu > 1, u / np.maximum(nu, 1e-300), u)
+    L = np.linalg.cholesky(P)
+    x = np.sqrt(c_n) * np.linalg.solve(L.T, u.T).T
+    pz = (z[:, 4:8] + 1) / 2
+    pv = {name: pint[j, 0] + pz[:, j] * (pint[j, 1] - pint[j, 0]) for j, name in enumerate(PARAM_NAMES)}
+    worst = np.zeros(n)
+    for t in range(k):
+        nt = z[:, 8 + 4 * t : 12 + 4 * t] * noise
+        x, _ = _lookup_step(x, nt, grid, backup, forces, params, pv)
+        worst = np.maximum(worst, np.einsum("ni,ij,nj->n", x, P, x) / c_n)
+    return worst, x
+
+
+def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
+                       params: CartPoleParams = NOMINAL, param_box=None, noise=None, ks=(1, 2, 5, 10, 20),
+                       n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3, seed: int = 0
+                       ) -> AdversarialReport:
+    """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring)."""
+    grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
+    if param_box is None and cert is not None:
+        param_box = cert.info.get("param_box") or None
+    pint = _param_intervals(params, param_box)
+    rng = np.random.default_rng(seed)
+    per_k, best = {}, (-np.inf, None, None, None)
+    n_eval = 0
+    for k in ks:
+        dim = 8 + 4 * k
+        Z = rng.uniform(-1, 1, (n_random, dim))
+        # bias half the starts to the boundary shell, where exits happen
+        Z[: n_random // 2, :4] /= np.linalg.norm(Z[: n_random // 2, :4], axis=1, keepdims=True)
+        Z[:, 8:] = np.sign(Z[:, 8:]) * (np.abs(Z[:, 8:]) > 0.3) + Z[:, 8:] * (np.abs(Z[:, 8:]) <= 0.3)
+        f, _ = _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n)
+        n_eval += n_random
+        top = np.argsort(-f)[:256]
+        Zt, ft = Z[top], f[top]
+        step_sz = 0.1
+        for _ in range(n_climb):
+            cand = np.clip(Zt + rng.normal(0, step_sz, Zt.shape), -1, 1)
+            fc, _ = _rollout(cand, k, grid, backup, forces, params, pint, noise, P, c_n)
+            n_eval += cand.shape[0]
+            imp = fc > ft
+            Zt[imp], ft[imp] = cand[imp], fc[imp]
+            step_sz = max(0.01, step_sz * 0.97)
+        for i in np.argsort(-ft)[:n_polish]:
+            obj = lambda v: -_rollout(np.clip(v, -1, 1)[None], k, grid, backup, forces, params, pint, noise, P, c_n)[0][0]  # noqa: E731
+            r = so.minimize(obj, Zt[i], method="Powell", bounds=[(-1, 1)] * dim,
+                            options={"maxfev": 400 + 20 * dim, "xtol": 1e-3, "ftol": 1e-6})
+            n_eval += int(r.nfev)
+            if -r.fun > ft[i]:
+                Zt[i], ft[i] = np.clip(r.x, -1, 1), -r.fun
+        j = int(np.argmax(ft))
+        per_k[int(k)] = float(ft[j])
+        if ft[j] > best[0]:
+            zj = Zt[j]
+            u = zj[:4] / max(1.0, np.linalg.norm(zj[:4]))
+            x0 = np.sqrt(c_n) * np.linalg.solve(np.linalg.cholesky(P).T, u)
+            pz = (zj[4:8] + 1) / 2
+            pv = {name: float(pint[m, 0] + pz[m] * (pint[m, 1] - pint[m, 0])) for m, name in enumerate(PARAM_NAMES)}
+            best = (float(ft[j]), int(k), x0, pv)
+    return AdversarialReport(worst_v_ratio=best[0], worst_k=best[1], worst_start=best[2], worst_params=best[3],
+                             per_k=per_k, n_evaluations=n_eval)
+
+
+@dataclass(frozen=True)
+class BoundCheckReport:
+    n_transitions: int
+    n_violating: int
+    fraction_violating: float
+    max_excess: float  # max over transitions/components of |x+ - ŷ| / bound
+    verdict: str  # "ok" | "outside certified bounds"
+
+
+def model_error_bound(states, forces, params: CartPoleParams = NOMINAL, param_box=None, gp=None, n_param: int = 5):
+    """(ŷ, e) with f_true(x, u) ∈ [ŷ - e, ŷ + e] under the certificate's stated model bounds.
+
+    Same construction as the certificate's center bound (parameter-box range plus the
+    sampling margin, or the GP band) — evaluated at the given states.
+    """
+    from shieldkit.safety.certify import _param_samples
+    from shieldkit.safety.lipschitz import block_entry_bounds, entries_to_param_bound
+
+    x = np.atleast_2d(np.asarray(states, float))
+    u = np.broadcast_to(np.asarray(forces, float), x.shape[:1])
+    if gp is not None:
+        mu, sig = gp.predict(np.column_stack([x, u]))
+        return step(x, u, params) + mu, gp.beta * np.asarray(sig)
+    S, sp, _ = _param_samples(params, param_box, n_param)
+    ys = step(np.broadcast_to(x[:, None], (x.shape[0], S.shape[0], 4)), u[:, None] * S[None, :, 3], params,
+              masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    lo, hi = ys.min(1), ys.max(1)
+    th = (x[:, 2].min() - 1e-6, x[:, 2].max() + 1e-6)
+    td = (x[:, 3].min() - 1e-6, x[:, 3].max() + 1e-6)
+    E = block_entry_bounds(np.array(th), np.array(td), np.unique(u), params, param_box)
+    dp = entries_to_param_bound(E)[0, 0]
+    return (lo + hi) / 2, (hi - lo) / 2 + dp @ (sp / 2)
+
+
+def check_plant_within_bounds(cert=None, *, states, forces, next_states, params: CartPoleParams = NOMINAL,
+                              param_box=None, gp=None, noise=None, tolerance: float = 0.0,
+                              max_fraction: float = 0.0) -> BoundCheckReport:
+    """Compare observed transitions of a plant under test with the certified error bound.
+
+    A transition violates when |x⁺ − ŷ(x, u)| > e(x, u) + J̄δ + δ + tolerance in some
+    component (ŷ, e from :func:`model_error_bound`; the δ terms only when the
+    transitions were measured with sensor noise δ).  Verdict "outside certified
+    bounds" when the violating fraction exceeds ``max_fraction``.
+    """
+    if param_box is None and cert is not None:
+        param_box = cert.info.get("param_box") or None
+    x = np.atleast_2d(np.asarray(states, float))
+    xn = np.atleast_2d(np.asarray(next_states, float))
+    y, e = model_error_bound(x, forces, params, param_box, gp)
+    if noise is not None and np.any(np.asarray(noise) > 0):
+        d = np.asarray(noise, float)
+        J = np.eye(4) if cert is None else np.asarray(cert.lipschitz["J_bar"])
+        e = e + J @ d + d
+    exc = np.abs(xn - y) - e - tolerance
+    viol = np.any(exc > 0, axis=1)
+    ratio = np.abs(xn - y) / np.maximum(e + tolerance, 1e-300)
+    frac = float(viol.mean()) if viol.size else 0.0
+    return BoundCheckReport(
+        n_transitions=int(x.shape[0]), n_violating=int(viol.sum()), fraction_violating=frac,
+        max_excess=float(np.max(np.where(e + tolerance > 0, ratio, 0.0))) if viol.size else 0.0,
+        verdict="outside certified bounds" if frac > max_fraction else "ok",
+    )
