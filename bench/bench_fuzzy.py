@@ -20,6 +20,7 @@ states per call) and ours one state per call; the ratios.  Results go to
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import time
 
 import numpy as np
@@ -153,7 +154,7 @@ def main(argv=None) -> dict:
         "id": "P3",
         "target": ">= 100x per decision, batched; outputs equal to 1e-6",
         "system": "9-rule IT2 cart-pole teacher (DESIGN §4), product t-norm, crisp consequents",
-        "peer": f"pyit2fls {getattr(p2, '__version__', '0.9.x')} IT2TSK.evaluate "
+        "peer": f"pyit2fls {importlib.metadata.version('pyit2fls')} IT2TSK.evaluate "
                 "(KM_algorithm / NT_algorithm)",
         "equality": equality,
         "timing": timing,

@@ -211,6 +211,8 @@ class FuzzyTeacher:
         s = np.atleast_2d(s)
         if s.ndim != 2 or s.shape[1] != 4:
             raise ValueError(f"states must have shape (4,) or (N, 4), got {np.shape(states)}")
+        if not np.isfinite(s).all():
+            raise ValueError("states must be finite (got NaN or inf)")
         return s, single
 
     def _level(self, s: np.ndarray) -> np.ndarray:

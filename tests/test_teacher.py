@@ -100,6 +100,8 @@ def test_single_state_returns_scalars_and_batch_returns_arrays():
     assert out.shape == (2,) and out.dtype.kind == "i"
     with pytest.raises(ValueError, match="shape"):
         t.act(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        t.act(np.array([0.0, 0.0, np.nan, 0.0]))
 
 
 @pytest.mark.parametrize("method", METHODS + ["type1"])
