@@ -10,7 +10,7 @@ from shieldkit.safety import data as D
 from shieldkit.safety import variants as V
 from shieldkit.safety.gp import GPBand, bonferroni_beta, fit_gp_band, implied_confidence
 from shieldkit.synthesis import lqr, plant
-from shieldkit.synthesis.errors import ConfigError, GPFitError
+from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
 
 MASSPOLE_BOX = [0.08, 0.12]
 
@@ -192,8 +192,12 @@ def test_arrays_round_trip_gives_identical_predictions(band, mismatch_data, tmp_
     # other prefixes coexist; a missing array is named
     other = band.to_arrays(prefix="gpB_")
     assert set(other).isdisjoint(arrays)
+    bad = dict(arrays)
+    bad["gp_noise_level"] = -bad["gp_noise_level"]
+    with pytest.raises(ArtifactError, match="noise_level"):
+        GPBand.from_arrays(bad)
     del arrays["gp_noise_level"]
-    with pytest.raises(Exception, match="gp_noise_level"):
+    with pytest.raises(ArtifactError, match="gp_noise_level"):
         GPBand.from_arrays(arrays)
 
 
@@ -300,3 +304,21 @@ def test_bad_data_raises_gpfiterror(what, Z, G):
 def test_predict_rejects_wrong_width(band):
     with pytest.raises(ConfigError, match="shape"):
         band.predict(np.zeros((3, 4)))
+
+
+def test_low_rank_std_is_a_sound_and_tight_upper_bound(band, mismatch_data):
+    _, _, Zh, _, _ = mismatch_data
+    rng = np.random.default_rng(2)
+    Zq = np.vstack([Zh[:1500], rng.uniform([-2, -2, -0.3, -3, -10], [2, 2, 0.3, 3, 10], (500, 5))])
+    mu, sd = band.predict(Zq)
+    prev = None
+    for rank in (4, 16, 64):
+        mu_u, sd_u = band.predict_upper(Zq, rank=rank, chunk=700)
+        np.testing.assert_allclose(mu_u, mu, rtol=1e-12, atol=1e-18)
+        assert np.all(sd_u >= sd)  # sound: never below the exact std
+        if prev is not None:
+            assert np.all(sd_u <= prev * (1 + 1e-12))  # more rank, tighter
+        prev = sd_u
+    assert np.max(sd_u[:, [1, 3]] / sd[:, [1, 3]]) < 1.02
+    _, sd_full = band.predict_upper(Zq, rank=band.n_train)
+    np.testing.assert_allclose(sd_full, sd, rtol=1e-6)
