@@ -59,9 +59,8 @@ import numpy as np
 from scipy.linalg import cholesky, solve_triangular
 from scipy.spatial.distance import pdist, squareform
 from scipy.stats import norm
-from threadpoolctl import threadpool_limits
-
 from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
+from threadpoolctl import threadpool_limits
 
 __all__ = ["GPBand", "fit_gp_band", "bonferroni_beta", "implied_confidence"]
 

@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 from scipy.stats import norm
-
 from shieldkit.safety import data as D
 from shieldkit.safety import variants as V
 from shieldkit.safety.gp import GPBand, bonferroni_beta, fit_gp_band, implied_confidence

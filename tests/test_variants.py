@@ -6,7 +6,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-
 from shieldkit.safety import variants as V
 from shieldkit.synthesis import plant
 from shieldkit.synthesis.errors import ConfigError
@@ -156,12 +155,12 @@ def test_continuous_truncates_at_500_under_a_stabilizing_law():
     assert env.spec.max_episode_steps == 500
     obs, _ = env.reset(seed=0)
     k = np.array([22.4, 23.5, 122.4, 28.8])  # LQR gain of the sampled-loop weights
-    for t in range(1, 501):
+    steps, trunc = 0, False
+    while not trunc and steps < 600:
         obs, _, term, trunc, _ = env.step(np.clip([k @ obs], -10, 10).astype(np.float32))
+        steps += 1
         assert not term
-        if trunc:
-            break
-    assert trunc and t == 500
+    assert trunc and steps == 500
 
 
 def test_continuous_with_force_gain():
