@@ -24,6 +24,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
 from shieldkit.synthesis import plant
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams

@@ -59,8 +59,9 @@ import numpy as np
 from scipy.linalg import cholesky, solve_triangular
 from scipy.spatial.distance import pdist, squareform
 from scipy.stats import norm
-from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
 from threadpoolctl import threadpool_limits
+
+from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
 
 __all__ = ["GPBand", "fit_gp_band", "bonferroni_beta", "implied_confidence"]
 
@@ -250,7 +251,11 @@ class GPBand:
             raise ConfigError(
                 f"GP band predict: Z must have shape (M, {self.input_dim}), got {z.shape}"
             )
-        return (z[:, list(self.feature_index)] - self.x_mean) / self.x_scale
+        xf = (z[:, list(self.feature_index)] - self.x_mean) / self.x_scale
+        if not np.all(np.isfinite(xf)):
+            bad = int((~np.isfinite(xf).all(axis=1)).sum())
+            raise ConfigError(f"GP band predict: {bad} rows of Z have NaN or inf features")
+        return xf
 
     def predict(self, Z: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and std of the model error: ``(M, d)``, ``(M, d)``.

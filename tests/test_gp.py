@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from scipy.stats import norm
+
 from shieldkit.safety import data as D
 from shieldkit.safety import variants as V
 from shieldkit.safety.gp import GPBand, bonferroni_beta, fit_gp_band, implied_confidence
@@ -300,9 +301,15 @@ def test_bad_data_raises_gpfiterror(what, Z, G):
     assert ei.value.__cause__ is None  # no sklearn traceback chained in
 
 
-def test_predict_rejects_wrong_width(band):
+def test_predict_rejects_wrong_width_and_nan(band):
     with pytest.raises(ConfigError, match="shape"):
         band.predict(np.zeros((3, 4)))
+    z = np.zeros((3, 5))
+    z[1, 3] = np.nan
+    with pytest.raises(ConfigError, match="NaN"):
+        band.predict(z)
+    mu, sd = band.predict(np.zeros((0, 5)))
+    assert mu.shape == (0, 4) and sd.shape == (0, 4)
 
 
 def test_low_rank_std_is_a_sound_and_tight_upper_bound(band, mismatch_data):
@@ -321,3 +328,22 @@ def test_low_rank_std_is_a_sound_and_tight_upper_bound(band, mismatch_data):
     assert np.max(sd_u[:, [1, 3]] / sd[:, [1, 3]]) < 1.02
     _, sd_full = band.predict_upper(Zq, rank=band.n_train)
     np.testing.assert_allclose(sd_full, sd, rtol=1e-6)
+
+
+def test_band_equals_a_directly_fitted_sklearn_regressor(mismatch_data):
+    # catches wrong hyperparameter extraction (the reconstruction test alone would not)
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    from shieldkit.safety import gp as gpmod
+
+    Z, G, Zh, _, _ = mismatch_data
+    b = fit_gp_band(Z[:150], G[:150], n_restarts=0, seed=0)
+    kern = ConstantKernel(1.0, gpmod.CONSTANT_BOUNDS) * RBF(np.ones(3), gpmod.LENGTH_SCALE_BOUNDS) \
+        + WhiteKernel(1e-2, gpmod.NOISE_BOUNDS)
+    gpr = GaussianProcessRegressor(kernel=kern, normalize_y=True, random_state=0)
+    gpr.fit(b.features(Z[:150]), G[:150, 3])
+    m, s = gpr.predict(b.features(Zh[:500]), return_std=True)
+    mu, sd = b.predict(Zh[:500])
+    np.testing.assert_allclose(mu[:, 3], m, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(sd[:, 3], s, rtol=1e-7, atol=1e-12)

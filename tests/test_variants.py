@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+
 from shieldkit.safety import variants as V
 from shieldkit.synthesis import plant
 from shieldkit.synthesis.errors import ConfigError
