@@ -199,7 +199,7 @@ def main() -> Path:
     payload["tau3_total_s"] = tau3["clarabel"]["total"]
     payload["tau3_meets_target"] = bool(tau3["clarabel"]["total"] <= 2.0 and tau3["clarabel"].get("certified"))
     payload["default"] = default_design()
-    payload["feasible_masspole"] = feasible_masspole(THETA_MAX) + feasible_masspole(1.38)
+    payload["feasible_masspole"] = feasible_masspole(THETA_MAX) + feasible_masspole(1.35)
     payload["feasible_theta_max"] = feasible_theta_max()
     payload["textbook"] = textbook()
     payload["wall_s"] = time.perf_counter() - t0

@@ -132,7 +132,7 @@ def recheck_lmi(
     u_max: float | None = None,
     state_bounds: list | None = None,
     n_sim: int = 64,
-    v_tol: float = 1e-2,
+    v_tol: float = 1e-3,
     converge_ratio: float = 0.5,
 ) -> RecheckReport:
     """Re-check an LMI solution with numpy only; see the module docstring for the checks.

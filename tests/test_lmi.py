@@ -191,3 +191,11 @@ def test_feasibility_is_monotone_in_tau_on_textbook_example():
 
 
 TEXTBOOK_SCAN = [-3.0, -0.5, 1.0, 4.0]
+
+
+def test_three_rule_model_with_three_rule_controller():
+    model = cartpole_ts_model(theta_max=THETA_MAX, masspole_interval=(0.08, 0.12), rules=3)
+    ctrl = default_cartpole_controller(THETA_MAX, c=3)
+    res = synthesize_it2_lmi(model, ctrl, tau=1, n_random=300, **{k: v for k, v in CP.items() if k != "tau"})
+    assert res.G.shape == (3, 1, 4) and res.W.shape == (2, 3, 3, 4, 4)
+    assert res.certified, res.recheck.messages
