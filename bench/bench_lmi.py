@@ -117,7 +117,7 @@ def feasible_masspole(theta_max: float) -> list[dict]:
         row = {"tau": tau, "theta_max": theta_max, "searched": [0.0, 0.99]}
         for full, key in ((False, "lmi"), (True, "certified")):
             best, first_bad = _bisect(
-                lambda hw: _certified(_model(theta_max, hw), ctrl, tau, full), 0.0, 0.99)
+                lambda hw, tau=tau, full=full: _certified(_model(theta_max, hw), ctrl, tau, full), 0.0, 0.99)
             row[f"{key}_largest_half_width"] = best
             row[f"{key}_smallest_failing_half_width"] = first_bad
         out.append(row)
@@ -133,8 +133,9 @@ def feasible_theta_max() -> list[dict]:
         row = {"tau": tau, "half_width": HALF_WIDTH, "searched": [0.2, 1.55]}
         for full, key in ((False, "lmi"), (True, "certified")):
             best, first_bad = _bisect(
-                lambda th: _certified(_model(th, HALF_WIDTH), default_cartpole_controller(th, 2),
-                                      tau, full), 0.2, 1.55)
+                lambda th, tau=tau, full=full: _certified(
+                    _model(th, HALF_WIDTH), default_cartpole_controller(th, 2), tau, full),
+                0.2, 1.55)
             row[f"{key}_largest_theta_max"] = best
             row[f"{key}_smallest_failing_theta_max"] = first_bad
         out.append(row)
@@ -156,7 +157,7 @@ def textbook() -> list[dict]:
 
     for tau in (0, 1, 3, 7):
         t = time.perf_counter()
-        best, first_bad = _bisect(lambda a: ok(a, tau), -4.0, 6.0, steps=7)
+        best, first_bad = _bisect(lambda a, tau=tau: ok(a, tau), -4.0, 6.0, steps=7)
         out.append({"tau": tau, "largest_certified_a": best, "smallest_failing_a": first_bad,
                     "time_s": time.perf_counter() - t})
         print(f"textbook tau={tau}: a <= {best} certified (fails at {first_bad})", flush=True)

@@ -5,17 +5,18 @@ Closed loop (DESIGN §5): ``dx/dt = sum_ij h_ij (A_i + B_i G_j) x`` with
 
     Q_ij = A_i X + X A_i^T + B_i N_j + N_j^T B_i^T + 2 alpha X ,
 
-congruence by X gives ``X (dV/dt + 2 alpha V terms) X = sum_ij h_ij Q_ij`` for
-``V = x^T P x``; so ``sum_ij h_ij Q_ij < 0`` for every admissible h implies
-``dV/dt <= -2 alpha V`` (strictly less), i.e. V decays at rate 2 alpha.
+``V = x^T P x`` has ``dV/dt + 2 alpha V = x^T (sum_ij h_ij (A_cl_ij^T P + P A_cl_ij) + 2 alpha P) x``
+with ``A_cl_ij = A_i + B_i G_j``; the congruence ``X (.) X`` of that matrix is
+``sum_ij h_ij Q_ij`` (because ``B_i G_j X = B_i N_j``).  So ``sum_ij h_ij Q_ij < 0`` for every
+admissible h implies ``dV/dt < -2 alpha V`` away from 0.
 
-Exact conditions solved here (``eps`` = ``margin``; all matrices n x n):
+Exact conditions solved here (``eps`` = the internal ``solver_margin``, by default
+``2 margin``; the re-check then verifies them with ``margin``; all matrices n x n):
 
 * ``X >= eps I``;
 * for every sub-region l and every i, j:    ``Q_ij + W_ijl + M_l >= eps I``,  ``W_ijl >= eps I``
-  (``W >= 0`` suffices for the proof; the solver is asked for ``eps I`` so that its
-  tolerance cannot leave a slightly negative W; the solver's eps is ``solver_margin``,
-  by default twice the re-checked ``margin``);
+  (``W >= 0`` suffices for the proof; asking ``eps I`` keeps the solver's tolerance from
+  leaving a slightly negative W);
 * for every sub-region l:  ``S_l = sum_ij [ du_ijl (Q_ij + W_ijl + M_l) - dl_ijl W_ijl ] - M_l <= -eps I``;
 
 where ``dl_ijl <= h_ij <= du_ijl`` in region l (:func:`sub_fou_bounds`).  ``S_l`` is DESIGN's
@@ -128,7 +129,7 @@ def _state_bound_rows(model: IT2TSModel, state_bounds) -> list[tuple[np.ndarray,
                 if c.shape != (n,):
                     raise ConfigError(f"state_bounds[{r}].c: expected shape ({n},), got {c.shape}")
                 rows.append((c, float(b), f"state_bound[{r}]"))
-    for c, b, lab in rows:
+    for _c, b, lab in rows:
         if not np.isfinite(b) or b <= 0:
             raise ConfigError(f"{lab}: bound must be finite and > 0, got {b}")
     for q, idx in enumerate(model.premise_index):

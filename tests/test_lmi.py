@@ -186,7 +186,7 @@ def test_feasibility_is_monotone_in_tau_on_textbook_example():
     f0 = [_feasible(a, 0) for a in grid]
     f3 = [_feasible(a, 3) for a in grid]
     assert any(f0) and not all(f3), "scan must straddle the feasibility boundary"
-    assert all(b for a, b in zip(f0, f3) if a), "tau=3 must contain tau=0's feasible set"
+    assert all(b for a, b in zip(f0, f3, strict=True) if a), "tau=3 must contain tau=0's feasible set"
     assert sum(f3) > sum(f0), "tau=3 should be strictly larger somewhere"
 
 
