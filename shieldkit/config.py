@@ -75,11 +75,14 @@ class LMIConfig(_Section):
     """IT2 T-S model and sub-FOU LMI synthesis (DESIGN §5)."""
 
     tau: int = Field(3, ge=0, le=63, description="sub-FOU count is tau + 1")
-    theta_max: float = Field(0.3, gt=0, lt=1.5, description="premise region |theta| <= theta_max")
+    theta_max: float = Field(0.2, gt=0, lt=1.5, description="premise region |theta| <= theta_max")
     model_rules: int = Field(2, ge=2, le=3)
     controller_rules: int = Field(2, ge=1, le=5)
-    decay: float = Field(0.0, ge=0)
-    u_max: float | None = Field(None, gt=0, description="input bound on the ellipsoid (N)")
+    decay: float = Field(0.5, ge=0, description="guaranteed dV/dt <= -2 decay V (1/s)")
+    u_max: float | None = Field(10.0, gt=0, description="input bound on the ellipsoid (N)")
+    state_bounds: tuple[float, float, float, float] = Field(
+        (2.4, 3.0, 0.2095, 3.0), description="|x_k| <= b_k on the ellipsoid (inf = none)"
+    )
     solver: Literal["CLARABEL", "SCS"] = "CLARABEL"
     n_recheck: int = Field(1000, ge=1000, description="random membership vectors per sub-region")
 

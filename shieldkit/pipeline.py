@@ -103,6 +103,7 @@ def stage_lmi(cfg: RunConfig, out: Path, console: Console) -> dict:
             tau=lc.tau,
             decay=lc.decay,
             u_max=lc.u_max,
+            state_bounds=np.asarray(lc.state_bounds, float),
             solver=lc.solver,
             n_random=lc.n_recheck,
             rng=cfg.seed,
