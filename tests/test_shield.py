@@ -124,7 +124,8 @@ def cont(tmp_mod):
 
 # --------------------------------------------------------------------------- discrete filter
 
-state_st = st.tuples(*[st.floats(float(lo) * 1.05, float(hi) * 1.05, allow_nan=False) for lo, hi in zip(LO, HI)])
+state_st = st.tuples(*[st.floats(float(lo) * 1.05, float(hi) * 1.05, allow_nan=False)
+                       for lo, hi in zip(LO, HI, strict=True)])
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -154,6 +155,22 @@ def test_admissible_proposal_is_never_changed(disc, x, a, mode):
     assert exb[0] == ex and recb["reason"][0] == rec.reason
     assert recb["intervened"][0] == rec.intervened and recb["backup_used"][0] == rec.backup_used
     assert (math.isnan(rec.margin) and math.isnan(recb["margin"][0])) or recb["margin"][0] == rec.margin
+
+
+junk_st = st.one_of(
+    st.none(), st.text(max_size=3), st.integers(-10**20, 10**20), st.floats(),
+    st.lists(st.floats(), max_size=6), st.lists(st.one_of(st.floats(), st.text(max_size=2)), min_size=4, max_size=4),
+    st.builds(lambda v: np.asarray(v, np.float32), st.lists(st.floats(width=32), min_size=4, max_size=4)),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(obs=junk_st, a=st.one_of(junk_st, st.integers(-3, 3), st.booleans()))
+def test_filter_never_raises(disc, cont, obs, a):
+    ex, rec = ShieldFilter(disc).filter(obs, a)
+    assert ex in (0, 1) and rec.reason in REASONS
+    ex, rec = ShieldFilter(cont).filter(obs, a)
+    assert ex.shape == (1,) and np.all(np.isfinite(ex)) and -10 <= ex[0] <= 10 and rec.reason in REASONS
 
 
 def test_single_and_batch_agree_on_many_states(disc):
@@ -797,3 +814,25 @@ def test_real_certificate_tables_and_shield_agree(real_art):
             bits = real_art.arrays["cell_admissible"][cells]
             assert np.all(((bits[inside] >> ex[inside]) & 1) == 1)
             assert np.all(rec["margin"][inside] >= -1e-9)
+
+
+def test_continuous_decrease_mode_enforces_decrease(cont):
+    f = ShieldFilter(cont, mode="decrease")
+    rng = np.random.default_rng(8)
+    X = rng.uniform(LO, HI, (2000, 4)) * 0.3
+    U = rng.uniform(-10, 10, (2000, 1))
+    exb, recb = f.filter_batch(X, U)
+    r = cont.arrays["cell_radius"]
+    n_checked = 0
+    for i in range(0, 2000, 5):
+        ex, rec = f.filter(X[i], U[i])
+        assert rec.reason == recb["reason"][i]
+        np.testing.assert_allclose(ex, exb[i], atol=1e-9)
+        v = float(cont.V(X[i]))
+        if rec.reason in ("admissible", "alternative") and v > cont.c_0:
+            a, b = cartpole_affine(X[i][None], NOMINAL.as_dict())
+            nx = a[0] + b[0] * ex[0]
+            bound = (math.sqrt(nx @ cont.P @ nx) + r[cont.grid.cell_index(X[i])]) ** 2
+            assert bound <= v * (1 + 1e-9)  # δ = 0, decrease_margin = 0 in this artifact
+            n_checked += 1
+    assert n_checked > 5
