@@ -479,7 +479,14 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
                 _expect_shape(name, a, (cells,), "u")
                 if a.size and int(a.max()) >= (1 << k):
                     raise ArtifactError(f"array '{name}': bits beyond action {k - 1} are set")
-        del adm
+        cert = tb >= 0
+        if np.any(cert) and np.any(((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0):
+            bad = int(np.flatnonzero(cert)[np.flatnonzero(
+                ((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0)[0]])
+            raise ArtifactError(
+                f"array '{table}': cell {bad} has backup action {int(tb[bad])} whose bit is not set in "
+                "cell_admissible (the certified backup must be admissible)"
+            )
         if "cell_upper_next_v" in arrays:
             _expect_shape("cell_upper_next_v", arrays["cell_upper_next_v"], (cells, k), "f")
     else:

@@ -265,6 +265,8 @@ def test_missing_required_array_on_write(tmp_path):
         (lambda a, f: f.update(c_n=float("nan")), r"manifest.c_n"),
         (lambda a, f: f["backup"].update(kind="it2-lmi"), r"manifest.controller"),
         (lambda a, f: f.update(uncertainty={"masspole": (0.2, 0.1)}), r"manifest.uncertainty"),
+        (lambda a, f: a.update(cell_admissible=np.zeros_like(a["cell_admissible"])),
+         r"array 'cell_backup': cell \d+ has backup action \d whose bit is not set"),
     ],
 )
 def test_sanity_refusals(tmp_path, change, match):
