@@ -260,7 +260,6 @@ class ShieldFilter:
         # δ consumed here: the measured state may be up to ‖δ‖_P beyond the level set.
         self.noise_radius = art.noise_radius
         self.v_outside = (math.sqrt(art.c_n) + self.noise_radius) ** 2
-        self._nan = 0
         if self.discrete:
             self.k = art.n_actions
             name = _bits_name(mode)
@@ -283,7 +282,6 @@ class ShieldFilter:
             self._K = tuple(float(v) for v in art.K[0])
             self._forces = tuple(float(f) for f in art.forces)
             self._linear_fast = art.manifest.backup.kind != "it2-lmi"
-            # candidate order when no upper bounds: the table's action first, then by index
         else:
             self.m = art.action_dim
             self._low = art.low
@@ -302,8 +300,12 @@ class ShieldFilter:
             self.solver = ("closed-form" if self.m == 1 else "qp") if solver == "auto" else solver
             if self.solver == "closed-form" and self.m != 1:
                 raise ConfigError("shield.solver: the closed form needs a scalar input")
-            if self.n != 4:
-                raise ArtifactError("continuous shield: the cart-pole model needs a 4-d state")
+            if self.n != 4 or self.m != 1:
+                raise ArtifactError(
+                    "manifest.action_space: the continuous cart-pole shield needs a 4-d state and one "
+                    f"force input, got {self.n}-d state and {self.m} inputs (project_qp handles m inputs "
+                    "given a, B)"
+                )
 
     @classmethod
     def from_artifact(cls, path_or_artifact: str | os.PathLike | Artifact, mode: str = "invariance",
