@@ -149,6 +149,12 @@ class CertificateResult:
     forces: np.ndarray
     c_cap: float = 0.0
     info: dict = field(default_factory=dict)
+    transform: np.ndarray | None = None  # cells live in y = T x (None: state coordinates)
+
+    def cell_of(self, states) -> np.ndarray:
+        """Cell index of (…, 4) measured states (−1 outside the grid), honouring ``transform``."""
+        x = np.asarray(states, float)
+        return self.grid.cell_index(x if self.transform is None else x @ self.transform.T)
 
     @property
     def empty(self) -> bool:
@@ -167,6 +173,8 @@ class CertificateResult:
             "P": np.asarray(self.P, float),
         }
         out.update(self.grid.to_arrays())
+        if self.transform is not None:
+            out["grid_transform"] = np.asarray(self.transform, float)
         return out
 
     def summary(self) -> dict:
@@ -243,6 +251,9 @@ class _Ctx:
     model_error: object | None = None
     K: np.ndarray | None = None
     u_max: float = 0.0
+    T: np.ndarray | None = None  # grid coordinates y = T x (None = identity)
+    Tinv: np.ndarray | None = None
+    dE: np.ndarray | None = None  # (14, 7) global derivative bound of the Jacobian entries (lipschitz)
 
 
 def _grid_of(ctx):
@@ -266,7 +277,14 @@ def _gp_lookup(ctx, z, a_force, f, sub_idx):
 
 
 def _center_prediction(ctx, z, force, blk, f=1, sub_idx=None):
-    """(ŷ, ε) at centers z (N, d) for per-row commanded forces ``force`` (N,)."""
+    """(ŷ, ε) at centers z (N, d) (grid coordinates) for per-row commanded forces ``force`` (N,)."""
+    if ctx.T is not None:
+        y, eps = _center_prediction_x(ctx, z @ ctx.Tinv.T, force, blk, f, sub_idx)
+        return y @ ctx.T.T, eps @ np.abs(ctx.T).T
+    return _center_prediction_x(ctx, z, force, blk, f, sub_idx)
+
+
+def _center_prediction_x(ctx, z, force, blk, f=1, sub_idx=None):
     if ctx.kind == "generic":
         y = np.asarray(ctx.step_fn(z, force), float)
         eps = np.zeros_like(y) if ctx.model_error is None else np.asarray(ctx.model_error(z, force), float)
@@ -297,7 +315,7 @@ def _center_prediction(ctx, z, force, blk, f=1, sub_idx=None):
 
 
 def _blocks_of(ctx, idx):
-    if ctx.kind == "generic":
+    if ctx.kind == "generic" or ctx.T is not None:
         return np.zeros((idx.shape[0], 2), np.int64)
     return idx[:, [2, 3]]
 
@@ -329,12 +347,77 @@ def _eval_cells(ctx, z, h, idx, actions, f=1, sub_idx=None):
         force = ctx.forces[actions] if a is None else np.full(z.shape[0], ctx.forces[a])
         y, eps = _center_prediction(ctx, z, force, blk, f, sub_idx)
         U_abs, D, vmin, vmax = cell_bounds(ctx.P, ctx.absP, z, h, y, eps, eta_x)
+        if ctx.kind == "cartpole" and ctx.dE is not None:
+            D = np.minimum(D, _increment_first_order(ctx, z, h, force, y, eps, eta_x))
         outs.append((*requirement(U_abs, D, vmin, vmax), D))
     req = np.stack([o[0] for o in outs], 1)
     U = np.stack([o[1] for o in outs], 1)
     dec = np.stack([o[2] for o in outs], 1)
     D = np.stack([o[3] for o in outs], 1)
     return req, U, D, dec, vmin, vmax
+
+
+def _increment_first_order(ctx, z, h, force, y, eps, eta):
+    """Tighter increment bound with the exact gradient of ΔV at the center (module docstring, item 4').
+
+    V(f(x)) − V(x) = ΔV(z) + w·d + 2 f(z)ᵀPρ + 2dᵀPη + ηᵀPη with w = 2[P(f(z) − z) + GᵀP f(z)],
+    G = ∂f/∂x − I at the center (in grid coordinates), ρ the second-order remainder of f.
+    The linear term is bounded exactly over the cell (|w|ᵀh) instead of term by term, which keeps
+    the cancellation between the drift and the Jacobian parts.  w is evaluated at every parameter
+    sample (plus the parameter-sampling margin of G) and with f(z) ∈ [ŷ − ε, ŷ + ε].
+    """
+    from shieldkit.safety.lipschitz import _eval_jac_entries
+
+    d = z.shape[1]
+    T = np.eye(d) if ctx.T is None else ctx.T
+    Ti = np.eye(d) if ctx.Tinv is None else ctx.Tinv
+    aT, aTi = np.abs(T), np.abs(Ti)
+    P, aP = ctx.P, ctx.absP
+    tau = ctx.params.tau
+    xc = z @ Ti.T
+    S = ctx.psamples
+    n, ns = z.shape[0], S.shape[0]
+    V7 = np.column_stack([
+        np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(force, ns),
+        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
+    ])
+    e4 = _eval_jac_entries(tau, ctx.params.gravity, V7).reshape(n, ns, 4)
+    Gx = np.zeros((n, ns, 4, 4))
+    Gx[..., 0, 1] = tau
+    Gx[..., 2, 3] = tau
+    Gx[..., 1, 2], Gx[..., 1, 3], Gx[..., 3, 2], Gx[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], e4[..., 3]
+    G = np.einsum("ij,nsjk,kl->nsil", T, Gx, Ti)  # grid coordinates
+    Py = y @ P  # (n, d)
+    Pe = eps @ aP
+    w = 2 * ((y - z) @ P)[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
+    absG = np.abs(G)
+    wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * np.einsum("nsji,nj->nsi", absG, Pe)
+    # parameter-sampling margin of G: |dG| <= |T| (sum_j s_j/2 |d entries / d p_j|) |T^-1|
+    dEp = (ctx.dE[:4, 3:7] * (ctx.pspacing / 2)).sum(axis=1)
+    dGx = np.zeros((4, 4))
+    dGx[1, 2], dGx[1, 3], dGx[3, 2], dGx[3, 3] = dEp
+    dG = aT @ dGx @ aTi
+    W = wb.max(axis=1) + 2 * (np.abs(Py) + Pe) @ dG  # (n, d)
+    # second-order remainder of f: |rho_i| <= 1/2 sum_a |T_ia| hxᵀ H_a hx, hx = |T^-1| h
+    dE = ctx.dE
+    hx = aTi @ h if h.ndim == 1 else h @ aTi.T
+    hx = np.broadcast_to(hx, z.shape)
+    H1 = np.zeros((4, 4))
+    H3 = np.zeros((4, 4))
+    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
+    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    r_x = np.zeros(z.shape)
+    r_x[:, 1] = _quad(H1, hx)
+    r_x[:, 3] = _quad(H3, hx)
+    rho = 0.5 * r_x @ aT.T
+    hb = np.broadcast_to(h, z.shape)
+    D = (
+        _quad(P, y) - _quad(P, z) + 2 * np.sum(np.abs(Py) * eps, -1) + _quad(aP, eps)
+        + np.sum(W * hb, -1)
+        + 2 * np.sum((np.abs(Py) + Pe) * rho, -1)
+        + 2 * np.sum((hb @ aP) * eta, -1) + _quad(aP, eta)
+    )
+    return D
 
 
 def _true_chunk(ctx, flat):
@@ -476,16 +559,21 @@ def cartpole_state_bounds(params: CartPoleParams = NOMINAL) -> dict:
 
 
 def certification_grid(P, noise=None, cells=32, c_max=None, params: CartPoleParams = NOMINAL,
-                       state_bounds=None, pad: float = 1e-9) -> Grid:
+                       state_bounds=None, pad: float = 1e-9, transform=None) -> Grid:
     """Grid box = bounding box of the candidate ellipsoid V(c_max) inflated by δ.
 
     ``c_max`` defaults to the constraint level (ii); ``cells`` is an int or (d,) cells per dimension.
+    With ``transform`` T the box is in grid coordinates y = T x (ellipsoid yᵀ T⁻ᵀPT⁻¹ y ≤ c, noise |T|δ).
     """
     P = np.asarray(P, float)
     d = P.shape[0]
     noise = np.zeros(d) if noise is None else np.asarray(noise, float)
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
     c = constraint_level(P, sb) if c_max is None else min(c_max, constraint_level(P, sb))
+    T = resolve_transform(transform, P)
+    if T is not None:
+        Tinv = np.linalg.inv(T)
+        P, noise = Tinv.T @ P @ Tinv, np.abs(T) @ noise
     half = np.sqrt(c * np.diag(np.linalg.inv(P))) + noise
     half = half * (1 + pad) + pad
     shape = np.broadcast_to(np.asarray(cells, np.int64), (d,))
@@ -572,9 +660,12 @@ def _gp_tables(gp, grid, forces, factors):
 
 
 def _cartpole_blocks(grid, noise, forces_or_range, params, param_box, n_block=3, n_param_block=3, safety=2.0,
-                     continuous=False):
-    te = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
-    de = grid.lo[3] + np.arange(grid.shape[3] + 1) * grid.spacing[3]
+                     continuous=False, edges=None):
+    if edges is None:
+        te = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
+        de = grid.lo[3] + np.arange(grid.shape[3] + 1) * grid.spacing[3]
+    else:
+        te, de = edges
     if continuous:
         forces = np.linspace(forces_or_range[0], forces_or_range[1], 9)
     else:
@@ -586,7 +677,7 @@ def _cartpole_blocks(grid, noise, forces_or_range, params, param_box, n_block=3,
         E = E + (np.diff(forces)[0] / 2) * deriv.dE[:, 2][None, None, :]
     else:
         E = block_entry_bounds(te, de, forces, params, param_box, n_block, n_param_block, deriv)
-    return entries_to_abar(E, params.tau), entries_to_param_bound(E), entries_to_input_bound(E)
+    return entries_to_abar(E, params.tau), entries_to_param_bound(E), entries_to_input_bound(E), deriv.dE
 
 
 def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
@@ -707,16 +798,20 @@ def _finish(ctx, grid, lv, c_n, c_cap, U, D, dec, vmax_t, radius, action_sets, n
                 failures=failures, c_cap=float(c_cap))
 
 
-def _result(P, grid, noise, forces, out, info, timing, L_pi, abar_blocks, P_kind="table"):
-    J_bar = np.eye(P.shape[0]) + abar_blocks.reshape(-1, P.shape[0], P.shape[0]).max(axis=0)
-    lip = lipschitz_constants(P, out["c_n"], J_bar, grid.half_widths, L_pi=L_pi)
+def _result(P, grid, noise, forces, out, info, timing, L_pi, abar_blocks, P_kind="table", T=None):
+    J_bar = np.eye(P.shape[0]) + np.asarray(abar_blocks).reshape(-1, P.shape[0], P.shape[0]).max(axis=0)
+    hx = grid.half_widths if T is None else np.abs(np.linalg.inv(T)) @ grid.half_widths
+    lip = lipschitz_constants(P, out["c_n"], J_bar, hx, L_pi=L_pi)
+    if T is not None:
+        Tinv = np.linalg.inv(T)
+        out["failures"] = [(Tinv @ z, m) for z, m in out["failures"]]
     return CertificateResult(
         c_n=out["c_n"], c_0=out["c_0"], cell_backup=out["cell_backup"], admissible=out["admissible"],
         admissible_decrease=out["admissible_decrease"], upper_next_v=out["upper_next_v"],
         v_min=out["v_min"], v_max=out["v_max"], lipschitz=lip, n_cells=grid.n_cells,
         n_inside=out["n_inside"], n_failing=out["n_failing"], worst_margin=out["worst_margin"],
         failures=out["failures"], timing=timing, grid=grid, P=P, noise=noise,
-        forces=np.asarray(forces, float), c_cap=out["c_cap"], info={**info, "mode": P_kind},
+        forces=np.asarray(forces, float), c_cap=out["c_cap"], info={**info, "mode": P_kind}, transform=T,
     )
 
 
@@ -725,34 +820,69 @@ def _radius(grid, noise):
     return tuple(int(np.ceil(n / s - 1e-12)) if n > 0 else 0 for n, s in zip(noise, grid.spacing))
 
 
+def resolve_transform(transform, P):
+    """None → None; "cholesky" → Lᵀ with P = L Lᵀ (V = |y|² in grid coordinates); else a (4, 4) matrix."""
+    if transform is None:
+        return None
+    if isinstance(transform, str):
+        if transform != "cholesky":
+            raise ConfigError(f"transform: expected None, 'cholesky' or a matrix, got {transform!r}")
+        return np.linalg.cholesky(np.asarray(P, float)).T
+    T = np.asarray(transform, float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or abs(np.linalg.det(T)) < 1e-12:
+        raise ConfigError("transform: must be an invertible (4, 4) matrix")
+    return T
+
+
 def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine, kind="cartpole",
-                  K=None, u_max=0.0, safety=2.0):
+                  K=None, u_max=0.0, safety=2.0, T=None):
     params = _params_of(plant)
     if grid.dim != 4:
         raise ConfigError(f"grid: the cart-pole certificate needs a 4-D grid, got {grid.dim}-D")
     S, sp, _ = _param_samples(params, param_box, n_param)
+    if T is not None:
+        if kind != "cartpole":
+            raise ConfigError("transform: only supported for the discrete-action certificate")
+        Tinv = np.linalg.inv(T)
+        c, hw = (grid.lo + grid.hi) / 2, (grid.hi - grid.lo) / 2
+        rng_x = [(Tinv[k] @ c - np.abs(Tinv[k]) @ hw - noise[k], Tinv[k] @ c + np.abs(Tinv[k]) @ hw + noise[k])
+                 for k in (2, 3)]
+        nb = 24
+        te = np.linspace(*rng_x[0], nb + 1)
+        de = np.linspace(*rng_x[1], nb + 1)
+        ab_x, dpar, _, dE = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety, edges=(te, de))
+        ab_x = ab_x.max(axis=(0, 1))
+        abar = (np.abs(T) @ ab_x @ np.abs(Tinv))[None, None]
+        dpar = dpar.max(axis=(0, 1))[None, None]
+        Py = Tinv.T @ P @ Tinv
+        Py = (Py + Py.T) / 2
+        ctx = _Ctx(kind=kind, P=Py, absP=np.abs(Py), forces=np.asarray(forces, float), lo=grid.lo, hi=grid.hi,
+                   shape=grid.shape, noise=np.abs(T) @ noise, params=params, psamples=S, pspacing=sp, abar=abar,
+                   dpar=dpar, dinp=None, gp=gp, gp_tables=None, T=T, Tinv=Tinv, dE=dE)
+        ctx_abar_x = ab_x
+        return ctx, params, ctx_abar_x
     if kind == "saturated":
         gmax = _param_intervals(params, param_box)[3, 1]
-        abar, dpar, dinp = _cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box, safety=safety,
+        abar, dpar, dinp, dE = _cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box, safety=safety,
                                             continuous=True)
         del gmax
     else:
-        abar, dpar, dinp = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety)
+        abar, dpar, dinp, dE = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety)
     tables = None
     if gp is not None and kind == "cartpole":
         tables = _gp_tables(gp, grid, np.asarray(forces, float), [2**lv for lv in range(refine + 1)])
     ctx = _Ctx(kind=kind, P=P, absP=np.abs(P), forces=np.asarray(forces, float), lo=grid.lo, hi=grid.hi,
                shape=grid.shape, noise=noise, params=params, psamples=S, pspacing=sp, abar=abar, dpar=dpar,
                dinp=dinp, gp=None if tables is not None else gp, gp_tables=tables,
-               K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max))
-    return ctx, params
+               K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max), dE=dE)
+    return ctx, params, abar
 
 
 def certify_discrete(
     P, grid: Grid, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None, noise=None,
     c_max=None, refine: int = 2, backend: str = "local", n_workers: int = 2, ray_address: str | None = None,
     chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
-    max_refine: int = 200_000, safety: float = 2.0,
+    max_refine: int = 200_000, safety: float = 2.0, transform=None,
 ) -> CertificateResult:
     """Certify invariance of V(c_n) under a per-cell constant-action table (module docstring).
 
@@ -773,22 +903,24 @@ def certify_discrete(
     forces = np.asarray(forces, float).ravel()
     if forces.size < 1 or forces.size > 8:
         raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
-    ctx, params = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine, safety=safety)
+    T = resolve_transform(transform, P)
+    ctx, params, abar_x = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
+                                        safety=safety, T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
-    radius = _radius(grid, noise)
+    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise), np.inf if c_max is None else float(c_max))
+    radius = _radius(grid, ctx.noise)
     out, info, L_pi = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size,
                                          c_cap, require_nonempty, max_refine=max_refine, timing=timing)
     info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
-    return _result(P, grid, noise, forces, out, info, timing, 0.0, ctx.abar)
+    return _result(P, grid, noise, forces, out, info, timing, 0.0, abar_x, T=T)
 
 
 def certify_policy(
     P, grid: Grid, policy_action_sets, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None,
     noise=None, c_max=None, refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None,
     chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
-    L_pi: float = 0.0, max_refine: int = 200_000,
+    L_pi: float = 0.0, max_refine: int = 200_000, transform=None,
 ) -> CertificateResult:
     """Certify a given policy: measured cell m passes iff EVERY action in its set keeps V(c) invariant.
 
@@ -802,14 +934,16 @@ def certify_policy(
     sets = np.asarray(policy_action_sets, bool)
     if sets.shape != (grid.n_cells, forces.size):
         raise ConfigError(f"policy_action_sets: expected shape {(grid.n_cells, forces.size)}, got {sets.shape}")
-    ctx, params = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine)
+    T = resolve_transform(transform, P)
+    ctx, params, abar_x = _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine, T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
-    radius = _radius(grid, noise)
+    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise), np.inf if c_max is None else float(c_max))
+    radius = _radius(grid, ctx.noise)
     out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
                                       require_nonempty, action_sets=sets, max_refine=max_refine, timing=timing)
-    return _result(P, grid, noise, forces, out, info, timing, L_pi, ctx.abar, P_kind="policy")
+    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
+    return _result(P, grid, noise, forces, out, info, timing, L_pi, abar_x, P_kind="policy", T=T)
 
 
 def certify_saturated_linear(
@@ -826,16 +960,17 @@ def certify_saturated_linear(
     noise = _noise(noise, 4)
     if not u_max > 0:
         raise ConfigError(f"u_max: must be positive, got {u_max}")
-    ctx, params = _cartpole_ctx(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine, kind="saturated",
-                                K=K, u_max=u_max)
+    ctx, params, abar_x = _cartpole_ctx(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine,
+                                        kind="saturated", K=K, u_max=u_max)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
     c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
     radius = (0,) * 4
     out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
                                       require_nonempty, max_refine=max_refine, timing=timing)
+    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
     return _result(P, grid, noise, (0.0,), out, info, timing, float(np.linalg.norm(np.asarray(K, float), 2)),
-                   ctx.abar, P_kind="saturated-linear")
+                   abar_x, P_kind="saturated-linear")
 
 
 def certify_generic(
@@ -866,3 +1001,106 @@ def certify_generic(
     out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, None, chunk_size, c_cap,
                                       require_nonempty, action_sets=sets, timing=timing)
     return _result(P, grid, noise, forces, out, info, timing, 0.0, ab)
+
+
+# --------------------------------------------------------------------------- P for the sampled loop
+
+
+def sampled_invariance_score(P, forces=(-10.0, 10.0), params: CartPoleParams = NOMINAL, param_box=None,
+                             noise=None, n_samples: int = 20_000, fracs=(1.0, 0.85, 0.7, 0.55, 0.4), seed: int = 0,
+                             state_bounds=None):
+    """Sampled (not certified) invariance check of V(c) under the greedy table with noise.
+
+    For states sampled uniformly in V(c_cap) the possible actions are the nominal-greedy
+    argmin_a V(h(m, a)) at the measurements m = x ± δ (corners of the θ/θ̇ noise box),
+    and each is scored by its worst next V over the parameter-box corners.  Returns
+    ``(overshoot, frac, c)``: the smallest max V(x⁺)/c over the candidate levels
+    c = frac·c_cap (a state counts only when V increases), and that level.  An overshoot
+    < 1 is necessary (not sufficient) for a non-empty certificate at that level.
+    """
+    from shieldkit.safety.lipschitz import _param_intervals as _pi
+
+    P = np.asarray(P, float)
+    noise = np.zeros(4) if noise is None else np.asarray(noise, float)
+    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
+    c_cap = constraint_level(P, sb)
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n_samples, 4))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u *= rng.random((n_samples, 1)) ** 0.25
+    X = np.sqrt(c_cap) * np.linalg.solve(np.linalg.cholesky(P).T, u.T).T
+    v0 = _quad(P, X)
+    pint = _pi(params, param_box)
+    corners = list(itertools.product(*[np.unique(r) for r in pint]))
+    forces = np.asarray(forces, float)
+    worst = np.full((n_samples, forces.size), -np.inf)
+    for mp, ln, mc, gn in corners:
+        nxt = np.stack([_quad(P, step(X, f * gn, params, masspole=mp, length=ln, masscart=mc)) for f in forces], 1)
+        worst = np.maximum(worst, nxt)
+    acts = np.zeros((n_samples, forces.size), bool)
+    offs = itertools.product(*[(-1, 1) if n > 0 else (0,) for n in noise])
+    for o in offs:
+        M = X + np.array(o) * noise
+        vm = np.stack([_quad(P, step(M, f, params)) for f in forces], 1)
+        acts[np.arange(n_samples), vm.argmin(1)] = True
+    w = np.where(acts, worst, -np.inf).max(1)
+    req = np.where(w <= v0, 0.0, w)
+    best = (np.inf, 0.0, 0.0)
+    for f in fracs:
+        c = f * c_cap
+        ov = float(req[v0 <= c].max() / c)
+        if ov < best[0]:
+            best = (ov, f, c)
+    return best
+
+
+def select_sampled_loop_lyapunov(A, B, q0=None, r0=None, n_iter: int = 60, seed: int = 0, step_size: float = 0.3,
+                                 forces=(-10.0, 10.0), params: CartPoleParams = NOMINAL, param_box=None, noise=None,
+                                 n_samples: int = 10_000, grid_cells: int | None = None, transform=None,
+                                 certify_kwargs=None) -> dict:
+    """Outer (1+1) random search over LQR weights (log-space around q0, r0) for the sampled loop.
+
+    Objective: minimize the sampled invariance overshoot (:func:`sampled_invariance_score`);
+    among candidates with overshoot < 1 prefer the larger volume of V(c).  If
+    ``grid_cells`` is given, the chosen P is then certified on a grid of that size
+    (``certify_discrete``) and the result is returned under ``"certificate"``.
+    Returns dict(P, K, Q, R, overshoot, frac, c_sampled, record).
+    """
+    from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
+
+    q0 = np.asarray(SAMPLED_LOOP_Q if q0 is None else q0, float)
+    r0 = float(SAMPLED_LOOP_R if r0 is None else r0)
+    rng = np.random.default_rng(seed)
+
+    def key(P, sc):
+        ov, _, c = sc
+        vol = ellipsoid_volume(P, c)
+        return (ov, 0.0) if ov >= 1.0 else (0.0, -vol)
+
+    lq, lr = np.log(q0), np.log(r0)
+    des = lqr_design(A, B, np.exp(lq), np.exp(lr))
+    sc = sampled_invariance_score(des.P, forces, params, param_box, noise, n_samples, seed=seed)
+    best = (key(des.P, sc), lq, lr, des, sc)
+    record = [{"iter": 0, "q": np.exp(lq).tolist(), "r": float(np.exp(lr)), "overshoot": sc[0], "frac": sc[1]}]
+    for it in range(1, n_iter + 1):
+        cq = best[1] + rng.normal(0, step_size, lq.size)
+        cr = best[2] + rng.normal(0, step_size)
+        try:
+            d = lqr_design(A, B, np.exp(cq), np.exp(cr))
+        except Exception:  # noqa: BLE001 - an unstabilizable candidate is just skipped
+            continue
+        s = sampled_invariance_score(d.P, forces, params, param_box, noise, n_samples, seed=seed)
+        record.append({"iter": it, "q": np.exp(cq).tolist(), "r": float(np.exp(cr)), "overshoot": s[0], "frac": s[1]})
+        k = key(d.P, s)
+        if k < best[0]:
+            best = (k, cq, cr, d, s)
+    _, lq, lr, des, sc = best
+    out = {"P": des.P, "K": des.K, "Q": np.exp(lq), "R": float(np.exp(lr)), "overshoot": sc[0], "frac": sc[1],
+           "c_sampled": sc[2] if sc[0] < 1 else 0.0, "record": record,
+           "how": "seeded (1+1) random search over log LQR weights, objective = sampled invariance overshoot "
+                  "of the greedy two-action loop with noise and parameter-box corners"}
+    if grid_cells is not None:
+        grid = certification_grid(des.P, noise, cells=grid_cells, params=params, transform=transform)
+        out["certificate"] = certify_discrete(des.P, grid, forces=forces, plant=params, param_box=param_box,
+                                              noise=noise, transform=transform, **(certify_kwargs or {}))
+    return out

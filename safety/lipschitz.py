@@ -81,6 +81,23 @@ def _entry_function(tau: float, gravity: float) -> ca.Function:
     return ca.Function("E", [v], [e, ca.jacobian(e, v)])
 
 
+@lru_cache(maxsize=8)
+def _jac_function(tau: float, gravity: float) -> ca.Function:
+    """casadi ``v -> the 4 variable entries of J - I`` (no derivatives; the hot path)."""
+    v = ca.SX.sym("v", 7)
+    th, thd, u, mp, ln, mc, gain = (v[i] for i in range(7))
+    xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln, lib=ca)
+    f1, f3 = tau * xacc, tau * thacc
+    e = ca.vertcat(ca.jacobian(f1, th), ca.jacobian(f1, thd), ca.jacobian(f3, th), ca.jacobian(f3, thd))
+    return ca.Function("J4", [v], [e])
+
+
+def _eval_jac_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
+    """(N, 7) points → (N, 4) variable entries of the step Jacobian minus I."""
+    fn = _jac_function(float(tau), float(gravity))
+    return np.array(fn.map(V.shape[0])(V.T), float).T
+
+
 def _eval_entries(tau: float, gravity: float, V: np.ndarray, chunk: int = 200_000):
     """Evaluate E (N, 14) and dE/dv (N, 14, 7) on points V (N, 7)."""
     fn = _entry_function(float(tau), float(gravity))
