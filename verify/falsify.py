@@ -56,7 +56,7 @@ def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
     if not c_n > 0:
         raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
     forces = np.array([-10.0, 10.0]) if forces is None else np.asarray(forces, float)
-    noise = np.zeros(4) if noise is None else np.asarray(noise, float)
+    noise = np.zeros(np.shape(P)[0]) if noise is None else np.asarray(noise, float)
     return grid, np.asarray(P, float), float(c_n), np.asarray(cell_backup), forces, noise
 
 
@@ -75,12 +75,14 @@ def _sample_params(params, param_box, n, rng):
     return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint)}
 
 
-def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv):
+def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step_fn=None):
     m = x + noise_t
-    cell = grid.cell_index(m)
+    cell = grid.cell_index(m if T is None else m @ T.T)
     a = np.where(cell >= 0, cell_backup[np.maximum(cell, 0)], -1)
     missing = a < 0
     a_used = np.where(missing, 0, a)
+    if step_fn is not None:
+        return np.asarray(step_fn(x, forces[a_used], pv), float), missing
     force = forces[a_used] * pv["force_gain"]
     xn = step(x, force, params, masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
     return xn, missing
@@ -88,14 +90,25 @@ def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv):
 
 def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
                    params: CartPoleParams = NOMINAL, param_box=None, noise=None, n_starts: int = 10_000,
-                   horizon: int = 500, seed: int = 0) -> FalsificationReport:
-    """Monte Carlo falsification of the certified backup (see module docstring)."""
+                   horizon: int = 500, seed: int = 0, transform=None, step_fn=None, terminal_fn=None
+                   ) -> FalsificationReport:
+    """Monte Carlo falsification of the certified backup (see module docstring).
+
+    ``step_fn(states, forces, param_values) -> next_states`` replaces the cart-pole
+    (``param_values``: dict of per-start arrays of PARAM_NAMES); ``terminal_fn(states)``
+    then replaces the Gymnasium termination test (default: never terminal).
+    """
     import time
 
     t0 = time.perf_counter()
     grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
     if param_box is None and cert is not None:
         param_box = cert.info.get("param_box") or None
+    T = _transform_of(cert, transform)
+    if step_fn is not None and terminal_fn is None:
+        terminal_fn = lambda s: np.zeros(s.shape[0], bool)  # noqa: E731
+    if step_fn is None:
+        terminal_fn = lambda s: is_terminal(s, params)  # noqa: E731
     rng = np.random.default_rng(seed)
     x = sample_ellipsoid(P, c_n, n_starts, rng)
     x0 = x.copy()
@@ -106,12 +119,12 @@ def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, 
     vmax = np.einsum("ni,ij,nj->n", x, P, x)
     for _ in range(horizon):
         nt = rng.uniform(-1, 1, x.shape) * noise
-        x, missing = _lookup_step(x, nt, grid, backup, forces, params, pv)
+        x, missing = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn)
         n_missing += int(missing.sum())
         v = np.einsum("ni,ij,nj->n", x, P, x)
         vmax = np.maximum(vmax, v)
         exited |= v > c_n
-        term |= is_terminal(x, params)
+        term |= terminal_fn(x)
     i = int(np.argmax(vmax))
     return FalsificationReport(
         n_starts=n_starts, horizon=horizon, n_exits=int(exited.sum()), n_terminated=int(term.sum()),
@@ -130,56 +143,65 @@ class AdversarialReport:
     n_evaluations: int
 
 
-def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n):
+def _transform_of(cert, transform):
+    if transform is not None:
+        return np.asarray(transform, float)
+    return None if cert is None else getattr(cert, "transform", None)
+
+
+def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, step_fn=None):
     """z (N, 4 + 4 + 4k) in [-1, 1]: start (unit-ball coords), params, noise seq → V(x_k)/c_n (N,)."""
-    n = z.shape[0]
-    u = z[:, :4]
+    n, d = z.shape[0], P.shape[0]
+    u = z[:, :d]
     nu = np.linalg.norm(u, axis=1, keepdims=True)
     u = np.where(nu > 1, u / np.maximum(nu, 1e-300), u)
     L = np.linalg.cholesky(P)
     x = np.sqrt(c_n) * np.linalg.solve(L.T, u.T).T
-    pz = (z[:, 4:8] + 1) / 2
+    pz = (z[:, d : d + 4] + 1) / 2
     pv = {name: pint[j, 0] + pz[:, j] * (pint[j, 1] - pint[j, 0]) for j, name in enumerate(PARAM_NAMES)}
     worst = np.zeros(n)
     for t in range(k):
-        nt = z[:, 8 + 4 * t : 12 + 4 * t] * noise
-        x, _ = _lookup_step(x, nt, grid, backup, forces, params, pv)
+        nt = z[:, d + 4 + d * t : d + 4 + d * (t + 1)] * noise
+        x, _ = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn)
         worst = np.maximum(worst, np.einsum("ni,ij,nj->n", x, P, x) / c_n)
     return worst, x
 
 
 def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
                        params: CartPoleParams = NOMINAL, param_box=None, noise=None, ks=(1, 2, 5, 10, 20),
-                       n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3, seed: int = 0
-                       ) -> AdversarialReport:
+                       n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3, seed: int = 0,
+                       transform=None, step_fn=None) -> AdversarialReport:
     """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring)."""
     grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
     if param_box is None and cert is not None:
         param_box = cert.info.get("param_box") or None
     pint = _param_intervals(params, param_box)
+    T = _transform_of(cert, transform)
+    roll = lambda Z, k: _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n, T, step_fn)  # noqa: E731
     rng = np.random.default_rng(seed)
     per_k, best = {}, (-np.inf, None, None, None)
     n_eval = 0
     for k in ks:
-        dim = 8 + 4 * k
+        d = P.shape[0]
+        dim = d + 4 + d * k
         Z = rng.uniform(-1, 1, (n_random, dim))
-        # bias half the starts to the boundary shell, where exits happen
-        Z[: n_random // 2, :4] /= np.linalg.norm(Z[: n_random // 2, :4], axis=1, keepdims=True)
-        Z[:, 8:] = np.sign(Z[:, 8:]) * (np.abs(Z[:, 8:]) > 0.3) + Z[:, 8:] * (np.abs(Z[:, 8:]) <= 0.3)
-        f, _ = _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n)
+        # bias half the starts to the boundary shell, where exits happen; push noise to its bounds
+        Z[: n_random // 2, :d] /= np.linalg.norm(Z[: n_random // 2, :d], axis=1, keepdims=True)
+        Z[:, d + 4 :] = np.where(np.abs(Z[:, d + 4 :]) > 0.3, np.sign(Z[:, d + 4 :]), Z[:, d + 4 :])
+        f, _ = roll(Z, k)
         n_eval += n_random
         top = np.argsort(-f)[:256]
         Zt, ft = Z[top], f[top]
         step_sz = 0.1
         for _ in range(n_climb):
             cand = np.clip(Zt + rng.normal(0, step_sz, Zt.shape), -1, 1)
-            fc, _ = _rollout(cand, k, grid, backup, forces, params, pint, noise, P, c_n)
+            fc, _ = roll(cand, k)
             n_eval += cand.shape[0]
             imp = fc > ft
             Zt[imp], ft[imp] = cand[imp], fc[imp]
             step_sz = max(0.01, step_sz * 0.97)
         for i in np.argsort(-ft)[:n_polish]:
-            obj = lambda v: -_rollout(np.clip(v, -1, 1)[None], k, grid, backup, forces, params, pint, noise, P, c_n)[0][0]  # noqa: E731
+            obj = lambda v: -roll(np.clip(v, -1, 1)[None], k)[0][0]  # noqa: E731
             r = so.minimize(obj, Zt[i], method="Powell", bounds=[(-1, 1)] * dim,
                             options={"maxfev": 400 + 20 * dim, "xtol": 1e-3, "ftol": 1e-6})
             n_eval += int(r.nfev)
@@ -189,9 +211,9 @@ def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=No
         per_k[int(k)] = float(ft[j])
         if ft[j] > best[0]:
             zj = Zt[j]
-            u = zj[:4] / max(1.0, np.linalg.norm(zj[:4]))
+            u = zj[:d] / max(1.0, np.linalg.norm(zj[:d]))
             x0 = np.sqrt(c_n) * np.linalg.solve(np.linalg.cholesky(P).T, u)
-            pz = (zj[4:8] + 1) / 2
+            pz = (zj[d : d + 4] + 1) / 2
             pv = {name: float(pint[m, 0] + pz[m] * (pint[m, 1] - pint[m, 0])) for m, name in enumerate(PARAM_NAMES)}
             best = (float(ft[j]), int(k), x0, pv)
     return AdversarialReport(worst_v_ratio=best[0], worst_k=best[1], worst_start=best[2], worst_params=best[3],
