@@ -147,9 +147,18 @@ def bench_latency(art, n_single: int, n_batch: int):
     }
 
 
-def _loop(env, net, n_steps: int, seed: int) -> tuple[float, dict]:
-    """env.step + ε-greedy policy forward + replay append; returns (steps/s, stats)."""
+def _loop(env, net, n_steps: int, seed: int, train: bool = False) -> tuple[float, dict]:
+    """env.step + ε-greedy policy forward + replay append (+ one DQN gradient step per env
+    step on a batch of 128 when ``train``); returns (steps/s, stats)."""
     import torch
+
+    if train:
+        import copy
+
+        net = copy.deepcopy(net).train()
+        target = copy.deepcopy(net).eval()
+        opt = torch.optim.AdamW(net.parameters(), lr=5e-4)
+        gen = np.random.default_rng(seed + 100)
 
     rng = np.random.default_rng(seed)
     obs_buf = np.zeros((n_steps, 4), np.float32)
@@ -168,12 +177,47 @@ def _loop(env, net, n_steps: int, seed: int) -> tuple[float, dict]:
         nobs, r, term, trunc, info = env.step(a)
         obs_buf[i], nxt_buf[i], act_buf[i], rew_buf[i], done_buf[i] = obs, nobs, a, r, term
         obs = nobs
+        if train and i >= 128:
+            j = gen.integers(0, i + 1, 128)
+            s_b, a_b = torch.as_tensor(obs_buf[j]), torch.as_tensor(act_buf[j])
+            r_b, d_b, n_b = torch.as_tensor(rew_buf[j]), torch.as_tensor(done_buf[j]), torch.as_tensor(nxt_buf[j])
+            with torch.no_grad():
+                y = r_b + 0.99 * (~d_b) * target(n_b).max(1).values
+            q_sa = net(s_b).gather(1, a_b[:, None])[:, 0]
+            loss = torch.nn.functional.smooth_l1_loss(q_sa, y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
         if term or trunc:
             episodes += 1
             terminations += bool(term)
             obs, _ = env.reset()
     dt = time.perf_counter() - t
     return n_steps / dt, {"episodes": episodes, "terminations": terminations}
+
+
+def _env_only(env, n_steps: int) -> float:
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for i in range(n_steps):
+        _, _, term, trunc, _ = env.step(i & 1)
+        if term or trunc:
+            env.reset()
+    return (time.perf_counter() - t) / n_steps
+
+
+def bench_train_loop(art, n_steps: int, repeats: int):
+    """The same loop with one gradient step per env step (the P1/P2 training setting)."""
+    from shieldkit.safety.wrapper import ShieldWrapper
+
+    net = d3qn_net()
+    plain, shielded = [], []
+    for rep in range(repeats):
+        plain.append(_loop(gym.make("CartPole-v1"), net, n_steps, seed=rep, train=True)[0])
+        shielded.append(_loop(ShieldWrapper(gym.make("CartPole-v1"), art), net, n_steps, seed=rep, train=True)[0])
+    p, s = statistics.median(plain), statistics.median(shielded)
+    return {"steps": n_steps, "repeats": repeats, "plain_steps_per_s": p, "shielded_steps_per_s": s,
+            "overhead_percent": (p / s - 1) * 100, "plain_all": plain, "shielded_all": shielded}
 
 
 def bench_loop(art, n_steps: int, repeats: int):
@@ -190,7 +234,21 @@ def bench_loop(art, n_steps: int, repeats: int):
         shielded.append(sps)
         stats["shielded"] = dict(st, intervention_rate=env.intervention_rate)
     p, s = statistics.median(plain), statistics.median(shielded)
+    # the env step alone (alternating actions), to isolate the wrapper's added µs per step
+    env_plain, env_shield = [], []
+    for _ in range(repeats):
+        env_plain.append(_env_only(gym.make("CartPole-v1"), n_steps))
+        env_shield.append(_env_only(ShieldWrapper(gym.make("CartPole-v1"), art), n_steps))
+    ep, es = statistics.median(env_plain), statistics.median(env_shield)
     return {
+        "env_step_only_plain_us": ep * 1e6,
+        "env_step_only_shielded_us": es * 1e6,
+        "wrapper_added_us_per_step": (es - ep) * 1e6,
+        # the isolated wrapper cost as a share of the plain loop step (the loop's own
+        # comparison also differs in episode structure: the unshielded agent resets every
+        # ~20 steps, the shielded one runs 500-step episodes)
+        "overhead_from_isolated_wrapper_cost_percent": (es - ep) * p * 100,
+        "loop_added_us_per_step": (1 / s - 1 / p) * 1e6,
         "steps": n_steps,
         "repeats": repeats,
         "plain_steps_per_s": p,
@@ -217,16 +275,19 @@ def main(argv=None):
         path = args.artifact or synthetic_artifact(Path(tmp) / "art")
         art = read_artifact(path)
         lat = bench_latency(art, n_single=2000 if args.quick else 20000, n_batch=1024)
-        loop = bench_loop(art, n_steps=2000 if args.quick else 10000, repeats=2 if args.quick else 5)
+        loop = bench_loop(art, n_steps=2000 if args.quick else 20000, repeats=2 if args.quick else 7)
+        train = bench_train_loop(art, n_steps=300 if args.quick else 2000, repeats=1 if args.quick else 3)
     payload = {
         "artifact": str(args.artifact) if args.artifact else "synthetic",
         "cells": art.grid.n_cells,
         "torch_threads": torch.get_num_threads(),
         "latency": lat,
         "training_loop": loop,
+        "training_loop_with_updates": train,
         "targets": {"P2_overhead_percent_max": 10.0, "P2_decision_le_forward": True},
         "met": {
-            "overhead": loop["overhead_percent"] <= 10.0,
+            "overhead_no_updates": loop["overhead_percent"] <= 10.0,
+            "overhead_with_updates": train["overhead_percent"] <= 10.0,
             "decision_le_forward": lat["shield_single_us"] <= lat["mlp_forward_one_state_us"],
         },
     }
@@ -243,6 +304,10 @@ def main(argv=None):
           f"MLP forward {lat['mlp_forward_one_state_us']:.1f} us (policy {lat['mlp_policy_one_state_us']:.1f} us)")
     print(f"loop: plain {loop['plain_steps_per_s']:.0f} steps/s, shielded {loop['shielded_steps_per_s']:.0f} "
           f"steps/s, overhead {loop['overhead_percent']:.1f} %")
+    print(f"env step alone: plain {loop['env_step_only_plain_us']:.1f} us, shielded "
+          f"{loop['env_step_only_shielded_us']:.1f} us (+{loop['wrapper_added_us_per_step']:.1f} us)")
+    print(f"with one gradient step per env step: plain {train['plain_steps_per_s']:.0f} steps/s, shielded "
+          f"{train['shielded_steps_per_s']:.0f} steps/s, overhead {train['overhead_percent']:.1f} %")
     print(f"wrote {out}")
     return payload
 

@@ -78,6 +78,7 @@ class ShieldRecord(NamedTuple):
 
 
 _NAN = float("nan")
+_new_record = tuple.__new__  # ShieldRecord without the Python-level NamedTuple __new__ frame
 
 
 def _as_int_action(a, k: int) -> int:
@@ -272,6 +273,18 @@ class ShieldFilter:
             self._bits = self._bits_np.tobytes()
             self._inv = self._inv_np.tobytes()
             self._table1 = (self._table_np + 1).astype(np.uint8).tobytes()  # 0 = uncertified
+            # Hot-path code per cell: bits 0-6 = table action + 1 (0 = uncertified); bit 7 set
+            # when every point of the cell has V ≤ v_outside (then V need not be computed).
+            # Bound: V ≤ (‖z‖_P + max_{e ∈ ±h} ‖e‖_P)² over the cell (triangle inequality;
+            # the max of the convex ‖e‖_P over the box ±h is at a vertex).
+            z = g.centers(np.arange(g.n_cells))
+            h = g.half_widths
+            signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * self.n, indexing="ij")).reshape(self.n, -1).T
+            rh = float(np.sqrt(np.max(np.einsum("ni,ij,nj->n", signs * h, art.P, signs * h))))
+            vmax = (np.sqrt(np.maximum(np.einsum("ni,ij,nj->n", z, art.P, z), 0.0)) + rh) ** 2
+            safe = (vmax <= self.v_outside * (1 - 1e-9)) & (self._table_np >= 0)
+            self._code = ((self._table_np + 1) | np.where(safe, 0x80, 0)).astype(np.uint8).tobytes()
+            del z
             up = art.arrays.get("cell_upper_next_v")
             self._upper_np = None if up is None else np.asarray(up, float)
             # flat memoryview: indexing gives a Python float directly
@@ -402,12 +415,26 @@ class ShieldFilter:
         j3 = int(r3 * n3)
         cell = ((j0 if j0 < n0 else n0 - 1) * t0 + (j1 if j1 < n1 else n1 - 1) * t1
                 + (j2 if j2 < n2 else n2 - 1) * t2 + (j3 if j3 < n3 else n3 - 1) * t3)
+        code = self._code[cell]
+        if code & 0x80 and not self._decrease:  # certified cell wholly inside: V not needed
+            t1 = code & 0x7F
+            bits = self._bits[cell]
+            if a >= 0 and (bits >> a) & 1:
+                up = self._upper
+                return a, _new_record(
+                    ShieldRecord, (a, a, False, False, _NAN if up is None else self.c_n - up[cell * self.k + a],
+                                   "admissible"))
+            if bits:
+                ex = self._best_alternative(cell, bits, t1 - 1)
+                return ex, ShieldRecord(a, ex, True, False, self._margin(cell, ex), "alternative")
+            ex = t1 - 1
+            return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "backup")
         (p00, p01, p02, p03), (p10, p11, p12, p13), (p20, p21, p22, p23), (p30, p31, p32, p33) = self._P
         v = (x0 * (p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3)
              + x1 * (p10 * x0 + p11 * x1 + p12 * x2 + p13 * x3)
              + x2 * (p20 * x0 + p21 * x1 + p22 * x2 + p23 * x3)
              + x3 * (p30 * x0 + p31 * x1 + p32 * x2 + p33 * x3))
-        t1 = self._table1[cell]
+        t1 = code & 0x7F
         if t1 == 0 or v > self.v_outside:
             ex = t1 - 1 if t1 else self._linear_action((x0, x1, x2, x3))
             return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
