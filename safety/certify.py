@@ -254,6 +254,7 @@ class _Ctx:
     T: np.ndarray | None = None  # grid coordinates y = T x (None = identity)
     Tinv: np.ndarray | None = None
     dE: np.ndarray | None = None  # (14, 7) global derivative bound of the Jacobian entries (lipschitz)
+    acc_tables: dict | None = None  # refine factor -> (mid (nth, nthd, k, 4), half, e4 (nth, nthd, k, ns, 4))
 
 
 def _grid_of(ctx):
@@ -303,6 +304,15 @@ def _center_prediction_x(ctx, z, force, blk, f=1, sub_idx=None):
             Z = np.column_stack([z, force])
             mu, sig = ctx.gp.predict(Z)
         return y + mu, float(ctx.gp.beta if ctx.gp is not None else ctx.gp_tables["beta"]) * np.asarray(sig)
+    if ctx.acc_tables is not None and sub_idx is not None and f in ctx.acc_tables:
+        mid, half, _ = ctx.acc_tables[f]
+        ai = np.argmax(force[:, None] == ctx.forces[None, :], axis=1)
+        tau = p.tau
+        y = z.copy()
+        y[:, 0] += tau * z[:, 1]
+        y[:, 2] += tau * z[:, 3]
+        y += mid[sub_idx[:, 0], sub_idx[:, 1], ai]
+        return y, half[sub_idx[:, 0], sub_idx[:, 1], ai]
     S = ctx.psamples  # (Np, 4)
     zz = z[:, None, :]
     ff = force[:, None] * S[None, :, 3]
@@ -348,7 +358,7 @@ def _eval_cells(ctx, z, h, idx, actions, f=1, sub_idx=None):
         y, eps = _center_prediction(ctx, z, force, blk, f, sub_idx)
         U_abs, D, vmin, vmax = cell_bounds(ctx.P, ctx.absP, z, h, y, eps, eta_x)
         if ctx.kind == "cartpole" and ctx.dE is not None:
-            D = np.minimum(D, _increment_first_order(ctx, z, h, force, y, eps, eta_x))
+            D = np.minimum(D, _increment_first_order(ctx, z, h, force, y, eps, eta_x, f, sub_idx))
         outs.append((*requirement(U_abs, D, vmin, vmax), D))
     req = np.stack([o[0] for o in outs], 1)
     U = np.stack([o[1] for o in outs], 1)
@@ -357,7 +367,7 @@ def _eval_cells(ctx, z, h, idx, actions, f=1, sub_idx=None):
     return req, U, D, dec, vmin, vmax
 
 
-def _increment_first_order(ctx, z, h, force, y, eps, eta):
+def _increment_first_order(ctx, z, h, force, y, eps, eta, f=1, sub_idx=None):
     """Tighter increment bound with the exact gradient of ΔV at the center (module docstring, item 4').
 
     V(f(x)) − V(x) = ΔV(z) + w·d + 2 f(z)ᵀPρ + 2dᵀPη + ηᵀPη with w = 2[P(f(z) − z) + GᵀP f(z)],
@@ -377,21 +387,36 @@ def _increment_first_order(ctx, z, h, force, y, eps, eta):
     xc = z @ Ti.T
     S = ctx.psamples
     n, ns = z.shape[0], S.shape[0]
-    V7 = np.column_stack([
-        np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(force, ns),
-        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
-    ])
-    e4 = _eval_jac_entries(tau, ctx.params.gravity, V7).reshape(n, ns, 4)
-    Gx = np.zeros((n, ns, 4, 4))
-    Gx[..., 0, 1] = tau
-    Gx[..., 2, 3] = tau
-    Gx[..., 1, 2], Gx[..., 1, 3], Gx[..., 3, 2], Gx[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], e4[..., 3]
-    G = np.einsum("ij,nsjk,kl->nsil", T, Gx, Ti)  # grid coordinates
+    if ctx.acc_tables is not None and sub_idx is not None and f in ctx.acc_tables:
+        ai = np.argmax(force[:, None] == ctx.forces[None, :], axis=1)
+        e4 = ctx.acc_tables[f][2][sub_idx[:, 0], sub_idx[:, 1], ai]
+    else:
+        V7 = np.column_stack([
+            np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(force, ns),
+            np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
+        ])
+        e4 = _eval_jac_entries(tau, ctx.params.gravity, V7).reshape(n, ns, 4)
     Py = y @ P  # (n, d)
     Pe = eps @ aP
-    w = 2 * ((y - z) @ P)[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
-    absG = np.abs(G)
-    wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * np.einsum("nsji,nj->nsi", absG, Pe)
+    if ctx.T is None:
+        # G has the fixed sparsity of the cart-pole step: write Gᵀv out (hot path)
+        def gt(v, e):
+            out = np.zeros((n, ns, 4))
+            out[..., 1] = tau * v[:, None, 0]
+            out[..., 2] = e[..., 0] * v[:, None, 1] + e[..., 2] * v[:, None, 3]
+            out[..., 3] = e[..., 1] * v[:, None, 1] + tau * v[:, None, 2] + e[..., 3] * v[:, None, 3]
+            return out
+
+        w = 2 * ((y - z) @ P)[:, None, :] + 2 * gt(Py, e4)
+        wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * gt(Pe, np.abs(e4))
+    else:
+        Gx = np.zeros((n, ns, 4, 4))
+        Gx[..., 0, 1] = tau
+        Gx[..., 2, 3] = tau
+        Gx[..., 1, 2], Gx[..., 1, 3], Gx[..., 3, 2], Gx[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], e4[..., 3]
+        G = np.einsum("ij,nsjk,kl->nsil", T, Gx, Ti)  # grid coordinates
+        w = 2 * ((y - z) @ P)[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
+        wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * np.einsum("nsji,nj->nsi", np.abs(G), Pe)
     # parameter-sampling margin of G: |dG| <= |T| (sum_j s_j/2 |d entries / d p_j|) |T^-1|
     dEp = (ctx.dE[:4, 3:7] * (ctx.pspacing / 2)).sum(axis=1)
     dGx = np.zeros((4, 4))
@@ -659,6 +684,46 @@ def _gp_tables(gp, grid, forces, factors):
     return tabs
 
 
+def _acc_tables(grid, forces, params, S, sp, dpar, factors):
+    """Per (θ, θ̇) sub-axis center × action: the parameter-robust velocity update and Jacobian entries.
+
+    The cart-pole step is x⁺ = x + τ(ẋ, a_x, θ̇, a_θ) with the accelerations depending on
+    (θ, θ̇, u, p) only, so the center prediction of every cell is the exact position rows plus
+    a table lookup (evaluated once per unique (θ, θ̇, u), like the GP).
+    """
+    from shieldkit.safety.lipschitz import _eval_jac_entries
+
+    out = {}
+    tau = params.tau
+    ns = S.shape[0]
+    for f in factors:
+        th = grid.lo[2] + (np.arange(grid.shape[2] * f) + 0.5) * grid.spacing[2] / f
+        td = grid.lo[3] + (np.arange(grid.shape[3] * f) + 0.5) * grid.spacing[3] / f
+        TH, TD = np.meshgrid(th, td, indexing="ij")
+        pts = np.zeros((TH.size, 4))
+        pts[:, 2], pts[:, 3] = TH.ravel(), TD.ravel()
+        mids, halfs, e4s = [], [], []
+        for fv in forces:
+            ys = step(np.broadcast_to(pts[:, None], (pts.shape[0], ns, 4)), fv * S[None, :, 3], params,
+                      masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+            ys = ys - pts[:, None, :]
+            ys[..., 0] = 0.0  # position rows are exact: x + τ ẋ, θ + τ θ̇ (added per cell)
+            ys[..., 2] = 0.0
+            lo, hi = ys.min(1), ys.max(1)
+            pi, pj = np.meshgrid(np.arange(th.size) // f, np.arange(td.size) // f, indexing="ij")
+            dp = dpar[pi.ravel(), pj.ravel()]  # parent block's |df/dp| bound
+            mids.append((lo + hi) / 2)
+            halfs.append((hi - lo) / 2 + (dp * (sp / 2)[None, None, :]).sum(-1))
+            V7 = np.column_stack([np.repeat(pts[:, 2], ns), np.repeat(pts[:, 3], ns), np.full(pts.shape[0] * ns, fv),
+                                  np.tile(S[:, 0], pts.shape[0]), np.tile(S[:, 1], pts.shape[0]),
+                                  np.tile(S[:, 2], pts.shape[0]), np.tile(S[:, 3], pts.shape[0])])
+            e4s.append(_eval_jac_entries(tau, params.gravity, V7).reshape(pts.shape[0], ns, 4))
+        sh = (th.size, td.size, len(forces))
+        out[f] = (np.stack(mids, 1).reshape(sh + (4,)), np.stack(halfs, 1).reshape(sh + (4,)),
+                  np.stack(e4s, 1).reshape(sh + (ns, 4)))
+    return out
+
+
 def _cartpole_blocks(grid, noise, forces_or_range, params, param_box, n_block=3, n_param_block=3, safety=2.0,
                      continuous=False, edges=None):
     if edges is None:
@@ -871,10 +936,13 @@ def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
     tables = None
     if gp is not None and kind == "cartpole":
         tables = _gp_tables(gp, grid, np.asarray(forces, float), [2**lv for lv in range(refine + 1)])
+    acc = None
+    if kind == "cartpole":
+        acc = _acc_tables(grid, np.asarray(forces, float), params, S, sp, dpar, [2**lv for lv in range(refine + 1)])
     ctx = _Ctx(kind=kind, P=P, absP=np.abs(P), forces=np.asarray(forces, float), lo=grid.lo, hi=grid.hi,
                shape=grid.shape, noise=noise, params=params, psamples=S, pspacing=sp, abar=abar, dpar=dpar,
                dinp=dinp, gp=None if tables is not None else gp, gp_tables=tables,
-               K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max), dE=dE)
+               K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max), dE=dE, acc_tables=acc)
     return ctx, params, abar
 
 

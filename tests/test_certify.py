@@ -395,3 +395,19 @@ def test_sampled_loop_search_is_seeded():
     b = select_sampled_loop_lyapunov(A, B, **kw)
     np.testing.assert_array_equal(a["P"], b["P"])
     assert len(a["record"]) >= 1 and a["overshoot"] > 0
+
+
+def test_acceleration_tables_equal_direct_evaluation(lqr):
+    import dataclasses
+
+    noise = np.array([0, 0, 0.01, 0.01])
+    g = certification_grid(lqr.P, noise, cells=6)
+    ctx, _, _ = C._cartpole_ctx(lqr.P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 5, 1)
+    assert ctx.acc_tables is not None
+    direct = dataclasses.replace(ctx, acc_tables=None)
+    flat = np.arange(0, g.n_cells, 7)
+    for a, b in zip(C._true_chunk(ctx, flat), C._true_chunk(direct, flat)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    job = (flat[:20], np.zeros(20, int), 2)
+    for a, b in zip(C._refine_chunk(ctx, job), C._refine_chunk(direct, job)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
