@@ -119,10 +119,14 @@ class ActionSpaceSpec(_Strict):
 
 
 class GridSpec(_Strict):
+    """Certification grid.  With ``transform`` the cells live in y = T x, T the array
+    ``grid_transform`` (n, n); lo/hi/spacing are then in y coordinates."""
+
     lo: list[float]
     hi: list[float]
     shape: list[int]
     spacing: list[float]
+    transform: bool = Field(False, description="cells are in y = T x, T = array 'grid_transform'")
 
 
 class SolverSpec(_Strict):
@@ -259,7 +263,8 @@ def build_manifest(arrays: Mapping[str, np.ndarray], **fields: Any) -> Manifest:
     if "grid" not in fields and all(f"grid_{k}" in arrays for k in ("lo", "hi", "shape")):
         g = Grid.from_arrays(arrays)
         fields["grid"] = dict(
-            lo=g.lo.tolist(), hi=g.hi.tolist(), shape=g.shape.tolist(), spacing=g.spacing.tolist()
+            lo=g.lo.tolist(), hi=g.hi.tolist(), shape=g.shape.tolist(), spacing=g.spacing.tolist(),
+            transform="grid_transform" in arrays,
         )
     if "noise_bound" not in fields and "noise_bound" in arrays:
         fields["noise_bound"] = np.asarray(arrays["noise_bound"], float).tolist()
@@ -409,6 +414,17 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
         if mv.shape != val.shape or not np.allclose(mv, val, rtol=1e-12, atol=0.0):
             raise ArtifactError(f"manifest.grid.{key} {mv.tolist()} != grid arrays {val.tolist()}")
     cells = grid.n_cells
+    has_t = "grid_transform" in arrays
+    if g.transform != has_t:
+        raise ArtifactError(
+            f"manifest.grid.transform is {g.transform} but array 'grid_transform' is "
+            f"{'present' if has_t else 'absent'}"
+        )
+    if has_t:
+        T = arrays["grid_transform"]
+        _expect_shape("grid_transform", T, (n, n), "f")
+        if not np.all(np.isfinite(T)) or abs(float(np.linalg.det(T))) < 1e-12:
+            raise ArtifactError("array 'grid_transform': must be a finite invertible matrix")
     if len(manifest.plant.state_names) != n:
         raise ArtifactError(
             f"manifest.plant.state_names: {len(manifest.plant.state_names)} names for a {n}-d grid"
@@ -579,6 +595,7 @@ class Artifact:
             frozen[name] = a
         self.arrays: Mapping[str, np.ndarray] = frozen
         self.grid = Grid.from_arrays(frozen)
+        self.transform = frozen.get("grid_transform")  # cells in y = T x, or None
         self.P = frozen[manifest.P].astype(float)
         self.P.setflags(write=False)
         self.K = frozen[manifest.backup.gain].astype(float)
@@ -637,7 +654,9 @@ class Artifact:
         return float(math.sqrt(max(0.0, float(np.max(np.einsum("ni,ij,nj->n", e, self.P, e))))))
 
     def cell_index(self, x: np.ndarray) -> np.ndarray:
-        return self.grid.cell_index(x)
+        """Flat cell index of states (…, n) → (…), −1 off the grid or NaN (honours grid_transform)."""
+        x = np.asarray(x, float)
+        return self.grid.cell_index(x if self.transform is None else x @ self.transform.T)
 
     # ---- backup policy
     def memberships(self, z: np.ndarray) -> np.ndarray:
@@ -680,7 +699,7 @@ class Artifact:
         u = self.linear_law(xs)
         if not self.discrete:
             return BackupAction(np.clip(u, self.low, self.high), np.zeros(len(x), bool))
-        cell = self.grid.cell_index(x)
+        cell = self.cell_index(x)
         tab = np.where(cell >= 0, self.cell_backup[np.maximum(cell, 0)], -1).astype(np.int64)
         fb = tab < 0
         return BackupAction(np.where(fb, self.nearest_action(u), tab), fb)
@@ -694,7 +713,7 @@ class Artifact:
         if name not in self.arrays:
             raise ArtifactError(f"manifest.arrays: mode '{mode}' needs array '{name}', absent")
         x = np.atleast_2d(np.asarray(x, float))
-        cell = self.grid.cell_index(x)
+        cell = self.cell_index(x)
         bits = np.where(cell >= 0, self.arrays[name][np.maximum(cell, 0)], 0).astype(np.int64)
         bits = np.where((cell >= 0) & (self.cell_backup[np.maximum(cell, 0)] >= 0), bits, 0)
         return ((bits[:, None] >> np.arange(self.n_actions)[None, :]) & 1).astype(bool)

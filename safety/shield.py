@@ -256,6 +256,8 @@ class ShieldFilter:
             acc *= s
         self._strides = list(reversed(strides))
         self._P = tuple(tuple(float(v) for v in row) for row in art.P)
+        T = art.transform  # cells in y = T x when the certificate used a transformed grid
+        self._T = None if T is None else tuple(tuple(float(v) for v in row) for row in T)
         self.c_n = art.c_n
         self.c_0 = art.c_0
         # δ consumed here: the measured state may be up to ‖δ‖_P beyond the level set.
@@ -279,9 +281,10 @@ class ShieldFilter:
             # the max of the convex ‖e‖_P over the box ±h is at a vertex).
             z = g.centers(np.arange(g.n_cells))
             h = g.half_widths
+            Py = art.P if T is None else np.linalg.inv(T).T @ art.P @ np.linalg.inv(T)  # V in grid coords
             signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * self.n, indexing="ij")).reshape(self.n, -1).T
-            rh = float(np.sqrt(np.max(np.einsum("ni,ij,nj->n", signs * h, art.P, signs * h))))
-            vmax = (np.sqrt(np.maximum(np.einsum("ni,ij,nj->n", z, art.P, z), 0.0)) + rh) ** 2
+            rh = float(np.sqrt(np.max(np.einsum("ni,ij,nj->n", signs * h, Py, signs * h))))
+            vmax = (np.sqrt(np.maximum(np.einsum("ni,ij,nj->n", z, Py, z), 0.0)) + rh) ** 2
             safe = (vmax <= self.v_outside * (1 - 1e-9)) & (self._table_np >= 0)
             self._code = ((self._table_np + 1) | np.where(safe, 0x80, 0)).astype(np.uint8).tobytes()
             del z
@@ -345,8 +348,9 @@ class ShieldFilter:
         """(cell or −1, V) of a finite state, in pure Python (same arithmetic as Grid)."""
         flat = 0
         inside = True
+        ys = xs if self._T is None else [sum(t * v for t, v in zip(row, xs, strict=True)) for row in self._T]
         for i in range(self.n):
-            rel = (xs[i] - self._lo[i]) / self._span[i]
+            rel = (ys[i] - self._lo[i]) / self._span[i]
             if not 0.0 <= rel <= 1.0:
                 inside = False
                 break
@@ -403,10 +407,17 @@ class ShieldFilter:
         x0, x1, x2, x3 = x.tolist()
         a = proposed if type(proposed) is int and 0 <= proposed < self.k else _as_int_action(proposed, self.k)
         (l0, l1, l2, l3), (s0, s1, s2, s3), (n0, n1, n2, n3), (t0, t1, t2, t3) = self._geom
-        r0 = (x0 - l0) / s0
-        r1 = (x1 - l1) / s1
-        r2 = (x2 - l2) / s2
-        r3 = (x3 - l3) / s3
+        if self._T is None:
+            r0 = (x0 - l0) / s0
+            r1 = (x1 - l1) / s1
+            r2 = (x2 - l2) / s2
+            r3 = (x3 - l3) / s3
+        else:
+            (q0, q1, q2, q3), (q4, q5, q6, q7), (q8, q9, qa, qb), (qc, qd, qe, qf) = self._T
+            r0 = (q0 * x0 + q1 * x1 + q2 * x2 + q3 * x3 - l0) / s0
+            r1 = (q4 * x0 + q5 * x1 + q6 * x2 + q7 * x3 - l1) / s1
+            r2 = (q8 * x0 + q9 * x1 + qa * x2 + qb * x3 - l2) / s2
+            r3 = (qc * x0 + qd * x1 + qe * x2 + qf * x3 - l3) / s3
         if not (0.0 <= r0 <= 1.0 and 0.0 <= r1 <= 1.0 and 0.0 <= r2 <= 1.0 and 0.0 <= r3 <= 1.0):
             return self._filter_discrete_general(x, proposed)  # off-grid or NaN: rare path
         j0 = int(r0 * n0)
@@ -607,7 +618,7 @@ class ShieldFilter:
         a = np.where(valid, np.nan_to_num(pf), -1).astype(np.int64)
         fin = np.all(np.isfinite(X), axis=1)
         Xs = np.clip(np.nan_to_num(X, nan=0.0, posinf=1e6, neginf=-1e6), -1e6, 1e6)
-        cell = art.grid.cell_index(X)
+        cell = art.cell_index(X)
         c0 = np.maximum(cell, 0)
         tab = np.where(cell >= 0, self._table_np[c0], -1)
         v = np.einsum("ni,ij,nj->n", Xs, art.P, Xs)
@@ -658,7 +669,7 @@ class ShieldFilter:
                                      [r.margin for r in recs], [REASON_CODE[r.reason] for r in recs])
         fin = np.all(np.isfinite(X), axis=1)
         Xs = np.clip(np.nan_to_num(X, nan=0.0, posinf=1e6, neginf=-1e6), -1e6, 1e6)
-        cell = art.grid.cell_index(X)
+        cell = art.cell_index(X)
         c0 = np.maximum(cell, 0)
         r = np.where(cell >= 0, self._radius_np[c0], np.nan)
         P = art.P

@@ -455,3 +455,29 @@ def test_it2_arrays_validated(tmp_path):
     arrays["lo"] = np.full((2, 2), 2.0)
     with pytest.raises(ArtifactError, match=r"array 'lo': need 0 <= lower <= upper"):
         write_artifact(tmp_path / "a", arrays, **fields)
+
+
+def test_grid_transform_round_trip_and_doc_reader(tmp_path):
+    arrays, fields = synthetic_discrete()
+    T = np.linalg.cholesky(arrays["P"]).T
+    arrays["grid_transform"] = T
+    d = write_artifact(tmp_path / "t", arrays, **fields)
+    art = read_artifact(d)
+    assert art.manifest.grid.transform is True
+    X = np.random.default_rng(5).uniform(-1, 1, (2000, 4)) * [2, 2, 0.2, 2]
+    np.testing.assert_array_equal(art.cell_index(X), art.grid.cell_index(X @ T.T))
+    assert (art.cell_index(X) != art.grid.cell_index(X)).any()
+    text = (REPO / "docs" / "artifact.md").read_text()
+    code = re.search(r"<!-- numpy-reader -->\s*```python\n(.*?)```", text, re.S).group(1)
+    ns: dict = {}
+    exec(compile(code, "docs/artifact.md", "exec"), ns)
+    man, arr = ns["load"](str(d))
+    np.testing.assert_array_equal(ns["cell"](arr, X), art.cell_index(X))
+    np.testing.assert_array_equal(ns["backup"](man, arr, X), art.backup_action(X).action)
+    # manifest and arrays must agree on the transform
+    fields2 = dict(fields, grid=dict(art.manifest.grid.model_dump(), transform=False))
+    with pytest.raises(ArtifactError, match=r"manifest.grid.transform"):
+        write_artifact(tmp_path / "t2", arrays, **fields2)
+    arrays["grid_transform"] = np.zeros((4, 4))
+    with pytest.raises(ArtifactError, match=r"array 'grid_transform': must be a finite invertible"):
+        write_artifact(tmp_path / "t3", arrays, **fields)

@@ -659,3 +659,222 @@ def test_continuous_decrease_mode_enforces_decrease(cont):
             assert bound <= v * (1 + 1e-9)  # δ = 0, decrease_margin = 0 in this artifact
             n_checked += 1
     assert n_checked > 5
+
+
+# --------------------------------------------------------------------------- end to end, real certificate
+#
+# A certificate from ``certify_discrete`` on a small grid, built once per session.  The
+# zero-termination tests below need it; they are skipped (with the reason) only if the
+# certifier is absent or returns an empty safe set on this grid.
+
+E2E_NOISE = (0.0, 0.0, 0.01, 0.02)
+E2E_BOX = {"masspole": (0.08, 0.12)}
+E2E_CELLS = (8, 8, 24, 24)  # certifier grid (kept small: built once per session)
+E2E_REFINE = 1
+SAMPLED_CELLS = (10, 10, 40, 40)
+
+
+@pytest.fixture(scope="session")
+def real_art(tmp_path_factory):
+    certify = pytest.importorskip("shieldkit.safety.certify")
+    lq = _lqr()
+    grid = certify.certification_grid(lq.P, noise=E2E_NOISE, cells=E2E_CELLS)
+    res = certify.certify_discrete(lq.P, grid, param_box=E2E_BOX, noise=E2E_NOISE, refine=E2E_REFINE, n_workers=1)
+    if res.empty:
+        pytest.skip(f"certify_discrete returned an empty certificate on {E2E_CELLS} cells")
+    arrays = {**res.to_arrays(), "K": lq.K, "cell_upper_next_v": np.asarray(res.upper_next_v, float)}
+    fields = _base_fields(
+        res.c_n, c_0=res.c_0, uncertainty=E2E_BOX,
+        backup={"kind": "table", "table": "cell_backup", "action_map": {"0": -10.0, "1": 10.0}},
+        action_space={"kind": "discrete", "n": 2},
+        lipschitz={k: float(v) for k, v in res.lipschitz.items() if np.isscalar(v)},
+        certificate={"n_inside": int(res.n_inside), "n_failing": int(res.n_failing)},
+    )
+    return read_artifact(write_artifact(tmp_path_factory.mktemp("real") / "cert", arrays, **fields))
+
+
+def sampled_table_artifact(path, c=0.2, cells=SAMPLED_CELLS, noise=E2E_NOISE, box=E2E_BOX, n_samples=12, seed=0):
+    """An *empirical* table (sampled worst case per cell), for closed-loop tests of the shield.
+
+    Not a proof: next-V bounds come from samples of (true state in the δ-inflated cell ∩ V(c),
+    pole mass in the box), not from the certifier's sound bounds.  The shield logic it
+    exercises is the same as with a real certificate.
+    """
+    lq = _lqr()
+    P = lq.P
+    delta = np.asarray(noise, float)
+    half = np.sqrt(c * np.diag(np.linalg.inv(P))) + delta
+    grid = Grid(-half * (1 + 1e-6), half * (1 + 1e-6), cells)
+    z = grid.centers(np.arange(grid.n_cells))
+    h = grid.half_widths
+    rP = math.sqrt(h @ np.abs(P) @ h)
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * 4, indexing="ij")).reshape(4, -1).T * delta
+    rho_d = math.sqrt(max(e @ P @ e for e in corners))
+    vz = np.sqrt(np.einsum("ni,ij,nj->n", z, P, z))
+    needed = np.maximum(0.0, vz - rP) ** 2 <= (math.sqrt(c) + rho_d) ** 2
+    idx = np.flatnonzero(needed)
+    rng = np.random.default_rng(seed)
+    S = n_samples
+    m = z[idx].repeat(S, 0) + rng.uniform(-1, 1, (idx.size * S, 4)) * h  # measured
+    x = m + rng.uniform(-1, 1, m.shape) * delta  # true
+    mp = rng.choice([box["masspole"][0], 0.1, box["masspole"][1]], size=len(m))
+    vx = np.einsum("ni,ij,nj->n", x, P, x)
+    x = np.where((vx > c)[:, None], x * np.sqrt(c / np.maximum(vx, 1e-300))[:, None], x)  # onto ∂V(c)
+    up = np.zeros((idx.size, 2))
+    for a, f in enumerate((-10.0, 10.0)):
+        nx = step(x, np.full(len(x), f), masspole=mp)
+        up[:, a] = np.einsum("ni,ij,nj->n", nx, P, nx).reshape(idx.size, S).max(1)
+    upper = np.full((grid.n_cells, 2), np.inf)
+    upper[idx] = up
+    adm = upper <= c
+    backup = np.where(adm.any(1), np.argmin(upper, 1), -1).astype(np.int8)
+    arrays = {"P": P, "K": lq.K, **grid.to_arrays(), "noise_bound": delta, "cell_backup": backup,
+              "cell_admissible": pack_admissible(adm), "cell_admissible_decrease": pack_admissible(adm),
+              "cell_upper_next_v": upper}
+    fields = _base_fields(
+        c, c_0=c, uncertainty=box,
+        backup={"kind": "table", "table": "cell_backup", "action_map": {"0": -10.0, "1": 10.0}},
+        action_space={"kind": "discrete", "n": 2},
+        certificate={"empirical": True, "needed": int(needed.sum()), "failing": int((~adm.any(1) & needed).sum())},
+    )
+    return read_artifact(write_artifact(path, arrays, **fields))
+
+
+@pytest.fixture(scope="session", params=["sampled", "certified"])
+def closed_loop_art(request, tmp_path_factory):
+    if request.param == "certified":
+        return request.getfixturevalue("real_art")
+    return sampled_table_artifact(tmp_path_factory.mktemp("sampled") / "art")
+
+
+def _inside_seeds(art, n, start=0):
+    """First ``n`` seeds whose CartPole-v1 reset state lies in V(c_n); asserts most do."""
+    env = gym.make("CartPole-v1").unwrapped
+    seeds, tried = [], 0
+    s = start
+    while len(seeds) < n:
+        env.reset(seed=s)
+        tried += 1
+        if art.in_safe_set(np.asarray(env.state, float)[None])[0]:
+            seeds.append(s)
+        s += 1
+    assert len(seeds) / tried >= 0.8, f"only {len(seeds)}/{tried} CartPole resets start inside V(c_n)"
+    return seeds
+
+
+def _make(variant):
+    from shieldkit.safety.variants import ParameterMismatch, SensorNoise
+
+    env = gym.make("CartPole-v1")
+    if variant == "mismatch":
+        return ParameterMismatch(env, masspole=E2E_BOX["masspole"])  # resampled in the box per reset
+    if variant == "noise":
+        return SensorNoise(env, bound=E2E_NOISE, seed=7)
+    return env
+
+
+def _random_agent(seed):
+    rng = np.random.default_rng(seed)
+    return lambda obs: int(rng.integers(2))
+
+
+def _adversarial_agent(obs):
+    """Proposes the action with the larger nominal next-step V (pushes toward the edge)."""
+    x = np.asarray(obs, float)[None]
+    nxt = [step(x, np.array([f]))[0] for f in (-10.0, 10.0)]
+    return int(np.argmax([n @ _ADV_P @ n for n in nxt]))
+
+
+_ADV_P = _lqr().P
+
+
+def _episodes(env, agent, seeds, art):
+    lengths, terminations, inter, steps = [], 0, 0, 0
+    for s in seeds:
+        obs, _ = env.reset(seed=s)
+        assert art.in_safe_set(np.asarray(env.unwrapped.state, float)[None])[0]
+        t = 0
+        while True:
+            obs, _, term, trunc, info = env.step(agent(obs))
+            t += 1
+            if "shield" in info:
+                inter += info["shield"].intervened
+            if term or trunc:
+                terminations += bool(term)
+                break
+        lengths.append(t)
+        steps += t
+    return {"terminations": terminations, "mean_length": float(np.mean(lengths)),
+            "intervention_rate": inter / steps}
+
+
+def _zero_termination(real_art, n_episodes):
+    seeds = _inside_seeds(real_art, n_episodes)
+    out = {}
+    for variant in ("nominal", "mismatch", "noise"):
+        env = ShieldWrapper(_make(variant), real_art)
+        out[variant] = _episodes(env, _random_agent(1), seeds, real_art)
+        assert out[variant]["terminations"] == 0, (variant, out[variant])
+        assert out[variant]["mean_length"] == 500.0
+        assert out[variant]["intervention_rate"] > 0.05  # the random agent is really being overridden
+    bare = _episodes(gym.make("CartPole-v1"), _random_agent(1), seeds, real_art)
+    assert bare["mean_length"] < 50 and bare["terminations"] == len(seeds)  # not vacuous
+    print("zero-termination", n_episodes, out, "bare", bare)
+    return out
+
+
+def test_random_agent_never_terminates_under_shield(closed_loop_art):
+    """200 episodes x 3 variants (nominal, pole-mass mismatch in the box, noise within δ)."""
+    _zero_termination(closed_loop_art, 200)
+
+
+def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
+    art = closed_loop_art
+    seeds = _inside_seeds(art, 20, start=1000)
+    for variant in ("nominal", "mismatch", "noise"):
+        res = _episodes(ShieldWrapper(_make(variant), art), _adversarial_agent, seeds, art)
+        assert res["terminations"] == 0, (variant, res)
+    bare = _episodes(gym.make("CartPole-v1"), _adversarial_agent, seeds[:5], art)
+    assert bare["mean_length"] < 50
+
+
+def test_real_certificate_tables_and_shield_agree(real_art):
+    f = ShieldFilter(real_art)
+    cells = np.flatnonzero(real_art.arrays["cell_backup"] >= 0)
+    assert cells.size > 0
+    X = real_art.grid.centers(cells)
+    for mode in ("invariance", "decrease"):
+        f = ShieldFilter(real_art, mode=mode)
+        for a in (0, 1):
+            ex, rec = f.filter_batch(X, np.full(len(X), a))
+            inside = rec["reason"] != "outside_certificate"
+            # the executed action is always admissible where the certificate applies
+            bits = real_art.arrays["cell_admissible"][cells]
+            assert np.all(((bits[inside] >> ex[inside]) & 1) == 1)
+            assert np.all(rec["margin"][inside] >= -1e-9)
+
+
+def test_transformed_grid_single_batch_and_cells_agree(tmp_path, disc):
+    arrays = {k: np.array(v) for k, v in disc.arrays.items()}
+    T = np.linalg.cholesky(arrays["P"]).T
+    arrays["grid_transform"] = T
+    g = Grid(arrays["grid_lo"], arrays["grid_hi"], arrays["grid_shape"])
+    Py = np.linalg.inv(T).T @ arrays["P"] @ np.linalg.inv(T)
+    np.testing.assert_allclose(Py, np.eye(4), atol=1e-9)
+    half = np.full(4, math.sqrt(2 * disc.c_n))  # y-box around V(2 c_n)
+    g = Grid(-half, half, g.shape)
+    arrays.update(g.to_arrays())
+    fields = disc.manifest.model_dump()
+    for k in ("arrays", "schema_version", "toolkit_version", "created", "grid"):
+        fields.pop(k)
+    art = read_artifact(write_artifact(tmp_path / "tr", arrays, **fields))
+    rng = np.random.default_rng(9)
+    X = (rng.uniform(-1.2, 1.2, (3000, 4)) * half) @ np.linalg.inv(T).T  # states whose y spans the box
+    A = rng.integers(0, 2, len(X))
+    f = ShieldFilter(art)
+    exb, recb = f.filter_batch(X, A)
+    for i in range(len(X)):
+        assert f._cell_V(X[i].tolist())[0] == art.cell_index(X[i])
+        ex, rec = f.filter(X[i], A[i])
+        assert ex == exb[i] and rec.reason == recb["reason"][i]
+    assert {"admissible", "outside_certificate"} <= set(recb["reason"])
