@@ -43,6 +43,27 @@ elementwise absolute value, ‖y‖_P = sqrt(yᵀPy)):
    Every term except the first carries a factor dt (f − x = dt·φ), so unlike
    U_abs this bound does not lose the cell's own size: it is what makes a
    certificate possible at all for a one-step discrete loop.
+4'. (cart-pole) Exact-gradient increment bound, used as min(D, D'): write
+   η = G(z)d + ρ with G = ∂f/∂x − I at the center and ρ the second-order
+   remainder; then the linear part of V(f(x)) − V(x) is w·d with
+   w = 2[P(f(z) − z) + GᵀP f(z)] (the exact gradient of ΔV at z), bounded by
+   |w|ᵀh — this keeps the cancellation between the drift and Jacobian parts
+   that item 4 loses term by term.  w is taken at every parameter sample, with
+   f(z) ∈ ŷ ± ε, plus the parameter-sampling margin of G (from the sound
+   derivative bound of the Jacobian entries); |ρ_i| ≤ ½ hᵀH̄_i h with H̄ the
+   (safety-factored) Hessian bound of :mod:`shieldkit.safety.lipschitz`.
+   The remaining quadratic terms are those of item 4.
+
+**Grid coordinates.**  ``transform=T`` (or ``"cholesky"``: T = Lᵀ, P = LLᵀ)
+states the grid in y = T x; everything above is done in y with P_y = T⁻ᵀPT⁻¹,
+noise |T|δ, Ā_y = |T| Ā_x |T⁻¹| (sound: |ABC| ≤ |A||B||C|) from one global
+(θ, θ̇) bound, and centers mapped back to x for the dynamics.  A state-space
+box grid is a poor fit for the thin, tilted ellipsoids of the sampled-loop P
+(a bounding-box cell has P-radius² ≈ κ/n² · c with κ = Σ|P_ij|√(P⁻¹_ii P⁻¹_jj)
+≈ 190 for the SAMPLED_LOOP P, versus 4/n² in Cholesky coordinates).  The
+result carries ``transform`` and ``cell_of(states)``; ``to_arrays`` adds
+``grid_transform`` — a reader must look cells up at T·m (not in the v1
+artifact contract yet; the default ``transform=None`` keeps the contract).
 5. Cell values of V: with r = sqrt(hᵀ|P|h), V_min = max(0, ‖z‖_P − r)²,
    V_max = (‖z‖_P + r)².
 6. Requirement.  For x in C ∩ V(c): V(f(x)) ≤ min(U_abs, min(c, V_max) + D).
@@ -94,7 +115,9 @@ time; the parameter-sample axis multiplies the temporary size) and mapped over
 cell and action); for very large grids they dominate memory — that is the
 output, not a temporary.  The GP is evaluated once per unique (θ, θ̇, u) when its
 features are a subset of (θ, θ̇, u) (the default), on the (θ, θ̇) axis grid ×
-actions, and broadcast.
+actions, and broadcast; so are the parameter-robust accelerations and the
+Jacobian entries at the parameter samples (they depend on (θ, θ̇, u, p) only),
+at every refinement resolution.
 """
 
 from __future__ import annotations
