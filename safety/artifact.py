@@ -31,6 +31,7 @@ import zipfile
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -593,7 +594,7 @@ class Artifact:
             a = np.array(a, copy=True)
             a.setflags(write=False)
             frozen[name] = a
-        self.arrays: Mapping[str, np.ndarray] = frozen
+        self.arrays: Mapping[str, np.ndarray] = MappingProxyType(frozen)
         self.grid = Grid.from_arrays(frozen)
         self.transform = frozen.get("grid_transform")  # cells in y = T x, or None
         self.P = frozen[manifest.P].astype(float)

@@ -113,6 +113,8 @@ def test_round_trip(art_dir):
     np.testing.assert_array_equal(art.grid.shape, [3, 3, 5, 5])
     with pytest.raises(ValueError):
         art.arrays["P"][0, 0] = 1.0
+    with pytest.raises(TypeError):
+        art.arrays["P"] = np.eye(4)
     x = np.array([[0.0, 0.0, 0.01, 0.0], [2.0, 2.0, 0.2, 2.0], [np.nan, 0, 0, 0]])
     np.testing.assert_allclose(art.V(x[:2]), np.einsum("ni,ij,nj->n", x[:2], art.P, x[:2]))
     np.testing.assert_array_equal(art.in_safe_set(x), [True, False, False])
