@@ -55,9 +55,10 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         expose_executed: bool = False,
         check_plant: bool = True,
     ):
+        # The artifact is immutable: record it by reference (no deepcopy of large tables).
         gym.utils.RecordConstructorArgs.__init__(
-            self, artifact=artifact, mode=mode, expose_executed=expose_executed,
-            check_plant=check_plant,
+            self, _disable_deepcopy=True, artifact=artifact, mode=mode,
+            expose_executed=expose_executed, check_plant=check_plant,
         )
         gym.Wrapper.__init__(self, env)
         art = artifact if isinstance(artifact, Artifact) else read_artifact(artifact)
