@@ -18,11 +18,13 @@ numpy function; only the place it runs changes).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from concurrent.futures import ProcessPoolExecutor
 
 from shieldkit.synthesis.errors import ConfigError
 
 BACKENDS = ("local", "ray")
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 _WORKER_CTX = None
 
@@ -45,10 +47,21 @@ def map_chunks(fn, ctx, chunks, backend: str = "local", n_workers: int = 2, ray_
     if backend == "local":
         if n_workers == 1 or len(chunks) <= 1:
             return [fn(ctx, c) for c in chunks]
-        with ProcessPoolExecutor(
-            max_workers=n_workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(ctx,)
-        ) as ex:
-            return list(ex.map(_run_in_worker, [fn] * len(chunks), chunks))
+        # one BLAS thread per worker: the chunks are many small matmuls, and n_workers
+        # processes x BLAS threads would oversubscribe the cores
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update({k: "1" for k in _THREAD_VARS})
+        try:
+            with ProcessPoolExecutor(
+                max_workers=n_workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(ctx,)
+            ) as ex:
+                return list(ex.map(_run_in_worker, [fn] * len(chunks), chunks))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - depends on the environment
