@@ -676,6 +676,15 @@ SAMPLED_CELLS = (10, 10, 40, 40)
 
 @pytest.fixture(scope="session")
 def real_art(tmp_path_factory):
+    """A real certificate: ``$SHIELDKIT_E2E_ARTIFACT`` (e.g. the pipeline's artifact) if set,
+    else ``certify_discrete`` on a small grid."""
+    import os
+
+    if os.environ.get("SHIELDKIT_E2E_ARTIFACT"):
+        art = read_artifact(os.environ["SHIELDKIT_E2E_ARTIFACT"])
+        if not art.c_n > 0:
+            pytest.skip("SHIELDKIT_E2E_ARTIFACT has an empty certificate")
+        return art
     certify = pytest.importorskip("shieldkit.safety.certify")
     lq = _lqr()
     grid = certify.certification_grid(lq.P, noise=E2E_NOISE, cells=E2E_CELLS)
@@ -762,14 +771,18 @@ def _inside_seeds(art, n, start=0):
     return seeds
 
 
-def _make(variant):
+def _make(variant, art):
+    """The true plant: nominal, pole mass resampled per reset in the certified interval, or
+    uniform sensor noise at the certified δ (both read from the artifact)."""
     from shieldkit.safety.variants import ParameterMismatch, SensorNoise
 
     env = gym.make("CartPole-v1")
     if variant == "mismatch":
-        return ParameterMismatch(env, masspole=E2E_BOX["masspole"])  # resampled in the box per reset
+        box = art.manifest.uncertainty.get("masspole", (NOMINAL.masspole, NOMINAL.masspole))
+        return ParameterMismatch(env, masspole=tuple(box))
     if variant == "noise":
-        return SensorNoise(env, bound=E2E_NOISE, seed=7)
+        assert np.any(art.noise_bound > 0), "the certificate has no noise margin to test"
+        return SensorNoise(env, bound=art.noise_bound, seed=7)
     return env
 
 
@@ -778,14 +791,16 @@ def _random_agent(seed):
     return lambda obs: int(rng.integers(2))
 
 
-def _adversarial_agent(obs):
+def _adversary(art):
     """Proposes the action with the larger nominal next-step V (pushes toward the edge)."""
-    x = np.asarray(obs, float)[None]
-    nxt = [step(x, np.array([f]))[0] for f in (-10.0, 10.0)]
-    return int(np.argmax([n @ _ADV_P @ n for n in nxt]))
+    P = art.P
 
+    def agent(obs):
+        x = np.asarray(obs, float)[None]
+        nxt = [step(x, np.array([f]))[0] for f in art.forces]
+        return int(np.argmax([n @ P @ n for n in nxt]))
 
-_ADV_P = _lqr().P
+    return agent
 
 
 def _episodes(env, agent, seeds, art):
@@ -812,7 +827,7 @@ def _zero_termination(real_art, n_episodes):
     seeds = _inside_seeds(real_art, n_episodes)
     out = {}
     for variant in ("nominal", "mismatch", "noise"):
-        env = ShieldWrapper(_make(variant), real_art)
+        env = ShieldWrapper(_make(variant, real_art), real_art)
         out[variant] = _episodes(env, _random_agent(1), seeds, real_art)
         assert out[variant]["terminations"] == 0, (variant, out[variant])
         assert out[variant]["mean_length"] == 500.0
@@ -832,9 +847,9 @@ def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
     art = closed_loop_art
     seeds = _inside_seeds(art, 20, start=1000)
     for variant in ("nominal", "mismatch", "noise"):
-        res = _episodes(ShieldWrapper(_make(variant), art), _adversarial_agent, seeds, art)
+        res = _episodes(ShieldWrapper(_make(variant, art), art), _adversary(art), seeds, art)
         assert res["terminations"] == 0, (variant, res)
-    bare = _episodes(gym.make("CartPole-v1"), _adversarial_agent, seeds[:5], art)
+    bare = _episodes(gym.make("CartPole-v1"), _adversary(art), seeds[:5], art)
     assert bare["mean_length"] < 50
 
 
