@@ -197,7 +197,6 @@ def test_pure_python_cell_index_equals_grid(disc):
     g = disc.grid
     rng = np.random.default_rng(2)
     # cell faces exactly, the box faces, and random points
-    faces = [g.lo + np.outer(np.arange(s + 1), np.eye(4)[k] * g.spacing).sum(0) * 0 for k, s in enumerate(g.shape)]
     pts = [g.lo, g.hi, (g.lo + g.hi) / 2]
     for k in range(4):
         for j in range(int(g.shape[k]) + 1):
@@ -205,7 +204,6 @@ def test_pure_python_cell_index_equals_grid(disc):
             p[k] = g.lo[k] + j * g.spacing[k]
             pts.append(p)
     pts = np.vstack([np.array(pts), rng.uniform(LO * 1.2, HI * 1.2, (2000, 4))])
-    del faces
     for p in pts:
         assert f._cell_V(p.tolist())[0] == g.cell_index(p)
 
