@@ -206,6 +206,11 @@ def test_pure_python_cell_index_equals_grid(disc):
     pts = np.vstack([np.array(pts), rng.uniform(LO * 1.2, HI * 1.2, (2000, 4))])
     for p in pts:
         assert f._cell_V(p.tolist())[0] == g.cell_index(p)
+    # the unrolled 4-d fast path (ndarray input) agrees with the vectorized path on faces too
+    exb, recb = f.filter_batch(pts, np.zeros(len(pts), int))
+    for i, p in enumerate(pts):
+        ex, rec = f.filter(p, 0)
+        assert ex == exb[i] and rec.reason == recb["reason"][i]
 
 
 @pytest.mark.parametrize(
