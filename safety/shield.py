@@ -228,8 +228,10 @@ class ShieldFilter:
     Args:
         artifact: a validated :class:`Artifact`.
         mode: ``"invariance"`` (certificate: V(x⁺) ≤ c_n) or ``"decrease"``
-            (admissible only if the certified decrease holds; inside V(c_0) invariance
-            suffices, as certified).
+            (discrete: the ``cell_admissible_decrease`` table as certified — the certifier
+            already lets invariance suffice on cells inside V(c_0); continuous: V(x⁺) below
+            a lower bound of V(x) minus ``decrease_margin``, invariance where the true
+            state is surely inside V(c_0)).
         solver: continuous only: ``"closed-form"`` (scalar input), ``"qp"`` (cvxpy), or
             ``"auto"`` (closed form for m = 1, QP otherwise).
     """
@@ -263,17 +265,17 @@ class ShieldFilter:
         # δ consumed here: the measured state may be up to ‖δ‖_P beyond the level set.
         self.noise_radius = art.noise_radius
         self.v_outside = (math.sqrt(art.c_n) + self.noise_radius) ** 2
+        # measured V below which the true state is surely in V(c_0) (continuous decrease mode)
+        self.v_inner = max(0.0, math.sqrt(art.c_0) - self.noise_radius) ** 2
         if self.discrete:
             self.k = art.n_actions
             name = _bits_name(mode)
             if name not in art.arrays:
                 raise ArtifactError(f"manifest.arrays: shield mode '{mode}' needs array '{name}'")
             self._bits_np = art.arrays[name].astype(np.uint8)
-            self._inv_np = art.arrays["cell_admissible"].astype(np.uint8)
             self._table_np = art.cell_backup.astype(np.int64)
             # bytes objects: indexing gives a Python int with no numpy overhead
             self._bits = self._bits_np.tobytes()
-            self._inv = self._inv_np.tobytes()
             self._table1 = (self._table_np + 1).astype(np.uint8).tobytes()  # 0 = uncertified
             # Hot-path code per cell: bits 0-6 = table action + 1 (0 = uncertified); bit 7 set
             # when every point of the cell has V ≤ v_outside (then V need not be computed).
@@ -292,7 +294,6 @@ class ShieldFilter:
             self._upper_np = None if up is None else np.asarray(up, float)
             # flat memoryview: indexing gives a Python float directly
             self._upper = None if up is None else memoryview(np.ascontiguousarray(self._upper_np).ravel())
-            self._decrease = mode == "decrease"
             self._fast4 = self.n == 4
             self._geom = (tuple(self._lo), tuple(self._span), tuple(self._shape), tuple(self._strides))
             self._K = tuple(float(v) for v in art.K[0])
@@ -427,7 +428,7 @@ class ShieldFilter:
         cell = ((j0 if j0 < n0 else n0 - 1) * t0 + (j1 if j1 < n1 else n1 - 1) * t1
                 + (j2 if j2 < n2 else n2 - 1) * t2 + (j3 if j3 < n3 else n3 - 1) * t3)
         code = self._code[cell]
-        if code & 0x80 and not self._decrease:  # certified cell wholly inside: V not needed
+        if code & 0x80:  # certified cell wholly inside the (δ-inflated) safe set: V not needed
             t1 = code & 0x7F
             bits = self._bits[cell]
             if a >= 0 and (bits >> a) & 1:
@@ -450,8 +451,6 @@ class ShieldFilter:
             ex = t1 - 1 if t1 else self._linear_action((x0, x1, x2, x3))
             return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
         bits = self._bits[cell]
-        if self._decrease and v <= self.c_0:
-            bits |= self._inv[cell]
         if a >= 0 and (bits >> a) & 1:
             return a, ShieldRecord(a, a, False, False, self._margin(cell, a), "admissible")
         if bits:
@@ -474,8 +473,6 @@ class ShieldFilter:
             ex = t1 - 1 if t1 else self._linear_action(xs)
             return ex, ShieldRecord(prop_rec, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
         bits = self._bits[cell]
-        if self.mode == "decrease" and v <= self.c_0:
-            bits |= self._inv[cell]  # inside V(c_0) invariance is what is certified
         if a >= 0 and (bits >> a) & 1:
             return a, ShieldRecord(prop_rec, a, False, False, self._margin(cell, a), "admissible")
         if bits:
@@ -501,7 +498,7 @@ class ShieldFilter:
         return cands[0]
 
     def _level(self, v: float) -> float:
-        if self.mode == "invariance" or v <= self.c_0:
+        if self.mode == "invariance" or v <= self.v_inner:
             return self.c_n
         s = max(0.0, math.sqrt(v) - self.noise_radius)
         return min(self.c_n, s * s - self._dmargin)
@@ -624,8 +621,6 @@ class ShieldFilter:
         v = np.einsum("ni,ij,nj->n", Xs, art.P, Xs)
         inside = fin & (tab >= 0) & (v <= self.v_outside)
         bits = np.where(inside, self._bits_np[c0], 0).astype(np.int64)
-        if self.mode == "decrease":
-            bits |= np.where(inside & (v <= self.c_0), self._inv_np[c0], 0).astype(np.int64)
         mask = ((bits[:, None] >> np.arange(self.k)[None, :]) & 1).astype(bool)  # (N, k)
         keep = valid & mask[np.arange(N), np.maximum(a, 0)] & (a >= 0)
         if self._upper_np is not None:
@@ -679,7 +674,7 @@ class ShieldFilter:
             level = np.full(N, self.c_n)
         else:
             s = np.maximum(0.0, np.sqrt(v) - self.noise_radius)
-            level = np.where(v <= self.c_0, self.c_n, np.minimum(self.c_n, s * s - self._dmargin))
+            level = np.where(v <= self.v_inner, self.c_n, np.minimum(self.c_n, s * s - self._dmargin))
         with np.errstate(invalid="ignore"):
             rho = np.where(level >= 0, np.sqrt(np.maximum(level, 0)) - r, -1.0)
         a, b = cartpole_affine(Xs, self._params)

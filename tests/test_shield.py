@@ -136,10 +136,7 @@ def test_admissible_proposal_is_never_changed(disc, x, a, mode):
     ex, rec = f.filter(x, a)
     assert isinstance(rec, ShieldRecord) and rec.reason in REASONS
     assert ex in (0, 1) and rec.executed == ex and rec.proposed == a
-    mask = disc.admissible_mask(x[None], "invariance" if (mode == "decrease" and disc.V(x) <= disc.c_0)
-                                else mode)[0]
-    if mode == "decrease" and disc.V(x) <= disc.c_0:
-        mask = mask | disc.admissible_mask(x[None], "decrease")[0]
+    mask = disc.admissible_mask(x[None], mode)[0]
     inside = disc.in_safe_set(x[None])[0] and disc.arrays["cell_backup"][disc.grid.cell_index(x)] >= 0
     if inside and mask[a]:
         assert ex == a and not rec.intervened and not rec.backup_used and rec.reason == "admissible"
