@@ -399,7 +399,7 @@ class ShieldFilter:
         return int(self.artifact.nearest_action(self.artifact.linear_law(np.asarray(xs, float)))[0])
 
     def _filter_discrete(self, x, proposed):
-        if self._fast4 and type(x) is np.ndarray and x.shape == (4,):
+        if self._fast4 and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
             return self._filter_discrete4(x, proposed)
         return self._filter_discrete_general(x, proposed)
 

@@ -220,6 +220,9 @@ def test_pure_python_cell_index_equals_grid(disc):
         None,
         "garbage",
         np.zeros((2, 4)),
+        np.array(["a", "b", "c", "d"]),
+        np.array(["a", 1, 2, 3], dtype=object),
+        np.array([1j, 0, 0, 0]),
     ],
 )
 def test_nan_or_malformed_observation_uses_backup_without_raising(disc, obs):
