@@ -131,7 +131,6 @@ import numpy as np
 from shieldkit.safety.backends import map_chunks
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import (
-    PARAM_NAMES,
     _axis,
     _param_intervals,
     block_entry_bounds,
@@ -510,7 +509,7 @@ def _shift_reduce(arr, shape, radius, op, fill):
     out = np.full(a.shape, fill, dtype=a.dtype)
     for off in itertools.product(*[range(-r, r + 1) for r in radius]):
         dst, src = [], []
-        for o, n in zip(off, shape):
+        for o, n in zip(off, shape, strict=False):
             dst.append(slice(max(0, -o), n - max(0, o)))
             src.append(slice(max(0, o), n - max(0, -o)))
         dst, src = tuple(dst), tuple(src)
@@ -905,7 +904,8 @@ def _result(P, grid, noise, forces, out, info, timing, L_pi, abar_blocks, P_kind
 
 def _radius(grid, noise):
     # measured cells reachable from a true cell: |offset_k| <= ceil(δ_k / s_k)
-    return tuple(int(np.ceil(n / s - 1e-12)) if n > 0 else 0 for n, s in zip(noise, grid.spacing))
+    # (no epsilon shaving: one neighbour too many is only conservative)
+    return tuple(int(np.ceil(n / s)) if n > 0 else 0 for n, s in zip(noise, grid.spacing, strict=False))
 
 
 def resolve_transform(transform, P):

@@ -406,8 +406,8 @@ def test_acceleration_tables_equal_direct_evaluation(lqr):
     assert ctx.acc_tables is not None
     direct = dataclasses.replace(ctx, acc_tables=None)
     flat = np.arange(0, g.n_cells, 7)
-    for a, b in zip(C._true_chunk(ctx, flat), C._true_chunk(direct, flat)):
+    for a, b in zip(C._true_chunk(ctx, flat), C._true_chunk(direct, flat), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     job = (flat[:20], np.zeros(20, int), 2)
-    for a, b in zip(C._refine_chunk(ctx, job), C._refine_chunk(direct, job)):
+    for a, b in zip(C._refine_chunk(ctx, job), C._refine_chunk(direct, job), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)

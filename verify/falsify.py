@@ -72,7 +72,7 @@ def sample_ellipsoid(P, c, n, rng):
 
 def _sample_params(params, param_box, n, rng):
     pint = _param_intervals(params, param_box)
-    return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint)}
+    return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint, strict=False)}
 
 
 def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step_fn=None):
@@ -201,7 +201,7 @@ def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=No
             Zt[imp], ft[imp] = cand[imp], fc[imp]
             step_sz = max(0.01, step_sz * 0.97)
         for i in np.argsort(-ft)[:n_polish]:
-            obj = lambda v: -roll(np.clip(v, -1, 1)[None], k)[0][0]  # noqa: E731
+            obj = lambda v, k=k: -roll(np.clip(v, -1, 1)[None], k)[0][0]  # noqa: E731
             r = so.minimize(obj, Zt[i], method="Powell", bounds=[(-1, 1)] * dim,
                             options={"maxfev": 400 + 20 * dim, "xtol": 1e-3, "ftol": 1e-6})
             n_eval += int(r.nfev)
