@@ -30,7 +30,7 @@ def write_stage(out: Path, stage: str, meta: dict, arrays: dict[str, np.ndarray]
     """Write one step's results atomically (arrays first, then the JSON that names them)."""
     js, npz = _paths(out, stage)
     js.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}  # keeps 0-d arrays 0-d
     for k, v in arrays.items():
         if v.dtype.kind not in "biuf":
             raise ArtifactError(f"stage {stage}: array {k} has non-numeric dtype {v.dtype}")
