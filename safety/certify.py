@@ -1145,10 +1145,39 @@ def sampled_invariance_score(P, forces=(-10.0, 10.0), params: CartPoleParams = N
     return best
 
 
-def select_sampled_loop_lyapunov(A, B, q0=None, r0=None, n_iter: int = 60, seed: int = 0, step_size: float = 0.3,
-                                 forces=(-10.0, 10.0), params: CartPoleParams = NOMINAL, param_box=None, noise=None,
-                                 n_samples: int = 10_000, grid_cells: int | None = None, transform=None,
-                                 certify_kwargs=None) -> dict:
+@dataclass(frozen=True)
+class LyapunovSelection:
+    """Result of :func:`select_sampled_loop_lyapunov` (also readable as a mapping: sel["P"])."""
+
+    P: np.ndarray
+    K: np.ndarray
+    Q: np.ndarray
+    R: float
+    overshoot: float
+    frac: float
+    c_sampled: float
+    history: list
+    how: str
+    certificate: CertificateResult | None = None
+
+    @property
+    def record(self) -> dict:
+        """JSON-safe summary of how P was chosen."""
+        return {"Q": [float(q) for q in self.Q], "R": float(self.R), "sampled_overshoot": float(self.overshoot),
+                "sampled_frac": float(self.frac), "c_sampled": float(self.c_sampled),
+                "n_evaluated": len(self.history), "how": self.how}
+
+    def __getitem__(self, key):
+        if key == "record":
+            return self.history
+        return getattr(self, key)
+
+
+def select_sampled_loop_lyapunov(A=None, B=None, q0=None, r0=None, n_iter: int = 60, seed: int = 0,
+                                 step_size: float = 0.3, forces=(-10.0, 10.0), params: CartPoleParams = NOMINAL,
+                                 param_box=None, noise=None, n_samples: int = 10_000, grid_cells: int | None = None,
+                                 transform=None, certify_kwargs=None, budget: int | None = None
+                                 ) -> LyapunovSelection:
     """Outer (1+1) random search over LQR weights (log-space around q0, r0) for the sampled loop.
 
     Objective: minimize the sampled invariance overshoot (:func:`sampled_invariance_score`);
@@ -1158,7 +1187,13 @@ def select_sampled_loop_lyapunov(A, B, q0=None, r0=None, n_iter: int = 60, seed:
     Returns dict(P, K, Q, R, overshoot, frac, c_sampled, record).
     """
     from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
+    from shieldkit.synthesis.plant import linearize_upright
 
+    params = _params_of(params)
+    if A is None or B is None:
+        A, B = linearize_upright(params)
+    if budget is not None:
+        n_iter = int(budget)
     q0 = np.asarray(SAMPLED_LOOP_Q if q0 is None else q0, float)
     r0 = float(SAMPLED_LOOP_R if r0 is None else r0)
     rng = np.random.default_rng(seed)
@@ -1186,12 +1221,16 @@ def select_sampled_loop_lyapunov(A, B, q0=None, r0=None, n_iter: int = 60, seed:
         if k < best[0]:
             best = (k, cq, cr, d, s)
     _, lq, lr, des, sc = best
-    out = {"P": des.P, "K": des.K, "Q": np.exp(lq), "R": float(np.exp(lr)), "overshoot": sc[0], "frac": sc[1],
-           "c_sampled": sc[2] if sc[0] < 1 else 0.0, "record": record,
-           "how": "seeded (1+1) random search over log LQR weights, objective = sampled invariance overshoot "
-                  "of the greedy two-action loop with noise and parameter-box corners"}
+    cert = None
     if grid_cells is not None:
         grid = certification_grid(des.P, noise, cells=grid_cells, params=params, transform=transform)
-        out["certificate"] = certify_discrete(des.P, grid, forces=forces, plant=params, param_box=param_box,
-                                              noise=noise, transform=transform, **(certify_kwargs or {}))
-    return out
+        cert = certify_discrete(des.P, grid, forces=forces, plant=params, param_box=param_box,
+                                noise=noise, transform=transform, **(certify_kwargs or {}))
+    return LyapunovSelection(
+        P=des.P, K=des.K, Q=np.exp(lq), R=float(np.exp(lr)), overshoot=float(sc[0]), frac=float(sc[1]),
+        c_sampled=float(sc[2]) if sc[0] < 1 else 0.0, history=record,
+        how=("seeded (1+1) random search over log LQR weights around SAMPLED_LOOP_Q/R; objective = sampled "
+             "invariance overshoot of the greedy table under noise and parameter-box corners (necessary, not "
+             "sufficient: the grid certificate decides)"),
+        certificate=cert,
+    )

@@ -392,9 +392,10 @@ def test_sampled_loop_search_is_seeded():
     A, B = linearize_upright()
     kw = dict(n_iter=3, seed=1, param_box=MASS_BOX, noise=np.array([0, 0, 0.01, 0.01]), n_samples=2000)
     a = select_sampled_loop_lyapunov(A, B, **kw)
-    b = select_sampled_loop_lyapunov(A, B, **kw)
-    np.testing.assert_array_equal(a["P"], b["P"])
-    assert len(a["record"]) >= 1 and a["overshoot"] > 0
+    b = select_sampled_loop_lyapunov(budget=3, **{k: v for k, v in kw.items() if k != "n_iter"})
+    np.testing.assert_array_equal(a.P, b.P)
+    assert len(a.history) >= 1 and a.overshoot > 0 and a["P"] is a.P
+    assert set(a.record) >= {"Q", "R", "sampled_overshoot", "how"}
 
 
 def test_acceleration_tables_equal_direct_evaluation(lqr):

@@ -42,6 +42,12 @@ class FalsificationReport:
     def sound(self) -> bool:
         return self.n_exits == 0 and self.n_terminated == 0 and self.n_uncertified_lookups == 0
 
+    def summary(self) -> dict:
+        return {"n_starts": self.n_starts, "horizon": self.horizon, "n_exits": self.n_exits,
+                "n_terminated": self.n_terminated, "n_uncertified_lookups": self.n_uncertified_lookups,
+                "max_v_ratio": self.max_v_ratio, "sound": self.sound, "seconds": self.seconds,
+                "worst_start": [float(v) for v in self.worst_start], "worst_params": dict(self.worst_params)}
+
 
 def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
     if cert is not None:
@@ -50,7 +56,10 @@ def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
         c_n = cert.c_n if c_n is None else c_n
         cell_backup = cert.cell_backup if cell_backup is None else cell_backup
         forces = cert.forces if forces is None else forces
-        noise = cert.noise if noise is None else noise
+        if noise is None:
+            noise = getattr(cert, "noise", None)
+            if noise is None:
+                noise = getattr(cert, "noise_bound", None)  # an artifact (safety.artifact.Artifact)
     if grid is None or P is None or c_n is None or cell_backup is None:
         raise ConfigError("falsify: give a certificate or grid, P, c_n and cell_backup")
     if not c_n > 0:
@@ -58,6 +67,16 @@ def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
     forces = np.array([-10.0, 10.0]) if forces is None else np.asarray(forces, float)
     noise = np.zeros(np.shape(P)[0]) if noise is None else np.asarray(noise, float)
     return grid, np.asarray(P, float), float(c_n), np.asarray(cell_backup), forces, noise
+
+
+def _param_box_of(cert):
+    info = getattr(cert, "info", None)
+    if isinstance(info, dict) and info.get("param_box"):
+        return {k: tuple(v) for k, v in info["param_box"].items()}
+    man = getattr(cert, "manifest", None)
+    if man is not None and getattr(man, "uncertainty", None):
+        return {k: tuple(v) for k, v in man.uncertainty.items()}
+    return None
 
 
 def sample_ellipsoid(P, c, n, rng):
@@ -103,7 +122,7 @@ def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, 
     t0 = time.perf_counter()
     grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
     if param_box is None and cert is not None:
-        param_box = cert.info.get("param_box") or None
+        param_box = _param_box_of(cert)
     T = _transform_of(cert, transform)
     if step_fn is not None and terminal_fn is None:
         terminal_fn = lambda s: np.zeros(s.shape[0], bool)  # noqa: E731
@@ -133,6 +152,13 @@ def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, 
     )
 
 
+def falsify_artifact_backup(art, param_box=None, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
+                            **kw) -> FalsificationReport:
+    """:func:`falsify_backup` on a read artifact (``safety.artifact.read_artifact``); the parameter
+    box defaults to the manifest's uncertainty intervals."""
+    return falsify_backup(art, param_box=param_box, n_starts=n_starts, horizon=horizon, seed=seed, **kw)
+
+
 @dataclass(frozen=True)
 class AdversarialReport:
     worst_v_ratio: float
@@ -141,6 +167,12 @@ class AdversarialReport:
     worst_params: dict
     per_k: dict  # k -> worst V/c_n found
     n_evaluations: int
+
+    def summary(self) -> dict:
+        return {"worst_v_ratio": self.worst_v_ratio, "worst_k": self.worst_k,
+                "worst_start": [float(v) for v in self.worst_start], "worst_params": dict(self.worst_params),
+                "per_k": {str(k): v for k, v in self.per_k.items()}, "n_evaluations": self.n_evaluations,
+                "exceeds_level": bool(self.worst_v_ratio > 1.0)}
 
 
 def _transform_of(cert, transform):
@@ -174,7 +206,7 @@ def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=No
     """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring)."""
     grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
     if param_box is None and cert is not None:
-        param_box = cert.info.get("param_box") or None
+        param_box = _param_box_of(cert)
     pint = _param_intervals(params, param_box)
     T = _transform_of(cert, transform)
     roll = lambda Z, k: _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n, T, step_fn)  # noqa: E731
@@ -265,7 +297,7 @@ def check_plant_within_bounds(cert=None, *, states, forces, next_states, params:
     bounds" when the violating fraction exceeds ``max_fraction``.
     """
     if param_box is None and cert is not None:
-        param_box = cert.info.get("param_box") or None
+        param_box = _param_box_of(cert)
     x = np.atleast_2d(np.asarray(states, float))
     xn = np.atleast_2d(np.asarray(next_states, float))
     y, e = model_error_bound(x, forces, params, param_box, gp)
