@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from enum import Enum
+from enum import StrEnum
 from functools import wraps
 from pathlib import Path
 
@@ -30,7 +30,7 @@ err_console = Console(stderr=True)
 DEFAULT_CONFIG = Path("configs/cartpole.toml")
 
 
-class Stage(str, Enum):
+class Stage(StrEnum):
     lmi = "lmi"
     gp = "gp"
     certify = "certify"

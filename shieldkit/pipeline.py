@@ -236,7 +236,7 @@ def load_gp(out: Path):
 # --------------------------------------------------------------------------- step 3: certificate
 
 
-def certification_grid(cfg: RunConfig, P: np.ndarray):
+def certification_grid(cfg: RunConfig, P: np.ndarray, cells=None):
     """Grid box: the bounding box of the largest in-constraint ellipsoid, inflated by δ."""
     from shieldkit.safety.grid import Grid
 
@@ -245,39 +245,14 @@ def certification_grid(cfg: RunConfig, P: np.ndarray):
     half = np.sqrt(c_box * np.diag(np.linalg.inv(P)))
     noise = np.asarray(cfg.uncertainty.noise, float)
     # one spare cell of margin so the level search is never limited by the grid edge
-    cells = np.asarray(cfg.certify.cells)
+    cells = np.asarray(cfg.certify.cells if cells is None else cells)
     span = half + noise
     span = span * cells / np.maximum(cells - 2, 1)
     return Grid(lo=-span, hi=span, shape=cells), c_box
 
 
-def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
-    from shieldkit.safety.certify import certify_discrete
-
-    _, lmi_arrays = read_stage(out, "lmi")
-    P, K, how = choose_lyapunov(cfg, lmi_arrays)
-    band = load_gp(out)
-    params = plant_params(cfg)
-    grid, c_box = certification_grid(cfg, P)
-    cc = cfg.certify
-    with _step(console, f"grid certification ({grid.n_cells:,} cells x 2 actions)"):
-        t0 = time.perf_counter()
-        res = certify_discrete(
-            P,
-            grid,
-            forces=(-params.force_mag, params.force_mag),
-            plant=params,
-            param_box=param_box(cfg),
-            gp=band,
-            noise=np.asarray(cfg.uncertainty.noise, float),
-            refine=cc.refine,
-            backend=cc.backend,
-            n_workers=cc.workers,
-            ray_address=cc.ray_address,
-            chunk_size=cc.chunk_size,
-        )
-        elapsed = time.perf_counter() - t0
-    meta = {
+def _certificate_meta(res, how: dict, c_box: float, elapsed: float) -> dict:
+    return {
         "lyapunov": how,
         "c_box": c_box,
         "c_n": float(res.c_n),
@@ -285,52 +260,65 @@ def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
         "n_cells": int(res.n_cells),
         "n_inside": int(res.n_inside),
         "n_failing": int(res.n_failing),
-        "worst_margin": float(res.worst_margin),
+        "worst_margin": float(res.worst_margin) if np.isfinite(res.worst_margin) else None,
         "lipschitz": {k: float(v) for k, v in res.lipschitz.items() if np.ndim(v) == 0},
         "failures": [[list(map(float, s)), float(m)] for s, m in list(res.failures)[:10]],
         "time_s": elapsed,
     }
-    arrays = {**res.to_arrays(), "P": P, "K": np.atleast_2d(K)}
+
+
+def _certificate_arrays(res, P, K) -> dict:
+    arrays = {**res.to_arrays(), "P": np.asarray(P, float), "K": np.atleast_2d(np.asarray(K, float))}
+    arrays["cell_upper_next_v"] = np.asarray(res.upper_next_v, float)
     if "J_bar" in res.lipschitz:
         arrays["J_bar"] = np.asarray(res.lipschitz["J_bar"], float)
-    write_stage(out, "certify", meta, arrays)
-    return meta
+    return arrays
+
+
+def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
+    """Grid certificates: the discrete +/-10 N table backup and the continuous saturated law."""
+    from shieldkit.safety.certify import certify_discrete, certify_saturated_linear
+
+    lmi_meta, lmi_arrays = read_stage(out, "lmi")
+    P, K, how = choose_lyapunov(cfg, lmi_arrays)
+    band = load_gp(out)
+    params = plant_params(cfg)
+    noise = np.asarray(cfg.uncertainty.noise, float)
+    cc = cfg.certify
+    grid, c_box = certification_grid(cfg, P)
+    common = dict(plant=params, param_box=param_box(cfg), gp=band, noise=noise, backend=cc.backend,
+                  n_workers=cc.workers, ray_address=cc.ray_address, chunk_size=cc.chunk_size)
+    with _step(console, f"discrete certificate ({grid.n_cells:,} cells x 2 actions)"):
+        t0 = time.perf_counter()
+        res = certify_discrete(P, grid, forces=(-params.force_mag, params.force_mag),
+                               refine=cc.refine, **common)
+        meta = _certificate_meta(res, how, c_box, time.perf_counter() - t0)
+    write_stage(out, "certify", meta, _certificate_arrays(res, P, K))
+    metas = {"discrete": meta}
+    if cc.continuous:
+        if not lmi_meta["lmi"]["certified"]:
+            metas["continuous"] = {"skipped": "the LMI controller was not certified by the re-check"}
+        else:
+            Pc, Kc = lmi_arrays["P_lmi"], lmi_arrays["K_lmi"]
+            cgrid, cbox_c = certification_grid(cfg, Pc, cells=cc.continuous_cells)
+            with _step(console, f"continuous certificate ({cgrid.n_cells:,} cells, u = clip(K x))"):
+                t0 = time.perf_counter()
+                cres = certify_saturated_linear(Pc, Kc, params.force_mag, cgrid,
+                                                refine=cc.refine, **common)
+                cmeta = _certificate_meta(
+                    cres, {"source": "it2-lmi", "decay": cfg.lmi.decay, "u_max": params.force_mag},
+                    cbox_c, time.perf_counter() - t0)
+            write_stage(out, "certify_continuous", cmeta, _certificate_arrays(cres, Pc, Kc))
+            metas["continuous"] = cmeta
+    return metas
 
 
 # --------------------------------------------------------------------------- step 4: artifact
 
 
-def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> Path:
-    from shieldkit.safety.artifact import write_artifact
-
-    lmi_meta, lmi_arrays = read_stage(out, "lmi")
-    gp_meta, gp_arrays = read_stage(out, "gp")
-    cert_meta, cert_arrays = read_stage(out, "certify")
+def _common_fields(cfg: RunConfig, lmi_meta: dict, gp_meta: dict, cert_meta: dict) -> dict:
     params = plant_params(cfg)
-    if cert_meta["c_n"] <= 0:
-        raise CertificationError(
-            "the certified safe set is empty (c_n = 0): "
-            f"{cert_meta['n_failing']} needed cells fail, worst margin {cert_meta['worst_margin']:.3g}. "
-            "Try a finer grid (certify.cells), more refinement (certify.refine), a smaller "
-            "uncertainty or noise, or lyapunov.source = 'search'."
-        )
-    arrays = {
-        "P": cert_arrays["P"],
-        "K": cert_arrays["K"],
-        "noise_bound": np.asarray(cfg.uncertainty.noise, float),
-        **{k: v for k, v in cert_arrays.items() if k.startswith(("grid_", "cell_"))},
-        **({"J_bar": cert_arrays["J_bar"]} if "J_bar" in cert_arrays else {}),
-        **gp_arrays,
-    }
-    if lmi_meta["lmi"]["certified"]:
-        arrays.update(
-            G=lmi_arrays["G"],
-            ctrl_breakpoints=lmi_arrays["ctrl_breakpoints"],
-            ctrl_lower=lmi_arrays["ctrl_lower"],
-            ctrl_upper=lmi_arrays["ctrl_upper"],
-        )
-    fm = params.force_mag
-    fields = dict(
+    return dict(
         plant={"name": "cartpole", "parameters": params.as_dict()},
         uncertainty={k: list(v) for k, v in param_box(cfg).items()},
         ts_model={
@@ -342,14 +330,6 @@ def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> Path:
             "lmi_certified": lmi_meta["lmi"]["certified"],
             "model_residual": lmi_meta["lmi"]["model_residual"],
         },
-        backup={
-            "kind": "table",
-            "gain": "K",
-            "table": "cell_backup",
-            "action_map": {"0": -fm, "1": fm},
-            "design": cert_meta["lyapunov"],
-        },
-        action_space={"kind": "discrete", "n": 2},
         c_n=cert_meta["c_n"],
         c_0=cert_meta["c_0"],
         lipschitz=cert_meta["lipschitz"],
@@ -366,18 +346,63 @@ def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> Path:
             },
             "details": {"lmi": lmi_meta["lmi"], "lqr": lmi_meta["lqr"]},
         },
-        certificate={k: v for k, v in cert_meta.items() if k not in ("lyapunov",)},
+        certificate={k: v for k, v in cert_meta.items() if k != "lyapunov"},
     )
-    if lmi_meta["lmi"]["certified"]:
-        fields["controller"] = {
-            "premise_index": 2,
-            "gains": "G",
-            "breakpoints": "ctrl_breakpoints",
-            "lower": "ctrl_lower",
-            "upper": "ctrl_upper",
-        }
-    path = write_artifact(out, arrays, **fields)
-    return path
+
+
+def _empty_message(kind: str, meta: dict) -> str:
+    return (
+        f"the {kind} certificate is empty (c_n = 0): {meta['n_failing']:,} needed cells fail, "
+        f"worst margin {meta['worst_margin']}. Try a finer grid (certify.cells), more "
+        "refinement (certify.refine), a smaller uncertainty or noise, or lyapunov.source = 'search'."
+    )
+
+
+def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> dict[str, Path]:
+    """Write ``<out>/discrete`` and ``<out>/continuous``: one artifact per non-empty certificate."""
+    from shieldkit.safety.artifact import write_artifact
+
+    lmi_meta, lmi_arrays = read_stage(out, "lmi")
+    gp_meta, gp_arrays = read_stage(out, "gp")
+    params = plant_params(cfg)
+    fm = params.force_mag
+    noise = np.asarray(cfg.uncertainty.noise, float)
+    written: dict[str, Path] = {}
+    refused: dict[str, str] = {}
+
+    cert_meta, cert_arrays = read_stage(out, "certify")
+    if cert_meta["c_n"] > 0:
+        arrays = {"noise_bound": noise, **cert_arrays, **gp_arrays}
+        fields = _common_fields(cfg, lmi_meta, gp_meta, cert_meta)
+        fields.update(
+            backup={"kind": "table", "gain": "K", "table": "cell_backup",
+                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+            action_space={"kind": "discrete", "n": 2},
+        )
+        written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
+    else:
+        refused["discrete"] = _empty_message("discrete (+/-10 N table backup)", cert_meta)
+
+    if cfg.certify.continuous and (out / "stages" / "certify_continuous.json").is_file():
+        cmeta, carrays = read_stage(out, "certify_continuous")
+        if cmeta["c_n"] > 0:
+            arrays = {"noise_bound": noise, **carrays, **gp_arrays}
+            fields = _common_fields(cfg, lmi_meta, gp_meta, cmeta)
+            fields.update(
+                backup={"kind": "lqr", "gain": "K", "design": {
+                    **cmeta["lyapunov"], "law": "u = clip(K x, -u_max, u_max), K = IT2 gains at theta = 0"}},
+                action_space={"kind": "continuous", "low": [-fm], "high": [fm]},
+            )
+            written["continuous"] = write_artifact(out / "continuous", arrays, **fields)
+        else:
+            refused["continuous"] = _empty_message("continuous (saturated linear law)", cmeta)
+    for kind, msg in refused.items():
+        console.print(f"[yellow]no {kind} artifact:[/] {msg}")
+    if not written:
+        raise CertificationError("no artifact written: " + " ".join(refused.values()))
+    for kind, path in written.items():
+        console.print(f"[green]{kind} artifact written:[/] {path}")
+    return written
 
 
 # --------------------------------------------------------------------------- commands
@@ -396,11 +421,11 @@ def synthesize(cfg: RunConfig, out: Path, stage: str = "all", console: Console |
             meta = stage_gp(cfg, out, console)
             print_gp_summary(meta, console)
         elif s == "certify":
-            meta = stage_certify(cfg, out, console)
-            print_certificate_summary(meta, console)
+            metas = stage_certify(cfg, out, console)
+            for kind, meta in metas.items():
+                print_certificate_summary(kind, meta, console)
         elif s == "artifact":
-            path = stage_artifact(cfg, out, console)
-            console.print(f"[green]artifact written:[/] {path}")
+            stage_artifact(cfg, out, console)
         else:  # pragma: no cover - typer restricts the choices
             raise ConfigError(f"--stage: unknown step {s!r}")
     return out
@@ -440,8 +465,12 @@ def print_gp_summary(meta: dict, console: Console) -> None:
     )
 
 
-def print_certificate_summary(meta: dict, console: Console) -> None:
-    t = Table(title="Grid certificate (invariance of V <= c_n under the per-cell backup)",
+def print_certificate_summary(kind: str, meta: dict, console: Console) -> None:
+    if "skipped" in meta:
+        console.print(f"{kind} certificate skipped: {meta['skipped']}")
+        return
+    verdict = "[green]non-empty[/]" if meta["c_n"] > 0 else "[red]EMPTY[/]"
+    t = Table(title=f"{kind} grid certificate: invariance of V <= c_n under the backup ({verdict})",
               show_header=False)
     t.add_row("P from", json.dumps(meta["lyapunov"]))
     t.add_row("c_n / c_box", f"{meta['c_n']:.5g} / {meta['c_box']:.5g} "
@@ -449,7 +478,7 @@ def print_certificate_summary(meta: dict, console: Console) -> None:
     t.add_row("c_0 (decrease outside)", f"{meta['c_0']:.5g}")
     t.add_row("cells: total / needed / failing",
               f"{meta['n_cells']:,} / {meta['n_inside']:,} / {meta['n_failing']:,}")
-    t.add_row("worst margin (U* - c_n, needed cells)", f"{meta['worst_margin']:.4g}")
+    t.add_row("worst margin (U* - c_n, needed cells)", str(meta["worst_margin"]))
     t.add_row("time", f"{meta['time_s']:.1f} s")
     for k, v in meta["lipschitz"].items():
         t.add_row(f"  {k}", f"{v:.4g}")
@@ -494,38 +523,88 @@ def falsify_artifact(
     adversarial: bool = True,
     console: Console | None = None,
 ) -> dict:
+    """Try to break an artifact's certificate on the true plant (mismatch and noise in bounds)."""
     from shieldkit.safety.artifact import read_artifact
-    from shieldkit.verify.falsify import adversarial_search, falsify_artifact_backup
+    from shieldkit.verify import falsify as fz
 
     console = console or Console()
     art = read_artifact(path)
     box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()}
     if masspole is not None:
         box["masspole"] = tuple(masspole)
+    continuous = art.manifest.action_space.kind == "continuous"
     with _step(console, f"falsification: {n_starts:,} starts x {horizon} steps"):
-        rep = falsify_artifact_backup(art, param_box=box, n_starts=n_starts, horizon=horizon,
-                                      seed=seed)
+        if continuous:
+            rep = fz.falsify_saturated_linear_artifact(art, param_box=box, n_starts=n_starts,
+                                                       horizon=horizon, seed=seed)
+        else:
+            rep = fz.falsify_artifact_backup(art, param_box=box, n_starts=n_starts,
+                                             horizon=horizon, seed=seed)
     out = {"falsification": rep.summary()}
-    if adversarial:
+    if adversarial and not continuous:
         with _step(console, "adversarial worst-start search"):
-            adv = adversarial_search_artifact(art, box, seed, adversarial_search)
-        out["adversarial"] = adv
+            out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()
     console.print_json(json.dumps(out, default=float))
     return out
 
 
-def adversarial_search_artifact(art, box, seed, search_fn) -> dict:
-    rep = search_fn(art, param_box=box, seed=seed)
-    return rep.summary() if hasattr(rep, "summary") else dict(rep)
+def shield_demo(path: Path, episodes: int = 20, seed: int = 0, console: Console | None = None) -> dict:
+    """A random agent on the true plant variant, with and without the shield built from ``path``."""
+
+    from shieldkit.safety.artifact import read_artifact
+    from shieldkit.safety.variants import make_true_plant
+    from shieldkit.safety.wrapper import ShieldWrapper
+
+    console = console or Console()
+    art = read_artifact(path)
+    continuous = art.manifest.action_space.kind == "continuous"
+    variant = {"continuous": continuous, "masspole": list(art.manifest.uncertainty["masspole"]),
+               "noise": list(art.manifest.noise_bound), "noise_seed": seed}
+
+    def run(shielded: bool) -> dict:
+        env = make_true_plant(variant)
+        if shielded:
+            env = ShieldWrapper(env, art)
+        env.action_space.seed(seed)
+        lengths, terms = [], 0
+        for ep in range(episodes):
+            env.reset(seed=seed + ep)
+            steps, done = 0, False
+            while not done:
+                _, _, term, trunc, _ = env.step(env.action_space.sample())
+                steps += 1
+                done = term or trunc
+                terms += int(term)
+            lengths.append(steps)
+        rate = getattr(env, "intervention_rate", None)
+        env.close()
+        return {"episodes": episodes, "terminations": terms, "mean_length": float(np.mean(lengths)),
+                "intervention_rate": rate}
+
+    with _step(console, f"random agent, {episodes} episodes, with and without the shield"):
+        res = {"shielded": run(True), "unshielded": run(False), "variant": variant}
+    console.print_json(json.dumps(res, default=float))
+    return res
 
 
 def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
-    """``make run``: synthesize → certify → artifact → falsify, as far as the pipeline exists."""
+    """``make run``: synthesize -> certify -> artifacts -> falsify -> shielded random agent."""
     console = console or Console()
     t0 = time.perf_counter()
     synthesize(cfg, out, "all", console)
-    inspect_artifact(out, console)
-    result = falsify_artifact(out, n_starts=cfg.falsify.n_starts, horizon=cfg.falsify.horizon,
-                              seed=cfg.seed, console=console)
-    console.print(f"[bold]main job finished in {time.perf_counter() - t0:.1f} s[/]")
-    return {"artifact": str(out), **result, "version": __version__}
+    results: dict = {"version": __version__}
+    for kind in ("discrete", "continuous"):
+        path = Path(out) / kind
+        if not (path / "manifest.json").is_file():
+            continue
+        inspect_artifact(path, console)
+        results[kind] = {
+            "artifact": str(path),
+            **falsify_artifact(path, n_starts=cfg.falsify.n_starts, horizon=cfg.falsify.horizon,
+                               seed=cfg.seed, console=console),
+            "shield_demo": shield_demo(path, seed=cfg.seed, console=console),
+        }
+    (Path(out) / "run_summary.json").write_text(json.dumps(results, indent=2, default=float))
+    console.print(f"[bold]main job finished in {time.perf_counter() - t0:.1f} s[/]; "
+                  f"summary in {Path(out) / 'run_summary.json'}")
+    return results
