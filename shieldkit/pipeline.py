@@ -591,8 +591,13 @@ def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
     """``make run``: synthesize -> certify -> artifacts -> falsify -> shielded random agent."""
     console = console or Console()
     t0 = time.perf_counter()
-    synthesize(cfg, out, "all", console)
     results: dict = {"version": __version__}
+    try:
+        synthesize(cfg, out, "all", console)
+    except CertificationError as exc:
+        # An empty certificate is a measured result, not a crash: report it and stop here.
+        results["no_artifact"] = str(exc)
+        console.print("[bold yellow]no certified safe set: the online stages have nothing to run on[/]")
     for kind in ("discrete", "continuous"):
         path = Path(out) / kind
         if not (path / "manifest.json").is_file():

@@ -57,3 +57,17 @@ def test_stage_files_refuse_tampering(tmp_path):
     (tmp_path / "stages" / "gp.json").write_text(json.dumps(rec))
     with pytest.raises(ArtifactError, match="SHA-256"):
         read_stage(tmp_path, "gp")
+
+
+def test_synthesize_stage_lmi_certifies_and_writes_its_results(tmp_path):
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["synthesize", "--stage", "lmi", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "CERTIFIED" in res.output and "NOT certified" not in res.output
+    meta, arrays = read_stage(out, "lmi")
+    assert meta["lmi"]["certified"] is True
+    G = arrays["G"]
+    assert G.shape == (2, 1, 4)
+    # the gains push +x when the pole leans/falls toward +x
+    assert np.all(G[:, 0, 2] > 0) and np.all(G[:, 0, 3] > 0)
+    assert np.all(np.linalg.eigvalsh(arrays["P_lmi"]) > 0)
