@@ -436,28 +436,13 @@ class ShieldFilter:
                 return a, _new_record(
                     ShieldRecord, (a, a, False, False, _NAN if up is None else self.c_n - up[cell * self.k + a],
                                    "admissible"))
-            if bits:
-                ex = self._best_alternative(cell, bits, t1 - 1)
-                return ex, ShieldRecord(a, ex, True, False, self._margin(cell, ex), "alternative")
-            ex = t1 - 1
-            return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "backup")
+            return self._decide(cell, a, a, t1, False, None)
         (p00, p01, p02, p03), (p10, p11, p12, p13), (p20, p21, p22, p23), (p30, p31, p32, p33) = self._P
         v = (x0 * (p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3)
              + x1 * (p10 * x0 + p11 * x1 + p12 * x2 + p13 * x3)
              + x2 * (p20 * x0 + p21 * x1 + p22 * x2 + p23 * x3)
              + x3 * (p30 * x0 + p31 * x1 + p32 * x2 + p33 * x3))
-        t1 = code & 0x7F
-        if t1 == 0 or v > self.v_outside:
-            ex = t1 - 1 if t1 else self._linear_action((x0, x1, x2, x3))
-            return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
-        bits = self._bits[cell]
-        if a >= 0 and (bits >> a) & 1:
-            return a, ShieldRecord(a, a, False, False, self._margin(cell, a), "admissible")
-        if bits:
-            ex = self._best_alternative(cell, bits, t1 - 1)
-            return ex, ShieldRecord(a, ex, True, False, self._margin(cell, ex), "alternative")
-        ex = t1 - 1
-        return ex, ShieldRecord(a, ex, ex != a, True, self._margin(cell, ex), "backup")
+        return self._decide(cell, a, a, code & 0x7F, v > self.v_outside, (x0, x1, x2, x3))
 
     def _filter_discrete_general(self, x, proposed):
         a = _as_int_action(proposed, self.k)
@@ -469,17 +454,25 @@ class ShieldFilter:
             return ex, ShieldRecord(prop_rec, ex, ex != a, True, _NAN, "nan_observation")
         cell, v = self._cell_V(xs)
         t1 = self._table1[cell] if cell >= 0 else 0
-        if t1 == 0 or v > self.v_outside:
+        return self._decide(cell, a, prop_rec, t1, v > self.v_outside, xs)
+
+    def _decide(self, cell, a, prop, t1, outside, xs):
+        """Steps 2-5 of the discrete rule (docs/shield.md) once the cell and V are known.
+
+        ``t1`` is the cell's table action + 1 (0 = none); ``xs`` the state for the linear
+        fallback when the cell has no certified action.
+        """
+        if t1 == 0 or outside:
             ex = t1 - 1 if t1 else self._linear_action(xs)
-            return ex, ShieldRecord(prop_rec, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
+            return ex, ShieldRecord(prop, ex, ex != a, True, self._margin(cell, ex), "outside_certificate")
         bits = self._bits[cell]
         if a >= 0 and (bits >> a) & 1:
-            return a, ShieldRecord(prop_rec, a, False, False, self._margin(cell, a), "admissible")
+            return a, ShieldRecord(prop, a, False, False, self._margin(cell, a), "admissible")
         if bits:
             ex = self._best_alternative(cell, bits, t1 - 1)
-            return ex, ShieldRecord(prop_rec, ex, True, False, self._margin(cell, ex), "alternative")
+            return ex, ShieldRecord(prop, ex, True, False, self._margin(cell, ex), "alternative")
         ex = t1 - 1
-        return ex, ShieldRecord(prop_rec, ex, ex != a, True, self._margin(cell, ex), "backup")
+        return ex, ShieldRecord(prop, ex, ex != a, True, self._margin(cell, ex), "backup")
 
     def _margin(self, cell, a) -> float:
         if self._upper is None or cell < 0:
