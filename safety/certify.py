@@ -124,7 +124,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -172,6 +172,7 @@ class CertificateResult:
     c_cap: float = 0.0
     info: dict = field(default_factory=dict)
     transform: np.ndarray | None = None  # cells live in y = T x (None: state coordinates)
+    cell_radius: np.ndarray | None = None  # (cells,) continuous shield error radius (inf = not certified)
 
     def cell_of(self, states) -> np.ndarray:
         """Cell index of (…, 4) measured states (−1 outside the grid), honouring ``transform``."""
@@ -197,6 +198,8 @@ class CertificateResult:
         out.update(self.grid.to_arrays())
         if self.transform is not None:
             out["grid_transform"] = np.asarray(self.transform, float)
+        if self.cell_radius is not None:
+            out["cell_radius"] = np.asarray(self.cell_radius, np.float64)
         return out
 
     def summary(self) -> dict:
@@ -277,6 +280,7 @@ class _Ctx:
     Tinv: np.ndarray | None = None
     dE: np.ndarray | None = None  # (14, 7) global derivative bound of the Jacobian entries (lipschitz)
     acc_tables: dict | None = None  # refine factor -> (mid (nth, nthd, k, 4), half, e4 (nth, nthd, k, ns, 4))
+    noise_x: np.ndarray | None = None  # δ in state coordinates (saturated law: the input noise is K n)
 
 
 def _grid_of(ctx):
@@ -362,14 +366,18 @@ def _eval_cells(ctx, z, h, idx, actions, f=1, sub_idx=None):
     abar = ctx.abar[blk[:, 0], blk[:, 1]]  # (N, d, d)
     eta_x = np.einsum("nij,j->ni", abar, h)
     if ctx.kind == "saturated":
-        K = ctx.K
-        kz = z @ K
-        w = np.abs(K) @ (h + ctx.noise)
+        K = ctx.K  # state coordinates
+        Ky = K if ctx.T is None else K @ ctx.Tinv
+        nx = ctx.noise if ctx.noise_x is None else ctx.noise_x
+        kz = z @ Ky
+        w = np.abs(Ky) @ h + np.abs(K) @ nx
         uc = np.clip(kz, -ctx.u_max, ctx.u_max)
         du = np.maximum(uc - np.clip(kz - w, -ctx.u_max, ctx.u_max), np.clip(kz + w, -ctx.u_max, ctx.u_max) - uc)
         eta = eta_x + ctx.dinp[blk[:, 0], blk[:, 1]] * du[:, None]
         y, eps = _center_prediction(ctx, z, uc, blk, f, sub_idx)
         U_abs, D, vmin, vmax = cell_bounds(ctx.P, ctx.absP, z, h, y, eps, eta)
+        if ctx.dE is not None:
+            D = np.minimum(D, _increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta))
         req, U, dec = requirement(U_abs, D, vmin, vmax)
         return req[:, None], U[:, None], D[:, None], dec[:, None], vmin, vmax
     k = ctx.forces.size
@@ -467,6 +475,135 @@ def _increment_first_order(ctx, z, h, force, y, eps, eta, f=1, sub_idx=None):
     return D
 
 
+_DEBUG = None  # dict: per-branch term breakdown of _increment_saturated (diagnostics)
+
+
+def _box_quad_sup(M, h):
+    """Sound upper bound of sup_{|d| <= h} dᵀMd for symmetric M (…, d, d), h (d,): ≥ 0.
+
+    min of (i) Σ_i max(M_ii, 0) h_i² + Σ_{i≠j} |M_ij| h_i h_j and
+    (ii) max(λ_max(H M H), 0) · d with H = diag(h) (|e|² ≤ d for |e_i| ≤ 1); 0 when M ⪯ 0.
+    """
+    dd = M.shape[-1]
+    eye = np.eye(dd, dtype=bool)
+    Mt = np.where(eye, np.maximum(M, 0.0), np.abs(M))
+    b1 = np.einsum("...ij,i,j->...", Mt, h, h)
+    HMH = M * np.outer(h, h)
+    lam = np.linalg.eigvalsh(HMH)[..., -1]
+    b2 = np.maximum(lam, 0.0) * dd
+    return np.minimum(b1, b2)
+
+
+def _increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta):
+    """Exact closed-loop increment bound for u = clip(K m, ±u_max) (module docstring, item 4'').
+
+    With d = x − z, s = K d + K n, u_c = clip(K z): u − u_c = θ s for some θ ∈ [0, 1] (clip is
+    monotone and 1-Lipschitz; θ = 1 where the cell's input range cannot saturate, θ = 0 where
+    it is saturated on one side throughout).  f is affine in u, so with F0 = f(z, u_c) and
+    G = ∂f/∂x − I at (z, u_c):
+        f(x, u) = F0 + (I + G) d + θ b(z) s + ρ,
+        |ρ| ≤ ρ̄ = ½ hᵀH̄ h + |∂G/∂u| du h      (Hessian in (θ, θ̇) at fixed u; u–x cross term).
+    For fixed ρ, V(f) is convex in θ, so sup over θ ∈ [0, 1] is at θ ∈ {0, 1}: the branches
+    J_0 = I + G (saturated) and J_1 = I + G + bK with the noise input bKn (unsaturated, the
+    closed-loop Jacobian).  For each branch, exactly in d:
+        V(F0 + J d + βbKn + ρ) − V(z + d) = ΔV(z) + 2(JᵀPF0 − Pz)·d + dᵀ(JᵀPJ − P)d
+                                             + [noise terms] + [ρ terms],
+    the linear part bounded by |·|ᵀh and the quadratic part by :func:`_box_quad_sup` — the
+    stable closed loop makes it ≤ 0, which the term-by-term bound (item 4) cannot see.  All at
+    every parameter sample, with F0 ∈ ŷ ± ε, plus the parameter-sampling margins of G and b.
+    """
+    from shieldkit.safety.lipschitz import _eval_jac_entries
+
+    P, aP = ctx.P, ctx.absP
+    p = ctx.params
+    tau = p.tau
+    d = z.shape[1]
+    T = np.eye(d) if ctx.T is None else ctx.T
+    Ti = np.eye(d) if ctx.Tinv is None else ctx.Tinv
+    aT, aTi = np.abs(T), np.abs(Ti)
+    Kx = ctx.K
+    K = Kx @ Ti  # grid coordinates: u = K y
+    aK = np.abs(K)
+    nx = ctx.noise if ctx.noise_x is None else ctx.noise_x
+    xc = z @ Ti.T  # centers in state coordinates
+    hx = aTi @ h  # half widths of the cell's state-space bounding box
+    S = ctx.psamples
+    n, ns = z.shape[0], S.shape[0]
+    V7 = np.column_stack([
+        np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(uc, ns),
+        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
+    ])
+    e4 = _eval_jac_entries(tau, p.gravity, V7).reshape(n, ns, 4)
+    zz = np.broadcast_to(xc[:, None, :], (n, ns, 4))
+    kw = dict(masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    b = step(zz, np.broadcast_to(S[None, :, 3], (n, ns)), p, **kw) - step(zz, np.zeros((n, ns)), p, **kw)
+    b[..., 0] = 0.0
+    b[..., 2] = 0.0
+    J0 = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
+    J0[..., 0, 1] += tau
+    J0[..., 2, 3] += tau
+    J0[..., 1, 2], J0[..., 1, 3], J0[..., 3, 2], J0[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], 1 + e4[..., 3]
+    J0[..., 1, 1] = 1.0
+    if ctx.T is not None:
+        J0 = np.einsum("ij,nsjk,kl->nsil", T, J0, Ti)
+        b = b @ T.T
+    J1 = J0 + b[..., :, None] * K[None, None, None, :]
+    # parameter-sampling margins: |ΔG| <= Σ_j s_j/2 |dE/dp_j|, |Δb| likewise (rows 1, 3)
+    half = ctx.pspacing / 2
+    dEp = (ctx.dE[:4, 3:7] * half).sum(axis=1)
+    dG = np.zeros((4, 4))
+    dG[1, 2], dG[1, 3], dG[3, 2], dG[3, 3] = dEp
+    db = np.zeros(4)
+    db[1], db[3] = (ctx.dE[12:14, 3:7] * half).sum(axis=1)
+    dG = aT @ dG @ aTi
+    db = aT @ db
+    Py = y @ P
+    Pe = eps @ aP
+    aPy = np.abs(Py) + Pe  # bound of |P F0|
+    kd = float(np.abs(Kx) @ nx)  # |K n| <= |K| δ (state coordinates)
+    # remainder of f beyond the branch's affine model
+    dE = ctx.dE
+    H1 = np.zeros((4, 4))
+    H3 = np.zeros((4, 4))
+    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
+    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    rho = np.zeros(z.shape)
+    rho[:, 1] = 0.5 * (hx @ H1 @ hx) + (dE[0, 2] * hx[2] + dE[1, 2] * hx[3]) * du
+    rho[:, 3] = 0.5 * (hx @ H3 @ hx) + (dE[2, 2] * hx[2] + dE[3, 2] * hx[3]) * du
+    rho = rho @ aT.T  # grid coordinates: |T ρ_x| <= |T| |ρ_x|
+    base = _quad(P, y) - _quad(P, z) + 2 * np.sum(np.abs(Py) * eps, -1) + _quad(aP, eps)  # >= ΔV(z)
+    Pz = z @ P
+    outs = []
+    for beta, J in ((0, J0), (1, J1)):
+        dJ = dG if beta == 0 else dG + np.outer(db, aK)
+        aJ = np.abs(J) + dJ  # bound of |J| over the parameter box
+        # linear part 2(JᵀPF0 − Pz)·d
+        g = 2 * (np.einsum("nsji,nj->nsi", J, Py) - Pz[:, None, :])
+        lin = (np.einsum("nsi,i->ns", np.abs(g) + 2 * np.einsum("nsji,nj->nsi", aJ, Pe), h)
+               + (2 * (aPy @ dJ) @ h)[:, None])
+        # quadratic part dᵀ(JᵀPJ − P)d (+ parameter margin of J)
+        M = np.einsum("nsji,jk,nskl->nsil", J, P, J) - P
+        quad = _box_quad_sup(M, h)
+        Jh = np.abs(J) @ h + dJ @ h  # (n, s, 4) bound of |J d|
+        quad = quad + 2 * np.einsum("nsi,ij,j->ns", Jh, aP, dJ @ h) + _quad(aP, dJ @ h)
+        # ρ terms: 2(F0 + J d + βbKn)ᵀPρ + ρᵀPρ
+        nb = beta * (np.abs(b) + db) * kd  # bound of |b K n|
+        rr = 2 * np.einsum("nsi,ni->ns", aPy[:, None, :] + (Jh + nb) @ aP, rho) + _quad(aP, rho)[:, None]
+        tot = lin + quad + rr
+        if beta == 1:
+            bv = np.abs(np.einsum("nsi,ni->ns", b, Py)) + np.einsum("nsi,ni->ns", np.abs(b), Pe) + (aPy @ db)[:, None]
+            tot = tot + 2 * bv * kd + 2 * np.einsum("nsi,ij,nsj->ns", Jh, aP, nb) + _quad(aP, nb)
+        outs.append(tot.max(axis=1))
+        if _DEBUG is not None:
+            _DEBUG[beta] = dict(lin=lin.max(1), quad=quad.max(1), rr=rr.max(1), tot=tot.max(1), base=base)
+    wu = aK @ (h + ctx.noise)
+    um = ctx.u_max
+    unsat = (np.abs(kz) + wu) <= um
+    fullsat = (kz - wu >= um) | (kz + wu <= -um)
+    inc = np.where(unsat, outs[1], np.where(fullsat, outs[0], np.maximum(outs[0], outs[1])))
+    return base + inc
+
+
 def _true_chunk(ctx, flat):
     g = _grid_of(ctx)
     idx = g.unravel(flat)
@@ -477,7 +614,8 @@ def _true_chunk(ctx, flat):
 
 
 def _refine_chunk(ctx, job):
-    flat, act, kf = job
+    flat, act, kf = job[:3]
+    c_cap = job[3] if len(job) > 3 else np.inf  # sub-cells with V_min > c_cap hold no state of V(c_cap)
     g = _grid_of(ctx)
     d = g.dim
     idx = g.unravel(flat)
@@ -493,7 +631,9 @@ def _refine_chunk(ctx, job):
     acts = None if act is None else np.repeat(act, S)
     req, U, D, dec, vmin, vmax = _eval_cells(ctx, zs.reshape(-1, d), hs, idx_s, acts, kf, sub_idx)
     n = flat.size
-    return req[:, 0].reshape(n, S).max(1), dec[:, 0].reshape(n, S).all(1)
+    out = np.where(vmin[:, None] > c_cap, 0.0, req)
+    dec = dec | (vmin[:, None] > c_cap)
+    return out[:, 0].reshape(n, S).max(1), dec[:, 0].reshape(n, S).all(1)
 
 
 # --------------------------------------------------------------------------- neighbour filters
@@ -792,7 +932,10 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
     n_ref_evals = 0
     for level in range(1, refine + 1):
         kf = 2**level
-        cand = (vmin_t[:, None] <= c_cap) & (req > c_n)
+        # saturated law: refine only the cells that block the cap level (the inner cells whose
+        # requirement is already <= c_cap cannot block it); a heuristic for speed, sound either way
+        thr = max(c_n, c_cap) if (ctx.kind == "saturated" and np.isfinite(c_cap)) else c_n
+        cand = (vmin_t[:, None] <= c_cap) & (req > thr)
         if action_sets is not None:
             # only actions the policy may take somewhere next to the cell matter
             near = _shift_reduce(action_sets, grid.shape, radius, np.logical_or, False)
@@ -804,6 +947,7 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
         ti, ai = ti[order], ai[order]
         per = max(1, chunk_size // (kf**grid.dim))
         jobs = [(ti[s : s + per], None if ctx.kind == "saturated" else ai[s : s + per], kf)
+                + ((c_cap,) if ctx.kind == "saturated" else ())
                 for s in range(0, ti.size, per)]
         res = map_chunks(_refine_chunk, ctx, jobs, backend, n_workers, ray_address)
         r_new = np.concatenate([r[0] for r in res])
@@ -929,8 +1073,8 @@ def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
         raise ConfigError(f"grid: the cart-pole certificate needs a 4-D grid, got {grid.dim}-D")
     S, sp, _ = _param_samples(params, param_box, n_param)
     if T is not None:
-        if kind != "cartpole":
-            raise ConfigError("transform: only supported for the discrete-action certificate")
+        if kind not in ("cartpole", "saturated"):
+            raise ConfigError("transform: only supported for the cart-pole certificates")
         Tinv = np.linalg.inv(T)
         c, hw = (grid.lo + grid.hi) / 2, (grid.hi - grid.lo) / 2
         rng_x = [(Tinv[k] @ c - np.abs(Tinv[k]) @ hw - noise[k], Tinv[k] @ c + np.abs(Tinv[k]) @ hw + noise[k])
@@ -938,7 +1082,14 @@ def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
         nb = 24
         te = np.linspace(*rng_x[0], nb + 1)
         de = np.linspace(*rng_x[1], nb + 1)
-        ab_x, dpar, _, dE = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety, edges=(te, de))
+        if kind == "saturated":
+            ab_x, dpar, dinp_x, dE = _cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box,
+                                                      safety=safety, continuous=True, edges=(te, de))
+            dinp = (np.abs(T) @ dinp_x.max(axis=(0, 1)))[None, None]
+        else:
+            ab_x, dpar, _, dE = _cartpole_blocks(grid, noise, forces, params, param_box, safety=safety,
+                                                 edges=(te, de))
+            dinp = None
         ab_x = ab_x.max(axis=(0, 1))
         abar = (np.abs(T) @ ab_x @ np.abs(Tinv))[None, None]
         dpar = dpar.max(axis=(0, 1))[None, None]
@@ -946,7 +1097,8 @@ def _cartpole_ctx(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
         Py = (Py + Py.T) / 2
         ctx = _Ctx(kind=kind, P=Py, absP=np.abs(Py), forces=np.asarray(forces, float), lo=grid.lo, hi=grid.hi,
                    shape=grid.shape, noise=np.abs(T) @ noise, params=params, psamples=S, pspacing=sp, abar=abar,
-                   dpar=dpar, dinp=None, gp=gp, gp_tables=None, T=T, Tinv=Tinv, dE=dE)
+                   dpar=dpar, dinp=dinp, gp=gp, gp_tables=None, T=T, Tinv=Tinv, dE=dE,
+                   K=None if K is None else np.asarray(K, float).ravel(), u_max=float(u_max), noise_x=noise)
         ctx_abar_x = ab_x
         return ctx, params, ctx_abar_x
     if kind == "saturated":
@@ -1041,27 +1193,118 @@ def certify_saturated_linear(
     P, K, u_max: float, grid: Grid, plant=CartPoleParams, param_box=None, gp=None, noise=None, c_max=None,
     refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None, chunk_size: int = 65_536,
     require_nonempty: bool = False, n_param: int = 5, state_bounds=None, max_refine: int = 200_000,
+    transform=None, safety: float = 2.0, radius: bool = True,
 ) -> CertificateResult:
     """Continuous-force variant: invariance of V(c_n) under u = clip(K m, ±u_max), m the measured state.
 
-    The result has one action column (index 0 = the saturated linear law).
+    The result has one action column (index 0 = the saturated linear law).  ``transform``
+    ("cholesky" recommended, or a matrix T) states the grid in y = T x (build it with
+    ``certification_grid(P, noise, cells, transform="cholesky")``).  ``radius``: also compute
+    the per-cell error radius of the continuous shield (``cell_radius``, docs/artifact.md).
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
     noise = _noise(noise, 4)
     if not u_max > 0:
         raise ConfigError(f"u_max: must be positive, got {u_max}")
+    T = resolve_transform(transform, P)
     ctx, params, abar_x = _cartpole_ctx(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine,
-                                        kind="saturated", K=K, u_max=u_max)
+                                        kind="saturated", K=K, u_max=u_max, safety=safety, T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(P, grid, noise), np.inf if c_max is None else float(c_max))
+    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise),
+                np.inf if c_max is None else float(c_max))
     radius = (0,) * 4
     out, info, _ = _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address, chunk_size, c_cap,
                                       require_nonempty, max_refine=max_refine, timing=timing)
     info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
-    return _result(P, grid, noise, (0.0,), out, info, timing, float(np.linalg.norm(np.asarray(K, float), 2)),
-                   abar_x, P_kind="saturated-linear")
+    res = _result(P, grid, noise, (0.0,), out, info, timing, float(np.linalg.norm(np.asarray(K, float), 2)),
+                  abar_x, P_kind="saturated-linear", T=T)
+    if radius:
+        t3 = time.perf_counter()
+        rad, rinfo = _continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety, chunk_size)
+        timing["radius_s"] = time.perf_counter() - t3
+        res = replace(res, cell_radius=rad, info={**res.info, **rinfo})
+    return res
+
+
+def _radius_raw(grid, flat, Ti, S, params, u_max, e_const, aPx):
+    """r = √(eᵀ|P|e) per cell, e = e_const + max over samples, u = ±u_max of |f(x_c, u; p) − f_nom(x_c, u)|."""
+    xc = grid.centers(flat) @ Ti.T
+    n, ns = xc.shape[0], S.shape[0]
+    xx = np.broadcast_to(xc[:, None, :], (n, ns, 4))
+    kw = dict(masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    err = np.zeros((n, 4))
+    for u in (-u_max, u_max):
+        ft = step(xx, u * np.broadcast_to(S[None, :, 3], (n, ns)), params, **kw)
+        fn = step(xc, np.full(n, u), params)
+        err = np.maximum(err, np.abs(ft - fn[:, None, :]).max(axis=1))
+    e = e_const + err
+    return np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e))
+
+
+def _continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety, chunk_size):
+    """Per-cell error radius of the continuous shield (docs/artifact.md) and the backup check.
+
+    For a measured x̂ in the cell (state-space bounding box: center x_c, half widths h_x), the
+    true state x = x̂ − n (|n| ≤ δ), any parameter p in the box and any u ∈ [−u_max, u_max]:
+        f(x, u; p) − f_nom(x̂, u) = [f(x, u; p) − f(x̂, u; p)] + [f(x̂, u; p) − f_nom(x̂, u)],
+    the first bounded by (I + Ā) δ (Ā: |∂f/∂x − I| over all blocks, forces, parameters), the second
+    by its value at the cell center (parameter samples, u = ±u_max — it is affine in u), the
+    parameter-sampling margin Σ_j s_j/2 |∂f/∂p_j| and its variation over the cell, ≤ 2 Ā_var h_x
+    (the constant entries of the Jacobian cancel).  e = sum of the three, r = √(eᵀ|P|e).
+
+    The radius is kept finite only on cells where the certified backup u_b = clip(K x̂) is
+    provably admissible for the shield, (‖f_nom(x̂, u_b)‖_P + r)² ≤ c_n for every x̂ of the cell
+    with V(x̂) ≤ (√c_n + max_{|e|≤δ}‖e‖_P)² (the shield's inside test), bounded with the nominal,
+    noise-free saturated certificate bounds of that cell; elsewhere r = inf (the shield then uses
+    the backup, which the invariance certificate covers for every measurement within δ).
+    """
+    grid = res.grid
+    n_cells = grid.n_cells
+    info = {}
+    rad = np.full(n_cells, np.inf)
+    if gp is not None:
+        info["cell_radius_note"] = "not computed with a GP band (the band is not affine in u); all inf"
+        return rad, info
+    if not res.c_n > 0:
+        return rad, info
+    P = res.P
+    aPx = np.abs(P)
+    T = ctx.T
+    Ti = np.eye(4) if T is None else ctx.Tinv
+    delta = ctx.noise if ctx.noise_x is None else ctx.noise_x
+    abx = np.asarray(res.lipschitz["J_bar"], float) - np.eye(4)  # global |∂f/∂x − I| bound (state coords)
+    avar = abx.copy()
+    avar[0, 1] = avar[2, 3] = 0.0
+    dpar = ctx.dpar.max(axis=(0, 1))  # (4, 4) |∂f/∂p| bound over all blocks
+    pmargin = (dpar * (ctx.pspacing / 2)[None, :]).sum(-1)
+    hx = np.abs(Ti) @ grid.half_widths
+    S = ctx.psamples
+    e_noise = (np.eye(4) + abx) @ delta
+    e_var = 2 * avar @ hx
+    nr = float(np.sqrt(max(0.0, max((np.array(sg) * delta) @ P @ (np.array(sg) * delta)
+                                    for sg in itertools.product((-1, 1), repeat=4)))))
+    v_out = (np.sqrt(res.c_n) + nr) ** 2
+    # nominal, noise-free context for the backup check (same grid / coordinates)
+    nctx, _, _ = _cartpole_ctx(P, grid, (0.0,), params, None, None, np.zeros(4), n_param, 0, kind="saturated",
+                               K=K, u_max=u_max, safety=safety, T=T)
+    n_adm = 0
+    n_rel = 0
+    for flat in grid.chunks(max(1, chunk_size // 4)):
+        r = _radius_raw(grid, flat, Ti, S, params, u_max, e_noise + pmargin + e_var, aPx)
+        # backup admissibility on cell ∩ {V <= v_out}
+        req, U, D, dec, vmin, vmax = _true_chunk(nctx, flat)
+        U_abs = U[:, 0]  # min(U_abs, V_max + D)
+        unom = np.minimum(U_abs, np.minimum(vmax, v_out) + D[:, 0])
+        rel = vmin <= v_out
+        ok = rel & (np.sqrt(np.maximum(unom, 0.0)) + r <= np.sqrt(res.c_n))
+        rad[flat] = np.where(ok, r, np.inf)
+        n_adm += int(ok.sum())
+        n_rel += int(rel.sum())
+    info.update({"radius_cells_finite": n_adm, "radius_cells_relevant": n_rel,
+                 "radius_noise_P": nr, "radius_min": float(rad[np.isfinite(rad)].min()) if n_adm else float("inf")})
+    return rad, info
 
 
 def certify_generic(
@@ -1095,6 +1338,75 @@ def certify_generic(
 
 
 # --------------------------------------------------------------------------- P for the sampled loop
+
+
+def noise_invariant_lyapunov(K, noise, u_max: float = 10.0, params: CartPoleParams = NOMINAL, param_box=None,
+                             lams=(0.96, 0.97, 0.975, 0.98, 0.985, 0.99), theta_range=0.21, theta_dot_range=1.5,
+                             bounds=None, solver: str = "CLARABEL") -> dict:
+    """P for the sampled continuous loop u = clip(K(x + n)): a discrete-time invariant-ellipsoid LMI.
+
+    The continuous-time IT2 LMI's P is not one-step invariant under the measurement noise
+    (the noise enters as the input disturbance w = K n, |w| ≤ |K|δ, and its effect is O(√c)
+    per step against an O(dt·decay·c) decrease).  For the fixed gain K this solves, for each
+    λ in ``lams``, the S-procedure LMI (linear in P, ν, μ)
+        [JᵀPJ − λP, JᵀPb; bᵀPJ, bᵀPb − ν] ⪯ 0,   λ + ν w̄² ≤ 1 − μ,   max μ,
+    over the closed-loop Euler Jacobians J = ∂f/∂x + bK of the cart-pole sampled on
+    θ ∈ ±theta_range, θ̇ ∈ ±theta_dot_range, u ∈ [−u_max, u_max], the parameter-box corners,
+    with the ellipsoid xᵀPx ≤ 1 inside ``bounds`` (default |x| ≤ 2.4, |θ| ≤ 0.2) and
+    |Kx| ≤ u_max − w̄ (no saturation).  Then V(x⁺) ≤ 1 − μ on the boundary for every Jacobian
+    sample (a design step, not a proof: the grid certificate decides).  Returns
+    dict(P, mu, lam, wbar).  Raises ConfigError if no λ is feasible.
+    """
+    import cvxpy as cp
+
+    K = np.asarray(K, float).ravel()
+    noise = _noise(noise, 4)
+    params = _params_of(params)
+    wbar = float(np.abs(K) @ noise)
+    if not wbar > 0:
+        wbar = 1e-9
+    pint = _param_intervals(params, param_box)
+    corners = list(itertools.product(*[np.unique(r) for r in pint]))
+    ths = np.linspace(-theta_range, theta_range, 9)
+    thds = np.linspace(-theta_dot_range, theta_dot_range, 5)
+    us = np.linspace(-u_max, u_max, 5)
+    Js, bs = [], []
+    eye = np.eye(4) * 1e-6
+    for th, thd, u, (mp, ln, mc, gn) in itertools.product(ths, thds, us, corners):
+        x = np.array([0.0, 0.0, th, thd])
+        kw = dict(masspole=mp, length=ln, masscart=mc)
+        J = ((step(x + eye, np.full(4, u * gn), params, **kw) - step(x - eye, np.full(4, u * gn), params, **kw))
+             / 2e-6).T
+        b = step(x, (u + 1.0) * gn, params, **kw) - step(x, u * gn, params, **kw)
+        Js.append(J + np.outer(b, K))
+        bs.append(b)
+    cons_b = bounds if bounds is not None else ((np.eye(4)[0], 2.4), (np.eye(4)[2], 0.2))
+    best = None
+    for lam in lams:
+        P = cp.Variable((4, 4), symmetric=True)
+        nu = cp.Variable(nonneg=True)
+        mu = cp.Variable()
+        cons = [P >> 1e-6 * np.eye(4), lam + nu * wbar**2 <= 1 - mu]
+        for J, b in zip(Js, bs, strict=True):
+            Jb = np.column_stack([J, b])
+            M = cp.bmat([[lam * P, np.zeros((4, 1))], [np.zeros((1, 4)), cp.reshape(nu, (1, 1), order="C")]])
+            cons.append(Jb.T @ P @ Jb - M << 0)
+        for c, bnd in (*cons_b, (K, u_max - wbar)):
+            cons.append(cp.bmat([[P, np.asarray(c, float)[:, None]], [np.asarray(c, float)[None, :],
+                                                                       np.array([[bnd**2]])]]) >> 0)
+        prob = cp.Problem(cp.Maximize(mu), cons)
+        try:
+            prob.solve(solver=solver)
+        except Exception:  # noqa: BLE001 - a failed λ is skipped
+            continue
+        if prob.status == "optimal" and mu.value is not None and mu.value > 0:
+            if best is None or mu.value > best["mu"]:
+                Pv = (P.value + P.value.T) / 2
+                best = {"P": Pv, "mu": float(mu.value), "lam": float(lam), "wbar": wbar}
+    if best is None:
+        raise ConfigError("noise_invariant_lyapunov: no λ gives a feasible invariant ellipsoid for this K and δ")
+    return best
+
 
 
 def sampled_invariance_score(P, forces=(-10.0, 10.0), params: CartPoleParams = NOMINAL, param_box=None,

@@ -412,3 +412,84 @@ def test_acceleration_tables_equal_direct_evaluation(lqr):
     job = (flat[:20], np.zeros(20, int), 2)
     for a, b in zip(C._refine_chunk(ctx, job), C._refine_chunk(direct, job), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- continuous (saturated linear) law
+
+# K: IT2 LMI gain (decay 1.0) at z = 0; P: noise-invariant ellipsoid for that K (noise_invariant_lyapunov, λ = 0.975)
+SAT_K = np.array([8.413225572858284, 13.053983898707433, 85.15402988695314, 14.817872552210197])
+SAT_P = np.array([
+    [5.927022028202897, 5.451495441765524, 15.850202654144296, 4.29767027710186],
+    [5.451495441765524, 8.42485418448966, 21.324320712016075, 6.777204722736149],
+    [15.850202654144296, 21.324320712016075, 107.47911467638619, 18.77076478847103],
+    [4.29767027710186, 6.777204722736149, 18.77076478847103, 6.337456461547867],
+])
+SAT_NOISE = np.array([0.0, 0.0, 0.01, 0.01])
+
+
+@pytest.mark.parametrize("transform", [None, "cholesky"])
+def test_saturated_increment_bound_is_sound_sampled(transform):
+    """Sampled: V(f(x, clip(K(x + n)))) − V(x) <= the cell's increment bound D, for random states in
+    the cell, masses in the box and noise within δ (both branches: saturated and unsaturated cells)."""
+    rng = np.random.default_rng(3)
+    g = certification_grid(SAT_P, SAT_NOISE, cells=10, c_max=1.3, transform=transform)
+    T = C.resolve_transform(transform, SAT_P)
+    ctx, _, _ = C._cartpole_ctx(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
+                                K=SAT_K, u_max=10.0, T=T)
+    cells = rng.choice(g.n_cells, 300, replace=False)
+    z, h = g.centers(cells), g.half_widths
+    req, U, D, dec, vmin, vmax = C._eval_cells(ctx, z, h, g.unravel(cells), None, 1, None)
+    Ti = np.eye(4) if T is None else np.linalg.inv(T)
+    n_s = 400
+    y = z[:, None, :] + rng.uniform(-1, 1, (cells.size, n_s, 4)) * h
+    x = y @ Ti.T
+    nz = rng.uniform(-1, 1, x.shape) * SAT_NOISE
+    nz[..., 2:] = np.where(rng.random(x.shape[:2] + (2,)) < 0.5, np.sign(nz[..., 2:]) * SAT_NOISE[2:], nz[..., 2:])
+    mp = rng.uniform(0.08, 0.12, x.shape[:2])
+    u = np.clip((x + nz) @ SAT_K, -10, 10)
+    xn = step(x, u, NOMINAL, masspole=mp)
+    inc = C._quad(SAT_P, xn) - C._quad(SAT_P, x)
+    assert np.all(inc.max(axis=1) <= D[:, 0] + 1e-12)
+    vn = C._quad(SAT_P, xn)
+    assert np.all(vn.max(axis=1) <= U[:, 0] + 1e-12)
+
+
+def test_continuous_radius_is_sound_sampled():
+    """‖f(x̂ − n, u; p) − f_nom(x̂, u)‖_P <= r for random x̂ in the cell, |n| <= δ, p in the box, |u| <= 10."""
+    rng = np.random.default_rng(4)
+    g = certification_grid(SAT_P, SAT_NOISE, cells=8, transform="cholesky")
+    T = C.resolve_transform("cholesky", SAT_P)
+    Ti = np.linalg.inv(T)
+    ctx, params, abx = C._cartpole_ctx(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
+                                       K=SAT_K, u_max=10.0, T=T)
+    avar = abx.copy()
+    avar[0, 1] = avar[2, 3] = 0.0
+    pm = (ctx.dpar.max(axis=(0, 1)) * (ctx.pspacing / 2)[None, :]).sum(-1)
+    e_const = (np.eye(4) + abx) @ SAT_NOISE + pm + 2 * avar @ (np.abs(Ti) @ g.half_widths)
+    cells = rng.choice(g.n_cells, 200, replace=False)
+    r = C._radius_raw(g, cells, Ti, ctx.psamples, params, 10.0, e_const, np.abs(SAT_P))
+    n_s = 300
+    yh = g.centers(cells)[:, None, :] + rng.uniform(-1, 1, (cells.size, n_s, 4)) * g.half_widths
+    xh = yh @ Ti.T
+    n = np.sign(rng.uniform(-1, 1, xh.shape)) * SAT_NOISE
+    u = rng.uniform(-10, 10, xh.shape[:2])
+    mp = rng.uniform(0.08, 0.12, xh.shape[:2])
+    err = step(xh - n, u, NOMINAL, masspole=mp) - step(xh, u, NOMINAL)
+    assert np.all(np.sqrt(C._quad(SAT_P, err)).max(axis=1) <= r)
+    assert np.all(r >= np.sqrt(SAT_NOISE @ SAT_P @ SAT_NOISE) * 0.99)
+
+
+def test_saturated_result_has_cell_radius_array(lqr):
+    g = certification_grid(lqr.P, None, cells=6)
+    r = certify_saturated_linear(lqr.P, lqr.K, 10.0, g, param_box=MASS_BOX, refine=0, n_workers=1)
+    a = r.to_arrays()
+    assert a["cell_radius"].shape == (g.n_cells,) and a["cell_radius"].dtype == np.float64
+    assert np.all(a["cell_radius"] >= 0)
+    if r.empty:
+        assert np.all(np.isinf(a["cell_radius"]))
+
+
+def test_noise_invariant_lyapunov_reproduces_sat_p():
+    res = C.noise_invariant_lyapunov(SAT_K, SAT_NOISE, param_box=MASS_BOX, lams=(0.975,))
+    assert res["mu"] > 0.01
+    np.testing.assert_allclose(res["P"], SAT_P, rtol=1e-5, atol=1e-6)

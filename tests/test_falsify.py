@@ -93,3 +93,25 @@ def test_plant_bound_check_within_and_outside():
 def test_falsify_refuses_empty_certificate(cert):
     with pytest.raises(ConfigError, match="empty"):
         falsify_backup(dataclasses.replace(cert, c_n=0.0), step_fn=_true_step)
+
+
+def test_falsify_saturated_linear_counts_exits_and_passes_a_stable_loop():
+    from shieldkit.verify.falsify import falsify_saturated_linear
+
+    K = np.array([8.413225572858284, 13.053983898707433, 85.15402988695314, 14.817872552210197])
+    P = np.array([
+        [5.927022028202897, 5.451495441765524, 15.850202654144296, 4.29767027710186],
+        [5.451495441765524, 8.42485418448966, 21.324320712016075, 6.777204722736149],
+        [15.850202654144296, 21.324320712016075, 107.47911467638619, 18.77076478847103],
+        [4.29767027710186, 6.777204722736149, 18.77076478847103, 6.337456461547867],
+    ])
+    noise = np.array([0.0, 0.0, 0.01, 0.01])
+    box = {"masspole": (0.08, 0.12)}
+    ok = falsify_saturated_linear(P=P, c_n=1.0, K=K, noise=noise, param_box=box, n_starts=300, horizon=60,
+                                  noise_mode="worst", start="shell")
+    assert ok.n_exits == 0 and ok.n_terminated == 0 and ok.sound
+    # the same loop with the gain sign flipped is unstable: the falsifier must catch it
+    bad = falsify_saturated_linear(P=P, c_n=1.0, K=-K, noise=noise, param_box=box, n_starts=200, horizon=60)
+    assert bad.n_exits > 0 and not bad.sound
+    with pytest.raises(ConfigError):
+        falsify_saturated_linear(P=P, c_n=1.0, K=K, noise_mode="nope")

@@ -8,6 +8,8 @@
 * :func:`adversarial_search` maximizes V(x_k)/c_n over starts in V(c_n),
   parameters in the box and noise sequences in ±δ (batch random search, then a
   vectorized hill climb, then scipy Powell polishing on the best candidates).
+* :func:`falsify_saturated_linear` does the Monte Carlo run for the continuous-force backup
+  u = clip(K m, ±u_max) (uniform or greedy worst-vertex noise).
 * :func:`check_plant_within_bounds` tests whether a plant's transitions lie in
   the model-error bound the certificate was built on (parameter box or GP
   band): a certificate used on a plant outside its stated bounds is detected.
@@ -157,6 +159,83 @@ def falsify_artifact_backup(art, param_box=None, n_starts: int = 10_000, horizon
     """:func:`falsify_backup` on a read artifact (``safety.artifact.read_artifact``); the parameter
     box defaults to the manifest's uncertainty intervals."""
     return falsify_backup(art, param_box=param_box, n_starts=n_starts, horizon=horizon, seed=seed, **kw)
+
+
+def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: float = 10.0,
+                              params: CartPoleParams = NOMINAL, param_box=None, noise=None, n_starts: int = 10_000,
+                              horizon: int = 500, seed: int = 0, noise_mode: str = "uniform",
+                              start: str = "uniform") -> FalsificationReport:
+    """Monte Carlo falsification of the continuous backup u = clip(K m, ±u_max), m = x + n.
+
+    Starts uniform in V(c_n) (``start="shell"``: on its boundary), true parameters drawn per
+    start from the box, noise per step uniform in ±δ (``noise_mode="uniform"``) or a greedy
+    adversary (``"worst"``: of the 2^k vertices of the δ box on the noisy coordinates, the one
+    that maximizes the true V(x⁺)).  Counts exits from V(c_n) and Gymnasium terminations;
+    ``extra`` holds the saturated-step fraction.  ``cert`` (a saturated-linear
+    :class:`CertificateResult`) supplies P, c_n and δ; K must be given (the law certified).
+    """
+    import itertools
+    import time
+
+    t0 = time.perf_counter()
+    if cert is not None:
+        P = cert.P if P is None else P
+        c_n = cert.c_n if c_n is None else c_n
+        noise = cert.noise if noise is None else noise
+        if param_box is None:
+            param_box = _param_box_of(cert)
+    if P is None or c_n is None or K is None:
+        raise ConfigError("falsify_saturated_linear: need P, c_n (or cert) and K")
+    if noise_mode not in ("uniform", "worst"):
+        raise ConfigError(f"noise_mode: expected 'uniform' or 'worst', got {noise_mode!r}")
+    P = np.asarray(P, float)
+    K = np.asarray(K, float).ravel()
+    noise = np.zeros(4) if noise is None else np.asarray(noise, float)
+    if not c_n > 0:
+        raise ConfigError("falsify_saturated_linear: empty certificate (c_n = 0)")
+    rng = np.random.default_rng(seed)
+    x = sample_ellipsoid(P, c_n, n_starts, rng)
+    if start == "shell":
+        x *= np.sqrt(c_n / np.maximum(np.einsum("ni,ij,nj->n", x, P, x), 1e-300))[:, None]
+    x0 = x.copy()
+    pv = _sample_params(params, param_box, n_starts, rng)
+    kw = dict(masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
+    nz = np.flatnonzero(noise > 0)
+    verts = np.array(list(itertools.product((-1.0, 1.0), repeat=nz.size))) if nz.size else np.zeros((1, 0))
+    exited = np.zeros(n_starts, bool)
+    term = np.zeros(n_starts, bool)
+    n_sat = 0
+    vmax = np.einsum("ni,ij,nj->n", x, P, x)
+    for _ in range(horizon):
+        if noise_mode == "uniform":
+            nt = rng.uniform(-1, 1, x.shape) * noise
+            u = np.clip((x + nt) @ K, -u_max, u_max)
+            n_sat += int((np.abs((x + nt) @ K) > u_max).sum())
+            x = step(x, u * pv["force_gain"], params, **kw)
+        else:
+            best, bv = None, np.full(n_starts, -np.inf)
+            for vt in verts:
+                nt = np.zeros(4)
+                nt[nz] = vt * noise[nz]
+                u = np.clip((x + nt) @ K, -u_max, u_max)
+                xn = step(x, u * pv["force_gain"], params, **kw)
+                v = np.einsum("ni,ij,nj->n", xn, P, xn)
+                sel = v > bv
+                best = xn if best is None else np.where(sel[:, None], xn, best)
+                bv = np.maximum(bv, v)
+            x = best
+        v = np.einsum("ni,ij,nj->n", x, P, x)
+        vmax = np.maximum(vmax, v)
+        exited |= v > c_n
+        term |= is_terminal(x, params)
+    i = int(np.argmax(vmax))
+    return FalsificationReport(
+        n_starts=n_starts, horizon=horizon, n_exits=int(exited.sum()), n_terminated=int(term.sum()),
+        n_uncertified_lookups=0, max_v_ratio=float(vmax.max() / c_n), worst_start=x0[i],
+        worst_params={k: float(v[i]) for k, v in pv.items()}, seconds=time.perf_counter() - t0,
+        extra={"noise_mode": noise_mode, "start": start,
+               "saturated_step_fraction": n_sat / float(n_starts * horizon) if noise_mode == "uniform" else None},
+    )
 
 
 @dataclass(frozen=True)
