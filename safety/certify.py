@@ -930,11 +930,10 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
     levels = [c_n]
     refined = np.zeros(req.shape, bool)
     n_ref_evals = 0
-    for level in range(1, refine + 1):
-        kf = 2**level
-        # saturated law: refine only the cells that block the cap level (the inner cells whose
-        # requirement is already <= c_cap cannot block it); a heuristic for speed, sound either way
-        thr = max(c_n, c_cap) if (ctx.kind == "saturated" and np.isfinite(c_cap)) else c_n
+    sat = ctx.kind == "saturated" and np.isfinite(c_cap)
+
+    def refine_round(kf, thr, c_n):
+        nonlocal lv, n_ref_evals
         cand = (vmin_t[:, None] <= c_cap) & (req > thr)
         if action_sets is not None:
             # only actions the policy may take somewhere next to the cell matter
@@ -942,7 +941,7 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
             cand &= near
         ti, ai = np.nonzero(cand)
         if ti.size == 0:
-            break
+            return c_n, False
         order = np.argsort(vmin_t[ti], kind="stable")[:max_refine]
         ti, ai = ti[order], ai[order]
         per = max(1, chunk_size // (kf**grid.dim))
@@ -957,11 +956,27 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
         req[ti, ai] = np.minimum(req[ti, ai], r_new)
         dec[ti, ai] |= d_new
         refined[ti[better], ai[better]] = True
-        # the refined requirement also bounds the next V (see _finish)
-        U[ti, ai] = np.where(better, np.minimum(U[ti, ai], np.maximum(r_new, 0.0)), U[ti, ai])
+        # the refined requirement bounds the next V where it is positive; a sub-cell with req 0
+        # does not increase V (next V <= its V_max <= the parent's V_max): so max(r_new, V_max)
+        U[ti, ai] = np.where(better, np.minimum(U[ti, ai], np.maximum(r_new, vmax_t[ti])), U[ti, ai])
         lv = _Level(grid.shape, radius, vmin_t, req, action_sets)
-        c_n = lv.search(c_cap)
-        levels.append(c_n)
+        return lv.search(c_cap), True
+
+    # saturated law: first refine only the cells that block the cap level (inner cells whose
+    # requirement is already <= c_cap cannot block it) — fast; if the cap stays infeasible, retry
+    # with lower targets.  A choice of which cells to refine: sound either way.
+    targets = [c_cap] + ([f * c_cap for f in (0.95, 0.9, 0.8, 0.65, 0.5, 0.3)] if sat else [])
+    for ct in targets:
+        if sat and c_n >= ct:
+            break
+        for level in range(1, refine + 1):
+            thr = max(c_n, ct) if sat else c_n
+            c_n, did = refine_round(2**level, thr, c_n)
+            if not did:
+                break
+            levels.append(c_n)
+        if not sat:
+            break
     timing["level_refine_s"] = time.perf_counter() - t1
 
     if require_nonempty and not c_n > 0:
