@@ -932,9 +932,11 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
     n_ref_evals = 0
     sat = ctx.kind == "saturated" and np.isfinite(c_cap)
 
-    def refine_round(kf, thr, c_n):
+    def refine_round(kf, thr, c_n, cap):
+        # cap: sub-cells with V_min > cap are dropped (they hold no state of V(cap)), so every
+        # requirement refined here is valid for levels <= cap only; the search is capped at it
         nonlocal lv, n_ref_evals
-        cand = (vmin_t[:, None] <= c_cap) & (req > thr)
+        cand = (vmin_t[:, None] <= cap) & (req > thr)
         if action_sets is not None:
             # only actions the policy may take somewhere next to the cell matter
             near = _shift_reduce(action_sets, grid.shape, radius, np.logical_or, False)
@@ -946,7 +948,7 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
         ti, ai = ti[order], ai[order]
         per = max(1, chunk_size // (kf**grid.dim))
         jobs = [(ti[s : s + per], None if ctx.kind == "saturated" else ai[s : s + per], kf)
-                + ((c_cap,) if ctx.kind == "saturated" else ())
+                + ((cap,) if ctx.kind == "saturated" else ())
                 for s in range(0, ti.size, per)]
         res = map_chunks(_refine_chunk, ctx, jobs, backend, n_workers, ray_address)
         r_new = np.concatenate([r[0] for r in res])
@@ -960,18 +962,20 @@ def _run_certification(ctx, grid, radius, refine, backend, n_workers, ray_addres
         # does not increase V (next V <= its V_max <= the parent's V_max): so max(r_new, V_max)
         U[ti, ai] = np.where(better, np.minimum(U[ti, ai], np.maximum(r_new, vmax_t[ti])), U[ti, ai])
         lv = _Level(grid.shape, radius, vmin_t, req, action_sets)
-        return lv.search(c_cap), True
+        return lv.search(cap), True
 
     # saturated law: first refine only the cells that block the cap level (inner cells whose
     # requirement is already <= c_cap cannot block it) — fast; if the cap stays infeasible, retry
-    # with lower targets.  A choice of which cells to refine: sound either way.
-    targets = [c_cap] + ([f * c_cap for f in (0.95, 0.9, 0.8, 0.65, 0.5, 0.3)] if sat else [])
+    # with descending targets ct, dropping sub-cells outside V(ct) and searching levels <= ct
+    # (targets descend, so every requirement stays valid for every later, lower cap).
+    fr = (0.97, 0.94, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5, 0.35, 0.2)
+    targets = [c_cap] + ([f * c_cap for f in fr] if sat else [])
     for ct in targets:
         if sat and c_n >= ct:
             break
         for level in range(1, refine + 1):
             thr = max(c_n, ct) if sat else c_n
-            c_n, did = refine_round(2**level, thr, c_n)
+            c_n, did = refine_round(2**level, thr, c_n, ct if sat else c_cap)
             if not did:
                 break
             levels.append(c_n)
