@@ -108,6 +108,24 @@ one "action"; the input on true cell C is within du of u_c = clip(Kz) with
 du from clip(Kz ± |K|(h + δ)) (clip is monotone, the measurement is within
 h + δ of z), so ē = Ā h + B̄_u du, with B̄_u a sound bound of |∂f/∂u|; the
 measurement noise enters only through the input, no neighbour search needed.
+4''. Exact closed-loop increment bound (:func:`_increment_saturated`, used as min(D, D'')).
+   f is affine in u and u − u_c = θ(K d + K n) with θ ∈ [0, 1] (θ = 1 on cells that
+   cannot saturate, 0 on cells saturated on one side throughout).  For fixed remainder,
+   V(f) is convex in θ, so the sup is over the two branches J_0 = I + G (saturated)
+   and J_1 = I + G + bK (the closed-loop Jacobian) with the noise input bKn.  Per
+   branch, exactly in d: ΔV(z) + 2(JᵀPF0 − Pz)·d + dᵀ(JᵀPJ − P)d + noise and remainder
+   terms; the quadratic part is bounded by :func:`_box_quad_sup` (≤ 0 when the stable
+   closed loop makes JᵀPJ − P ⪯ 0), which the term-by-term bound of item 4 cannot see.
+   Transform T ("cholesky") is supported (Jacobians mapped to y = T x).
+   Refinement of this law first targets the cap level, then descending targets ct,
+   dropping sub-cells outside V(ct) (no state of V(ct) lies there) and capping the
+   level search at ct.
+   ``cell_radius`` (continuous shield, docs/artifact.md) is :func:`_continuous_radius`;
+   it is finite only where the backup clip(K x̂) is provably admissible under it.
+   The quadratic V of the continuous-time IT2 LMI is not one-step invariant under the
+   measurement noise (the noise enters as the input disturbance K n: an O(√c) term per
+   step against an O(dt·decay·c) decrease); :func:`noise_invariant_lyapunov` designs P
+   for the fixed gain K with the noise as a bounded input disturbance.
 
 **Computation.**  Per-cell work is chunked (``chunk_size`` cells × actions at a
 time; the parameter-sample axis multiplies the temporary size) and mapped over
