@@ -133,7 +133,7 @@ class CertifyConfig(_Section):
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
-    continuous_cells: tuple[int, int, int, int] = (24, 24, 24, 24)
+    continuous_cells: tuple[int, int, int, int] = (16, 16, 16, 16)
     backend: Literal["local", "ray"] = "local"
     workers: int = Field(2, ge=1)
     ray_address: str | None = None

@@ -275,9 +275,45 @@ def _certificate_arrays(res, P, K) -> dict:
     return arrays
 
 
+def _certify_continuous(cfg: RunConfig, out: Path, lmi_meta: dict, lmi_arrays: dict, common: dict,
+                        console: Console) -> dict:
+    """Continuous-force variant: u = clip(K x̂, ±F) with K the re-checked IT2 gain at θ = 0.
+
+    The continuous-time LMI's P is not one-step invariant under measurement noise (the
+    noise acts as an input disturbance K n), so P is re-designed for the sampled loop with
+    the same K by a discrete-time invariant-ellipsoid LMI; only the grid certificate decides.
+    The model error is the robust worst case over the parameter box (no GP band here).
+    """
+    from shieldkit.safety.certify import certification_grid as cert_grid
+    from shieldkit.safety.certify import certify_saturated_linear, noise_invariant_lyapunov
+
+    if not lmi_meta["lmi"]["certified"]:
+        return {"skipped": "the LMI controller was not certified by the re-check"}
+    cc = cfg.certify
+    params = common["plant"]
+    noise = common["noise"]
+    K = np.asarray(lmi_arrays["K_lmi"], float).ravel()
+    with _step(console, "P for the sampled continuous loop (invariant-ellipsoid LMI)"):
+        des = noise_invariant_lyapunov(K, noise, u_max=params.force_mag, params=params,
+                                       param_box=common["param_box"])
+    P = des["P"]
+    grid = cert_grid(P, noise, cells=cc.continuous_cells, params=params, transform="cholesky")
+    kw = {**common, "gp": None}
+    with _step(console, f"continuous certificate ({grid.n_cells:,} cells, u = clip(K x))"):
+        t0 = time.perf_counter()
+        res = certify_saturated_linear(P, K, params.force_mag, grid, refine=max(cc.refine, 2),
+                                       transform="cholesky", **kw)
+        how = {"source": "noise-invariant-lmi", "K": "IT2 LMI gains at theta = 0",
+               "lmi_decay": cfg.lmi.decay, "lam": float(des["lam"]), "mu": float(des["mu"]),
+               "u_max": params.force_mag, "model_error": "robust over the parameter box"}
+        meta = _certificate_meta(res, how, float(res.c_cap), time.perf_counter() - t0)
+    write_stage(out, "certify_continuous", meta, _certificate_arrays(res, P, K))
+    return meta
+
+
 def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
     """Grid certificates: the discrete +/-10 N table backup and the continuous saturated law."""
-    from shieldkit.safety.certify import certify_discrete, certify_saturated_linear
+    from shieldkit.safety.certify import certify_discrete
 
     lmi_meta, lmi_arrays = read_stage(out, "lmi")
     P, K, how = choose_lyapunov(cfg, lmi_arrays)
@@ -296,20 +332,7 @@ def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
     write_stage(out, "certify", meta, _certificate_arrays(res, P, K))
     metas = {"discrete": meta}
     if cc.continuous:
-        if not lmi_meta["lmi"]["certified"]:
-            metas["continuous"] = {"skipped": "the LMI controller was not certified by the re-check"}
-        else:
-            Pc, Kc = lmi_arrays["P_lmi"], lmi_arrays["K_lmi"]
-            cgrid, cbox_c = certification_grid(cfg, Pc, cells=cc.continuous_cells)
-            with _step(console, f"continuous certificate ({cgrid.n_cells:,} cells, u = clip(K x))"):
-                t0 = time.perf_counter()
-                cres = certify_saturated_linear(Pc, Kc, params.force_mag, cgrid,
-                                                refine=cc.refine, **common)
-                cmeta = _certificate_meta(
-                    cres, {"source": "it2-lmi", "decay": cfg.lmi.decay, "u_max": params.force_mag},
-                    cbox_c, time.perf_counter() - t0)
-            write_stage(out, "certify_continuous", cmeta, _certificate_arrays(cres, Pc, Kc))
-            metas["continuous"] = cmeta
+        metas["continuous"] = _certify_continuous(cfg, out, lmi_meta, lmi_arrays, common, console)
     return metas
 
 
@@ -386,8 +409,10 @@ def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> dict[str, Pat
     if cfg.certify.continuous and (out / "stages" / "certify_continuous.json").is_file():
         cmeta, carrays = read_stage(out, "certify_continuous")
         if cmeta["c_n"] > 0:
-            arrays = {"noise_bound": noise, **carrays, **gp_arrays}
-            fields = _common_fields(cfg, lmi_meta, gp_meta, cmeta)
+            # this certificate covers the model error by the robust parameter-box worst case,
+            # so the GP band is not part of its contract
+            arrays = {"noise_bound": noise, **carrays}
+            fields = _common_fields(cfg, lmi_meta, {}, cmeta)
             fields.update(
                 backup={"kind": "lqr", "gain": "K", "design": {
                     **cmeta["lyapunov"], "law": "u = clip(K x, -u_max, u_max), K = IT2 gains at theta = 0"}},
@@ -535,8 +560,10 @@ def falsify_artifact(
     continuous = art.manifest.action_space.kind == "continuous"
     with _step(console, f"falsification: {n_starts:,} starts x {horizon} steps"):
         if continuous:
-            rep = fz.falsify_saturated_linear_artifact(art, param_box=box, n_starts=n_starts,
-                                                       horizon=horizon, seed=seed)
+            rep = fz.falsify_saturated_linear(
+                P=art.P, c_n=art.c_n, K=art.K, u_max=float(art.high[0]), param_box=box,
+                noise=art.noise_bound, n_starts=n_starts, horizon=horizon, seed=seed,
+                noise_mode="worst")
         else:
             rep = fz.falsify_artifact_backup(art, param_box=box, n_starts=n_starts,
                                              horizon=horizon, seed=seed)

@@ -1,0 +1,52 @@
+"""End to end: the offline pipeline writes a certified continuous-force artifact, and the
+shield built from it alone keeps a random agent alive on the true plant (mismatch + noise)."""
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from shieldkit.config import parse_config
+from shieldkit.pipeline import falsify_artifact, shield_demo, synthesize
+from shieldkit.safety.artifact import read_artifact
+from shieldkit.stages import read_stage
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    # GP off and a coarse discrete grid keep this test short; the continuous grid is the default
+    cfg = parse_config({"gp": {"enabled": False}, "certify": {"cells": [10, 10, 10, 10], "refine": 0}})
+    synthesize(cfg, out, "all", Console(quiet=True))
+    return out
+
+
+def test_discrete_certificate_is_reported_and_no_empty_artifact_is_written(run_dir):
+    meta, _ = read_stage(run_dir, "certify")
+    assert meta["c_n"] >= 0 and meta["n_cells"] == 10**4
+    if meta["c_n"] == 0:
+        assert not (run_dir / "discrete").exists()
+
+
+def test_continuous_artifact_is_certified_non_empty_and_readable(run_dir):
+    art = read_artifact(run_dir / "continuous")
+    assert art.manifest.action_space.kind == "continuous"
+    assert art.c_n > 0
+    assert art.manifest.uncertainty["masspole"] == (0.08, 0.12)
+    assert np.allclose(art.noise_bound, [0, 0, 0.01, 0.01])
+    # the certified set lies inside the termination box
+    half = np.sqrt(art.c_n * np.diag(np.linalg.inv(art.P)))
+    assert half[0] <= 2.4 and half[2] <= 0.2095
+
+
+def test_falsification_finds_no_exit_from_the_certified_set(run_dir):
+    rep = falsify_artifact(run_dir / "continuous", n_starts=2000, horizon=200, adversarial=False,
+                           console=Console(quiet=True))["falsification"]
+    assert rep["n_exits"] == 0 and rep["n_terminated"] == 0
+    assert rep["max_v_ratio"] <= 1.0
+
+
+def test_shield_keeps_a_random_agent_alive_and_the_bare_agent_falls(run_dir):
+    res = shield_demo(run_dir / "continuous", episodes=10, console=Console(quiet=True))
+    assert res["shielded"]["terminations"] == 0
+    assert res["shielded"]["mean_length"] == 500
+    assert res["unshielded"]["terminations"] == 10  # so the test cannot pass vacuously
