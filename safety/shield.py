@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from shieldkit.safety.artifact import Artifact, _bits_name, read_artifact
+from shieldkit.synthesis import plant
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
 REASONS = (
@@ -181,41 +182,26 @@ def project_qp(u_hat, a, B, P, rho, low, high, solver: str = "CLARABEL"):
 
 
 def _cartpole_affine_one(xs, prm):
-    """Nominal Euler step of CartPole at state ``xs`` as ``a + b u`` (pure Python)."""
+    """Nominal Euler step of CartPole at state ``xs`` as ``a + b u`` (pure Python floats).
+
+    The accelerations are affine in the force, so two evaluations of the plant's own
+    formula (at u = 0 and u = 1) give ``a`` and ``b`` exactly up to rounding.
+    """
     g, mc, mp, ln, tau = prm
     x, xd, th, thd = xs
-    c = math.cos(th)
-    s = math.sin(th)
-    M = mp + mc
-    pml = mp * ln
-    den = ln * (4.0 / 3.0 - mp * c * c / M)
-    t0 = pml * thd * thd * s / M
-    tha0 = (g * s - c * t0) / den
-    thau = -c / (M * den)
-    xa0 = t0 - pml * tha0 * c / M
-    xau = 1.0 / M - pml * thau * c / M
+    xa0, tha0 = plant.accelerations(th, thd, 0.0, g, mc, mp, ln, lib=math)
+    xa1, tha1 = plant.accelerations(th, thd, 1.0, g, mc, mp, ln, lib=math)
     a = (x + tau * xd, xd + tau * xa0, th + tau * thd, thd + tau * tha0)
-    b = (0.0, tau * xau, 0.0, tau * thau)
+    b = (0.0, tau * (xa1 - xa0), 0.0, tau * (tha1 - tha0))
     return a, b
 
 
 def cartpole_affine(X, params: dict) -> tuple[np.ndarray, np.ndarray]:
     """Batch ``(a, b)`` with ``plant.step(X, u) = a + b u`` at nominal ``params``: (N,4), (N,4)."""
     X = np.atleast_2d(np.asarray(X, float))
-    g, mc, mp, ln, tau = (params[k] for k in ("gravity", "masscart", "masspole", "length", "tau"))
-    th, thd = X[:, 2], X[:, 3]
-    c, s = np.cos(th), np.sin(th)
-    M = mp + mc
-    pml = mp * ln
-    den = ln * (4.0 / 3.0 - mp * c * c / M)
-    t0 = pml * thd * thd * s / M
-    tha0 = (g * s - c * t0) / den
-    thau = -c / (M * den)
-    xa0 = t0 - pml * tha0 * c / M
-    xau = 1.0 / M - pml * thau * c / M
-    a = np.stack([X[:, 0] + tau * X[:, 1], X[:, 1] + tau * xa0, X[:, 2] + tau * X[:, 3], X[:, 3] + tau * tha0], -1)
-    z = np.zeros_like(th)
-    b = np.stack([z, tau * xau, z, tau * thau], -1)
+    prm = plant.CartPoleParams(**{k: params[k] for k in ("gravity", "masscart", "masspole", "length", "tau")})
+    a = plant.step(X, np.zeros(len(X)), prm)
+    b = plant.step(X, np.ones(len(X)), prm) - a
     return a, b
 
 
