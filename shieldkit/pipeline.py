@@ -555,7 +555,14 @@ def falsify_artifact(
     console = console or Console()
     art = read_artifact(path)
     box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()}
+    within = True
     if masspole is not None:
+        lo, hi = art.manifest.uncertainty.get("masspole", (np.nan, np.nan))
+        within = bool(lo <= masspole[0] <= masspole[1] <= hi)
+        if not within:
+            console.print(f"[bold red]the plant under test (pole mass {tuple(masspole)}) is outside "
+                          f"the certified bounds [{lo}, {hi}]: the certificate does not apply, "
+                          "and no exit found below proves anything[/]")
         box["masspole"] = tuple(masspole)
     continuous = art.manifest.action_space.kind == "continuous"
     with _step(console, f"falsification: {n_starts:,} starts x {horizon} steps"):
@@ -567,7 +574,7 @@ def falsify_artifact(
         else:
             rep = fz.falsify_artifact_backup(art, param_box=box, n_starts=n_starts,
                                              horizon=horizon, seed=seed)
-    out = {"falsification": rep.summary()}
+    out = {"falsification": rep.summary(), "plant_within_certified_bounds": within}
     if adversarial and not continuous:
         with _step(console, "adversarial worst-start search"):
             out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()

@@ -50,3 +50,13 @@ def test_shield_keeps_a_random_agent_alive_and_the_bare_agent_falls(run_dir):
     assert res["shielded"]["terminations"] == 0
     assert res["shielded"]["mean_length"] == 500
     assert res["unshielded"]["terminations"] == 10  # so the test cannot pass vacuously
+
+
+def test_falsify_says_when_the_plant_is_outside_the_certified_bounds(run_dir):
+    quiet = Console(quiet=True)
+    inside = falsify_artifact(run_dir / "continuous", n_starts=200, horizon=20, masspole=(0.09, 0.11),
+                              adversarial=False, console=quiet)
+    outside = falsify_artifact(run_dir / "continuous", n_starts=200, horizon=20, masspole=(0.3, 0.3),
+                               adversarial=False, console=quiet)
+    assert inside["plant_within_certified_bounds"] is True
+    assert outside["plant_within_certified_bounds"] is False
