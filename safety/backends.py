@@ -5,7 +5,7 @@
 results are identical across backends (every chunk is computed by the same pure
 numpy function; only the place it runs changes).
 
-* ``"local"``: ``concurrent.futures.ProcessPoolExecutor`` (spawn context) with the
+* ``"local"``: ``concurrent.futures.ProcessPoolExecutor`` (fork context on Linux) with the
   context shipped once per worker through the pool initializer; ``n_workers=1``
   runs in-process without a pool.
 * ``"ray"``: plain ``ray.remote`` tasks, the context stored once with ``ray.put``.
@@ -27,11 +27,22 @@ BACKENDS = ("local", "ray")
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 _WORKER_CTX = None
+# fork starts a worker in milliseconds where spawn re-imports numpy, casadi and scipy
+# (about a second each, as long as the work itself at 10^6 cells); spawn elsewhere
+_START_METHOD = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
 
 
 def _init_worker(ctx):
     global _WORKER_CTX
     _WORKER_CTX = ctx
+    # a forked worker inherits the parent's BLAS thread pool: cap it so that
+    # n_workers processes do not oversubscribe the cores
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # pragma: no cover - threadpoolctl ships with scikit-learn
+        pass
 
 
 def _run_in_worker(fn, chunk):
@@ -53,7 +64,7 @@ def map_chunks(fn, ctx, chunks, backend: str = "local", n_workers: int = 2, ray_
         os.environ.update({k: "1" for k in _THREAD_VARS})
         try:
             with ProcessPoolExecutor(
-                max_workers=n_workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(ctx,)
+                max_workers=n_workers, mp_context=mp.get_context(_START_METHOD), initializer=_init_worker, initargs=(ctx,)
             ) as ex:
                 return list(ex.map(_run_in_worker, [fn] * len(chunks), chunks))
         finally:
