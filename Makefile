@@ -26,5 +26,9 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench.run_all
 
+# >= 10^5 starts from the certified set of the main job's continuous artifact
+falsify: $(STAMP)
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500
+
 clean:
 	rm -rf $(VENV) artifacts runs .pytest_cache

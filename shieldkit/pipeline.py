@@ -575,9 +575,16 @@ def falsify_artifact(
             rep = fz.falsify_artifact_backup(art, param_box=box, n_starts=n_starts,
                                              horizon=horizon, seed=seed)
     out = {"falsification": rep.summary(), "plant_within_certified_bounds": within}
-    if adversarial and not continuous:
+    if adversarial:
         with _step(console, "adversarial worst-start search"):
-            out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()
+            if continuous:
+                # starts on the boundary of V(c_n), worst noise vertex chosen greedily each step
+                out["adversarial"] = fz.falsify_saturated_linear(
+                    P=art.P, c_n=art.c_n, K=art.K, u_max=float(art.high[0]), param_box=box,
+                    noise=art.noise_bound, n_starts=n_starts, horizon=horizon, seed=seed + 1,
+                    noise_mode="worst", start="shell").summary()
+            else:
+                out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()
     console.print_json(json.dumps(out, default=float))
     return out
 

@@ -39,10 +39,12 @@ def test_continuous_artifact_is_certified_non_empty_and_readable(run_dir):
 
 
 def test_falsification_finds_no_exit_from_the_certified_set(run_dir):
-    rep = falsify_artifact(run_dir / "continuous", n_starts=2000, horizon=200, adversarial=False,
-                           console=Console(quiet=True))["falsification"]
-    assert rep["n_exits"] == 0 and rep["n_terminated"] == 0
-    assert rep["max_v_ratio"] <= 1.0
+    res = falsify_artifact(run_dir / "continuous", n_starts=10_000, horizon=300, adversarial=True,
+                           console=Console(quiet=True))
+    for rep in (res["falsification"], res["adversarial"]):  # uniform starts; boundary starts
+        assert rep["n_starts"] == 10_000
+        assert rep["n_exits"] == 0 and rep["n_terminated"] == 0
+        assert rep["max_v_ratio"] <= 1.0 + 1e-9  # shell starts lie on V = c_n up to rounding
 
 
 def test_shield_keeps_a_random_agent_alive_and_the_bare_agent_falls(run_dir):
