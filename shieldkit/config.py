@@ -139,6 +139,14 @@ class CertifyConfig(_Section):
     ray_address: str | None = None
     chunk_size: int = Field(65536, ge=256)
 
+    @field_validator("cells", "continuous_cells")
+    @classmethod
+    def _cells(cls, v):
+        # two of the cells are a spare margin around the ellipsoid's bounding box
+        if any(n < 4 or n > 512 for n in v):
+            raise ValueError(f"every entry must be between 4 and 512 cells, got {list(v)}")
+        return v
+
 
 class FalsifyConfig(_Section):
     n_starts: int = Field(10_000, ge=1)

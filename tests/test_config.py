@@ -25,6 +25,8 @@ def test_default_config_file_loads_and_equals_builtin_defaults_where_given():
         ({"lqr": {"weights": "custom"}}, "lqr"),
         ({"certify": {"backend": "spark"}}, "certify.backend"),
         ({"gp": {"confidence": 1.5}}, "gp.confidence"),
+        ({"certify": {"cells": [0, 1, 2, 3]}}, "certify.cells"),
+        ({"certify": {"continuous_cells": [16, 16, 16]}}, "certify.continuous_cells"),
     ],
 )
 def test_bad_fields_are_named(data, field):
