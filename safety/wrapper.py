@@ -64,6 +64,7 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         art = artifact if isinstance(artifact, Artifact) else read_artifact(artifact)
         _check_compatible(env, art, check_plant)
         self.artifact = art
+        self.check_plant = bool(check_plant)
         self.shield = ShieldFilter(art, mode=mode)
         self._box = env.action_space if isinstance(env.action_space, gym.spaces.Box) else None
         self.expose_executed = bool(expose_executed)
@@ -78,6 +79,9 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
+        if self.check_plant:
+            # a per-episode parameter draw (ParameterMismatch) happens inside reset
+            check_plant_within_certificate(self.env, self.artifact)
         self._obs = obs
         return obs, info
 
@@ -105,7 +109,6 @@ def _check_compatible(env: gym.Env, art: Artifact, check_plant: bool) -> None:
             f"observation space {osp} does not match the artifact's {art.state_dim}-d state "
             "(manifest.grid)"
         )
-    m = art.manifest
     if art.discrete:
         if not isinstance(asp, gym.spaces.Discrete):
             raise ArtifactError(
@@ -129,8 +132,23 @@ def _check_compatible(env: gym.Env, art: Artifact, check_plant: bool) -> None:
                 f"manifest.action_space.low/high: artifact bounds [{art.low}, {art.high}] differ from "
                 f"the env's [{asp.low}, {asp.high}]"
             )
-    if not check_plant:
-        return
+    if check_plant:
+        check_plant_within_certificate(env, art)
+
+
+def check_plant_within_certificate(env: gym.Env, art: Artifact) -> None:
+    """Refuse an env whose exposed plant lies outside what ``art`` certifies.
+
+    Checks the unwrapped env's constants (tau, gravity, Euler integrator), its
+    current masses/length and force magnitude against the certified intervals,
+    and every :class:`~shieldkit.safety.variants.SensorNoise` bound in the wrapper
+    chain against the certified noise bound.  The wrapper runs this at construction
+    and after every reset, so a per-episode parameter draw outside the box is caught
+    before the episode starts.  Raises :class:`ArtifactError` naming the field.
+    """
+    from shieldkit.safety.variants import SensorNoise
+
+    m = art.manifest
     u = env.unwrapped
     prm = m.plant.parameters
     for attr in _EXACT_ATTRS:
@@ -138,23 +156,27 @@ def _check_compatible(env: gym.Env, art: Artifact, check_plant: bool) -> None:
             raise ArtifactError(
                 f"manifest.plant.parameters.{attr}: artifact {prm[attr]} != env {getattr(u, attr)}"
             )
-    if art.discrete and hasattr(u, "force_mag") and art.n_actions == 2:
+    if getattr(u, "kinematics_integrator", "euler") != "euler":
+        raise ArtifactError("env kinematics_integrator is not 'euler'; the certificate assumes Euler")
+    if hasattr(u, "force_mag"):
         fm = float(u.force_mag)
-        f0, f1 = art.forces
-        if not (f0 < 0 < f1 and np.isclose(-f0, f1)):
-            raise ArtifactError(
-                f"manifest.backup.action_map: forces {art.forces.tolist()} do not match a CartPole "
-                "(action 0 = -F, action 1 = +F)"
-            )
-        gain = fm / f1
+        if art.discrete and art.n_actions == 2:
+            f0, f1 = art.forces
+            if not (f0 < 0 < f1 and np.isclose(-f0, f1)):
+                raise ArtifactError(
+                    f"manifest.backup.action_map: forces {art.forces.tolist()} do not match a CartPole "
+                    "(action 0 = -F, action 1 = +F)"
+                )
+            nominal = f1
+        else:
+            nominal = float(prm.get("force_mag", fm))
+        gain = fm / nominal
         glo, ghi = m.uncertainty.get("force_gain", (1.0, 1.0))
         if not (glo - 1e-9 <= gain <= ghi + 1e-9):
             raise ArtifactError(
-                f"manifest.backup.action_map: forces {art.forces.tolist()} do not match the env's "
-                f"force_mag {fm} (force gain {gain:.4g} outside the certified [{glo}, {ghi}])"
+                f"manifest.uncertainty.force_gain: the env's force_mag {fm} is a force gain of "
+                f"{gain:.4g}, outside the certified [{glo}, {ghi}]"
             )
-    if getattr(u, "kinematics_integrator", "euler") != "euler":
-        raise ArtifactError("env kinematics_integrator is not 'euler'; the certificate assumes Euler")
     for attr in _BOXED_ATTRS:
         if not hasattr(u, attr) or attr not in prm:
             continue
@@ -165,3 +187,14 @@ def _check_compatible(env: gym.Env, art: Artifact, check_plant: bool) -> None:
                 f"manifest.uncertainty.{attr}: env value {val} is outside the certified interval "
                 f"[{lo}, {hi}] (pass check_plant=False to run it anyway)"
             )
+    certified = np.asarray(art.noise_bound, float)
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, SensorNoise):
+            bound = np.asarray(e.bound, float).reshape(-1)
+            if bound.shape != certified.shape or np.any(bound > certified + 1e-12):
+                raise ArtifactError(
+                    f"manifest.noise_bound: the env's sensor-noise bound {bound.tolist()} exceeds the "
+                    f"certified {certified.tolist()}"
+                )
+        e = e.env

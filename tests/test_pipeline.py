@@ -62,3 +62,37 @@ def test_falsify_says_when_the_plant_is_outside_the_certified_bounds(run_dir):
                                adversarial=False, console=quiet)
     assert inside["plant_within_certified_bounds"] is True
     assert outside["plant_within_certified_bounds"] is False
+
+
+@pytest.mark.parametrize(
+    "variant,field",
+    [
+        ({"force_gain": 0.3}, "force_gain"),
+        ({"noise": [0.0, 0.0, 0.2, 0.2]}, "noise_bound"),
+        ({"noise": [0.0, 0.0, 0.05, 0.02]}, "noise_bound"),  # the paper's noise is 5x the certified
+        ({"masspole": [0.01, 0.02]}, "masspole"),  # drawn per episode, caught at construction/reset
+    ],
+)
+def test_wrapper_refuses_a_plant_outside_the_certificate(run_dir, variant, field):
+    from shieldkit.safety.variants import make_true_plant
+    from shieldkit.safety.wrapper import ShieldWrapper
+    from shieldkit.synthesis.errors import ArtifactError
+
+    env = make_true_plant({"continuous": True, **variant})
+    with pytest.raises(ArtifactError, match=field):
+        shielded = ShieldWrapper(env, run_dir / "continuous")
+        for seed in range(5):
+            shielded.reset(seed=seed)
+
+
+def test_wrapper_checks_every_episode_draw(run_dir):
+    from shieldkit.safety.variants import make_true_plant
+    from shieldkit.safety.wrapper import ShieldWrapper
+    from shieldkit.synthesis.errors import ArtifactError
+
+    # the interval straddles the certified one: construction sees the midpoint (inside),
+    # a later reset draws outside and must be refused before the episode starts
+    env = ShieldWrapper(make_true_plant({"continuous": True, "masspole": [0.09, 0.14]}), run_dir / "continuous")
+    with pytest.raises(ArtifactError, match="masspole"):
+        for seed in range(50):
+            env.reset(seed=seed)
