@@ -170,6 +170,12 @@ class Manifest(_Strict):
         default_factory=dict, description="certification statistics (cells, failures, margins)"
     )
     arrays: dict[str, ArrayInfo]
+    integrity: str | None = Field(
+        None,
+        pattern=r"^[0-9a-f]{64}$",
+        description="SHA-256 of the canonical manifest JSON without `integrity` and `created` "
+        "(with the array hashes, this binds c_n, intervals and every other number to the arrays)",
+    )
 
     @field_validator("noise_bound")
     @classmethod
@@ -249,6 +255,13 @@ def _validation_message(exc: ValidationError, root: str = "manifest") -> str:
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
 
 
+def manifest_digest(manifest: Manifest) -> str:
+    """SHA-256 of the canonical JSON of ``manifest`` without ``integrity`` and ``created``."""
+    body = manifest.model_dump(mode="json", exclude={"integrity", "created"})
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def build_manifest(arrays: Mapping[str, np.ndarray], **fields: Any) -> Manifest:
     """Validate ``fields`` into a :class:`Manifest`, filling derived fields from ``arrays``.
 
@@ -273,10 +286,12 @@ def build_manifest(arrays: Mapping[str, np.ndarray], **fields: Any) -> Manifest:
         name: dict(sha256=array_sha256(a), shape=list(a.shape), dtype=a.dtype.str)
         for name, a in arrays.items()
     }
+    fields.pop("integrity", None)  # always recomputed (a re-written manifest gets a fresh digest)
     try:
-        return Manifest.model_validate(fields)
+        manifest = Manifest.model_validate(fields)
     except ValidationError as exc:
         raise ArtifactError(_validation_message(exc)) from None
+    return manifest.model_copy(update={"integrity": manifest_digest(manifest)})
 
 
 def write_artifact(
@@ -569,6 +584,13 @@ def read_artifact(directory: str | os.PathLike) -> Artifact:
         raise ArtifactError(_validation_message(exc)) from None
     arrays = _load_arrays(apath)
     validate_artifact(manifest, arrays)
+    if manifest.integrity is None:
+        raise ArtifactError("manifest.integrity: field required (the manifest's own SHA-256)")
+    if manifest_digest(manifest) != manifest.integrity:
+        raise ArtifactError(
+            "manifest.integrity: the manifest's numbers (c_n, intervals, noise bound, plant, …) "
+            "no longer match the digest written with them: the manifest was edited"
+        )
     return Artifact(manifest, arrays, path=d)
 
 

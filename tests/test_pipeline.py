@@ -96,3 +96,19 @@ def test_wrapper_checks_every_episode_draw(run_dir):
     with pytest.raises(ArtifactError, match="masspole"):
         for seed in range(50):
             env.reset(seed=seed)
+
+
+def test_an_edited_manifest_number_is_refused(run_dir, tmp_path):
+    import json
+    import shutil
+
+    from shieldkit.synthesis.errors import ArtifactError
+
+    copy = tmp_path / "edited"
+    shutil.copytree(run_dir / "continuous", copy)
+    read_artifact(copy)  # the untouched copy reads
+    m = json.loads((copy / "manifest.json").read_text())
+    m["c_n"] = 10 * m["c_n"]  # a larger claimed safe set, still passes every sanity check
+    (copy / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ArtifactError, match="manifest.integrity"):
+        read_artifact(copy)
