@@ -416,15 +416,7 @@ def test_acceleration_tables_equal_direct_evaluation(lqr):
 
 # --------------------------------------------------------------------------- continuous (saturated linear) law
 
-# K: IT2 LMI gain (decay 1.0) at z = 0; P: noise-invariant ellipsoid for that K (noise_invariant_lyapunov, λ = 0.975)
-SAT_K = np.array([8.413225572858284, 13.053983898707433, 85.15402988695314, 14.817872552210197])
-SAT_P = np.array([
-    [5.927022028202897, 5.451495441765524, 15.850202654144296, 4.29767027710186],
-    [5.451495441765524, 8.42485418448966, 21.324320712016075, 6.777204722736149],
-    [15.850202654144296, 21.324320712016075, 107.47911467638619, 18.77076478847103],
-    [4.29767027710186, 6.777204722736149, 18.77076478847103, 6.337456461547867],
-])
-SAT_NOISE = np.array([0.0, 0.0, 0.01, 0.01])
+from cases import SAT_K, SAT_NOISE, SAT_P  # noqa: E402  (shared with test_falsify)
 
 
 @pytest.mark.parametrize("transform", [None, "cholesky"])

@@ -96,16 +96,12 @@ def test_falsify_refuses_empty_certificate(cert):
 
 
 def test_falsify_saturated_linear_counts_exits_and_passes_a_stable_loop():
+    from cases import SAT_K as K
+    from cases import SAT_NOISE as noise
+    from cases import SAT_P as P
+
     from shieldkit.verify.falsify import falsify_saturated_linear
 
-    K = np.array([8.413225572858284, 13.053983898707433, 85.15402988695314, 14.817872552210197])
-    P = np.array([
-        [5.927022028202897, 5.451495441765524, 15.850202654144296, 4.29767027710186],
-        [5.451495441765524, 8.42485418448966, 21.324320712016075, 6.777204722736149],
-        [15.850202654144296, 21.324320712016075, 107.47911467638619, 18.77076478847103],
-        [4.29767027710186, 6.777204722736149, 18.77076478847103, 6.337456461547867],
-    ])
-    noise = np.array([0.0, 0.0, 0.01, 0.01])
     box = {"masspole": (0.08, 0.12)}
     ok = falsify_saturated_linear(P=P, c_n=1.0, K=K, noise=noise, param_box=box, n_starts=300, horizon=60,
                                   noise_mode="worst", start="shell")
