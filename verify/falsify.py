@@ -393,3 +393,115 @@ def check_plant_within_bounds(cert=None, *, states, forces, next_states, params:
         max_excess=float(np.max(np.where(e + tolerance > 0, ratio, 0.0))) if viol.size else 0.0,
         verdict="outside certified bounds" if frac > max_fraction else "ok",
     )
+
+
+@dataclass(frozen=True)
+class PlanFalsificationReport:
+    """Monte Carlo run of the plan shield (:func:`falsify_backup_plans`)."""
+
+    n_starts: int
+    horizon: int
+    agent: str
+    n_terminated: int  # trajectories that hit the Gymnasium termination test
+    n_decision_exits: int  # decisions (plan boundaries / free steps) with the true state outside V(c)
+    n_uncertified_lookups: int  # decisions whose measured cell had no plan
+    max_v_ratio_decisions: float  # max V(x)/c at decision points
+    max_v_ratio_any: float  # max V(x)/c at any step (mid-plan excursions are allowed, inside X)
+    intervention_rate: float
+    plan_steps_fraction: float
+    seconds: float
+
+    @property
+    def sound(self) -> bool:
+        return self.n_terminated == 0 and self.n_decision_exits == 0 and self.n_uncertified_lookups == 0
+
+    def summary(self) -> dict:
+        return {k: getattr(self, k) for k in ("n_starts", "horizon", "agent", "n_terminated", "n_decision_exits",
+                                              "n_uncertified_lookups", "max_v_ratio_decisions", "max_v_ratio_any",
+                                              "intervention_rate", "plan_steps_fraction", "seconds")} | {
+            "sound": self.sound}
+
+
+def falsify_backup_plans(cert, param_box=None, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
+                         agent: str = "random", params: CartPoleParams = NOMINAL, noise_mode: str = "uniform",
+                         starts: np.ndarray | None = None) -> PlanFalsificationReport:
+    """Simulate the plan shield of a :class:`~shieldkit.safety.plans.PlanCertificate`.
+
+    Starts uniform in V(c) (or ``starts``), true parameters uniform in the box per start,
+    sensor noise in ±δ every step (``noise_mode``: "uniform" or "vertex", a random corner).
+    At a decision the agent proposes (``agent``: "random", "adversarial" = argmax of the
+    nominal next V, "backup" = never admissible so every decision starts a plan); the
+    proposal runs when ``one_step[cell, a]``, else the cell's plan runs to its end.
+    """
+    import time as _time
+
+    if agent not in ("random", "adversarial", "backup"):
+        raise ConfigError(f"agent: expected 'random', 'adversarial' or 'backup', got {agent!r}")
+    if noise_mode not in ("uniform", "vertex"):
+        raise ConfigError(f"noise_mode: expected 'uniform' or 'vertex', got {noise_mode!r}")
+    if not cert.c > 0:
+        raise ConfigError("falsify: the plan certificate is empty (c = 0); nothing to falsify")
+    t0 = _time.perf_counter()
+    rng = np.random.default_rng(seed)
+    P, c = np.asarray(cert.P, float), float(cert.c)
+    forces, noise = np.asarray(cert.forces, float), np.asarray(cert.noise, float)
+    box = param_box if param_box is not None else {k: tuple(v) for k, v in cert.param_box.items()}
+    X = sample_ellipsoid(P, c, n_starts, rng) if starts is None else np.array(starts, float)
+    n = X.shape[0]
+    pv = _sample_params(params, box, n, rng)
+    queue = np.full((n, cert.horizon), -1, np.int64)
+    qpos = np.zeros(n, np.int64)
+    qlen = np.zeros(n, np.int64)
+    alive = np.ones(n, bool)
+    n_term = n_exit = n_unc = 0
+    vmax_dec = vmax_any = 0.0
+    n_int = n_plan = n_total = 0
+    k = forces.size
+    for _ in range(horizon):
+        v = np.einsum("ni,ij,nj->n", X, P, X) / c
+        vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
+        deciding = alive & (qpos >= qlen)
+        if deciding.any():
+            vmax_dec = max(vmax_dec, float(v[deciding].max()))
+            n_exit += int((v[deciding] > 1.0).sum())
+            nz = rng.uniform(-1, 1, (n, X.shape[1])) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], (n, X.shape[1]))
+            M = X + nz * noise
+            cell = cert.cell_of(M)
+            ok_cell = (cell >= 0) & (np.where(cell >= 0, cert.plan_length[np.maximum(cell, 0)], 0) > 0)
+            n_unc += int((deciding & ~ok_cell).sum())
+            c0 = np.maximum(cell, 0)
+            if agent == "random":
+                prop = rng.integers(0, k, n)
+            elif agent == "adversarial":
+                vn = np.stack([np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, f, params) for f in forces)], 1)
+                prop = vn.argmax(axis=1)
+            else:
+                prop = np.full(n, -1)
+            keep = deciding & ok_cell & (prop >= 0) & cert.one_step[c0, np.maximum(prop, 0)]
+            start = deciding & ok_cell & ~keep
+            queue[start] = cert.plan[c0[start]]
+            qlen[start] = cert.plan_length[c0[start]]
+            qpos[start] = 0
+            n_int += int((start & (queue[:, 0] != prop)).sum())
+            act = np.where(keep, prop, 0)
+        else:
+            keep = np.zeros(n, bool)
+            act = np.zeros(n, np.int64)
+        running = alive & ~keep & (qpos < qlen)
+        act = np.where(running, queue[np.arange(n), np.minimum(qpos, cert.horizon - 1)], act)
+        if not deciding.all():
+            n_int += int((running & ~deciding).sum())  # agent overridden mid-plan
+        n_plan += int(running.sum())
+        n_total += int(alive.sum())
+        qpos = np.where(running, qpos + 1, qpos)
+        force = forces[np.maximum(act, 0)] * pv["force_gain"]
+        X = step(X, force, params, masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
+        term = alive & is_terminal(X, params)
+        n_term += int(term.sum())
+        alive &= ~term
+        qpos = np.where(term, qlen, qpos)
+    return PlanFalsificationReport(
+        n_starts=n, horizon=horizon, agent=agent, n_terminated=n_term, n_decision_exits=n_exit,
+        n_uncertified_lookups=n_unc, max_v_ratio_decisions=vmax_dec, max_v_ratio_any=vmax_any,
+        intervention_rate=n_int / max(n_total, 1), plan_steps_fraction=n_plan / max(n_total, 1),
+        seconds=_time.perf_counter() - t0)

@@ -1,0 +1,454 @@
+r"""Backup plans: a k-step open-loop certificate for the sampled two-action loop.
+
+Why.  Under ±10 N bang-bang at dt = 0.02 no quadratic V(c) is one-step invariant once the
+sensor noise flips the action near the switching surface (DESIGN §7; measured: the best
+pointwise worst-case V(x⁺)/c over a 10-parameter search of P is ≈ 1.01 with δθ = 0.01).
+Two things break it: the chattering kick (a quadratic term u²bᵀPb per step that no
+decrease beats near the surface) and the noise (it picks the wrong action there).  Both
+go away over a few steps of an *open-loop* action sequence started from one measurement:
+alternating pushes cancel their kicks, and the noise enters once, at the start, instead of
+every step.  Pointwise, plans of 5–6 steps return from every sampled boundary state to
+V ≤ 0.8·c (pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01)).
+
+**Certificate.**  Safe set S = V(c) = {x : xᵀPx ≤ c} inside the state constraints X
+(|x| ≤ 2.4 m, |θ| ≤ 0.2095 rad).  Every measured grid cell m that a true state of S can be
+measured in carries a *plan* a_1 … a_k (k ≤ H, constant actions) such that for every true
+start x_0 ∈ S whose measurement lies in m, every true parameter vector in the box:
+
+    x_1, …, x_k ∈ X            (no termination mid-plan)
+    x_k ∈ S                    (back in the safe set when the plan ends).
+
+Plans of length 1 are the classic one-step table.  The runtime shield
+(:mod:`shieldkit.safety.shield`) keeps the agent's proposal when it is one-step admissible
+(``one_step[m, a]``: x⁺ ∈ S for every such start) and otherwise commits to the cell's plan,
+executing it to the end without looking at the (noisy) measurements.  By induction the true
+state is in S at every decision and in X at every step: zero terminations.
+
+**Bounds (sound, per measured cell and action sequence).**  The start set is a zonotope
+x_0 = x_c + G d, d ∈ [−1, 1]^q, with G = [T⁻¹ diag(h_y), diag(δ)] (the cell in grid
+coordinates y = T x plus the noise box).  For each parameter sample p_s (regular grid of
+the box, spacing s_p) the center trajectory z_j = F(z_{j−1}, a_j; p_s), z_0 = x_c, and the
+Jacobian product M_j = J_j M_{j−1} (J_j = ∂F/∂x at z_{j−1}) give
+
+    x_j = z_j + M_j G d + ε_j,   |ε_j| ≤ e_j := |J_j| e_{j−1} + ρ_j + D̄_p s_p / 2,
+
+where ρ_j is the Taylor remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = |M_{j−1}G|1 + e_{j−1}
+and H̄ the Hessian bound of :mod:`shieldkit.safety.lipschitz`, in (θ, θ̇)) and D̄_p the
+bound of |∂F/∂p| (every true p is within s_p/2 of a sample, per coordinate).  Then
+
+* **return** (increment form, keeps the cell size out at first order):
+  V(x_k) − V(x_0) ≤ V(z_k) − V(x_c) + |w|ᵀ1 + sup_{|d|≤1} dᵀQd + 2|Pz_k|ᵀe_k
+  + 2(|P||M_kG|1)ᵀe_k + e_kᵀ|P|e_k with w = 2(GᵀM_kᵀPz_k − GᵀPx_c),
+  Q = GᵀM_kᵀPM_kG − GᵀPG; so V(x_k) ≤ min(c, V_max) + that ≤ c is required (V_max the
+  largest V on the start zonotope).  The absolute bound (‖z_k‖_P + ‖|M_kG|1 + e_k‖_{|P|})²
+  ≤ c is used where tighter.
+* **constraints**: |x_{j,i}| ≤ min(|z_{j,i}| + (|M_jG|1)_i + e_{j,i},
+  b_i + |z_j − x_c|_i + (|(M_j − I)G|1)_i + e_{j,i}) with b_i = sqrt(c (P⁻¹)_ii) (x_0 ∈ S)
+  must respect X, and (θ, θ̇) must stay in the region on which H̄ and D̄_p were computed.
+
+Everything is checked at every parameter sample, the worst case taken.  The one
+non-rigorous factor is the ×2 ``safety`` on the sampled Hessian (as for every grid bound
+here).  Plans are found by iterative deepening over the 2 + 4 + … + 2^H sequences with
+the cells that already have a plan dropped, chunked over cells and mapped over
+:mod:`shieldkit.safety.backends`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from shieldkit.safety.backends import map_chunks
+from shieldkit.safety.certify import (
+    _box_quad_sup,
+    _check_P,
+    _noise,
+    _param_samples,
+    _params_of,
+    cartpole_state_bounds,
+    certification_grid,
+    constraint_level,
+    resolve_transform,
+)
+from shieldkit.safety.grid import Grid
+from shieldkit.safety.lipschitz import (
+    _eval_jac_entries,
+    block_entry_bounds,
+    entries_to_param_bound,
+    global_derivative_bound,
+)
+from shieldkit.synthesis.errors import CertificationError, ConfigError
+from shieldkit.synthesis.plant import CartPoleParams, step
+
+
+@dataclass(frozen=True)
+class PlanCertificate:
+    """Outcome of :func:`certify_backup_plans` (module docstring for the semantics).
+
+    Attributes:
+        P: (4, 4) Lyapunov matrix; c: the certified level (0 when not certified).
+        grid: measured-cell grid in coordinates y = T x (``transform`` T, None = identity).
+        plan: (cells, H) int8 action indices, −1 padded; plan_length: (cells,) int8, 0 where
+            the cell is not needed (no state of S is measured there) or has no plan.
+        one_step: (cells, k) bool, action a keeps every start of the cell in S for one step.
+        needed: (cells,) bool.  certified: every needed cell has a plan.
+    """
+
+    P: np.ndarray
+    c: float
+    c_tried: float
+    grid: Grid
+    transform: np.ndarray | None
+    noise: np.ndarray
+    forces: np.ndarray
+    horizon: int
+    plan: np.ndarray
+    plan_length: np.ndarray
+    one_step: np.ndarray
+    needed: np.ndarray
+    certified: bool
+    worst_return_ratio: float
+    n_needed: int
+    n_failed: int
+    failures: list
+    region: dict
+    levels_tried: list
+    timing: dict = field(default_factory=dict)
+    param_box: dict = field(default_factory=dict)
+
+    @property
+    def empty(self) -> bool:
+        return not self.c > 0
+
+    def cell_of(self, states) -> np.ndarray:
+        x = np.asarray(states, float)
+        y = x if self.transform is None else x @ self.transform.T
+        return self.grid.cell_index(y)
+
+    def length_histogram(self) -> dict[int, int]:
+        L = self.plan_length[self.needed]
+        return {int(k): int((L == k).sum()) for k in range(0, self.horizon + 1) if (L == k).any()}
+
+    def summary(self) -> dict:
+        return {"c": self.c, "c_tried": self.c_tried, "certified": self.certified, "horizon": self.horizon,
+                "n_cells": int(self.grid.n_cells), "n_needed": self.n_needed, "n_failed": self.n_failed,
+                "worst_return_ratio": self.worst_return_ratio, "plan_lengths": self.length_histogram(),
+                "one_step_fraction": float(self.one_step[self.needed].any(axis=1).mean()) if self.n_needed else 0.0,
+                "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing}
+
+
+@dataclass(frozen=True)
+class _PlanCtx:
+    P: np.ndarray
+    absP: np.ndarray
+    c: float
+    grid: Grid
+    Tinv: np.ndarray
+    G: np.ndarray  # (4, q) start-set generators per unit cell-offset (x coordinates)
+    forces: np.ndarray
+    params: CartPoleParams
+    S: np.ndarray  # (ns, 4) parameter samples
+    sp: np.ndarray  # (4,) parameter spacing
+    dpar: np.ndarray  # (4, 4) |dF/dp| bound over the region
+    H1: np.ndarray  # (4, 4) Hessian bound of row 1 (θ, θ̇ block)
+    H3: np.ndarray
+    bound: np.ndarray  # (4,) |x_i| limit (inf = none); includes the region of validity
+    sb: np.ndarray  # (4,) half widths of S's bounding box
+    horizon: int
+
+
+def _hessians(dE):
+    H1 = np.zeros((4, 4))
+    H3 = np.zeros((4, 4))
+    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
+    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    return H1, H3
+
+
+def _quad(P, x):
+    return np.einsum("...i,ij,...j->...", x, P, x)
+
+
+def _step_node(ctx, z, MG, e, a):
+    """Advance (z (n, s, 4), MG (n, s, 4, q), e (n, s, 4)) by action a at every parameter sample."""
+    n, ns = z.shape[:2]
+    S = ctx.S
+    force = ctx.forces[a] * S[None, :, 3]
+    V7 = np.column_stack([
+        z[..., 2].ravel(), z[..., 3].ravel(), np.broadcast_to(force, (n, ns)).ravel(),
+        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
+    ])
+    ent = _eval_jac_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 4)
+    tau = ctx.params.tau
+    J = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
+    J[..., 0, 1] = tau
+    J[..., 2, 3] = tau
+    J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
+    J[..., 3, 3] = 1.0 + ent[..., 3]
+    delta = np.abs(MG).sum(-1) + e  # |x_{j-1} - z_{j-1}| bound
+    rho = np.zeros_like(e)
+    rho[..., 1] = 0.5 * _quad(ctx.H1, delta)
+    rho[..., 3] = 0.5 * _quad(ctx.H3, delta)
+    z1 = step(z, force, ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    e1 = np.einsum("nsij,nsj->nsi", np.abs(J), e) + rho + ctx.dpar @ (ctx.sp / 2)
+    MG1 = np.einsum("nsij,nsjq->nsiq", J, MG)
+    return z1, MG1, e1
+
+
+def _node_checks(ctx, xc, z, MG, e, vmax0):
+    """(box_ok (n,), return_ok (n,), return_ratio (n,)) of a node, worst over parameter samples."""
+    G = ctx.G
+    absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
+    zlo, zhi = z - absG1 - e, z + absG1 + e
+    # x_j = x_0 + (x_j - x_0) with x_0 in the start box ∩ S's bounding box
+    g1 = np.abs(G).sum(-1)
+    lo0 = np.maximum(xc - g1, -ctx.sb)[:, None, :]
+    hi0 = np.minimum(xc + g1, ctx.sb)[:, None, :]
+    dd = np.abs(MG - G).sum(-1) + e
+    dz = z - xc[:, None, :]
+    lo = np.maximum(zlo, lo0 + dz - dd)
+    hi = np.minimum(zhi, hi0 + dz + dd)
+    ub = np.maximum(np.abs(lo), np.abs(hi))
+    box_ok = np.all(ub <= ctx.bound, axis=(1, 2))
+    P, aP = ctx.P, ctx.absP
+    Pz = z @ P
+    w = 2 * (np.einsum("nsiq,nsi->nsq", MG, Pz) - (xc @ P @ G)[:, None, :])
+    Q = np.einsum("nsiq,ij,nsjr->nsqr", MG, P, MG) - (G.T @ P @ G)[None, None]
+    Q = (Q + np.swapaxes(Q, -1, -2)) / 2
+    q = G.shape[1]
+    inc = (_quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + _box_quad_sup(Q, np.ones(q))
+           + 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e))
+    nxt_inc = np.minimum(ctx.c, vmax0)[:, None] + inc
+    nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
+    nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
+    nxt = np.minimum(nxt_inc, nxt_abs).max(axis=1)
+    return box_ok, box_ok & (nxt <= ctx.c), nxt / ctx.c
+
+
+def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
+    """Every action sequence of length 1..horizon, shortest first (the node order of the tables)."""
+    return [seq for L in range(1, horizon + 1) for seq in itertools.product(range(k), repeat=L)]
+
+
+def _plan_chunk(ctx: _PlanCtx, job):
+    """Plans for the measured cells of ``job = (idx, split)``.
+
+    Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
+    sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
+    work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k), ratio (n,),
+    vacuous (n,): no sub-start meets S, so no state of S is measured in the cell).
+    """
+    idx, split = job
+    n = idx.size
+    H, k = ctx.horizon, ctx.forces.size
+    ns = ctx.S.shape[0]
+    split = np.asarray(split, np.int64)
+    G = ctx.G / split
+    q = G.shape[1]
+    offs = np.array(list(itertools.product(*[np.arange(s) * 2 - (s - 1) for s in split])), float)  # (m, q)
+    xc_cell = ctx.grid.centers(idx) @ ctx.Tinv.T
+    X = (xc_cell[:, None, :] + (offs @ G.T)[None]).reshape(-1, 4)
+    owner = np.repeat(np.arange(n), offs.shape[0])
+    r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ ctx.P @ G) @ np.ones(q))
+    nz = np.sqrt(np.maximum(_quad(ctx.P, X), 0.0))
+    alive = np.maximum(nz - r0, 0.0) ** 2 <= ctx.c
+    # the start set must lie in the region of validity of the bounds (|x_0| <= S's box too)
+    alive_in = np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound, axis=1)
+    bad_cell = np.zeros(n, bool)
+    np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
+    X, owner, vmax0 = X[alive], owner[alive], ((nz + r0) ** 2)[alive]
+    # a cell whose every sub-start misses S holds no measurement of a state of S
+    vacuous = np.bincount(owner, minlength=n) == 0
+    plan = np.full((n, H), -1, np.int8)
+    length = np.zeros(n, np.int8)
+    one = np.zeros((n, k), bool)
+    ratio = np.full(n, np.inf)
+    ctx_sub = replace(ctx, G=G)
+
+    def cell_all(flag, own):
+        bad = np.zeros(n, bool)
+        np.logical_or.at(bad, own[~flag], True)
+        return ~bad
+
+    def dfs(sel, z, MG, e, prefix):
+        # children are scored before either is expanded, so a plan ends at the first depth
+        # where one exists along this branch
+        kids = []
+        for a in range(k):
+            z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
+            box_ok, ret_ok, rr = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
+            own = owner[sel]
+            ret_c = cell_all(ret_ok, own)
+            rr_c = np.full(n, -np.inf)
+            np.maximum.at(rr_c, own, rr)
+            seq = prefix + (a,)
+            here = np.unique(own)
+            if len(seq) == 1:
+                one[here, a] = ret_c[here]
+            hit = here[ret_c[here] & (length[here] == 0)]
+            length[hit] = len(seq)
+            plan[hit, : len(seq)] = seq
+            ratio[hit] = rr_c[hit]
+            miss = here[length[here] == 0]
+            ratio[miss] = np.minimum(ratio[miss], np.where(cell_all(box_ok, own)[miss], rr_c[miss], np.inf))
+            kids.append((seq, z1, MG1, e1, cell_all(box_ok, own)))
+        for seq, z1, MG1, e1, box_c in kids:
+            if len(seq) >= H:
+                continue
+            own = owner[sel]
+            keep = box_c[own] & (length[own] == 0)
+            if keep.any():
+                dfs(sel[keep], z1[keep], MG1[keep], e1[keep], seq)
+
+    todo = np.flatnonzero(~bad_cell[owner])
+    if todo.size:
+        z0 = np.broadcast_to(X[todo, None, :], (todo.size, ns, 4)).copy()
+        MG0 = np.broadcast_to(G, (todo.size, ns) + G.shape).copy()
+        dfs(todo, z0, MG0, np.zeros((todo.size, ns, 4)), ())
+    length[bad_cell] = 0
+    plan[bad_cell] = -1
+    one[bad_cell] = False
+    return plan, length, one, ratio, vacuous
+
+
+def _split_schedule(P, G, levels):
+    """Generator-wise split counts, coarse to fine: the generators with the largest P-norm first."""
+    size = np.sqrt(np.einsum("iq,ij,jq->q", G, P, G))
+    order = np.argsort(-size)
+    q = G.shape[1]
+    out = [np.ones(q, np.int64)]
+    for lev in range(1, levels + 1):
+        s = np.ones(q, np.int64)
+        s[order[: min(q, 3 * lev)]] = 2
+        if 3 * lev > q:
+            s[order[: 3 * lev - q]] = 3
+        out.append(s)
+    return out
+
+
+def _needed_cells(P, grid, Tinv, G, c, chunk=262_144):
+    out = np.zeros(grid.n_cells, bool)
+    q = G.shape[1]
+    r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ P @ G) @ np.ones(q))
+    for idx in grid.chunks(chunk):
+        xc = grid.centers(idx) @ Tinv.T
+        nz = np.sqrt(np.maximum(_quad(P, xc), 0.0))
+        out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c
+    return out
+
+
+def certify_backup_plans(
+    P, c=None, cells=16, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
+    horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
+    n_param: int = 5, safety: float = 2.0, backend: str = "local", n_workers: int = 2,
+    ray_address: str | None = None, chunk_size: int = 4096, theta_dot_margin: float = 1.5,
+    require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 2,
+) -> PlanCertificate:
+    """Certify per-cell backup plans for V(c) (module docstring).
+
+    Args:
+        P: (4, 4) SPD.  c: level to certify; None tries ``level_fractions`` × the constraint
+            level (largest first) and returns the first that certifies.
+        cells: cells per dimension of the measured-cell grid (in coordinates y = T x).
+        forces: force (N) of each discrete action.  plant: nominal parameters.
+        param_box: true-parameter intervals (keys of ``PARAM_NAMES``).  noise: (4,) δ.
+        horizon: longest plan H.  theta_dot_margin: the bounds hold for |θ̇| up to this
+            factor times S's θ̇ half width (plus δ); plans that leave that region fail.
+    """
+    t0 = time.perf_counter()
+    P = _check_P(P, 4)
+    noise = _noise(noise, 4)
+    params = _params_of(plant)
+    forces = np.asarray(forces, float).ravel()
+    if not 1 <= forces.size <= 8:
+        raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
+    if not 1 <= int(horizon) <= 10:
+        raise ConfigError(f"horizon: must be in 1..10, got {horizon}")
+    T = resolve_transform(transform, P)
+    Tm = np.eye(4) if T is None else T
+    Tinv = np.linalg.inv(Tm)
+    Pinv = np.linalg.inv(P)
+    sbounds = cartpole_state_bounds(params)
+    c_cap = constraint_level(P, sbounds)
+    levels = [float(c)] if c is not None else [f * c_cap for f in level_fractions]
+    if levels[0] > c_cap * (1 + 1e-12):
+        raise ConfigError(f"c: {levels[0]:.4g} exceeds the constraint level {c_cap:.4g} (V(c) must fit X)")
+    # region of validity of the derivative bounds: the θ constraint and a θ̇ band around V(c_cap)
+    th_max = params.theta_threshold
+    thd_max = theta_dot_margin * float(np.sqrt(c_cap * Pinv[3, 3])) + noise[3]
+    S, sp, _ = _param_samples(params, param_box, n_param)
+    deriv = global_derivative_bound((-th_max, th_max), (-thd_max, thd_max), forces, params, param_box, safety=safety)
+    E = block_entry_bounds(np.array([-th_max, th_max]), np.array([-thd_max, thd_max]), forces, params, param_box,
+                           deriv=deriv).max(axis=(0, 1))
+    dpar = entries_to_param_bound(E)
+    H1, H3 = _hessians(deriv.dE)
+    bound = np.full(4, np.inf)
+    for i, b in sbounds.items():
+        bound[i] = b
+    bound[2] = min(bound[2], th_max)
+    bound[3] = thd_max
+    timing = {"bounds_s": time.perf_counter() - t0}
+    region = {"theta_max": th_max, "theta_dot_max": thd_max, "hessian_safety": safety}
+    tried = []
+    result = None
+    for lev in levels:
+        t1 = time.perf_counter()
+        grid = certification_grid(P, noise, cells=cells, c_max=lev, params=params, transform=T)
+        hy = grid.half_widths
+        cols = [Tinv @ np.diag(hy)] + ([np.diag(noise)[:, noise > 0]] if np.any(noise > 0) else [])
+        G = np.concatenate(cols, axis=1)  # measured cell ⊕ noise box, in x coordinates
+        sb = np.sqrt(lev * np.diag(Pinv))
+        ctx = _PlanCtx(P=P, absP=np.abs(P), c=float(lev), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
+                       S=S, sp=sp, dpar=dpar, H1=H1, H3=H3, bound=bound, sb=sb, horizon=int(horizon))
+        needed = _needed_cells(P, grid, Tinv, G, lev)
+        plan = np.full((grid.n_cells, horizon), -1, np.int8)
+        length = np.zeros(grid.n_cells, np.int8)
+        one = np.zeros((grid.n_cells, forces.size), bool)
+        ratio = np.full(grid.n_cells, np.nan)
+        todo = np.flatnonzero(needed)
+        for split in _split_schedule(P, G, max_split):
+            if todo.size == 0:
+                break
+            per = max(1, chunk_size // int(np.prod(split)))
+            chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
+            parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
+            for ch, (p_, l_, o_, r_, v_) in zip(chunks, parts, strict=True):
+                needed[ch[v_]] = False
+                got = l_ > 0
+                plan[ch[got]], length[ch[got]], ratio[ch[got]] = p_[got], l_[got], r_[got]
+                one[ch] |= o_  # a finer split is a tighter (still sound) bound
+                ratio[ch[~got]] = r_[~got]
+            todo = todo[(length[todo] == 0) & needed[todo]]
+            if progress is not None:
+                progress({"c": float(lev), "split": [int(v) for v in split], "n_needed": int(needed.sum()), "n_left": int(todo.size)})
+        failed = needed & (length == 0)
+        ok = not failed.any()
+        fi = np.flatnonzero(failed)
+        order = fi[np.argsort(-np.nan_to_num(ratio[fi], posinf=1e9))[:n_fail_report]]
+        failures = [((grid.centers(np.array([i]))[0] @ Tinv.T).tolist(), float(ratio[i])) for i in order]
+        worst = float(np.nanmax(np.where(length > 0, ratio, np.nan))) if (length > 0).any() else float("nan")
+        entry = {"c": float(lev), "n_needed": int(needed.sum()), "n_failed": int(failed.sum()),
+                 "seconds": time.perf_counter() - t1}
+        tried.append(entry)
+        if progress is not None:
+            progress(entry)
+        result = dict(c=float(lev) if ok else 0.0, c_tried=float(lev), grid=grid, plan=plan, plan_length=length,
+                      one_step=one & needed[:, None], needed=needed, certified=ok, worst_return_ratio=worst,
+                      n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures)
+        if ok:
+            break
+    timing["total_s"] = time.perf_counter() - t0
+    if require_nonempty and not result["certified"]:
+        raise CertificationError(
+            f"no backup-plan certificate: at every level tried some measured cells have no plan of length "
+            f"<= {horizon} (last: {result['n_failed']} of {result['n_needed']} at c = {result['c_tried']:.4g}); "
+            "increase the horizon or the grid, or reduce the noise/uncertainty")
+    return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(horizon), region=region,
+                           levels_tried=tried, timing=timing, param_box={k: list(v) for k, v in (param_box or {}).items()},
+                           **result)
+
+
+__all__ = ["PlanCertificate", "certify_backup_plans"]
