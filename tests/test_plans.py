@@ -87,7 +87,7 @@ def test_the_simulation_catches_a_broken_table(cert):
 
 def test_sequences_are_shortest_first():
     s = sequences(2, 3)
-    assert s[:2] == [(0,), (1,)] and len(s) == 2 + 4 + 8 and all(len(a) <= len(b) for a, b in zip(s, s[1:]))
+    assert s[:2] == [(0,), (1,)] and len(s) == 2 + 4 + 8 and all(len(a) <= len(b) for a, b in zip(s, s[1:], strict=False))
 
 
 @pytest.mark.parametrize("kw, field", [({"horizon": 0}, "horizon"), ({"c": 1e6}, "c"), ({"forces": []}, "forces")])
