@@ -98,12 +98,14 @@ class ControllerSpec(_Strict):
 
 
 class BackupSpec(_Strict):
-    kind: Literal["it2-lmi", "lqr", "table"] = Field(
+    kind: Literal["it2-lmi", "lqr", "table", "plan-table"] = Field(
         description="it2-lmi: blended IT2 gains; lqr: u = K x; table: per-cell action table "
-        "(cell_backup) with u = K x where a cell has none"
+        "(cell_backup) with u = K x where a cell has none; plan-table: per-cell open-loop backup "
+        "plans (cell_plan, cell_plan_length), executed to their end once started"
     )
     gain: str = Field("K", description="array name of the linear gain K (m, n), u = K x")
     table: str | None = Field(None, description="array name of the per-cell action table")
+    plan_horizon: int | None = Field(None, ge=1, le=10, description="plan-table: longest plan H (actions)")
     action_map: dict[str, float] | None = Field(
         None, description="discrete: force per action index, e.g. {'0': -10.0, '1': 10.0}"
     )
@@ -512,7 +514,9 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
                 if a.size and int(a.max()) >= (1 << k):
                     raise ArtifactError(f"array '{name}': bits beyond action {k - 1} are set")
         cert = tb >= 0
-        if np.any(cert) and np.any(((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0):
+        if bk.kind == "plan-table":
+            _validate_plans(bk, arrays, tb, cells, k)
+        elif np.any(cert) and np.any(((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0):
             bad = int(np.flatnonzero(cert)[np.flatnonzero(
                 ((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0)[0]])
             raise ArtifactError(
@@ -554,6 +558,29 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
             raise ArtifactError(f"array '{c.upper}': memberships vanish at some breakpoint")
         if not 0 <= c.premise_index < n:
             raise ArtifactError(f"manifest.controller.premise_index: must be in 0..{n - 1}")
+
+
+def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.ndarray, cells: int, k: int) -> None:
+    """plan-table: cell_plan (cells, H) int, −1 padded after cell_plan_length actions; the table
+    action is the plan's first action; a cell has a plan iff it has a table action."""
+    if bk.plan_horizon is None:
+        raise ArtifactError("manifest.backup.plan_horizon: required for a plan-table backup")
+    H = bk.plan_horizon
+    plan = _require(None, arrays, "cell_plan", "the per-cell backup plans")
+    length = _require(None, arrays, "cell_plan_length", "the per-cell plan lengths")
+    _expect_shape("cell_plan", plan, (cells, H), "i")
+    _expect_shape("cell_plan_length", length, (cells,), "i")
+    L = length.astype(np.int64)
+    if L.size and (L.min() < 0 or L.max() > H):
+        raise ArtifactError(f"array 'cell_plan_length': lengths must lie in 0..{H}")
+    inside = np.arange(H)[None, :] < L[:, None]
+    p = plan.astype(np.int64)
+    if np.any(inside & ((p < 0) | (p >= k))) or np.any(~inside & (p != -1)):
+        raise ArtifactError(
+            f"array 'cell_plan': actions must lie in 0..{k - 1} within the plan length and be -1 after it")
+    has = L > 0
+    if np.any(has != (tb >= 0)) or np.any(tb[has] != p[has, 0]):
+        raise ArtifactError("array 'cell_backup': must be the first plan action where a plan exists, -1 elsewhere")
 
 
 def read_artifact(directory: str | os.PathLike) -> Artifact:
@@ -637,6 +664,9 @@ class Artifact:
             self.action_dim = 1
             self.cell_backup = frozen[manifest.backup.table or "cell_backup"]
             self.low = self.high = None
+            plans = manifest.backup.kind == "plan-table"
+            self.cell_plan = frozen["cell_plan"] if plans else None  # (cells, H) int, -1 padded
+            self.cell_plan_length = frozen["cell_plan_length"] if plans else None  # (cells,)
         else:
             self.n_actions = None
             self.forces = None
@@ -644,6 +674,7 @@ class Artifact:
             self.high = np.asarray(manifest.action_space.high, float)
             self.action_dim = self.low.size
             self.cell_backup = None
+            self.cell_plan = self.cell_plan_length = None
 
     def __repr__(self) -> str:
         m = self.manifest

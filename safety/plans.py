@@ -94,6 +94,7 @@ class PlanCertificate:
         plan: (cells, H) int8 action indices, −1 padded; plan_length: (cells,) int8, 0 where
             the cell is not needed (no state of S is measured there) or has no plan.
         one_step: (cells, k) bool, action a keeps every start of the cell in S for one step.
+        one_step_decrease: (cells, k) bool, one_step and V strictly decreases (mode "decrease").
         needed: (cells,) bool.  certified: every needed cell has a plan.
     """
 
@@ -108,6 +109,7 @@ class PlanCertificate:
     plan: np.ndarray
     plan_length: np.ndarray
     one_step: np.ndarray
+    one_step_decrease: np.ndarray
     needed: np.ndarray
     certified: bool
     worst_return_ratio: float
@@ -193,13 +195,13 @@ def _step_node(ctx, z, MG, e, a):
     rho[..., 1] = 0.5 * _quad(ctx.H1, delta)
     rho[..., 3] = 0.5 * _quad(ctx.H3, delta)
     z1 = step(z, force, ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-    e1 = np.einsum("nsij,nsj->nsi", np.abs(J), e) + rho + ctx.dpar @ (ctx.sp / 2)
-    MG1 = np.einsum("nsij,nsjq->nsiq", J, MG)
+    e1 = np.matmul(np.abs(J), e[..., None])[..., 0] + rho + ctx.dpar @ (ctx.sp / 2)
+    MG1 = np.matmul(J, MG)
     return z1, MG1, e1
 
 
 def _node_checks(ctx, xc, z, MG, e, vmax0):
-    """(box_ok (n,), return_ok (n,), return_ratio (n,)) of a node, worst over parameter samples."""
+    """(box_ok, return_ok, return_ratio, decrease_ok), each (n,), worst over parameter samples."""
     G = ctx.G
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
     zlo, zhi = z - absG1 - e, z + absG1 + e
@@ -215,17 +217,28 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     box_ok = np.all(ub <= ctx.bound, axis=(1, 2))
     P, aP = ctx.P, ctx.absP
     Pz = z @ P
-    w = 2 * (np.einsum("nsiq,nsi->nsq", MG, Pz) - (xc @ P @ G)[:, None, :])
-    Q = np.einsum("nsiq,ij,nsjr->nsqr", MG, P, MG) - (G.T @ P @ G)[None, None]
+    PMG = np.matmul(P, MG)
+    MGt = np.swapaxes(MG, -1, -2)
+    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - (xc @ P @ G)[:, None, :])
+    Q = np.matmul(MGt, PMG) - (G.T @ P @ G)[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
     q = G.shape[1]
-    inc = (_quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + _box_quad_sup(Q, np.ones(q))
-           + 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e))
-    nxt_inc = np.minimum(ctx.c, vmax0)[:, None] + inc
+    base = (_quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1)
+            + 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e))
+    cap = np.minimum(ctx.c, vmax0)[:, None]
+    # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
+    # where it decides (both are sound; _box_quad_sup takes their minimum)
+    eye = np.eye(q, dtype=bool)
+    quad_b = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
+    undecided = (cap + base + quad_b > ctx.c) & (cap + base <= ctx.c)
+    if undecided.any():
+        quad_b[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
+    nxt_inc = cap + base + quad_b
     nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
     nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
     nxt = np.minimum(nxt_inc, nxt_abs).max(axis=1)
-    return box_ok, box_ok & (nxt <= ctx.c), nxt / ctx.c
+    dec = np.all(base + quad_b < 0, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
+    return box_ok, box_ok & (nxt <= ctx.c), nxt / ctx.c, box_ok & dec
 
 
 def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
@@ -238,7 +251,8 @@ def _plan_chunk(ctx: _PlanCtx, job):
 
     Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
     sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
-    work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k), ratio (n,),
+    work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k),
+    one_step_decrease (n, k), ratio (n,),
     vacuous (n,): no sub-start meets S, so no state of S is measured in the cell).
     """
     idx, split = job
@@ -265,6 +279,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
     plan = np.full((n, H), -1, np.int8)
     length = np.zeros(n, np.int8)
     one = np.zeros((n, k), bool)
+    one_dec = np.zeros((n, k), bool)
     ratio = np.full(n, np.inf)
     ctx_sub = replace(ctx, G=G)
 
@@ -279,7 +294,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
         kids = []
         for a in range(k):
             z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
-            box_ok, ret_ok, rr = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
+            box_ok, ret_ok, rr, dec_ok = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
             own = owner[sel]
             ret_c = cell_all(ret_ok, own)
             rr_c = np.full(n, -np.inf)
@@ -288,6 +303,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
             here = np.unique(own)
             if len(seq) == 1:
                 one[here, a] = ret_c[here]
+                one_dec[here, a] = ret_c[here] & cell_all(dec_ok, own)[here]
             hit = here[ret_c[here] & (length[here] == 0)]
             length[hit] = len(seq)
             plan[hit, : len(seq)] = seq
@@ -311,7 +327,8 @@ def _plan_chunk(ctx: _PlanCtx, job):
     length[bad_cell] = 0
     plan[bad_cell] = -1
     one[bad_cell] = False
-    return plan, length, one, ratio, vacuous
+    one_dec[bad_cell] = False
+    return plan, length, one, one_dec, ratio, vacuous
 
 
 def _split_schedule(P, G, levels):
@@ -407,6 +424,7 @@ def certify_backup_plans(
         plan = np.full((grid.n_cells, horizon), -1, np.int8)
         length = np.zeros(grid.n_cells, np.int8)
         one = np.zeros((grid.n_cells, forces.size), bool)
+        one_dec = np.zeros((grid.n_cells, forces.size), bool)
         ratio = np.full(grid.n_cells, np.nan)
         todo = np.flatnonzero(needed)
         for split in _split_schedule(P, G, max_split):
@@ -415,11 +433,12 @@ def certify_backup_plans(
             per = max(1, chunk_size // int(np.prod(split)))
             chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
             parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
-            for ch, (p_, l_, o_, r_, v_) in zip(chunks, parts, strict=True):
+            for ch, (p_, l_, o_, od_, r_, v_) in zip(chunks, parts, strict=True):
                 needed[ch[v_]] = False
                 got = l_ > 0
                 plan[ch[got]], length[ch[got]], ratio[ch[got]] = p_[got], l_[got], r_[got]
                 one[ch] |= o_  # a finer split is a tighter (still sound) bound
+                one_dec[ch] |= od_
                 ratio[ch[~got]] = r_[~got]
             todo = todo[(length[todo] == 0) & needed[todo]]
             if progress is not None:
@@ -436,7 +455,7 @@ def certify_backup_plans(
         if progress is not None:
             progress(entry)
         result = dict(c=float(lev) if ok else 0.0, c_tried=float(lev), grid=grid, plan=plan, plan_length=length,
-                      one_step=one & needed[:, None], needed=needed, certified=ok, worst_return_ratio=worst,
+                      one_step=one & needed[:, None], one_step_decrease=one_dec & needed[:, None], needed=needed, certified=ok, worst_return_ratio=worst,
                       n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures)
         if ok:
             break
@@ -452,3 +471,69 @@ def certify_backup_plans(
 
 
 __all__ = ["PlanCertificate", "certify_backup_plans"]
+
+
+def _chol_P(p, S):
+    L = np.zeros((4, 4))
+    L[np.tril_indices(4)] = p
+    L[np.diag_indices(4)] = np.exp(np.diag(L))
+    return S @ L @ L.T @ S
+
+
+def select_plan_lyapunov(P0, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
+                         n_samples: int = 6000, seed: int = 0, maxiter: int = 3000) -> tuple[np.ndarray, dict]:
+    """Reshape P for the sampled two-action loop by a seeded Nelder–Mead search (not a certificate).
+
+    P = S L Lᵀ S (L lower triangular, log diagonal; S = diag of the state scales) starts from
+    ``P0``.  Objective: a soft maximum over states sampled near the boundary of
+    V(c_cap(P)) of min_a max over {noise box corners and center} × {parameter-box corners} of
+    V(x⁺)/c — the pointwise one-step invariance the grid certificate needs most of the time
+    (plans take the rest).  Returns (P, record); the grid certificate decides.
+    """
+    from scipy.optimize import minimize
+
+    from shieldkit.safety.lipschitz import _param_intervals
+
+    params = _params_of(plant)
+    noise = _noise(noise, 4)
+    forces = np.asarray(forces, float)
+    scale = np.diag(1.0 / np.array([params.x_threshold, 1.5, params.theta_threshold, 1.5]))
+    Si = np.linalg.inv(scale)
+    L0 = np.linalg.cholesky(Si @ _check_P(P0, 4) @ Si)
+    L0[np.diag_indices(4)] = np.log(np.diag(L0))
+    p0 = L0[np.tril_indices(4)]
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n_samples, 4))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u *= rng.random((n_samples, 1)) ** 0.05
+    offs = np.array(list(itertools.product(*[(-1.0, 0.0, 1.0) if d > 0 else (0.0,) for d in noise])))
+    corners = list(itertools.product(*[np.unique(r) for r in _param_intervals(params, param_box)]))
+    sb = cartpole_state_bounds(params)
+
+    def ratios(p):
+        P = _chol_P(p, scale)
+        Pinv = np.linalg.inv(P)
+        c = min((b - noise[i]) ** 2 / Pinv[i, i] for i, b in sb.items())
+        m = np.sqrt(c) * np.linalg.solve(np.linalg.cholesky(P).T, u.T).T
+        X = m[:, None, :] + offs[None] * noise
+        inS = _quad(P, X) <= c
+        best = np.full(n_samples, np.inf)
+        for f in forces:
+            w = np.full(X.shape[:2], -np.inf)
+            for mp, ln, mc, gn in corners:
+                w = np.maximum(w, _quad(P, step(X, f * gn, params, masspole=mp, length=ln, masscart=mc)))
+            best = np.minimum(best, np.where(inS, w, -np.inf).max(1))
+        return best / c
+
+    def obj(p):
+        r = ratios(p)
+        return float(np.log(np.mean(np.exp(200 * (r - 1)))) / 200 + 1)
+
+    res = minimize(obj, p0, method="Nelder-Mead", options={"maxiter": int(maxiter), "xatol": 1e-5, "fatol": 1e-7})
+    P = _chol_P(res.x, scale)
+    P = (P + P.T) / 2
+    record = {"how": "seeded Nelder-Mead over a Cholesky factor of P, pointwise one-step worst case (noise box, "
+                     "parameter corners) near the boundary of the largest in-constraint level",
+              "start_worst_ratio": float(ratios(p0).max()), "worst_ratio": float(ratios(res.x).max()),
+              "n_samples": int(n_samples), "seed": int(seed), "iterations": int(res.nit)}
+    return P, record

@@ -48,6 +48,7 @@ REASONS = (
     "outside_certificate",  # off-grid, uncertified cell or beyond the (δ-inflated) safe set
     "qp_failed",  # continuous: empty admissible interval or solver failure -> backup
     "nan_observation",  # NaN/inf or malformed observation -> backup
+    "backup_plan",  # plan-table artifact: a committed backup plan continues (measurement not used)
 )
 REASON_CODE = {r: i for i, r in enumerate(REASONS)}
 
@@ -285,6 +286,16 @@ class ShieldFilter:
             self._K = tuple(float(v) for v in art.K[0])
             self._forces = tuple(float(f) for f in art.forces)
             self._linear_fast = art.manifest.backup.kind != "it2-lmi"
+            # plan-table: a started plan runs to its end (open loop); the queue is the state
+            self.plans = art.cell_plan is not None
+            self._queue: list[int] = []  # remaining actions of the running plan, last = next
+            if self.plans:
+                L = art.cell_plan_length.astype(np.int64)
+                self._plan_rest = [tuple(int(v) for v in reversed(row[1:n])) if n > 1 else ()
+                                   for row, n in zip(art.cell_plan.astype(np.int64), L, strict=True)]
+                self._plan_np = art.cell_plan.astype(np.int64)
+                self._plan_len_np = L
+            self._bq = None  # batched plan state (filter_batch), allocated on first use
         else:
             self.m = art.action_dim
             self._low = art.low
@@ -365,11 +376,38 @@ class ShieldFilter:
         return np.clip(np.nan_to_num(arr, nan=0.0, posinf=1e6, neginf=-1e6), -1e6, 1e6)
 
     # ------------------------------------------------------------------ single state
-    def filter(self, x, proposed):
-        """Filter one proposed action at measured state ``x`` → ``(executed, ShieldRecord)``."""
+    def reset(self) -> None:
+        """Forget a running backup plan (call at every episode start; the wrapper does)."""
         if self.discrete:
-            return self._filter_discrete(x, proposed)
+            self._queue = []
+            self._bq = None
+
+    @property
+    def plan_running(self) -> bool:
+        return bool(self.discrete and self._queue)
+
+    def filter(self, x, proposed):
+        """Filter one proposed action at measured state ``x`` → ``(executed, ShieldRecord)``.
+
+        With a plan-table artifact the shield has state: once the backup starts a plan, the
+        next calls execute the rest of it whatever the measurement (``reason="backup_plan"``).
+        """
+        if self.discrete:
+            if self._queue:
+                ex = self._queue.pop()
+                a = _as_int_action(proposed, self.k)
+                return ex, ShieldRecord(a, ex, ex != a, True, _NAN, "backup_plan")
+            ex, rec = self._filter_discrete(x, proposed)
+            if self.plans and rec.backup_used and rec.reason != "nan_observation":
+                cell = self._cell_of_record(x)
+                if cell >= 0 and self._plan_len_np[cell] > 0 and ex == self._plan_np[cell, 0]:
+                    self._queue = list(self._plan_rest[cell])
+            return ex, rec
         return self._filter_continuous(x, proposed)
+
+    def _cell_of_record(self, x) -> int:
+        xs = self._state(x)
+        return -1 if xs is None else self._cell_V(xs)[0]
 
     def _linear_action(self, xs) -> int:
         if self._linear_fast:
@@ -585,7 +623,44 @@ class ShieldFilter:
             "reason_code": code,
         }
 
+    def reset_batch(self, rows=None) -> None:
+        """Forget running plans of the batched filter (``rows``: indices or bool mask; None = all)."""
+        if self._bq is None:
+            return
+        if rows is None:
+            self._bq[1][:] = self._bq[2]
+        else:
+            self._bq[1][rows] = self._bq[2][rows]
+
     def _batch_discrete(self, X, proposed):
+        ex, rec = self._batch_discrete_decide(X, proposed)
+        if not self.plans:
+            return ex, rec
+        N = X.shape[0]
+        H = self._plan_np.shape[1]
+        if self._bq is None or self._bq[0].shape[0] != N:
+            self._bq = (np.full((N, H), -1, np.int64), np.zeros(N, np.int64), np.zeros(N, np.int64))
+        queue, pos, length = self._bq
+        running = pos < length
+        if running.any():
+            a = rec["proposed"]
+            ex = ex.copy()
+            ex[running] = queue[running, pos[running]]
+            pos[running] += 1
+            code = rec["reason_code"].copy()
+            code[running] = REASON_CODE["backup_plan"]
+            rec = self._records(a, ex, ex != a, rec["backup_used"] | running,
+                                np.where(running, np.nan, rec["margin"]), code)
+        cell = self.artifact.cell_index(X)
+        c0 = np.maximum(cell, 0)
+        start = (~running & rec["backup_used"] & (rec["reason_code"] != REASON_CODE["nan_observation"])
+                 & (cell >= 0) & (self._plan_len_np[c0] > 0) & (ex == self._plan_np[c0, 0]))
+        queue[start] = self._plan_np[c0[start]]
+        length[start] = self._plan_len_np[c0[start]]
+        pos[start] = 1
+        return ex, rec
+
+    def _batch_discrete_decide(self, X, proposed):
         art = self.artifact
         N = X.shape[0]
         p = np.asarray(proposed).reshape(N, -1)[:, 0] if np.asarray(proposed).size == N else np.full(N, -1)

@@ -79,6 +79,7 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self.shield.reset()  # a backup plan never carries over into a new episode
         if self.check_plant:
             # a per-episode parameter draw (ParameterMismatch) happens inside reset
             check_plant_within_certificate(self.env, self.artifact)
