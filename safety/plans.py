@@ -36,12 +36,14 @@ where ρ_j is the Taylor remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = |M_{
 and H̄ the Hessian bound of :mod:`shieldkit.safety.lipschitz`, in (θ, θ̇)) and D̄_p the
 bound of |∂F/∂p| (every true p is within s_p/2 of a sample, per coordinate).  Then
 
-* **return** (increment form, keeps the cell size out at first order):
+* **return**, the smallest of three sound bounds: (i) increment form (keeps the cell size out at
+  first order, decisive at the boundary of S):
   V(x_k) − V(x_0) ≤ V(z_k) − V(x_c) + |w|ᵀ1 + sup_{|d|≤1} dᵀQd + 2|Pz_k|ᵀe_k
   + 2(|P||M_kG|1)ᵀe_k + e_kᵀ|P|e_k with w = 2(GᵀM_kᵀPz_k − GᵀPx_c),
   Q = GᵀM_kᵀPM_kG − GᵀPG; so V(x_k) ≤ min(c, V_max) + that ≤ c is required (V_max the
   largest V on the start zonotope).  The absolute bound (‖z_k‖_P + ‖|M_kG|1 + e_k‖_{|P|})²
-  ≤ c is used where tighter.
+  ≤ c and (iii) the direct form V(z_k) + |2GᵀM_kᵀPz_k|ᵀ1 + sup_{|d|≤1} dᵀGᵀM_kᵀPM_kGd + (the
+  same ε terms), decisive inside S where V(x_0) is well below c, are used where tighter.
 * **constraints**: |x_{j,i}| ≤ min(|z_{j,i}| + (|M_jG|1)_i + e_{j,i},
   b_i + |z_j − x_c|_i + (|(M_j − I)G|1)_i + e_{j,i}) with b_i = sqrt(c (P⁻¹)_ii) (x_0 ∈ S)
   must respect X, and (θ, θ̇) must stay in the region on which H̄ and D̄_p were computed.
@@ -129,6 +131,25 @@ class PlanCertificate:
         x = np.asarray(states, float)
         y = x if self.transform is None else x @ self.transform.T
         return self.grid.cell_index(y)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The artifact arrays of a plan-table backup (docs/artifact.md)."""
+        k = self.forces.size
+        bits = (1 << np.arange(k)).astype(np.uint8)
+        has = self.plan_length > 0
+        out = {
+            "cell_plan": self.plan.astype(np.int8),
+            "cell_plan_length": self.plan_length.astype(np.int8),
+            "cell_backup": np.where(has, self.plan[:, 0], -1).astype(np.int8),
+            "cell_admissible": (self.one_step.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "cell_admissible_decrease": (self.one_step_decrease.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "noise_bound": np.asarray(self.noise, float),
+            "P": np.asarray(self.P, float),
+            **self.grid.to_arrays(),
+        }
+        if self.transform is not None:
+            out["grid_transform"] = np.asarray(self.transform, float)
+        return out
 
     def length_histogram(self) -> dict[int, int]:
         L = self.plan_length[self.needed]
@@ -220,11 +241,12 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     PMG = np.matmul(P, MG)
     MGt = np.swapaxes(MG, -1, -2)
     w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - (xc @ P @ G)[:, None, :])
-    Q = np.matmul(MGt, PMG) - (G.T @ P @ G)[None, None]
+    MPM = np.matmul(MGt, PMG)
+    Q = MPM - (G.T @ P @ G)[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
     q = G.shape[1]
-    base = (_quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1)
-            + 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e))
+    err = 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e)
+    base = _quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + err
     cap = np.minimum(ctx.c, vmax0)[:, None]
     # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
     # where it decides (both are sound; _box_quad_sup takes their minimum)
@@ -236,7 +258,16 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     nxt_inc = cap + base + quad_b
     nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
     nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
-    nxt = np.minimum(nxt_inc, nxt_abs).max(axis=1)
+    # direct form: V(z + MG d + ε) with the exact linear term and the box sup of the quadratic
+    # (tighter than the increment form on cells inside S, where V(x_0) is well below c)
+    lin = 2 * np.abs(np.matmul(MGt, Pz[..., None])[..., 0]).sum(-1)
+    q_b = np.abs(MPM).sum(axis=(-1, -2))
+    nxt_q = _quad(P, z) + lin + q_b + err
+    undecided = (nxt_q > ctx.c) & (_quad(P, z) + lin + err <= ctx.c)
+    if undecided.any():
+        nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
+            (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
+    nxt = np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q).max(axis=1)
     dec = np.all(base + quad_b < 0, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
     return box_ok, box_ok & (nxt <= ctx.c), nxt / ctx.c, box_ok & dec
 

@@ -111,8 +111,13 @@ class LQRConfig(_Section):
 class LyapunovConfig(_Section):
     """How P of the discrete certificate is chosen (DESIGN §7, item 2)."""
 
-    source: Literal["lqr", "search"] = "lqr"
-    search_budget: int = Field(24, ge=1)
+    source: Literal["lqr", "search", "plan-search"] = Field(
+        "plan-search",
+        description="lqr: the sampled-loop LQR P; search: (1+1) search of LQR weights; plan-search: "
+        "Nelder-Mead over a Cholesky factor of P for the pointwise one-step worst case (the plan "
+        "certificate's default)",
+    )
+    search_budget: int = Field(24, ge=1, description="search: candidates; plan-search: Nelder-Mead iterations / 100")
 
 
 class GPConfig(_Section):
@@ -130,6 +135,15 @@ class GPConfig(_Section):
 class CertifyConfig(_Section):
     """Grid certification (DESIGN §7, §11)."""
 
+    discrete_backup: Literal["plans", "table"] = Field(
+        "plans",
+        description="plans: per-cell open-loop backup plans (safety/plans.py); table: one-step "
+        "constant-action table (empty on CartPole-v1 with sensor noise, DESIGN section 7)",
+    )
+    plan_horizon: int = Field(7, ge=1, le=10, description="longest backup plan (steps)")
+    plan_cells: tuple[int, int, int, int] = (20, 20, 20, 20)
+    plan_levels: tuple[float, ...] = Field((0.7, 0.6, 0.5), description="levels tried, x the constraint level")
+    plan_split: int = Field(3, ge=0, le=4, description="start-set splitting rounds for cells without a plan")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
@@ -139,7 +153,14 @@ class CertifyConfig(_Section):
     ray_address: str | None = None
     chunk_size: int = Field(65536, ge=256)
 
-    @field_validator("cells", "continuous_cells")
+    @field_validator("plan_levels")
+    @classmethod
+    def _levels(cls, v):
+        if not v or any(not 0 < f <= 1 for f in v):
+            raise ValueError(f"need one or more fractions in (0, 1], got {list(v)}")
+        return v
+
+    @field_validator("cells", "continuous_cells", "plan_cells")
     @classmethod
     def _cells(cls, v):
         # two of the cells are a spare margin around the ellipsoid's bounding box

@@ -311,26 +311,73 @@ def _certify_continuous(cfg: RunConfig, out: Path, lmi_meta: dict, lmi_arrays: d
     return meta
 
 
+def _certify_plans(cfg: RunConfig, out: Path, lmi_arrays: dict, common: dict, console: Console) -> dict:
+    """Discrete ±F backup plans (safety/plans.py): P reshaped for the sampled loop, then certified.
+
+    The model error is the robust worst case over the parameter box (the GP band is not used
+    by this certificate); the noise enters once per plan, at its start.
+    """
+    from shieldkit.safety.plans import certify_backup_plans, select_plan_lyapunov
+
+    cc = cfg.certify
+    params = common["plant"]
+    forces = (-params.force_mag, params.force_mag)
+    P0, K = lmi_arrays["P_lqr"], lmi_arrays["K_lqr"]
+    if cfg.lyapunov.source == "plan-search":
+        with _step(console, "P for the sampled two-action loop (seeded Nelder-Mead, pointwise)"):
+            P, rec = select_plan_lyapunov(P0, forces, params, common["param_box"], common["noise"],
+                                          seed=cfg.seed, maxiter=100 * cfg.lyapunov.search_budget)
+        how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
+    else:
+        P, K, how = choose_lyapunov(cfg, lmi_arrays)
+    c_box = largest_box_level(P, params)
+    with _step(console, f"discrete backup plans ({int(np.prod(cc.plan_cells)):,} cells, horizon "
+                        f"{cc.plan_horizon}, levels {list(cc.plan_levels)} x c_box)"):
+        t0 = time.perf_counter()
+        res = certify_backup_plans(
+            P, cells=cc.plan_cells, forces=forces, plant=params, param_box=common["param_box"],
+            noise=common["noise"], horizon=cc.plan_horizon, level_fractions=cc.plan_levels,
+            backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, max_split=cc.plan_split,
+            progress=lambda e: console.print(f"    {json.dumps(e, default=float)}"))
+    summ = res.summary()
+    meta = {
+        "kind": "plans", "lyapunov": how, "c_box": c_box, "c_n": res.c, "c_0": res.c,
+        "n_cells": int(res.grid.n_cells), "n_inside": res.n_needed, "n_failing": res.n_failed,
+        "worst_margin": None if not np.isfinite(res.worst_return_ratio) else float(res.worst_return_ratio - 1.0),
+        "lipschitz": {k: float(v) for k, v in res.region.items()},
+        "failures": [[list(map(float, s)), float(m)] for s, m in res.failures[:10]],
+        "time_s": time.perf_counter() - t0,
+        "plans": {k: v for k, v in summ.items() if k not in ("region",)},
+    }
+    arrays = {**res.to_arrays(), "K": np.atleast_2d(np.asarray(K, float))}
+    write_stage(out, "certify", meta, arrays)
+    return meta
+
+
 def stage_certify(cfg: RunConfig, out: Path, console: Console) -> dict:
     """Grid certificates: the discrete +/-10 N table backup and the continuous saturated law."""
     from shieldkit.safety.certify import certify_discrete
 
     lmi_meta, lmi_arrays = read_stage(out, "lmi")
-    P, K, how = choose_lyapunov(cfg, lmi_arrays)
-    band = load_gp(out)
+    plans = cfg.certify.discrete_backup == "plans"
+    P, K, how = (lmi_arrays["P_lqr"], lmi_arrays["K_lqr"], {}) if plans else choose_lyapunov(cfg, lmi_arrays)
+    band = None if plans else load_gp(out)
     params = plant_params(cfg)
     noise = np.asarray(cfg.uncertainty.noise, float)
     cc = cfg.certify
     grid, c_box = certification_grid(cfg, P)
     common = dict(plant=params, param_box=param_box(cfg), gp=band, noise=noise, backend=cc.backend,
                   n_workers=cc.workers, ray_address=cc.ray_address, chunk_size=cc.chunk_size)
-    with _step(console, f"discrete certificate ({grid.n_cells:,} cells x 2 actions)"):
-        t0 = time.perf_counter()
-        res = certify_discrete(P, grid, forces=(-params.force_mag, params.force_mag),
-                               refine=cc.refine, **common)
-        meta = _certificate_meta(res, how, c_box, time.perf_counter() - t0)
-    write_stage(out, "certify", meta, _certificate_arrays(res, P, K))
-    metas = {"discrete": meta}
+    if cc.discrete_backup == "plans":
+        metas = {"discrete": _certify_plans(cfg, out, lmi_arrays, common, console)}
+    else:
+        with _step(console, f"discrete certificate ({grid.n_cells:,} cells x 2 actions)"):
+            t0 = time.perf_counter()
+            res = certify_discrete(P, grid, forces=(-params.force_mag, params.force_mag),
+                                   refine=cc.refine, **common)
+            meta = _certificate_meta(res, how, c_box, time.perf_counter() - t0)
+        write_stage(out, "certify", meta, _certificate_arrays(res, P, K))
+        metas = {"discrete": meta}
     if cc.continuous:
         metas["continuous"] = _certify_continuous(cfg, out, lmi_meta, lmi_arrays, common, console)
     return metas
@@ -394,7 +441,18 @@ def stage_artifact(cfg: RunConfig, out: Path, console: Console) -> dict[str, Pat
     refused: dict[str, str] = {}
 
     cert_meta, cert_arrays = read_stage(out, "certify")
-    if cert_meta["c_n"] > 0:
+    if cert_meta["c_n"] > 0 and cert_meta.get("kind") == "plans":
+        # the plan certificate covers the model error by the parameter-box worst case: no GP arrays
+        arrays = {"noise_bound": noise, **cert_arrays}
+        fields = _common_fields(cfg, lmi_meta, {}, cert_meta)
+        fields.update(
+            backup={"kind": "plan-table", "gain": "K", "table": "cell_backup",
+                    "plan_horizon": int(cert_arrays["cell_plan"].shape[1]),
+                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+            action_space={"kind": "discrete", "n": 2},
+        )
+        written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
+    elif cert_meta["c_n"] > 0:
         arrays = {"noise_bound": noise, **cert_arrays, **gp_arrays}
         fields = _common_fields(cfg, lmi_meta, gp_meta, cert_meta)
         fields.update(
@@ -571,6 +629,9 @@ def falsify_artifact(
                 P=art.P, c_n=art.c_n, K=art.K, u_max=float(art.high[0]), param_box=box,
                 noise=art.noise_bound, n_starts=n_starts, horizon=horizon, seed=seed,
                 noise_mode="worst")
+        elif art.cell_plan is not None:
+            rep = fz.falsify_artifact_plans(art, param_box=box, n_starts=n_starts, horizon=horizon,
+                                            seed=seed, agent="backup")
         else:
             rep = fz.falsify_artifact_backup(art, param_box=box, n_starts=n_starts,
                                              horizon=horizon, seed=seed)
@@ -583,6 +644,12 @@ def falsify_artifact(
                     P=art.P, c_n=art.c_n, K=art.K, u_max=float(art.high[0]), param_box=box,
                     noise=art.noise_bound, n_starts=n_starts, horizon=horizon, seed=seed + 1,
                     noise_mode="worst", start="shell").summary()
+            elif art.cell_plan is not None:
+                # the agent that always proposes the action maximizing the nominal next V, with
+                # noise at the vertices of the δ box
+                out["adversarial"] = fz.falsify_artifact_plans(
+                    art, param_box=box, n_starts=n_starts, horizon=horizon, seed=seed + 1,
+                    agent="adversarial", noise_mode="vertex").summary()
             else:
                 out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()
     console.print_json(json.dumps(out, default=float))

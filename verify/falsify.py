@@ -505,3 +505,20 @@ def falsify_backup_plans(cert, param_box=None, n_starts: int = 10_000, horizon: 
         n_uncertified_lookups=n_unc, max_v_ratio_decisions=vmax_dec, max_v_ratio_any=vmax_any,
         intervention_rate=n_int / max(n_total, 1), plan_steps_fraction=n_plan / max(n_total, 1),
         seconds=_time.perf_counter() - t0)
+
+
+def falsify_artifact_plans(art, param_box=None, **kw) -> PlanFalsificationReport:
+    """:func:`falsify_backup_plans` on a plan-table artifact (read with ``read_artifact``)."""
+    from types import SimpleNamespace
+
+    if art.cell_plan is None:
+        raise ConfigError("falsify: the artifact has no backup plans (backup.kind != 'plan-table')")
+    bits = art.arrays["cell_admissible"].astype(np.int64)
+    k = art.n_actions
+    cert = SimpleNamespace(
+        P=art.P, c=art.c_n, forces=art.forces, noise=art.noise_bound,
+        param_box={kk: tuple(v) for kk, v in art.manifest.uncertainty.items()},
+        horizon=int(art.cell_plan.shape[1]), plan=art.cell_plan.astype(np.int64),
+        plan_length=art.cell_plan_length.astype(np.int64),
+        one_step=((bits[:, None] >> np.arange(k)[None, :]) & 1).astype(bool), cell_of=art.cell_index)
+    return falsify_backup_plans(cert, param_box=param_box, **kw)
