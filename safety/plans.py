@@ -85,6 +85,21 @@ from shieldkit.safety.lipschitz import (
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
 
+#: P for the ±10 N CartPole-v1 loop (pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01)), found offline
+#: by a Nelder–Mead search of the kind :func:`select_plan_lyapunov` runs (Cholesky factor of P
+#: started at the sampled-loop LQR P, 6000 boundary samples, 3 restarts judged on 50 000 fresh
+#: samples; pointwise worst one-step ratio 1.008 on fresh samples).  Like
+#: ``SAMPLED_LOOP_Q/R`` it is a design choice, not a result: the grid certificate decides
+#: (with it: 20⁴ cells, plans of ≤ 7 steps, c = 0.8 × the constraint level, every needed
+#: cell certified).  ``lyapunov.source = "plan-search"`` runs the search instead.
+PLAN_P = np.array([
+    [9.550644104312516, 5.202062664852535, 13.804626745486035, 3.784881527538948],
+    [5.202062664852535, 4.400930994550018, 11.541909397385025, 3.315262039243934],
+    [13.804626745486035, 11.541909397385025, 40.78513616567625, 9.243904415057797],
+    [3.784881527538948, 3.315262039243934, 9.243904415057797, 2.6322268146542545],
+])
+PLAN_P.setflags(write=False)
+
 
 @dataclass(frozen=True)
 class PlanCertificate:
@@ -363,18 +378,12 @@ def _plan_chunk(ctx: _PlanCtx, job):
 
 
 def _split_schedule(P, G, levels):
-    """Generator-wise split counts, coarse to fine: the generators with the largest P-norm first."""
+    """Generator-wise split counts, coarse to fine: the three generators with the largest P-norm
+    are split one round ahead of the others (level L: 1 + ⌊(L + 1)/2⌋ for them, 1 + ⌊L/2⌋ else)."""
     size = np.sqrt(np.einsum("iq,ij,jq->q", G, P, G))
-    order = np.argsort(-size)
-    q = G.shape[1]
-    out = [np.ones(q, np.int64)]
-    for lev in range(1, levels + 1):
-        s = np.ones(q, np.int64)
-        s[order[: min(q, 3 * lev)]] = 2
-        if 3 * lev > q:
-            s[order[: 3 * lev - q]] = 3
-        out.append(s)
-    return out
+    top = np.zeros(G.shape[1], np.int64)
+    top[np.argsort(-size)[:3]] = 1
+    return [1 + (lev + top) // 2 for lev in range(levels + 1)]
 
 
 def _needed_cells(P, grid, Tinv, G, c, chunk=262_144):
@@ -393,7 +402,7 @@ def certify_backup_plans(
     horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
     n_param: int = 5, safety: float = 2.0, backend: str = "local", n_workers: int = 2,
     ray_address: str | None = None, chunk_size: int = 4096, theta_dot_margin: float = 1.5,
-    require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 2,
+    require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
 
@@ -512,7 +521,8 @@ def _chol_P(p, S):
 
 
 def select_plan_lyapunov(P0, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
-                         n_samples: int = 6000, seed: int = 0, maxiter: int = 3000) -> tuple[np.ndarray, dict]:
+                         n_samples: int = 6000, seed: int = 0, maxiter: int = 3000, restarts: int = 3,
+                         ) -> tuple[np.ndarray, dict]:
     """Reshape P for the sampled two-action loop by a seeded Nelder–Mead search (not a certificate).
 
     P = S L Lᵀ S (L lower triangular, log diagonal; S = diag of the state scales) starts from
@@ -548,7 +558,7 @@ def select_plan_lyapunov(P0, forces=(-10.0, 10.0), plant=CartPoleParams, param_b
         m = np.sqrt(c) * np.linalg.solve(np.linalg.cholesky(P).T, u.T).T
         X = m[:, None, :] + offs[None] * noise
         inS = _quad(P, X) <= c
-        best = np.full(n_samples, np.inf)
+        best = np.full(X.shape[0], np.inf)
         for f in forces:
             w = np.full(X.shape[:2], -np.inf)
             for mp, ln, mc, gn in corners:
@@ -560,11 +570,34 @@ def select_plan_lyapunov(P0, forces=(-10.0, 10.0), plant=CartPoleParams, param_b
         r = ratios(p)
         return float(np.log(np.mean(np.exp(200 * (r - 1)))) / 200 + 1)
 
-    res = minimize(obj, p0, method="Nelder-Mead", options={"maxiter": int(maxiter), "xatol": 1e-5, "fatol": 1e-7})
-    P = _chol_P(res.x, scale)
+    # restarts from the best point so far, perturbed; the winner is judged on fresh samples
+    # (the fit samples overfit: the soft max sits on them)
+    fresh = np.random.default_rng(seed + 1)
+    u_fit = u
+    u = fresh.normal(size=(8 * n_samples, 4))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u *= fresh.random((8 * n_samples, 1)) ** 0.05
+    u_fresh = u
+    u = u_fresh
+    best_p, best_fresh = p0, float(ratios(p0).max())  # the start is a candidate too
+    start_fresh = best_fresh
+    iters = 0
+    for r in range(max(1, int(restarts))):
+        start = best_p + (rng.normal(0, 0.05, p0.size) if r else 0.0)
+        u = u_fit
+        res = minimize(obj, start, method="Nelder-Mead",
+                       options={"maxiter": int(maxiter), "xatol": 1e-5, "fatol": 1e-7})
+        iters += int(res.nit)
+        u = u_fresh
+        f = float(ratios(res.x).max())
+        if f < best_fresh:
+            best_p, best_fresh = res.x, f
+    u = u_fresh
+    P = _chol_P(best_p, scale)
     P = (P + P.T) / 2
     record = {"how": "seeded Nelder-Mead over a Cholesky factor of P, pointwise one-step worst case (noise box, "
-                     "parameter corners) near the boundary of the largest in-constraint level",
-              "start_worst_ratio": float(ratios(p0).max()), "worst_ratio": float(ratios(res.x).max()),
-              "n_samples": int(n_samples), "seed": int(seed), "iterations": int(res.nit)}
+                     "parameter corners) near the boundary of the largest in-constraint level; restarts judged "
+                     "on fresh samples",
+              "start_worst_ratio_fresh": start_fresh, "worst_ratio_fresh": best_fresh,
+              "n_samples": int(n_samples), "seed": int(seed), "iterations": iters, "restarts": int(restarts)}
     return P, record

@@ -111,13 +111,13 @@ class LQRConfig(_Section):
 class LyapunovConfig(_Section):
     """How P of the discrete certificate is chosen (DESIGN §7, item 2)."""
 
-    source: Literal["lqr", "search", "plan-search"] = Field(
-        "plan-search",
+    source: Literal["lqr", "search", "plan-search", "plan-fixed"] = Field(
+        "plan-fixed",
         description="lqr: the sampled-loop LQR P; search: (1+1) search of LQR weights; plan-search: "
-        "Nelder-Mead over a Cholesky factor of P for the pointwise one-step worst case (the plan "
-        "certificate's default)",
+        "Nelder-Mead over a Cholesky factor of P for the pointwise one-step worst case; plan-fixed: "
+        "the stored result of such a search (safety.plans.PLAN_P, the plan certificate's default)",
     )
-    search_budget: int = Field(24, ge=1, description="search: candidates; plan-search: Nelder-Mead iterations / 100")
+    search_budget: int = Field(30, ge=1, description="search: candidates; plan-search: Nelder-Mead iterations / 100")
 
 
 class GPConfig(_Section):
@@ -142,8 +142,8 @@ class CertifyConfig(_Section):
     )
     plan_horizon: int = Field(7, ge=1, le=10, description="longest backup plan (steps)")
     plan_cells: tuple[int, int, int, int] = (20, 20, 20, 20)
-    plan_levels: tuple[float, ...] = Field((0.7, 0.6, 0.5), description="levels tried, x the constraint level")
-    plan_split: int = Field(3, ge=0, le=4, description="start-set splitting rounds for cells without a plan")
+    plan_levels: tuple[float, ...] = Field((0.8, 0.7, 0.6), description="levels tried, x the constraint level")
+    plan_split: int = Field(5, ge=0, le=6, description="start-set splitting rounds for cells without a plan")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")

@@ -317,7 +317,7 @@ def _certify_plans(cfg: RunConfig, out: Path, lmi_arrays: dict, common: dict, co
     The model error is the robust worst case over the parameter box (the GP band is not used
     by this certificate); the noise enters once per plan, at its start.
     """
-    from shieldkit.safety.plans import certify_backup_plans, select_plan_lyapunov
+    from shieldkit.safety.plans import PLAN_P, certify_backup_plans, select_plan_lyapunov
 
     cc = cfg.certify
     params = common["plant"]
@@ -328,6 +328,10 @@ def _certify_plans(cfg: RunConfig, out: Path, lmi_arrays: dict, common: dict, co
             P, rec = select_plan_lyapunov(P0, forces, params, common["param_box"], common["noise"],
                                           seed=cfg.seed, maxiter=100 * cfg.lyapunov.search_budget)
         how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
+    elif cfg.lyapunov.source == "plan-fixed":
+        P = np.array(PLAN_P)
+        how = {"source": "plan-fixed", "how": "safety.plans.PLAN_P: stored result of an offline Nelder-Mead "
+               "search over a Cholesky factor of P (pointwise one-step worst case under noise and mass)"}
     else:
         P, K, how = choose_lyapunov(cfg, lmi_arrays)
     c_box = largest_box_level(P, params)

@@ -14,8 +14,10 @@ from shieldkit.stages import read_stage
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    # GP off and a coarse discrete grid keep this test short; the continuous grid is the default
-    cfg = parse_config({"gp": {"enabled": False}, "certify": {"cells": [10, 10, 10, 10], "refine": 0}})
+    # GP off and the one-step table on a coarse grid keep this test short (the discrete backup
+    # plans are tested end to end in test_shield.py); the continuous grid is the default
+    cfg = parse_config({"gp": {"enabled": False},
+                        "certify": {"discrete_backup": "table", "cells": [10, 10, 10, 10], "refine": 0}})
     synthesize(cfg, out, "all", Console(quiet=True))
     return out
 

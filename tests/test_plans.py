@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from shieldkit.safety.plans import certify_backup_plans, sequences
+from shieldkit.safety.plans import certify_backup_plans, select_plan_lyapunov, sequences
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
 from shieldkit.synthesis.plant import NOMINAL, is_terminal, linearize_upright, step
@@ -96,3 +96,14 @@ def test_bad_arguments_name_the_field(kw, field):
     P = lqr_design(A, B, np.array(SAMPLED_LOOP_Q), SAMPLED_LOOP_R).P
     with pytest.raises(ConfigError, match=field):
         certify_backup_plans(P, cells=4, **kw)
+
+
+def test_select_plan_lyapunov_is_seeded_spd_and_not_worse_than_its_start():
+    A, B = linearize_upright(NOMINAL)
+    P0 = lqr_design(A, B, np.array(SAMPLED_LOOP_Q), SAMPLED_LOOP_R).P
+    kw = dict(param_box=BOX, noise=NOISE, n_samples=1000, maxiter=150, restarts=2, seed=3)
+    P1, rec1 = select_plan_lyapunov(P0, **kw)
+    P2, rec2 = select_plan_lyapunov(P0, **kw)
+    np.testing.assert_array_equal(P1, P2)
+    assert np.linalg.eigvalsh(P1).min() > 0
+    assert rec1["worst_ratio_fresh"] <= rec1["start_worst_ratio_fresh"]

@@ -679,30 +679,26 @@ SAMPLED_CELLS = (10, 10, 40, 40)
 
 @pytest.fixture(scope="session")
 def real_art(tmp_path_factory):
-    """A real certificate: ``$SHIELDKIT_E2E_ARTIFACT`` (e.g. the pipeline's artifact) if set,
-    else ``certify_discrete`` on a small grid."""
+    """The real discrete certificate: ``$SHIELDKIT_E2E_ARTIFACT`` if set, else the pipeline's
+    default discrete stage (backup plans, ±10 N, pole mass 0.08–0.12, δθ = δθ̇ = 0.01), built
+    once per session.  The default config must certify: an empty certificate fails the tests."""
     import os
+
+    from rich.console import Console
+
+    from shieldkit.config import parse_config
+    from shieldkit.pipeline import synthesize
 
     if os.environ.get("SHIELDKIT_E2E_ARTIFACT"):
         art = read_artifact(os.environ["SHIELDKIT_E2E_ARTIFACT"])
-        if not art.c_n > 0:
-            pytest.skip("SHIELDKIT_E2E_ARTIFACT has an empty certificate")
+        assert art.c_n > 0, "SHIELDKIT_E2E_ARTIFACT has an empty certificate"
         return art
-    certify = pytest.importorskip("shieldkit.safety.certify")
-    lq = _lqr()
-    grid = certify.certification_grid(lq.P, noise=E2E_NOISE, cells=E2E_CELLS)
-    res = certify.certify_discrete(lq.P, grid, param_box=E2E_BOX, noise=E2E_NOISE, refine=E2E_REFINE, n_workers=1)
-    if res.empty:
-        pytest.skip(f"certify_discrete returned an empty certificate on {E2E_CELLS} cells")
-    arrays = {**res.to_arrays(), "K": lq.K, "cell_upper_next_v": np.asarray(res.upper_next_v, float)}
-    fields = _base_fields(
-        res.c_n, c_0=res.c_0, uncertainty=E2E_BOX,
-        backup={"kind": "table", "table": "cell_backup", "action_map": {"0": -10.0, "1": 10.0}},
-        action_space={"kind": "discrete", "n": 2},
-        lipschitz={k: float(v) for k, v in res.lipschitz.items() if np.isscalar(v)},
-        certificate={"n_inside": int(res.n_inside), "n_failing": int(res.n_failing)},
-    )
-    return read_artifact(write_artifact(tmp_path_factory.mktemp("real") / "cert", arrays, **fields))
+    out = tmp_path_factory.mktemp("e2e")
+    cfg = parse_config({"gp": {"enabled": False}, "certify": {"continuous": False}})
+    synthesize(cfg, out, "all", Console(quiet=True))
+    art = read_artifact(out / "discrete")
+    assert art.c_n > 0 and art.manifest.backup.kind == "plan-table"
+    return art
 
 
 def sampled_table_artifact(path, c=0.2, cells=SAMPLED_CELLS, noise=E2E_NOISE, box=E2E_BOX, n_samples=12, seed=0):
@@ -857,19 +853,25 @@ def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
 
 
 def test_real_certificate_tables_and_shield_agree(real_art):
-    f = ShieldFilter(real_art)
     cells = np.flatnonzero(real_art.arrays["cell_backup"] >= 0)
     assert cells.size > 0
     X = real_art.grid.centers(cells)
+    if real_art.transform is not None:
+        X = X @ np.linalg.inv(real_art.transform).T
+    plan0 = real_art.cell_plan[cells, 0] if real_art.cell_plan is not None else None
     for mode in ("invariance", "decrease"):
-        f = ShieldFilter(real_art, mode=mode)
         for a in (0, 1):
+            f = ShieldFilter(real_art, mode=mode)  # fresh: a plan started here would run on
             ex, rec = f.filter_batch(X, np.full(len(X), a))
             inside = rec["reason"] != "outside_certificate"
-            # the executed action is always admissible where the certificate applies
+            assert inside.mean() > 0.5
             bits = real_art.arrays["cell_admissible"][cells]
-            assert np.all(((bits[inside] >> ex[inside]) & 1) == 1)
-            assert np.all(rec["margin"][inside] >= -1e-9)
+            ok = ((bits >> ex) & 1) == 1
+            if plan0 is not None:  # the backup is the start of the cell's certified plan
+                ok |= (rec["reason"] == "backup") & (ex == plan0)
+            assert np.all(ok[inside])
+            kept = rec["reason"] == "admissible"
+            assert np.all(ex[kept] == a)
 
 
 def test_transformed_grid_single_batch_and_cells_agree(tmp_path, disc):
