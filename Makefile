@@ -28,6 +28,7 @@ bench: $(STAMP)
 
 # >= 10^5 starts from the certified set of the main job's continuous artifact
 falsify: $(STAMP)
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 100000 --horizon 500
 	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500
 
 clean:

@@ -654,6 +654,9 @@ def falsify_artifact(
                 out["adversarial"] = fz.falsify_artifact_plans(
                     art, param_box=box, n_starts=n_starts, horizon=horizon, seed=seed + 1,
                     agent="adversarial", noise_mode="vertex").summary()
+                out["random_agent"] = fz.falsify_artifact_plans(
+                    art, param_box=box, n_starts=n_starts, horizon=horizon, seed=seed + 2,
+                    agent="random").summary()
             else:
                 out["adversarial"] = fz.adversarial_search(art, param_box=box, seed=seed).summary()
     console.print_json(json.dumps(out, default=float))
