@@ -579,6 +579,10 @@ def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.nda
         raise ArtifactError(
             f"array 'cell_plan': actions must lie in 0..{k - 1} within the plan length and be -1 after it")
     has = L > 0
+    if "cell_plan_margin" in arrays:
+        _expect_shape("cell_plan_margin", arrays["cell_plan_margin"], (cells,), "f")
+        if np.any(arrays["cell_plan_margin"][has] < 0):
+            raise ArtifactError("array 'cell_plan_margin': a certified plan has a negative margin")
     if np.any(has != (tb >= 0)) or np.any(tb[has] != p[has, 0]):
         raise ArtifactError("array 'cell_backup': must be the first plan action where a plan exists, -1 elsewhere")
 

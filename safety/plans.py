@@ -112,6 +112,8 @@ class PlanCertificate:
             the cell is not needed (no state of S is measured there) or has no plan.
         one_step: (cells, k) bool, action a keeps every start of the cell in S for one step.
         one_step_decrease: (cells, k) bool, one_step and V strictly decreases (mode "decrease").
+        upper_next_v: (cells, k) certified bound of V(x⁺) over the cell's starts in S (inf: none).
+        plan_ratio: (cells,) certified bound of V at the end of the cell's plan, / c (inf: no plan).
         needed: (cells,) bool.  certified: every needed cell has a plan.
     """
 
@@ -128,6 +130,8 @@ class PlanCertificate:
     one_step: np.ndarray
     one_step_decrease: np.ndarray
     needed: np.ndarray
+    upper_next_v: np.ndarray
+    plan_ratio: np.ndarray
     certified: bool
     worst_return_ratio: float
     n_needed: int
@@ -158,6 +162,8 @@ class PlanCertificate:
             "cell_backup": np.where(has, self.plan[:, 0], -1).astype(np.int8),
             "cell_admissible": (self.one_step.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
             "cell_admissible_decrease": (self.one_step_decrease.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "cell_upper_next_v": np.asarray(self.upper_next_v, float),
+            "cell_plan_margin": np.where(has, self.c * (1.0 - self.plan_ratio), -np.inf),
             "noise_bound": np.asarray(self.noise, float),
             "P": np.asarray(self.P, float),
             **self.grid.to_arrays(),
@@ -298,7 +304,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
     Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
     sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
     work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k),
-    one_step_decrease (n, k), ratio (n,),
+    one_step_decrease (n, k), upper_next_v (n, k) (one-step bound of V), ratio (n,),
     vacuous (n,): no sub-start meets S, so no state of S is measured in the cell).
     """
     idx, split = job
@@ -326,6 +332,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
     length = np.zeros(n, np.int8)
     one = np.zeros((n, k), bool)
     one_dec = np.zeros((n, k), bool)
+    up1 = np.full((n, k), np.inf)
     ratio = np.full(n, np.inf)
     ctx_sub = replace(ctx, G=G)
 
@@ -349,6 +356,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
             here = np.unique(own)
             if len(seq) == 1:
                 one[here, a] = ret_c[here]
+                up1[here, a] = rr_c[here] * ctx.c
                 one_dec[here, a] = ret_c[here] & cell_all(dec_ok, own)[here]
             hit = here[ret_c[here] & (length[here] == 0)]
             length[hit] = len(seq)
@@ -374,7 +382,8 @@ def _plan_chunk(ctx: _PlanCtx, job):
     plan[bad_cell] = -1
     one[bad_cell] = False
     one_dec[bad_cell] = False
-    return plan, length, one, one_dec, ratio, vacuous
+    up1[bad_cell] = np.inf
+    return plan, length, one, one_dec, up1, ratio, vacuous
 
 
 def _split_schedule(P, G, levels):
@@ -465,6 +474,7 @@ def certify_backup_plans(
         length = np.zeros(grid.n_cells, np.int8)
         one = np.zeros((grid.n_cells, forces.size), bool)
         one_dec = np.zeros((grid.n_cells, forces.size), bool)
+        upper = np.full((grid.n_cells, forces.size), np.inf)
         ratio = np.full(grid.n_cells, np.nan)
         todo = np.flatnonzero(needed)
         for split in _split_schedule(P, G, max_split):
@@ -473,7 +483,8 @@ def certify_backup_plans(
             per = max(1, chunk_size // int(np.prod(split)))
             chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
             parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
-            for ch, (p_, l_, o_, od_, r_, v_) in zip(chunks, parts, strict=True):
+            for ch, (p_, l_, o_, od_, u_, r_, v_) in zip(chunks, parts, strict=True):
+                upper[ch] = np.minimum(upper[ch], u_)
                 needed[ch[v_]] = False
                 got = l_ > 0
                 plan[ch[got]], length[ch[got]], ratio[ch[got]] = p_[got], l_[got], r_[got]
@@ -495,7 +506,8 @@ def certify_backup_plans(
         if progress is not None:
             progress(entry)
         result = dict(c=float(lev) if ok else 0.0, c_tried=float(lev), grid=grid, plan=plan, plan_length=length,
-                      one_step=one & needed[:, None], one_step_decrease=one_dec & needed[:, None], needed=needed, certified=ok, worst_return_ratio=worst,
+                      one_step=one & needed[:, None], one_step_decrease=one_dec & needed[:, None], needed=needed,
+                      upper_next_v=upper, plan_ratio=np.where(length > 0, ratio, np.inf), certified=ok, worst_return_ratio=worst,
                       n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures)
         if ok:
             break

@@ -64,7 +64,8 @@ class ShieldRecord(NamedTuple):
     backup_used: the backup policy chose the action.
     margin: c_n − (certified upper bound of V(x⁺) for the executed action) for discrete
         actions when the artifact has ``cell_upper_next_v``; for continuous actions
-        level − (‖a + b u‖_P + r)²; NaN when unknown.
+        level − (‖a + b u‖_P + r)²; while a backup plan runs (``backup_plan``), c_n − the
+        certified bound of V at the plan's end (``cell_plan_margin``); NaN when unknown.
     reason: one of :data:`REASONS`.
     """
 
@@ -295,6 +296,9 @@ class ShieldFilter:
                                    for row, n in zip(art.cell_plan.astype(np.int64), L, strict=True)]
                 self._plan_np = art.cell_plan.astype(np.int64)
                 self._plan_len_np = L
+                pm = art.arrays.get("cell_plan_margin")
+                self._plan_margin_np = np.full(L.size, np.nan) if pm is None else np.asarray(pm, float)
+            self._plan_margin = _NAN  # c_n − bound of V at the end of the running plan
             self._bq = None  # batched plan state (filter_batch), allocated on first use
         else:
             self.m = art.action_dim
@@ -381,6 +385,7 @@ class ShieldFilter:
         if self.discrete:
             self._queue = []
             self._bq = None
+            self._plan_margin = _NAN
 
     @property
     def plan_running(self) -> bool:
@@ -396,12 +401,13 @@ class ShieldFilter:
             if self._queue:
                 ex = self._queue.pop()
                 a = _as_int_action(proposed, self.k)
-                return ex, ShieldRecord(a, ex, ex != a, True, _NAN, "backup_plan")
+                return ex, ShieldRecord(a, ex, ex != a, True, self._plan_margin, "backup_plan")
             ex, rec = self._filter_discrete(x, proposed)
             if self.plans and rec.backup_used and rec.reason != "nan_observation":
                 cell = self._cell_of_record(x)
                 if cell >= 0 and self._plan_len_np[cell] > 0 and ex == self._plan_np[cell, 0]:
                     self._queue = list(self._plan_rest[cell])
+                    self._plan_margin = float(self._plan_margin_np[cell])
             return ex, rec
         return self._filter_continuous(x, proposed)
 
@@ -639,8 +645,9 @@ class ShieldFilter:
         N = X.shape[0]
         H = self._plan_np.shape[1]
         if self._bq is None or self._bq[0].shape[0] != N:
-            self._bq = (np.full((N, H), -1, np.int64), np.zeros(N, np.int64), np.zeros(N, np.int64))
-        queue, pos, length = self._bq
+            self._bq = (np.full((N, H), -1, np.int64), np.zeros(N, np.int64), np.zeros(N, np.int64),
+                        np.full(N, np.nan))
+        queue, pos, length, pmargin = self._bq
         running = pos < length
         if running.any():
             a = rec["proposed"]
@@ -650,7 +657,7 @@ class ShieldFilter:
             code = rec["reason_code"].copy()
             code[running] = REASON_CODE["backup_plan"]
             rec = self._records(a, ex, ex != a, rec["backup_used"] | running,
-                                np.where(running, np.nan, rec["margin"]), code)
+                                np.where(running, pmargin, rec["margin"]), code)
         cell = self.artifact.cell_index(X)
         c0 = np.maximum(cell, 0)
         start = (~running & rec["backup_used"] & (rec["reason_code"] != REASON_CODE["nan_observation"])
@@ -658,6 +665,7 @@ class ShieldFilter:
         queue[start] = self._plan_np[c0[start]]
         length[start] = self._plan_len_np[c0[start]]
         pos[start] = 1
+        pmargin[start] = self._plan_margin_np[c0[start]]
         return ex, rec
 
     def _batch_discrete_decide(self, X, proposed):

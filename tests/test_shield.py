@@ -898,3 +898,25 @@ def test_transformed_grid_single_batch_and_cells_agree(tmp_path, disc):
         ex, rec = f.filter(X[i], A[i])
         assert ex == exb[i] and rec.reason == recb["reason"][i]
     assert {"admissible", "outside_certificate"} <= set(recb["reason"])
+
+
+def test_real_certificate_wrapper_passes_check_env_and_keeps_admissible_proposals(real_art):
+    check_env(ShieldWrapper(gym.make("CartPole-v1"), real_art), skip_render_check=True)
+    rng = np.random.default_rng(5)
+    c = real_art.c_n
+    X = rng.normal(size=(4000, 4))
+    X *= np.sqrt(rng.uniform(0, c, (len(X), 1)) / np.einsum("ni,ij,nj->n", X, real_art.P, X)[:, None])
+    A = rng.integers(0, 2, len(X))
+    bits = real_art.admissible_actions(X) if hasattr(real_art, "admissible_actions") else None
+    n_kept = 0
+    for x, a in zip(X, A, strict=True):
+        f = ShieldFilter(real_art)  # no plan running
+        ex, rec = f.filter(x, int(a))
+        cell = real_art.cell_index(x[None])[0]
+        if (int(real_art.arrays["cell_admissible"][cell]) >> int(a)) & 1:
+            assert ex == a and rec.reason == "admissible" and not rec.intervened
+            n_kept += 1
+        else:
+            assert rec.intervened == (ex != a)
+    assert n_kept > 1000
+    del bits
