@@ -18,7 +18,7 @@ run: $(STAMP)
 	$(BIN)/shieldkit run --config $(CONFIG)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup tests
+	$(BIN)/python -m pytest -n 2 tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

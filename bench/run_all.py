@@ -11,7 +11,7 @@ import importlib
 import sys
 import time
 
-BENCHMARKS = ("bench_fuzzy", "bench_lmi", "bench_certify", "bench_shield")
+BENCHMARKS = ("bench_fuzzy", "bench_lmi", "bench_certify", "bench_plans", "bench_shield")
 
 
 def main(names: list[str] | None = None) -> int:

@@ -693,9 +693,15 @@ def real_art(tmp_path_factory):
         art = read_artifact(os.environ["SHIELDKIT_E2E_ARTIFACT"])
         assert art.c_n > 0, "SHIELDKIT_E2E_ARTIFACT has an empty certificate"
         return art
-    out = tmp_path_factory.mktemp("e2e")
-    cfg = parse_config({"gp": {"enabled": False}, "certify": {"continuous": False}})
-    synthesize(cfg, out, "all", Console(quiet=True))
+    from filelock import FileLock
+
+    # one build per test session: xdist workers share the base temp's parent, and the
+    # second worker waits for the first instead of certifying again
+    out = tmp_path_factory.getbasetemp().parent / "e2e_plan_artifact"
+    with FileLock(str(out) + ".lock"):
+        if not (out / "discrete" / "manifest.json").is_file():
+            cfg = parse_config({"gp": {"enabled": False}, "certify": {"continuous": False}})
+            synthesize(cfg, out, "all", Console(quiet=True))
     art = read_artifact(out / "discrete")
     assert art.c_n > 0 and art.manifest.backup.kind == "plan-table"
     return art
@@ -837,13 +843,11 @@ def _zero_termination(real_art, n_episodes):
     return out
 
 
-@pytest.mark.xdist_group("real_art")  # one worker builds the real artifact
 def test_random_agent_never_terminates_under_shield(closed_loop_art):
     """200 episodes x 3 variants (nominal, pole-mass mismatch in the box, noise within δ)."""
     _zero_termination(closed_loop_art, 200)
 
 
-@pytest.mark.xdist_group("real_art")  # one worker builds the real artifact
 def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
     art = closed_loop_art
     seeds = _inside_seeds(art, 20, start=1000)
@@ -854,7 +858,6 @@ def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
     assert bare["mean_length"] < 50
 
 
-@pytest.mark.xdist_group("real_art")  # one worker builds the real artifact
 def test_real_certificate_tables_and_shield_agree(real_art):
     cells = np.flatnonzero(real_art.arrays["cell_backup"] >= 0)
     assert cells.size > 0
@@ -903,7 +906,6 @@ def test_transformed_grid_single_batch_and_cells_agree(tmp_path, disc):
     assert {"admissible", "outside_certificate"} <= set(recb["reason"])
 
 
-@pytest.mark.xdist_group("real_art")  # one worker builds the real artifact
 def test_real_certificate_wrapper_passes_check_env_and_keeps_admissible_proposals(real_art):
     check_env(ShieldWrapper(gym.make("CartPole-v1"), real_art), skip_render_check=True)
     rng = np.random.default_rng(5)
