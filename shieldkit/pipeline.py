@@ -557,15 +557,22 @@ def print_certificate_summary(kind: str, meta: dict, console: Console) -> None:
         console.print(f"{kind} certificate skipped: {meta['skipped']}")
         return
     verdict = "[green]non-empty[/]" if meta["c_n"] > 0 else "[red]EMPTY[/]"
-    t = Table(title=f"{kind} grid certificate: invariance of V <= c_n under the backup ({verdict})",
-              show_header=False)
+    what = ("V <= c_n at every decision, limits kept mid-plan, under the backup plans"
+            if meta.get("kind") == "plans" else "invariance of V <= c_n under the backup")
+    t = Table(title=f"{kind} grid certificate: {what} ({verdict})", show_header=False)
     t.add_row("P from", json.dumps(meta["lyapunov"]))
     t.add_row("c_n / c_box", f"{meta['c_n']:.5g} / {meta['c_box']:.5g} "
               f"({meta['c_n'] / meta['c_box']:.1%} of the largest in-box level)")
     t.add_row("c_0 (decrease outside)", f"{meta['c_0']:.5g}")
     t.add_row("cells: total / needed / failing",
               f"{meta['n_cells']:,} / {meta['n_inside']:,} / {meta['n_failing']:,}")
-    t.add_row("worst margin (U* - c_n, needed cells)", str(meta["worst_margin"]))
+    if meta.get("kind") == "plans":
+        p = meta["plans"]
+        t.add_row("backup plans", f"horizon {p['horizon']}; cells per plan length {p['plan_lengths']}; "
+                  f"one-step admissible in {p['one_step_fraction']:.1%} of needed cells")
+        t.add_row("worst end-of-plan bound V/c_n - 1", str(meta["worst_margin"]))
+    else:
+        t.add_row("worst margin (U* - c_n, needed cells)", str(meta["worst_margin"]))
     t.add_row("time", f"{meta['time_s']:.1f} s")
     for k, v in meta["lipschitz"].items():
         t.add_row(f"  {k}", f"{v:.4g}")
@@ -587,6 +594,10 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
     t.add_row("uncertainty", json.dumps(m.uncertainty))
     t.add_row("noise bound", str(m.noise_bound))
     t.add_row("backup", f"{m.backup.kind} (action map {m.backup.action_map})")
+    if art.cell_plan is not None:
+        L = art.cell_plan_length.astype(int)
+        hist = {int(k): int((L == k).sum()) for k in range(1, int(m.backup.plan_horizon) + 1) if (L == k).any()}
+        t.add_row("backup plans", f"horizon {m.backup.plan_horizon}; cells per plan length {hist}")
     t.add_row("c_n / c_0", f"{m.c_n:.5g} / {m.c_0:.5g}")
     t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
               f"{np.round(m.grid.hi, 3).tolist()}")
