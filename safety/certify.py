@@ -156,6 +156,7 @@ from shieldkit.safety.lipschitz import (
     entries_to_input_bound,
     entries_to_param_bound,
     global_derivative_bound,
+    hessian_bounds,
     lipschitz_constants,
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
@@ -475,10 +476,7 @@ def _increment_first_order(ctx, z, h, force, y, eps, eta, f=1, sub_idx=None):
     dE = ctx.dE
     hx = aTi @ h if h.ndim == 1 else h @ aTi.T
     hx = np.broadcast_to(hx, z.shape)
-    H1 = np.zeros((4, 4))
-    H3 = np.zeros((4, 4))
-    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
-    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    H1, H3 = hessian_bounds(dE)
     r_x = np.zeros(z.shape)
     r_x[:, 1] = _quad(H1, hx)
     r_x[:, 3] = _quad(H3, hx)
@@ -581,10 +579,7 @@ def _increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta):
     kd = float(np.abs(Kx) @ nx)  # |K n| <= |K| δ (state coordinates)
     # remainder of f beyond the branch's affine model
     dE = ctx.dE
-    H1 = np.zeros((4, 4))
-    H3 = np.zeros((4, 4))
-    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
-    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    H1, H3 = hessian_bounds(dE)
     rho = np.zeros(z.shape)
     rho[:, 1] = 0.5 * (hx @ H1 @ hx) + (dE[0, 2] * hx[2] + dE[1, 2] * hx[3]) * du
     rho[:, 3] = 0.5 * (hx @ H3 @ hx) + (dE[2, 2] * hx[2] + dE[3, 2] * hx[3]) * du

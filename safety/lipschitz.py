@@ -206,6 +206,17 @@ def block_entry_bounds(
     return E + margin
 
 
+def hessian_bounds(dE: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(14, 7) derivative bound of the entries → (H1, H3) (4, 4): bounds of the (θ, θ̇) Hessian
+    of rows 1 and 3 of the step (zero elsewhere), for the Taylor remainder ½ dᵀH d."""
+    dE = np.asarray(dE)
+    H1 = np.zeros((4, 4))
+    H3 = np.zeros((4, 4))
+    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
+    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
+    return H1, H3
+
+
 def entries_to_abar(E: np.ndarray, tau: float) -> np.ndarray:
     """(…, 14) entry bounds → (…, 4, 4) bound of |J - I| (state Jacobian of the step minus I)."""
     E = np.asarray(E)

@@ -81,6 +81,7 @@ from shieldkit.safety.lipschitz import (
     block_entry_bounds,
     entries_to_param_bound,
     global_derivative_bound,
+    hessian_bounds,
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
@@ -202,14 +203,6 @@ class _PlanCtx:
     bound: np.ndarray  # (4,) |x_i| limit (inf = none); includes the region of validity
     sb: np.ndarray  # (4,) half widths of S's bounding box
     horizon: int
-
-
-def _hessians(dE):
-    H1 = np.zeros((4, 4))
-    H3 = np.zeros((4, 4))
-    H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
-    H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
-    return H1, H3
 
 
 def _quad(P, x):
@@ -450,7 +443,7 @@ def certify_backup_plans(
     E = block_entry_bounds(np.array([-th_max, th_max]), np.array([-thd_max, thd_max]), forces, params, param_box,
                            deriv=deriv).max(axis=(0, 1))
     dpar = entries_to_param_bound(E)
-    H1, H3 = _hessians(deriv.dE)
+    H1, H3 = hessian_bounds(deriv.dE)
     bound = np.full(4, np.inf)
     for i, b in sbounds.items():
         bound[i] = b
