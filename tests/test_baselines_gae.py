@@ -1,0 +1,95 @@
+"""GAE against hand and direct computations, truncation bootstrapping vs termination."""
+
+import numpy as np
+import pytest
+import torch
+
+from shieldkit.agents.rollout import RolloutBuffer, compute_gae
+
+# One env, 5 steps, γ = λ = 0.5 (γλ = 0.25), every reward 1, V(s_t) = 1, 2, 3, 4, 5.
+# Step 1 terminates; step 3 is truncated with V(final obs) = 8; V(obs after the rollout) = 2.
+#   δ0 = 1 + .5·2 − 1 = 1     δ1 = 1 − 2 = −1 (terminal: no bootstrap)
+#   δ2 = 1 + .5·4 − 3 = 0     δ3 = 1 + .5·8 − 4 = 1 (truncated: bootstrap V(final))
+#   δ4 = 1 + .5·2 − 5 = −3
+#   A4 = −3, A3 = 1, A2 = 0 + .25·1 = .25, A1 = −1, A0 = 1 + .25·(−1) = .75
+REWARDS = np.ones(5)
+VALUES = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+TERM = np.array([False, True, False, False, False])
+TRUNC = np.array([False, False, False, True, False])
+ADV = np.array([0.75, -1.0, 0.25, 1.0, -3.0])
+
+
+def test_gae_hand_example_through_the_buffer():
+    buf = RolloutBuffer(5, 1)
+    for t in range(5):
+        buf.add(np.zeros((1, 4)), [0], [0.0], [VALUES[t]], [REWARDS[t]], [TERM[t]], [TRUNC[t]],
+                final_values=[8.0 if TRUNC[t] else -99.0])
+    buf.finish(last_values=[2.0], gamma=0.5, lam=0.5)
+    assert buf.advantages[:, 0] == pytest.approx(ADV)
+    assert buf.returns[:, 0] == pytest.approx(ADV + VALUES)
+
+
+def test_truncation_differs_from_termination():
+    nv = np.array([2.0, 0.0, 4.0, 8.0, 2.0])[:, None]
+    as_trunc, _ = compute_gae(REWARDS[:, None], VALUES[:, None], nv, TERM[:, None], TRUNC[:, None], 0.5, 0.5)
+    as_term, _ = compute_gae(REWARDS[:, None], VALUES[:, None], nv, (TERM | TRUNC)[:, None],
+                             np.zeros((5, 1), bool), 0.5, 0.5)
+    assert as_trunc[3, 0] == pytest.approx(1.0)
+    assert as_term[3, 0] == pytest.approx(1.0 - 4.0)  # the terminal step loses γ V(final) = 4
+    assert as_term[2, 0] == pytest.approx(0.25 * -3.0)
+
+
+def _direct_gae(r, v, nv, term, trunc, gamma, lam):
+    """A_t = Σ_k (γλ)^k δ_{t+k}, summed forward until the episode's end (no recursion)."""
+    T = len(r)
+    delta = [r[t] + (0.0 if term[t] else gamma * nv[t]) - v[t] for t in range(T)]
+    out = []
+    for t in range(T):
+        a, k = 0.0, 0
+        while t + k < T:
+            a += (gamma * lam) ** k * delta[t + k]
+            if term[t + k] or trunc[t + k]:
+                break
+            k += 1
+        out.append(a)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.95, 1.0])
+def test_gae_matches_direct_sum_on_random_vector_rollout(lam):
+    rng = np.random.default_rng(0)
+    T, E = 12, 3
+    r, v, nv = rng.normal(size=(T, E)), rng.normal(size=(T, E)), rng.normal(size=(T, E))
+    ends = rng.random((T, E)) < 0.25
+    term = ends & (rng.random((T, E)) < 0.5)
+    trunc = ends & ~term
+    adv, ret = compute_gae(r, v, nv, term, trunc, 0.99, lam)
+    for e in range(E):
+        want = _direct_gae(r[:, e], v[:, e], nv[:, e], term[:, e], trunc[:, e], 0.99, lam)
+        assert adv[:, e] == pytest.approx(want, rel=1e-5, abs=1e-5)
+    assert ret == pytest.approx(adv + v, abs=1e-5)
+
+
+def test_lambda_one_is_bootstrapped_discounted_return():
+    # λ = 1 and no episode end: A_0 + V_0 = r0 + γ r1 + γ² r2 + γ³ V(s_3)
+    r = np.array([[1.0], [2.0], [3.0]])
+    v = np.array([[0.5], [-1.0], [2.0]])
+    nv = np.array([[-1.0], [2.0], [10.0]])
+    _, ret = compute_gae(r, v, nv, np.zeros((3, 1), bool), np.zeros((3, 1), bool), 0.9, 1.0)
+    assert ret[0, 0] == pytest.approx(1 + 0.9 * 2 + 0.81 * 3 + 0.729 * 10)
+
+
+def test_buffer_shapes_and_minibatches():
+    buf = RolloutBuffer(4, 2)
+    with pytest.raises(ValueError):
+        buf.finish(np.zeros(2), 0.99, 0.95)
+    for t in range(4):
+        buf.add(np.full((2, 4), t), [0, 1], [0.0, 0.0], [0.0, 0.0], [1.0, 1.0], [False] * 2, [False] * 2)
+    with pytest.raises(IndexError):
+        buf.add(np.zeros((2, 4)), [0, 1], [0, 0], [0, 0], [0, 0], [False] * 2, [False] * 2)
+    buf.finish(np.zeros(2), 0.99, 0.95)
+    flat = buf.flat()
+    assert flat["obs"].shape == (8, 4) and flat["actions"].tolist() == [0, 1] * 4
+    chunks = list(buf.minibatches(3, torch.Generator().manual_seed(0)))
+    assert [len(c) for c in chunks] == [3, 3, 2]
+    assert sorted(torch.cat(chunks).tolist()) == list(range(8))
