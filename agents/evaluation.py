@@ -42,3 +42,15 @@ def evaluate_greedy(act_fn: Callable[[np.ndarray], np.ndarray], n_episodes: int 
         envs.close()
     lengths_t = tuple(int(v) for v in lengths)
     return EvalResult(float(np.mean(lengths >= max_steps)), float(lengths.mean()), lengths_t)
+
+
+def convergence_episode(evals: list[dict], low: float = 0.95) -> int | None:
+    """DESIGN §10: the first episode E whose eval is 100 % and after which every later eval
+    is ≥ ``low``; ``evals`` are rows {"episode", "success_rate"} in episode order."""
+    best = None
+    for row in reversed(evals):
+        if row["success_rate"] < low:
+            break
+        if row["success_rate"] >= 1.0:
+            best = row["episode"]
+    return best
