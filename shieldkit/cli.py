@@ -147,5 +147,8 @@ def schema() -> None:
     sys.stdout.write(json.dumps(Manifest.model_json_schema(), indent=2) + "\n")
 
 
+from shieldkit.cmd_train import train as _train  # noqa: E402, I001
+app.command("train")(_user_errors(_train))
+
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -13,6 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from shieldkit.agents.config import TrainConfig
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.lqr import PAPER_Q, PAPER_R, SAMPLED_LOOP_Q, SAMPLED_LOOP_R
 
@@ -187,6 +188,7 @@ class RunConfig(_Section):
     gp: GPConfig = GPConfig()
     certify: CertifyConfig = CertifyConfig()
     falsify: FalsifyConfig = FalsifyConfig()
+    train: TrainConfig = TrainConfig()
 
 
 def _format_errors(err: ValidationError, source: str) -> str:
