@@ -64,17 +64,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from shieldkit.safety.backends import map_chunks
-from shieldkit.safety.certify import (
-    _box_quad_sup,
-    _check_P,
-    _noise,
-    _param_samples,
-    _params_of,
+from shieldkit.safety.certify.bounds import box_quad_sup as _box_quad_sup
+from shieldkit.safety.certify.geometry import (
     cartpole_state_bounds,
     certification_grid,
     constraint_level,
     resolve_transform,
 )
+from shieldkit.safety.certify.tables import param_samples as _param_samples
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import (
     _eval_jac_entries,
@@ -85,6 +82,9 @@ from shieldkit.safety.lipschitz import (
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
+from shieldkit.synthesis.validate import check_noise as _noise
+from shieldkit.synthesis.validate import check_P as _check_P
+from shieldkit.synthesis.validate import params_of as _params_of
 
 #: P for the ±10 N CartPole-v1 loop (pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01)), found offline
 #: by a Nelder–Mead search of the kind :func:`select_plan_lyapunov` runs (Cholesky factor of P

@@ -172,7 +172,7 @@ def choose_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.nd
             {"source": "lqr", "weights": cfg.lqr.weights, "Q": list(cfg.lqr.resolved()[0]),
              "R": cfg.lqr.resolved()[1]},
         )
-    from shieldkit.safety.certify import select_sampled_loop_lyapunov
+    from shieldkit.synthesis.sampled_lyapunov import select_sampled_loop_lyapunov
 
     sel = select_sampled_loop_lyapunov(
         params=plant_params(cfg),
@@ -285,7 +285,8 @@ def _certify_continuous(cfg: RunConfig, out: Path, lmi_meta: dict, lmi_arrays: d
     The model error is the robust worst case over the parameter box (no GP band here).
     """
     from shieldkit.safety.certify import certification_grid as cert_grid
-    from shieldkit.safety.certify import certify_saturated_linear, noise_invariant_lyapunov
+    from shieldkit.safety.certify import certify_saturated_linear
+    from shieldkit.synthesis.sampled_lyapunov import noise_invariant_lyapunov
 
     if not lmi_meta["lmi"]["certified"]:
         return {"skipped": "the LMI controller was not certified by the re-check"}

@@ -16,13 +16,20 @@ from shieldkit.safety.certify import (
     certify_saturated_linear,
     ellipsoid_volume,
     linear_policy_action_sets,
-    select_sampled_loop_lyapunov,
 )
+from shieldkit.safety.certify.bounds import quad_form
+from shieldkit.safety.certify.driver import refine_chunk, true_chunk
+from shieldkit.safety.certify.radius import radius_raw
+from shieldkit.safety.certify.tables import cartpole_model
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import block_entry_bounds, jacobian_bound, lipschitz_constants
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
 from shieldkit.synthesis.plant import NOMINAL, linearize_upright, step, step_jacobian_batch
+from shieldkit.synthesis.sampled_lyapunov import (
+    noise_invariant_lyapunov,
+    select_sampled_loop_lyapunov,
+)
 from shieldkit.verify.falsify import model_error_bound
 
 MASS_BOX = {"masspole": (0.08, 0.12)}
@@ -200,10 +207,10 @@ def test_cartpole_cell_increment_bound_is_sound(lqr, transform):
     noise = np.array([0, 0, 0.01, 0.01])
     T = C.resolve_transform(transform, P)
     g = certification_grid(P, noise, cells=8, transform=T)
-    ctx, _, _ = C._cartpole_ctx(P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 5, 0, T=T)
+    ctx, _, _ = cartpole_model(P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 5, 0, T=T)
     rng = np.random.default_rng(3)
     flat = rng.choice(g.n_cells, 60, replace=False)
-    req, U, D, dec, vmin, vmax = C._true_chunk(ctx, flat)
+    req, U, D, dec, vmin, vmax = true_chunk(ctx, flat)
     Ti = np.eye(4) if T is None else np.linalg.inv(T)
     for i, cell in enumerate(flat):
         zc = g.centers(np.array([cell]))[0]
@@ -403,14 +410,14 @@ def test_acceleration_tables_equal_direct_evaluation(lqr):
 
     noise = np.array([0, 0, 0.01, 0.01])
     g = certification_grid(lqr.P, noise, cells=6)
-    ctx, _, _ = C._cartpole_ctx(lqr.P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 5, 1)
+    ctx, _, _ = cartpole_model(lqr.P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 5, 1)
     assert ctx.acc_tables is not None
     direct = dataclasses.replace(ctx, acc_tables=None)
     flat = np.arange(0, g.n_cells, 7)
-    for a, b in zip(C._true_chunk(ctx, flat), C._true_chunk(direct, flat), strict=False):
+    for a, b in zip(true_chunk(ctx, flat), true_chunk(direct, flat), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     job = (flat[:20], np.zeros(20, int), 2)
-    for a, b in zip(C._refine_chunk(ctx, job), C._refine_chunk(direct, job), strict=False):
+    for a, b in zip(refine_chunk(ctx, job), refine_chunk(direct, job), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
@@ -426,11 +433,11 @@ def test_saturated_increment_bound_is_sound_sampled(transform):
     rng = np.random.default_rng(3)
     g = certification_grid(SAT_P, SAT_NOISE, cells=10, c_max=1.3, transform=transform)
     T = C.resolve_transform(transform, SAT_P)
-    ctx, _, _ = C._cartpole_ctx(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
+    ctx, _, _ = cartpole_model(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
                                 K=SAT_K, u_max=10.0, T=T)
     cells = rng.choice(g.n_cells, 300, replace=False)
     z, h = g.centers(cells), g.half_widths
-    req, U, D, dec, vmin, vmax = C._eval_cells(ctx, z, h, g.unravel(cells), None, 1, None)
+    req, U, D, dec, vmin, vmax = ctx.eval_cells(z, h, g.unravel(cells), None, 1, None)
     Ti = np.eye(4) if T is None else np.linalg.inv(T)
     n_s = 400
     y = z[:, None, :] + rng.uniform(-1, 1, (cells.size, n_s, 4)) * h
@@ -440,9 +447,9 @@ def test_saturated_increment_bound_is_sound_sampled(transform):
     mp = rng.uniform(0.08, 0.12, x.shape[:2])
     u = np.clip((x + nz) @ SAT_K, -10, 10)
     xn = step(x, u, NOMINAL, masspole=mp)
-    inc = C._quad(SAT_P, xn) - C._quad(SAT_P, x)
+    inc = quad_form(SAT_P, xn) - quad_form(SAT_P, x)
     assert np.all(inc.max(axis=1) <= D[:, 0] + 1e-12)
-    vn = C._quad(SAT_P, xn)
+    vn = quad_form(SAT_P, xn)
     assert np.all(vn.max(axis=1) <= U[:, 0] + 1e-12)
 
 
@@ -452,14 +459,14 @@ def test_continuous_radius_is_sound_sampled():
     g = certification_grid(SAT_P, SAT_NOISE, cells=8, transform="cholesky")
     T = C.resolve_transform("cholesky", SAT_P)
     Ti = np.linalg.inv(T)
-    ctx, params, abx = C._cartpole_ctx(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
+    ctx, params, abx = cartpole_model(SAT_P, g, (0.0,), NOMINAL, MASS_BOX, None, SAT_NOISE, 5, 0, kind="saturated",
                                        K=SAT_K, u_max=10.0, T=T)
     avar = abx.copy()
     avar[0, 1] = avar[2, 3] = 0.0
     pm = (ctx.dpar.max(axis=(0, 1)) * (ctx.pspacing / 2)[None, :]).sum(-1)
     e_const = (np.eye(4) + abx) @ SAT_NOISE + pm + 2 * avar @ (np.abs(Ti) @ g.half_widths)
     cells = rng.choice(g.n_cells, 200, replace=False)
-    r = C._radius_raw(g, cells, Ti, ctx.psamples, params, 10.0, e_const, np.abs(SAT_P))
+    r = radius_raw(g, cells, Ti, ctx.psamples, params, 10.0, e_const, np.abs(SAT_P))
     n_s = 300
     yh = g.centers(cells)[:, None, :] + rng.uniform(-1, 1, (cells.size, n_s, 4)) * g.half_widths
     xh = yh @ Ti.T
@@ -467,7 +474,7 @@ def test_continuous_radius_is_sound_sampled():
     u = rng.uniform(-10, 10, xh.shape[:2])
     mp = rng.uniform(0.08, 0.12, xh.shape[:2])
     err = step(xh - n, u, NOMINAL, masspole=mp) - step(xh, u, NOMINAL)
-    assert np.all(np.sqrt(C._quad(SAT_P, err)).max(axis=1) <= r)
+    assert np.all(np.sqrt(quad_form(SAT_P, err)).max(axis=1) <= r)
     assert np.all(r >= np.sqrt(SAT_NOISE @ SAT_P @ SAT_NOISE) * 0.99)
 
 
@@ -481,7 +488,14 @@ def test_saturated_result_has_cell_radius_array(lqr):
         assert np.all(np.isinf(a["cell_radius"]))
 
 
+def test_saturated_radius_false_skips_the_radius(lqr):
+    """radius=False is honoured (it was overwritten by the neighbour radius, a truthy tuple)."""
+    g = certification_grid(lqr.P, None, cells=6)
+    r = certify_saturated_linear(lqr.P, lqr.K, 10.0, g, param_box=MASS_BOX, refine=0, n_workers=1, radius=False)
+    assert r.cell_radius is None and "cell_radius" not in r.to_arrays() and "radius_s" not in r.timing
+
+
 def test_noise_invariant_lyapunov_reproduces_sat_p():
-    res = C.noise_invariant_lyapunov(SAT_K, SAT_NOISE, param_box=MASS_BOX, lams=(0.975,))
+    res = noise_invariant_lyapunov(SAT_K, SAT_NOISE, param_box=MASS_BOX, lams=(0.975,))
     assert res["mu"] > 0.01
     np.testing.assert_allclose(res["P"], SAT_P, rtol=1e-5, atol=1e-6)

@@ -346,7 +346,7 @@ def model_error_bound(states, forces, params: CartPoleParams = NOMINAL, param_bo
     Same construction as the certificate's center bound (parameter-box range plus the
     sampling margin, or the GP band) — evaluated at the given states.
     """
-    from shieldkit.safety.certify import _param_samples
+    from shieldkit.safety.certify.tables import param_samples as _param_samples
     from shieldkit.safety.lipschitz import block_entry_bounds, entries_to_param_bound
 
     x = np.atleast_2d(np.asarray(states, float))

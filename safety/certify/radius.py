@@ -1,0 +1,90 @@
+r"""The per-cell error radius of the continuous shield (``cell_radius``, docs/artifact.md)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from shieldkit.safety.certify.driver import true_chunk
+from shieldkit.safety.certify.tables import cartpole_model
+from shieldkit.synthesis.plant import step
+
+
+def radius_raw(grid, flat, Ti, S, params, u_max, e_const, aPx):
+    """r = √(eᵀ|P|e) per cell, e = e_const + max over samples, u = ±u_max of |f(x_c, u; p) − f_nom(x_c, u)|."""
+    xc = grid.centers(flat) @ Ti.T
+    n, ns = xc.shape[0], S.shape[0]
+    xx = np.broadcast_to(xc[:, None, :], (n, ns, 4))
+    kw = dict(masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    err = np.zeros((n, 4))
+    for u in (-u_max, u_max):
+        ft = step(xx, u * np.broadcast_to(S[None, :, 3], (n, ns)), params, **kw)
+        fn = step(xc, np.full(n, u), params)
+        err = np.maximum(err, np.abs(ft - fn[:, None, :]).max(axis=1))
+    e = e_const + err
+    return np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e))
+
+
+def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety, chunk_size):
+    """Per-cell error radius of the continuous shield (docs/artifact.md) and the backup check.
+
+    For a measured x̂ in the cell (state-space bounding box: center x_c, half widths h_x), the
+    true state x = x̂ − n (|n| ≤ δ), any parameter p in the box and any u ∈ [−u_max, u_max]:
+        f(x, u; p) − f_nom(x̂, u) = [f(x, u; p) − f(x̂, u; p)] + [f(x̂, u; p) − f_nom(x̂, u)],
+    the first bounded by (I + Ā) δ (Ā: |∂f/∂x − I| over all blocks, forces, parameters), the second
+    by its value at the cell center (parameter samples, u = ±u_max — it is affine in u), the
+    parameter-sampling margin Σ_j s_j/2 |∂f/∂p_j| and its variation over the cell, ≤ 2 Ā_var h_x
+    (the constant entries of the Jacobian cancel).  e = sum of the three, r = √(eᵀ|P|e).
+
+    The radius is kept finite only on cells where the certified backup u_b = clip(K x̂) is
+    provably admissible for the shield, (‖f_nom(x̂, u_b)‖_P + r)² ≤ c_n for every x̂ of the cell
+    with V(x̂) ≤ (√c_n + max_{|e|≤δ}‖e‖_P)² (the shield's inside test), bounded with the nominal,
+    noise-free saturated certificate bounds of that cell; elsewhere r = inf (the shield then uses
+    the backup, which the invariance certificate covers for every measurement within δ).
+    """
+    grid = res.grid
+    n_cells = grid.n_cells
+    info = {}
+    rad = np.full(n_cells, np.inf)
+    if gp is not None:
+        info["cell_radius_note"] = "not computed with a GP band (the band is not affine in u); all inf"
+        return rad, info
+    if not res.c_n > 0:
+        return rad, info
+    P = res.P
+    aPx = np.abs(P)
+    T = ctx.T
+    Ti = np.eye(4) if T is None else ctx.Tinv
+    delta = ctx.noise if ctx.noise_x is None else ctx.noise_x
+    abx = np.asarray(res.lipschitz["J_bar"], float) - np.eye(4)  # global |∂f/∂x − I| bound (state coords)
+    avar = abx.copy()
+    avar[0, 1] = avar[2, 3] = 0.0
+    dpar = ctx.dpar.max(axis=(0, 1))  # (4, 4) |∂f/∂p| bound over all blocks
+    pmargin = (dpar * (ctx.pspacing / 2)[None, :]).sum(-1)
+    hx = np.abs(Ti) @ grid.half_widths
+    S = ctx.psamples
+    e_noise = (np.eye(4) + abx) @ delta
+    e_var = 2 * avar @ hx
+    nr = float(np.sqrt(max(0.0, max((np.array(sg) * delta) @ P @ (np.array(sg) * delta)
+                                    for sg in itertools.product((-1, 1), repeat=4)))))
+    v_out = (np.sqrt(res.c_n) + nr) ** 2
+    # nominal, noise-free context for the backup check (same grid / coordinates)
+    nctx, _, _ = cartpole_model(P, grid, (0.0,), params, None, None, np.zeros(4), n_param, 0, kind="saturated",
+                               K=K, u_max=u_max, safety=safety, T=T)
+    n_adm = 0
+    n_rel = 0
+    for flat in grid.chunks(max(1, chunk_size // 4)):
+        r = radius_raw(grid, flat, Ti, S, params, u_max, e_noise + pmargin + e_var, aPx)
+        # backup admissibility on cell ∩ {V <= v_out}
+        req, U, D, dec, vmin, vmax = true_chunk(nctx, flat)
+        U_abs = U[:, 0]  # min(U_abs, V_max + D)
+        unom = np.minimum(U_abs, np.minimum(vmax, v_out) + D[:, 0])
+        rel = vmin <= v_out
+        ok = rel & (np.sqrt(np.maximum(unom, 0.0)) + r <= np.sqrt(res.c_n))
+        rad[flat] = np.where(ok, r, np.inf)
+        n_adm += int(ok.sum())
+        n_rel += int(rel.sum())
+    info.update({"radius_cells_finite": n_adm, "radius_cells_relevant": n_rel,
+                 "radius_noise_P": nr, "radius_min": float(rad[np.isfinite(rad)].min()) if n_adm else float("inf")})
+    return rad, info
