@@ -96,6 +96,8 @@ class TrainConfig(_Section):
 
     env_id: str = "CartPole-v1"
     max_steps: int = Field(500, ge=1)
+    max_env_steps: int | None = Field(None, ge=1, description="also stop after the episode in "
+                                      "which the env-step count reaches this")
     teacher: Literal["it2", "type1", "none"] | None = None
     teacher_only: bool = Field(False, description="execute the teacher always (no learner actions)")
     shield: bool = Field(True, description="filter actions through the artifact's shield")

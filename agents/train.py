@@ -216,7 +216,7 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
                "loss": float(loss_sum / n_up) if n_up else None,
                "q_mean": float(q_sum / n_up) if n_up else None}
         row.update({f"src_{name}": counts[i] for i, name in enumerate(SOURCES)})
-        if ep <= ev.every_until or ep % ev.every == 0 or ep == episodes:
+        if ep <= ev.every_until or ep % ev.every == 0:
             res = evaluate_greedy(agent.act_batch, ev.n_episodes, seed + ev.seed_offset,
                                   cfg.env_id, cfg.max_steps)
             evals.append(log.log_eval({"episode": ep, "env_steps": c["env_steps"],
@@ -227,11 +227,14 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         row["wall_s"] = c["wall_s"]
         log.log_episode(row)
         bar.update(row)
-        if ep % cfg.checkpoint_every == 0 or ep == episodes:
+        last = ep == episodes or (cfg.max_env_steps is not None and c["env_steps"] >= cfg.max_env_steps)
+        if ep % cfg.checkpoint_every == 0 or last:
             save_checkpoint(ckpt_path, {
                 "run": json.dumps(run_info), "episode": ep, "counters": json.dumps(c),
                 "agent": agent.state_dict(include_buffer=cfg.checkpoint_buffer),
                 "rng": rng_states(np_rng)})
+        if last:
+            break
     bar.close()
     env.close()
     return TrainResult(out, _finish(out, agent, method, cfg, seed, c, evals))

@@ -61,7 +61,7 @@ class ValueAgent:
         self.online = build_network(self.spec)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = torch.optim.AdamW(self.online.parameters(), lr=cfg.lr,
-                                           weight_decay=cfg.weight_decay)
+                                           weight_decay=cfg.weight_decay, fused=True)
         self._online_params = list(self.online.parameters())
         self._target_params = list(self.target.parameters())
         if cfg.per:
