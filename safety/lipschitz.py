@@ -1,34 +1,29 @@
-"""Elementwise Jacobian bounds and Lipschitz constants for the grid certificate.
+"""Elementwise Jacobian and Hessian enclosures, and Lipschitz constants, for the grid certificates.
 
 The cart-pole Euler step is ``f(x, u; p) = x + tau * phi(theta, theta_dot, u; p)``
 with ``phi = (x_dot, x_acc, theta_dot, theta_acc)``.  Its state Jacobian is the
 identity plus ``tau * d phi / d x``, and the only non-constant entries depend on
-``v = (theta, theta_dot, u, p)`` alone:
+``v = (theta, theta_dot, u, p)`` alone (``u`` the nominal force, applied as ``u * force_gain``):
 
     (J - I)[1, 2] = tau d x_acc / d theta       (J - I)[1, 3] = tau d x_acc / d theta_dot
     (J - I)[3, 2] = tau d th_acc / d theta      (J - I)[3, 3] = tau d th_acc / d theta_dot
     (J - I)[0, 1] = (J - I)[2, 3] = tau         (all other entries 0).
 
-**Bound over a box of v (the soundness argument).**  Let ``E(v)`` be any of these
-entries (or a parameter / input derivative ``d f / d p_j``, ``d f / d u``).  We
-evaluate ``E`` on a regular sample grid of the box with spacing ``s_k`` per
-coordinate.  Every point of the box is within ``s_k / 2`` of a sample point in
-every coordinate, so by the mean value theorem
+``E`` (14,) collects these 4 entries, ``tau d acc / d p`` for both accelerations (4 + 4) and
+``tau d acc / d u`` (2); ``dE`` (14, 7) is the derivative of each entry w.r.t. ``v``, i.e. the
+second derivatives (Hessian) of the dynamics.
 
-    |E(v)| <= max_samples |E| + sum_k (s_k / 2) * max_box |dE / dv_k|.
+**Soundness: enclosures, not samples.**  Every bound here is computed by interval arithmetic
+with outward rounding (:mod:`shieldkit.safety.intervals`): forward-mode automatic
+differentiation whose coefficients are intervals, evaluated on the plant's own formula over a
+box of ``(theta, theta_dot)`` × the parameter intervals × the force (each discrete force, or
+the continuous force interval).  The result contains ``|E(v)|`` / ``|dE(v)|`` for *every* ``v``
+in the box, with no sampling, margin or safety factor.  A region is split into blocks and the
+worst block taken only for tightness (the union of the blocks is the region).
 
-The derivative bound ``max_box |dE/dv_k|`` is itself taken as ``safety`` (>= 2)
-times the maximum of the exact casadi derivative (the Hessian of the dynamics)
-on a dense grid of the whole region.  That factor is the one non-rigorous step:
-it assumes the second derivatives of the smooth cart-pole accelerations vary by
-less than a factor ``safety`` between dense sample points; the tests check the
-result against much denser random sampling.  Coordinates that are exact
-singletons (a parameter without uncertainty, the discrete forces without a
-force-gain interval) get spacing 0 and add nothing.
-
-Per-block bounds: the certificate uses one bound per (theta, theta_dot) grid
-cell (:func:`cartpole_block_bounds`), which is much tighter than one bound on
-the whole box because ``d x_acc / d theta`` etc. vary strongly with theta.
+Per-block bounds: the certificates use one bound per (theta, theta_dot) grid block
+(:func:`block_entry_bounds`), much tighter than one bound on the whole box because
+``d x_acc / d theta`` etc. vary strongly with theta.
 
 Lipschitz constants (:func:`lipschitz_constants`), stored with the certificate:
 
@@ -41,15 +36,15 @@ Lipschitz constants (:func:`lipschitz_constants`), stored with the certificate:
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
-from shieldkit.synthesis.errors import ConfigError
+from shieldkit.safety.intervals import Interval, cartpole_derivative_enclosure, param_dict
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, accelerations
+from shieldkit.synthesis.validate import param_intervals
 
 #: uncertain parameters the cart-pole bounds understand (``force_gain`` scales the force).
 PARAM_NAMES = ("masspole", "length", "masscart", "force_gain")
@@ -92,6 +87,24 @@ def _jac_function(tau: float, gravity: float) -> ca.Function:
     return ca.Function("J4", [v], [e])
 
 
+@lru_cache(maxsize=8)
+def _point_function(tau: float, gravity: float) -> ca.Function:
+    """casadi ``v -> E (14,)`` at a point (no derivatives of E; the plan certificate's hot path)."""
+    v = ca.SX.sym("v", 7)
+    th, thd, u, mp, ln, mc, gain = (v[i] for i in range(7))
+    xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln, lib=ca)
+    f1, f3 = tau * xacc, tau * thacc
+    e = ca.vertcat(ca.jacobian(f1, th), ca.jacobian(f1, thd), ca.jacobian(f3, th), ca.jacobian(f3, thd),
+                   ca.jacobian(f1, v[3:7]).T, ca.jacobian(f3, v[3:7]).T, ca.jacobian(f1, u), ca.jacobian(f3, u))
+    return ca.Function("E14", [v], [e])
+
+
+def _eval_point_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
+    """(N, 7) points → (N, 14) entries E (exact derivatives at the points, float)."""
+    fn = _point_function(float(tau), float(gravity))
+    return np.array(fn.map(V.shape[0])(V.T), float).T
+
+
 def _eval_jac_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
     """(N, 7) points → (N, 4) variable entries of the step Jacobian minus I."""
     fn = _jac_function(float(tau), float(gravity))
@@ -113,20 +126,7 @@ def _eval_entries(tau: float, gravity: float, V: np.ndarray, chunk: int = 200_00
 
 def _param_intervals(params: CartPoleParams, param_box: dict | None) -> np.ndarray:
     """(4, 2) intervals of (masspole, length, masscart, force_gain)."""
-    nominal = {"masspole": params.masspole, "length": params.length, "masscart": params.masscart, "force_gain": 1.0}
-    box = dict(param_box or {})
-    unknown = set(box) - set(PARAM_NAMES)
-    if unknown:
-        raise ConfigError(f"param_box: unknown parameter(s) {sorted(unknown)}; allowed {PARAM_NAMES}")
-    out = np.empty((4, 2))
-    for i, name in enumerate(PARAM_NAMES):
-        lo, hi = box.get(name, (nominal[name], nominal[name]))
-        if not (np.isfinite(lo) and np.isfinite(hi)) or hi < lo:
-            raise ConfigError(f"param_box.{name}: need finite lo <= hi, got ({lo}, {hi})")
-        if lo <= 0:
-            raise ConfigError(f"param_box.{name}: must be positive, got lo={lo}")
-        out[i] = (lo, hi)
-    return out
+    return param_intervals(params, param_box)
 
 
 def _axis(lo: float, hi: float, n: int) -> tuple[np.ndarray, float]:
@@ -135,75 +135,81 @@ def _axis(lo: float, hi: float, n: int) -> tuple[np.ndarray, float]:
     return np.linspace(lo, hi, n), (hi - lo) / (n - 1)
 
 
+#: (acceleration, JET_VARS index) of each of the 14 entries of E
+_ENTRY_VARS = ((0, 0), (0, 1), (1, 0), (1, 1), (0, 3), (0, 4), (0, 5), (0, 6),
+               (1, 3), (1, 4), (1, 5), (1, 6), (0, 2), (1, 2))
+
+
+def _force_arg(forces, continuous: bool):
+    """Discrete force values (each its own enclosure), or one interval for a continuous range."""
+    f = np.unique(np.asarray(forces, float).ravel())
+    if continuous:
+        return [Interval(f.min(), f.max())]
+    return [float(v) for v in f]
+
+
+def _block_jets(te, de, force, params, param_box, order):
+    """Jets of (x_acc, θ_acc) on every (θ, θ̇) block of the edges (n_th * n_thd blocks, θ-major)."""
+    te, de = np.asarray(te, float), np.asarray(de, float)
+    T0, D0 = np.meshgrid(te[:-1], de[:-1], indexing="ij")
+    T1, D1 = np.meshgrid(te[1:], de[1:], indexing="ij")
+    lo = np.zeros((T0.size, 4))
+    hi = np.zeros((T0.size, 4))
+    lo[:, 2], lo[:, 3], hi[:, 2], hi[:, 3] = T0.ravel(), D0.ravel(), T1.ravel(), D1.ravel()
+    return cartpole_derivative_enclosure(lo, hi, force, param_dict(params, param_box), order=order)
+
+
 @dataclass(frozen=True)
 class DerivativeBound:
-    """Global bound on |dE/dv| over the whole region (safety factor included): (14, 7)."""
+    """Enclosure of |dE/dv| over a whole region: (14, 7) (rows: entries of E, cols: v)."""
 
     dE: np.ndarray
-    safety: float
+    region: dict
 
 
 def global_derivative_bound(
     theta_range, theta_dot_range, forces, params: CartPoleParams = NOMINAL, param_box=None,
-    n_dense: int = 41, n_param: int = 5, safety: float = 2.0,
+    n_sub: int = 16, continuous: bool = False,
 ) -> DerivativeBound:
-    """``safety`` x max |dE/dv| on a dense grid of (theta, theta_dot, u, params)."""
-    if safety < 2.0:
-        raise ConfigError(f"safety: the derivative safety factor must be >= 2, got {safety}")
-    pint = _param_intervals(params, param_box)
-    ths, _ = _axis(*theta_range, n_dense)
-    thds, _ = _axis(*theta_dot_range, n_dense)
-    us = np.unique(np.asarray(forces, float))
-    pax = [_axis(lo, hi, n_param)[0] for lo, hi in pint]
-    V = np.array(list(itertools.product(ths, thds, us, *pax)))
-    _, H = _eval_entries(params.tau, params.gravity, V)
-    return DerivativeBound(dE=safety * np.abs(H).max(axis=0), safety=safety)
+    """Enclosure of max |dE/dv| (the dynamics' second derivatives) over the region (14, 7).
+
+    The region is θ ∈ ``theta_range`` × θ̇ ∈ ``theta_dot_range`` × the parameter box × the
+    forces (every value, or their interval hull when ``continuous``); it is split into
+    ``n_sub`` × ``n_sub`` blocks for tightness.
+    """
+    te = np.linspace(*theta_range, n_sub + 1)
+    de = np.linspace(*theta_dot_range, n_sub + 1)
+    tau = params.tau
+    dE = np.zeros((14, 7))
+    for f in _force_arg(forces, continuous):
+        jets = _block_jets(te, de, f, params, param_box, order=2)
+        for k, (a, i) in enumerate(_ENTRY_VARS):
+            dE[k] = np.maximum(dE[k], (tau * jets[a].h[:, i, :]).mag().max(axis=0))
+    region = {"theta": [float(v) for v in theta_range], "theta_dot": [float(v) for v in theta_dot_range],
+              "param_box": {k: list(v) for k, v in (param_box or {}).items()}}
+    return DerivativeBound(dE=dE, region=region)
 
 
 def block_entry_bounds(
     theta_edges, theta_dot_edges, forces, params: CartPoleParams = NOMINAL, param_box=None,
-    n_block: int = 3, n_param: int = 3, deriv: DerivativeBound | None = None,
+    continuous: bool = False,
 ) -> np.ndarray:
-    """Sound bounds of |E| per (theta, theta_dot) block: (n_th, n_thd, 14).
+    """Enclosures of |E| per (theta, theta_dot) block: (n_th, n_thd, 14).
 
     ``theta_edges`` (n_th + 1,), ``theta_dot_edges`` (n_thd + 1,): block boundaries.
-    ``forces``: the nominal forces of the actions (each scaled by ``force_gain``
-    in the dynamics, so a force-gain interval is a parameter interval).
+    ``forces``: the nominal forces of the actions (each scaled by ``force_gain`` in the
+    dynamics, so a force-gain interval is a parameter interval); with ``continuous`` the
+    force ranges over their interval hull.  Each entry holds for every state of the block,
+    every force and every parameter in the box.
     """
-    te = np.asarray(theta_edges, float)
-    de = np.asarray(theta_dot_edges, float)
-    if deriv is None:
-        deriv = global_derivative_bound((te[0], te[-1]), (de[0], de[-1]), forces, params, param_box)
-    pint = _param_intervals(params, param_box)
-    us = np.unique(np.asarray(forces, float))
-    paxes = [_axis(lo, hi, n_param) for lo, hi in pint]
-    p_sp = np.array([s for _, s in paxes])
-    pts_p = np.array(list(itertools.product(*[a for a, _ in paxes])))  # (np, 4)
-    # relative in-block offsets
-    t = np.linspace(0.0, 1.0, n_block)
-    n_th, n_thd = te.size - 1, de.size - 1
-    TH = te[:-1, None] + np.outer(np.diff(te), t)  # (n_th, n_block)
-    TD = de[:-1, None] + np.outer(np.diff(de), t)
-    # all sample points: (n_th, n_block, n_thd, n_block, n_u, n_p)
-    th_g, ta_g, td_g, tb_g, u_g, p_g = np.meshgrid(
-        np.arange(n_th), np.arange(n_block), np.arange(n_thd), np.arange(n_block),
-        np.arange(us.size), np.arange(pts_p.shape[0]), indexing="ij",
-    )
-    V = np.column_stack([
-        TH[th_g.ravel(), ta_g.ravel()], TD[td_g.ravel(), tb_g.ravel()], us[u_g.ravel()], pts_p[p_g.ravel()],
-    ])
-    E, _ = _eval_entries(params.tau, params.gravity, V)
-    E = np.abs(E).reshape(n_th, n_block, n_thd, n_block, us.size * pts_p.shape[0], 14).max(axis=(1, 3, 4))
-    # spacing per coordinate: theta/theta_dot sample spacing per block; u 0; params
-    s_th = np.diff(te) / (n_block - 1)
-    s_td = np.diff(de) / (n_block - 1)
-    dE = deriv.dE  # (14, 7)
-    margin = (
-        (s_th[:, None, None] / 2) * dE[None, None, :, 0]
-        + (s_td[None, :, None] / 2) * dE[None, None, :, 1]
-        + (p_sp / 2 * dE[:, 3:7]).sum(axis=1)[None, None, :]
-    )
-    return E + margin
+    te, de = np.asarray(theta_edges, float), np.asarray(theta_dot_edges, float)
+    tau = params.tau
+    E = np.zeros(((te.size - 1) * (de.size - 1), 14))
+    for f in _force_arg(forces, continuous):
+        jets = _block_jets(te, de, f, params, param_box, order=1)
+        for k, (a, i) in enumerate(_ENTRY_VARS):
+            E[:, k] = np.maximum(E[:, k], (tau * jets[a].g[:, i]).mag())
+    return E.reshape(te.size - 1, de.size - 1, 14)
 
 
 def hessian_bounds(dE: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -215,6 +221,24 @@ def hessian_bounds(dE: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     H1[2, 2], H1[2, 3], H1[3, 2], H1[3, 3] = dE[0, 0], max(dE[0, 1], dE[1, 0]), max(dE[0, 1], dE[1, 0]), dE[1, 1]
     H3[2, 2], H3[2, 3], H3[3, 2], H3[3, 3] = dE[2, 0], max(dE[2, 1], dE[3, 0]), max(dE[2, 1], dE[3, 0]), dE[3, 1]
     return H1, H3
+
+
+def hessian_enclosure(dE: np.ndarray, pidx=()) -> tuple[np.ndarray, np.ndarray]:
+    """(14, 7) enclosure of |dE/dv| → (H1, H3) (2 + r, 2 + r): |Hessian| of rows 1 and 3 of the step
+    in the variables (θ, θ̇, p_i for i in ``pidx``) (parameter order of ``PARAM_NAMES``).
+
+    A mixed partial is enclosed twice (∂_a of entry b and ∂_b of entry a; equal by Schwarz):
+    the smaller enclosure is taken, both being sound.
+    """
+    dE = np.asarray(dE)
+    pidx = [int(i) for i in pidx]
+    out = []
+    for first, par in ((0, 4), (2, 8)):  # entry rows of (θ, θ̇) and of the parameters
+        rows = [first, first + 1] + [par + i for i in pidx]
+        cols = [0, 1] + [3 + i for i in pidx]
+        M = dE[np.ix_(rows, cols)]
+        out.append(np.minimum(M, M.T))
+    return out[0], out[1]
 
 
 def entries_to_abar(E: np.ndarray, tau: float) -> np.ndarray:
@@ -248,7 +272,7 @@ def entries_to_input_bound(E: np.ndarray) -> np.ndarray:
 
 def jacobian_bound(
     theta_range, theta_dot_range, forces, params: CartPoleParams = NOMINAL, param_box=None,
-    n_blocks: int = 1, **kw,
+    n_blocks: int = 1, continuous: bool = False,
 ) -> np.ndarray:
     """Elementwise bound J_bar (4, 4) of |d f / d x| of the true step over the whole region.
 
@@ -256,7 +280,7 @@ def jacobian_bound(
     """
     te = np.linspace(*theta_range, n_blocks + 1)
     de = np.linspace(*theta_dot_range, n_blocks + 1)
-    E = block_entry_bounds(te, de, forces, params, param_box, **kw).max(axis=(0, 1))
+    E = block_entry_bounds(te, de, forces, params, param_box, continuous).max(axis=(0, 1))
     return np.eye(4) + entries_to_abar(E, params.tau)
 
 

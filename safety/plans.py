@@ -71,20 +71,28 @@ from shieldkit.safety.certify.geometry import (
     constraint_level,
     resolve_transform,
 )
-from shieldkit.safety.certify.tables import param_samples as _param_samples
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import (
-    _eval_jac_entries,
-    block_entry_bounds,
-    entries_to_param_bound,
+    _eval_point_entries,
     global_derivative_bound,
-    hessian_bounds,
+    hessian_enclosure,
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
 from shieldkit.synthesis.validate import check_noise as _noise
 from shieldkit.synthesis.validate import check_P as _check_P
+from shieldkit.synthesis.validate import param_intervals as _param_intervals
 from shieldkit.synthesis.validate import params_of as _params_of
+
+#: relative slack of every final float comparison (V ≤ c, |x_i| ≤ limit): the computed
+#: quadratic forms and bounds carry a relative error below ~1e-13 (a few dozen flops on
+#: terms of size ≤ 10²·c), so 1e-9 is a stated, generous margin (docs/soundness.md)
+SLACK = 1e-9
+#: absolute + relative floor added to the error e_j each step for the float computation of
+#: z_j, J_j and M_j and for the env's own float64 step (≤ ~3e-13 for magnitudes ≤ 10²)
+FP_FLOOR = 1e-12
+#: float32 observations: |fl32(v) − v| ≤ 2⁻²⁴|v|, twice (env cast, then the noise wrapper's)
+F32_REL = 2.0**-23
 
 #: P for the ±10 N CartPole-v1 loop (pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01)), found offline
 #: by a Nelder–Mead search of the kind :func:`select_plan_lyapunov` runs (Cholesky factor of P
@@ -195,13 +203,14 @@ class _PlanCtx:
     G: np.ndarray  # (4, q) start-set generators per unit cell-offset (x coordinates)
     forces: np.ndarray
     params: CartPoleParams
-    S: np.ndarray  # (ns, 4) parameter samples
-    sp: np.ndarray  # (4,) parameter spacing
-    dpar: np.ndarray  # (4, 4) |dF/dp| bound over the region
-    H1: np.ndarray  # (4, 4) Hessian bound of row 1 (θ, θ̇ block)
+    S: np.ndarray  # (ns, 4) parameter sub-box centers (all 4 parameters)
+    pidx: np.ndarray  # (r,) indices of the uncertain parameters
+    rp: np.ndarray  # (r,) sub-box half widths of the uncertain parameters
+    H1: np.ndarray  # (2 + r, 2 + r) Hessian enclosure of row 1 in (θ, θ̇, p_unc)
     H3: np.ndarray
-    bound: np.ndarray  # (4,) |x_i| limit (inf = none); includes the region of validity
-    sb: np.ndarray  # (4,) half widths of S's bounding box
+    bound: np.ndarray  # (4,) |x_i| limit of the true states (inf = none); includes the region
+    valid: np.ndarray  # (4,) |z_i| limit of the Taylor points (the derivative-bound region)
+    sb: np.ndarray  # (4,) half widths of S's bounding box (outward)
     horizon: int
 
 
@@ -210,28 +219,40 @@ def _quad(P, x):
 
 
 def _step_node(ctx, z, MG, e, a):
-    """Advance (z (n, s, 4), MG (n, s, 4, q), e (n, s, 4)) by action a at every parameter sample."""
+    """Advance (z (n, s, 4), MG (n, s, 4, q + r), e (n, s, 4)) by action a at every parameter sub-box.
+
+    The last r columns of MG are the parameter directions: p = p_s + diag(rp) d_p.
+    """
     n, ns = z.shape[:2]
     S = ctx.S
-    force = ctx.forces[a] * S[None, :, 3]
+    u = float(ctx.forces[a])
     V7 = np.column_stack([
-        z[..., 2].ravel(), z[..., 3].ravel(), np.broadcast_to(force, (n, ns)).ravel(),
+        z[..., 2].ravel(), z[..., 3].ravel(), np.full(n * ns, u),
         np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
     ])
-    ent = _eval_jac_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 4)
+    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 14)
     tau = ctx.params.tau
     J = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
     J[..., 0, 1] = tau
     J[..., 2, 3] = tau
     J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
     J[..., 3, 3] = 1.0 + ent[..., 3]
-    delta = np.abs(MG).sum(-1) + e  # |x_{j-1} - z_{j-1}| bound
+    q = MG.shape[-1] - ctx.pidx.size
+    absMG1 = np.abs(MG).sum(-1)
+    delta = absMG1 + e  # |x_{j-1} - z_{j-1}| bound
+    # Lagrange remainder in (θ, θ̇, p_unc): the segment from (z, p_s) to (x, p) lies in the region
+    D = np.concatenate([delta[..., 2:4], np.broadcast_to(ctx.rp, (n, ns, ctx.rp.size))], axis=-1)
     rho = np.zeros_like(e)
-    rho[..., 1] = 0.5 * _quad(ctx.H1, delta)
-    rho[..., 3] = 0.5 * _quad(ctx.H3, delta)
-    z1 = step(z, force, ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-    e1 = np.matmul(np.abs(J), e[..., None])[..., 0] + rho + ctx.dpar @ (ctx.sp / 2)
+    rho[..., 1] = 0.5 * _quad(ctx.H1, D)
+    rho[..., 3] = 0.5 * _quad(ctx.H3, D)
+    z1 = step(z, u * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    absJ = np.abs(J)
+    fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
+    e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp
     MG1 = np.matmul(J, MG)
+    # first-order parameter directions: ∂F/∂p (rows 1, 3) times the sub-box half widths
+    MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
+    MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
     return z1, MG1, e1
 
 
@@ -249,7 +270,8 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     lo = np.maximum(zlo, lo0 + dz - dd)
     hi = np.minimum(zhi, hi0 + dz + dd)
     ub = np.maximum(np.abs(lo), np.abs(hi))
-    box_ok = np.all(ub <= ctx.bound, axis=(1, 2))
+    # true states in X and in the region; the Taylor points z_j in the derivative-bound region
+    box_ok = np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
     P, aP = ctx.P, ctx.absP
     Pz = z @ P
     PMG = np.matmul(P, MG)
@@ -282,8 +304,8 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
         nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
             (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
     nxt = np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q).max(axis=1)
-    dec = np.all(base + quad_b < 0, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
-    return box_ok, box_ok & (nxt <= ctx.c), nxt / ctx.c, box_ok & dec
+    dec = np.all(base + quad_b < -SLACK * ctx.c, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
+    return box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec
 
 
 def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
@@ -313,12 +335,15 @@ def _plan_chunk(ctx: _PlanCtx, job):
     owner = np.repeat(np.arange(n), offs.shape[0])
     r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ ctx.P @ G) @ np.ones(q))
     nz = np.sqrt(np.maximum(_quad(ctx.P, X), 0.0))
-    alive = np.maximum(nz - r0, 0.0) ** 2 <= ctx.c
-    # the start set must lie in the region of validity of the bounds (|x_0| <= S's box too)
-    alive_in = np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound, axis=1)
+    # keeping a sub-start that misses S is only conservative: slack towards "alive"
+    alive = np.maximum(nz - r0, 0.0) ** 2 <= ctx.c * (1 + SLACK)
+    # the start set must lie in the region of validity of the bounds (|x_0| <= S's box too),
+    # and its center (the first Taylor point) in the derivative-bound region
+    alive_in = (np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound * (1 - SLACK), axis=1)
+                & np.all(np.abs(X) <= ctx.valid, axis=1))
     bad_cell = np.zeros(n, bool)
     np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
-    X, owner, vmax0 = X[alive], owner[alive], ((nz + r0) ** 2)[alive]
+    X, owner, vmax0 = X[alive], owner[alive], ((nz + r0) ** 2 * (1 + SLACK))[alive]
     # a cell whose every sub-start misses S holds no measurement of a state of S
     vacuous = np.bincount(owner, minlength=n) == 0
     plan = np.full((n, H), -1, np.int8)
@@ -327,7 +352,8 @@ def _plan_chunk(ctx: _PlanCtx, job):
     one_dec = np.zeros((n, k), bool)
     up1 = np.full((n, k), np.inf)
     ratio = np.full(n, np.inf)
-    ctx_sub = replace(ctx, G=G)
+    # the parameter directions join the generators (zero in x_0): x_j = z_j + M_j [G, 0] d + ε_j
+    ctx_sub = replace(ctx, G=np.concatenate([G, np.zeros((4, ctx.pidx.size))], axis=1))
 
     def cell_all(flag, own):
         bad = np.zeros(n, bool)
@@ -369,7 +395,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
     todo = np.flatnonzero(~bad_cell[owner])
     if todo.size:
         z0 = np.broadcast_to(X[todo, None, :], (todo.size, ns, 4)).copy()
-        MG0 = np.broadcast_to(G, (todo.size, ns) + G.shape).copy()
+        MG0 = np.broadcast_to(ctx_sub.G, (todo.size, ns) + ctx_sub.G.shape).copy()
         dfs(todo, z0, MG0, np.zeros((todo.size, ns, 4)), ())
     length[bad_cell] = 0
     plan[bad_cell] = -1
@@ -395,15 +421,44 @@ def _needed_cells(P, grid, Tinv, G, c, chunk=262_144):
     for idx in grid.chunks(chunk):
         xc = grid.centers(idx) @ Tinv.T
         nz = np.sqrt(np.maximum(_quad(P, xc), 0.0))
-        out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c
+        out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c * (1 + SLACK)  # more cells needed: conservative
     return out
+
+
+def _param_subboxes(params, param_box, n_param: int):
+    """Sub-box centers S (ns, 4), uncertain indices (r,) and half widths (r,) covering the box."""
+    if not 1 <= int(n_param) <= 16:
+        raise ConfigError(f"n_param: sub-boxes per uncertain parameter must be in 1..16, got {n_param}")
+    pint = _param_intervals(params, param_box)
+    pidx = np.flatnonzero(pint[:, 1] > pint[:, 0])
+    half = (pint[pidx, 1] - pint[pidx, 0]) / (2 * n_param) * (1 + 1e-12)  # cover the box despite rounding
+    axes = [[(lo + hi) / 2] for lo, hi in pint]
+    for k, i in enumerate(pidx):
+        axes[i] = list(pint[i, 0] + (2 * np.arange(n_param) + 1) * (pint[i, 1] - pint[i, 0]) / (2 * n_param))
+        assert half[k] > 0
+    return np.array(list(itertools.product(*axes))), pidx, half
+
+
+def _start_generators(Tinv, T, hy, noise, rounding):
+    """Generators (4, q) of measured cell ⊕ noise box ⊕ float32 rounding box, in x coordinates.
+
+    Components with noise get one generator δ_i + r_i; the rounding r_i of noise-free components
+    is folded into the cell half widths (x = T⁻¹y + r ⇒ |Tx − y_c| ≤ h_y + |T| r), which adds no
+    generator to split.
+    """
+    has = noise > 0
+    fold = np.where(has, 0.0, rounding)
+    hy = hy + np.abs(T) @ fold
+    cols = [Tinv @ np.diag(hy)] + ([np.diag(noise + rounding)[:, has]] if has.any() else [])
+    return np.concatenate(cols, axis=1)
 
 
 def certify_backup_plans(
     P, c=None, cells=16, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
     horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
-    n_param: int = 5, safety: float = 2.0, backend: str = "local", n_workers: int = 2,
+    n_param: int = 1, backend: str = "local", n_workers: int = 2,
     ray_address: str | None = None, chunk_size: int = 4096, theta_dot_margin: float = 1.5,
+    theta_margin: float = 0.03, float32_obs: bool = True,
     require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
@@ -414,8 +469,14 @@ def certify_backup_plans(
         cells: cells per dimension of the measured-cell grid (in coordinates y = T x).
         forces: force (N) of each discrete action.  plant: nominal parameters.
         param_box: true-parameter intervals (keys of ``PARAM_NAMES``).  noise: (4,) δ.
-        horizon: longest plan H.  theta_dot_margin: the bounds hold for |θ̇| up to this
-            factor times S's θ̇ half width (plus δ); plans that leave that region fail.
+        horizon: longest plan H.  n_param: sub-boxes per uncertain parameter (each its own
+            center trajectory; the parameter enters every bound as an interval).
+        theta_dot_margin: the derivative bounds hold for |θ̇| up to this factor times S's θ̇
+            half width (plus δ); theta_margin: and for |θ| ≤ θ_max + this (rad), so that the
+            center trajectories (Taylor points) may lean past θ_max.  Plans whose true states
+            or Taylor points leave that region fail.
+        float32_obs: add the float32 rounding of the observation (Gymnasium returns float32)
+            to the noise box.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
@@ -426,6 +487,8 @@ def certify_backup_plans(
         raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
     if not 1 <= int(horizon) <= 10:
         raise ConfigError(f"horizon: must be in 1..10, got {horizon}")
+    if not 0.0 <= float(theta_margin) <= 0.5:
+        raise ConfigError(f"theta_margin: must be in [0, 0.5] rad, got {theta_margin}")
     T = resolve_transform(transform, P)
     Tm = np.eye(4) if T is None else T
     Tinv = np.linalg.inv(Tm)
@@ -435,33 +498,34 @@ def certify_backup_plans(
     levels = [float(c)] if c is not None else [f * c_cap for f in level_fractions]
     if levels[0] > c_cap * (1 + 1e-12):
         raise ConfigError(f"c: {levels[0]:.4g} exceeds the constraint level {c_cap:.4g} (V(c) must fit X)")
-    # region of validity of the derivative bounds: the θ constraint and a θ̇ band around V(c_cap)
+    # float32 observation rounding: |obs − (x + n)| ≤ 2⁻²³ (|x| + δ), |x| ≤ S's box at c_cap
+    rounding = F32_REL * (np.sqrt(c_cap * np.diag(Pinv)) + noise) if float32_obs else np.zeros(4)
+    # region of the derivative bounds: |θ| ≤ θ_max + margin, a θ̇ band around V(c_cap), the box
     th_max = params.theta_threshold
-    thd_max = theta_dot_margin * float(np.sqrt(c_cap * Pinv[3, 3])) + noise[3]
-    S, sp, _ = _param_samples(params, param_box, n_param)
-    deriv = global_derivative_bound((-th_max, th_max), (-thd_max, thd_max), forces, params, param_box, safety=safety)
-    E = block_entry_bounds(np.array([-th_max, th_max]), np.array([-thd_max, thd_max]), forces, params, param_box,
-                           deriv=deriv).max(axis=(0, 1))
-    dpar = entries_to_param_bound(E)
-    H1, H3 = hessian_bounds(deriv.dE)
+    th_valid = th_max + float(theta_margin)
+    thd_max = theta_dot_margin * float(np.sqrt(c_cap * Pinv[3, 3])) + noise[3] + rounding[3]
+    S, pidx, rp = _param_subboxes(params, param_box, n_param)
+    deriv = global_derivative_bound((-th_valid, th_valid), (-thd_max, thd_max), forces, params, param_box)
+    H1, H3 = hessian_enclosure(deriv.dE, pidx)
     bound = np.full(4, np.inf)
     for i, b in sbounds.items():
         bound[i] = b
     bound[2] = min(bound[2], th_max)
     bound[3] = thd_max
+    valid = np.array([np.inf, np.inf, th_valid, thd_max])
     timing = {"bounds_s": time.perf_counter() - t0}
-    region = {"theta_max": th_max, "theta_dot_max": thd_max, "hessian_safety": safety}
+    # numbers only (stored as floats); the Hessian is an interval enclosure, no safety factor
+    region = {"theta_max": th_max, "theta_valid": th_valid, "theta_dot_max": thd_max,
+              "param_subboxes": int(n_param), "obs_rounding_max": float(rounding.max()), "slack": SLACK}
     tried = []
     result = None
     for lev in levels:
         t1 = time.perf_counter()
-        grid = certification_grid(P, noise, cells=cells, c_max=lev, params=params, transform=T)
-        hy = grid.half_widths
-        cols = [Tinv @ np.diag(hy)] + ([np.diag(noise)[:, noise > 0]] if np.any(noise > 0) else [])
-        G = np.concatenate(cols, axis=1)  # measured cell ⊕ noise box, in x coordinates
-        sb = np.sqrt(lev * np.diag(Pinv))
+        grid = certification_grid(P, noise + rounding, cells=cells, c_max=lev, params=params, transform=T)
+        G = _start_generators(Tinv, Tm, grid.half_widths, noise, rounding)  # measured cell ⊕ noise box
+        sb = np.sqrt(lev * np.diag(Pinv)) * (1 + SLACK)
         ctx = _PlanCtx(P=P, absP=np.abs(P), c=float(lev), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
-                       S=S, sp=sp, dpar=dpar, H1=H1, H3=H3, bound=bound, sb=sb, horizon=int(horizon))
+                       S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid, sb=sb, horizon=int(horizon))
         needed = _needed_cells(P, grid, Tinv, G, lev)
         plan = np.full((grid.n_cells, horizon), -1, np.int8)
         length = np.zeros(grid.n_cells, np.int8)

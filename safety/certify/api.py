@@ -34,7 +34,7 @@ def certify_discrete(
     P, grid: Grid, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None, noise=None,
     c_max=None, refine: int = 2, backend: str = "local", n_workers: int = 2, ray_address: str | None = None,
     chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
-    max_refine: int = 200_000, safety: float = 2.0, transform=None,
+    max_refine: int = 200_000, transform=None,
 ) -> CertificateResult:
     """Certify invariance of V(c_n) under a per-cell constant-action table (module docstring).
 
@@ -57,7 +57,7 @@ def certify_discrete(
         raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
     T = resolve_transform(transform, P)
     ctx, params, abar_x = cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
-                                        safety=safety, T=T)
+                                        T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
     c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise), np.inf if c_max is None else float(c_max))
@@ -102,7 +102,7 @@ def certify_saturated_linear(
     P, K, u_max: float, grid: Grid, plant=CartPoleParams, param_box=None, gp=None, noise=None, c_max=None,
     refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None, chunk_size: int = 65_536,
     require_nonempty: bool = False, n_param: int = 5, state_bounds=None, max_refine: int = 200_000,
-    transform=None, safety: float = 2.0, radius: bool = True,
+    transform=None, radius: bool = True,
 ) -> CertificateResult:
     """Continuous-force variant: invariance of V(c_n) under u = clip(K m, ±u_max), m the measured state.
 
@@ -118,7 +118,7 @@ def certify_saturated_linear(
         raise ConfigError(f"u_max: must be positive, got {u_max}")
     T = resolve_transform(transform, P)
     ctx, params, abar_x = cartpole_model(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine,
-                                        kind="saturated", K=K, u_max=u_max, safety=safety, T=T)
+                                        kind="saturated", K=K, u_max=u_max, T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
     sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
     c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise),
@@ -131,7 +131,7 @@ def certify_saturated_linear(
                   abar_x, P_kind="saturated-linear", T=T)
     if radius:
         t3 = time.perf_counter()
-        rad, rinfo = continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety, chunk_size)
+        rad, rinfo = continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_size)
         timing["radius_s"] = time.perf_counter() - t3
         res = replace(res, cell_radius=rad, info={**res.info, **rinfo})
     return res

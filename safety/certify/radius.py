@@ -26,7 +26,7 @@ def radius_raw(grid, flat, Ti, S, params, u_max, e_const, aPx):
     return np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e))
 
 
-def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety, chunk_size):
+def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_size):
     """Per-cell error radius of the continuous shield (docs/artifact.md) and the backup check.
 
     For a measured x̂ in the cell (state-space bounding box: center x_c, half widths h_x), the
@@ -71,7 +71,7 @@ def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, safety
     v_out = (np.sqrt(res.c_n) + nr) ** 2
     # nominal, noise-free context for the backup check (same grid / coordinates)
     nctx, _, _ = cartpole_model(P, grid, (0.0,), params, None, None, np.zeros(4), n_param, 0, kind="saturated",
-                               K=K, u_max=u_max, safety=safety, T=T)
+                               K=K, u_max=u_max, T=T)
     n_adm = 0
     n_rel = 0
     for flat in grid.chunks(max(1, chunk_size // 4)):

@@ -89,30 +89,25 @@ def acc_tables(grid, forces, params, S, sp, dpar, factors):
     return out
 
 
-def cartpole_blocks(grid, noise, forces_or_range, params, param_box, n_block=3, n_param_block=3, safety=2.0,
-                     continuous=False, edges=None):
+def cartpole_blocks(grid, noise, forces_or_range, params, param_box, continuous=False, edges=None):
+    """Interval enclosures per (θ, θ̇) grid block: |∂f/∂x − I|, |∂f/∂p|, |∂f/∂u| and the region's dE.
+
+    ``forces_or_range``: the discrete forces, or (lo, hi) of a continuous force (``continuous``).
+    """
     if edges is None:
         te = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
         de = grid.lo[3] + np.arange(grid.shape[3] + 1) * grid.spacing[3]
     else:
         te, de = edges
-    if continuous:
-        forces = np.linspace(forces_or_range[0], forces_or_range[1], 9)
-    else:
-        forces = np.asarray(forces_or_range, float)
-    deriv = global_derivative_bound((te[0], te[-1]), (de[0], de[-1]), forces, params, param_box, safety=safety)
-    if continuous:
-        # u is a continuous coordinate: bound with a u-grid and the u-derivative margin
-        E = block_entry_bounds(te, de, forces, params, param_box, n_block, n_param_block, deriv)
-        E = E + (np.diff(forces)[0] / 2) * deriv.dE[:, 2][None, None, :]
-    else:
-        E = block_entry_bounds(te, de, forces, params, param_box, n_block, n_param_block, deriv)
+    forces = np.asarray(forces_or_range, float)
+    deriv = global_derivative_bound((te[0], te[-1]), (de[0], de[-1]), forces, params, param_box,
+                                    continuous=continuous)
+    E = block_entry_bounds(te, de, forces, params, param_box, continuous=continuous)
     return entries_to_abar(E, params.tau), entries_to_param_bound(E), entries_to_input_bound(E), deriv.dE
 
 
-
 def cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine, kind="cartpole",
-                   K=None, u_max=0.0, safety=2.0, T=None):
+                   K=None, u_max=0.0, T=None):
     """The cart-pole error model for a certificate and the (d, d) state-coordinate |∂f/∂x − I| bound.
 
     ``kind``: "cartpole" (discrete ``forces``; box, or GP band when ``gp`` is given) or
@@ -137,10 +132,10 @@ def cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine
         de = np.linspace(*rng_x[1], nb + 1)
         if kind == "saturated":
             ab_x, dpar, dinp_x, dE = cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box,
-                                                     safety=safety, continuous=True, edges=(te, de))
+                                                     continuous=True, edges=(te, de))
             dinp = (np.abs(T) @ dinp_x.max(axis=(0, 1)))[None, None]
         else:
-            ab_x, dpar, _, dE = cartpole_blocks(grid, noise, forces, params, param_box, safety=safety,
+            ab_x, dpar, _, dE = cartpole_blocks(grid, noise, forces, params, param_box,
                                                 edges=(te, de))
             dinp = None
         ab_x = ab_x.max(axis=(0, 1))
@@ -157,11 +152,11 @@ def cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine
     common = dict(P=P, absP=np.abs(P), lo=grid.lo, hi=grid.hi, shape=grid.shape, noise=noise, forces=forces,
                   params=params, psamples=S, pspacing=sp)
     if kind == "saturated":
-        abar, dpar, dinp, dE = cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box, safety=safety,
+        abar, dpar, dinp, dE = cartpole_blocks(grid, noise, (-u_max, u_max), params, param_box,
                                                continuous=True)
         model = SaturatedLaw(**common, abar=abar, dpar=dpar, dE=dE, gp=gp, K=Kv, u_max=float(u_max), dinp=dinp)
         return model, params, abar
-    abar, dpar, _, dE = cartpole_blocks(grid, noise, forces, params, param_box, safety=safety)
+    abar, dpar, _, dE = cartpole_blocks(grid, noise, forces, params, param_box)
     factors = [2**lv for lv in range(refine + 1)]
     tables = None if gp is None else gp_tables(gp, grid, forces, factors)
     acc = acc_tables(grid, forces, params, S, sp, dpar, factors)
