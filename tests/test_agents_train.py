@@ -192,3 +192,15 @@ def test_policy_loader_errors(reference, tmp_path):
         load_policy(tmp_path)
     p = load_policy(reference)
     assert isinstance(p.act(np.zeros(4)), int) and p.act(np.zeros((3, 4))).shape == (3,)
+
+
+def test_short_hybrid_run_learns_with_zero_terminations(tmp_path):
+    """3 shielded episodes: the greedy policy alone (no teacher, no shield) beats random by
+    far; the training run never terminates on the real plan certificate."""
+    cfg = parse_train_config({"agent": {"hidden": [64, 64], "stream_hidden": 32},
+                              "eval": {"every_until": 0, "every": 1000, "final_episodes": 20}})
+    s = train("hybrid-d3qn", ART, cfg, 3, seed=42, out=tmp_path / "l", resume=False,
+              progress=False).summary
+    assert s["train_terminations"] == 0
+    random_len = 22.4  # mean CartPole-v1 episode length of the uniform random policy
+    assert s["final_greedy_mean_length"] > 10 * random_len, s
