@@ -1,16 +1,16 @@
 """On-policy rollout storage and generalized advantage estimation (Schulman et al. 2016).
 
-Arrays are (T, E): T steps of E vector envs.  Episode ends are of two kinds and GAE
+:func:`compute_gae` works on (T, E) arrays: T steps of E envs.  Episode ends are of two kinds and GAE
 treats them differently:
 
 * **termination** (pole fell, cart left the track): the future is worth 0, so the TD error
   is δ_t = r_t − V(s_t);
 * **truncation** (time limit): the state still has a future, so δ_t bootstraps with the
-  value of the *final* observation, δ_t = r_t + γ V(s_T) − V(s_t), even though the env has
-  already been reset.
+  value of the *final* observation, δ_t = r_t + γ V(s_T) − V(s_t) (the observation the
+  time limit cut, not the next episode's reset observation).
 
 Either way the advantage recursion stops at the episode end:
-A_t = δ_t + γ λ (1 − end_t) A_{t+1}; the last row bootstraps with V(s after the rollout).
+A_t = δ_t + γ λ (1 − end_t) A_{t+1}.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["compute_gae", "RolloutBuffer"]
+__all__ = ["compute_gae", "EpisodeRollout"]
 
 
 def compute_gae(rewards, values, next_values, terminated, truncated, gamma: float,
@@ -54,79 +54,73 @@ def compute_gae(rewards, values, next_values, terminated, truncated, gamma: floa
     return adv.astype(np.float32), (adv + v).astype(np.float32)
 
 
-class RolloutBuffer:
-    """Fixed-size (n_steps, n_envs) rollout of a discrete-action policy.
+class EpisodeRollout:
+    """On-policy rollout of whole episodes from E envs stepped together.
 
-    ``add`` one vector step at a time (the **executed** actions and their log-probabilities
-    under the rollout policy), then ``finish(last_values)`` computes GAE; ``minibatches``
-    yields flat index arrays for the update epochs.
+    Each env's current episode grows by :meth:`add`; :meth:`end_episode` closes it (with the
+    kind of end and, for a truncation, V of the final observation).  :meth:`finish` runs GAE
+    over the closed episodes and returns them flat.  Because every rollout ends at episode
+    boundaries, no env is mid-episode when the agent updates or checkpoints, so a resumed run
+    needs no environment snapshot.
     """
 
-    def __init__(self, n_steps: int, n_envs: int, obs_dim: int = 4):
-        if n_steps < 1 or n_envs < 1:
-            raise ValueError(f"RolloutBuffer needs n_steps, n_envs >= 1, got {n_steps}, {n_envs}")
-        self.n_steps, self.n_envs, self.obs_dim = int(n_steps), int(n_envs), int(obs_dim)
-        shape = (self.n_steps, self.n_envs)
-        self.obs = np.zeros(shape + (self.obs_dim,), np.float32)
-        self.actions = np.zeros(shape, np.int64)
-        self.logprobs = np.zeros(shape, np.float32)
-        self.values = np.zeros(shape, np.float32)
-        self.rewards = np.zeros(shape, np.float32)
-        self.terminated = np.zeros(shape, bool)
-        self.truncated = np.zeros(shape, bool)
-        self.final_values = np.zeros(shape, np.float32)  # V(final obs) where truncated
-        self.advantages = np.zeros(shape, np.float32)
-        self.returns = np.zeros(shape, np.float32)
-        self.t = 0
+    _FIELDS = ("obs", "actions", "logprobs", "values", "rewards")
+
+    def __init__(self, n_envs: int, obs_dim: int = 4):
+        if n_envs < 1:
+            raise ValueError(f"EpisodeRollout needs n_envs >= 1, got {n_envs}")
+        self.n_envs, self.obs_dim = int(n_envs), int(obs_dim)
+        self._open = [{k: [] for k in self._FIELDS} for _ in range(self.n_envs)]
+        self._closed: list[dict[str, np.ndarray]] = []
+        self.n_closed_steps = 0
+
+    def add(self, rows, obs, actions, logprobs, values, rewards) -> None:
+        """Append one step to the open episodes of env ``rows`` (k,); other args (k, ...):
+        the **executed** actions and their log-probabilities under the rollout policy."""
+        for j, i in enumerate(np.asarray(rows, dtype=np.int64)):
+            ep = self._open[i]
+            ep["obs"].append(np.asarray(obs[j], np.float32))
+            ep["actions"].append(int(actions[j]))
+            ep["logprobs"].append(float(logprobs[j]))
+            ep["values"].append(float(values[j]))
+            ep["rewards"].append(float(rewards[j]))
+
+    def end_episode(self, row: int, terminated: bool, final_value: float = 0.0) -> int:
+        """Close env ``row``'s episode: ``terminated`` (no bootstrap) or truncated (bootstrap
+        with ``final_value`` = V(final observation)). Returns its length."""
+        ep = self._open[row]
+        n = len(ep["rewards"])
+        if n == 0:
+            raise ValueError(f"EpisodeRollout: env {row} has no open episode")
+        closed = {"obs": np.stack(ep["obs"]).reshape(n, self.obs_dim),
+                  "actions": np.asarray(ep["actions"], np.int64),
+                  "logprobs": np.asarray(ep["logprobs"], np.float32),
+                  "values": np.asarray(ep["values"], np.float32),
+                  "rewards": np.asarray(ep["rewards"], np.float32)}
+        closed["next_values"] = np.append(closed["values"][1:], np.float32(final_value))
+        closed["terminated"] = np.zeros(n, bool)
+        closed["truncated"] = np.zeros(n, bool)
+        (closed["terminated"] if terminated else closed["truncated"])[-1] = True
+        self._closed.append(closed)
+        self.n_closed_steps += n
+        self._open[row] = {k: [] for k in self._FIELDS}
+        return n
 
     @property
-    def full(self) -> bool:
-        return self.t == self.n_steps
+    def open_rows(self) -> list[int]:
+        return [i for i, ep in enumerate(self._open) if ep["rewards"]]
 
-    def add(self, obs, actions, logprobs, values, rewards, terminated, truncated,
-            final_values=None) -> None:
-        """Store one vector step (each argument (E,) or (E, obs_dim)); ``final_values``
-        (E,) holds V(final observation), read only where ``truncated``."""
-        if self.full:
-            raise IndexError("RolloutBuffer is full; call finish() and reset()")
-        t = self.t
-        self.obs[t] = obs
-        self.actions[t] = actions
-        self.logprobs[t] = logprobs
-        self.values[t] = values
-        self.rewards[t] = rewards
-        self.terminated[t] = terminated
-        self.truncated[t] = truncated
-        self.final_values[t] = 0.0 if final_values is None else final_values
-        self.t += 1
-
-    def finish(self, last_values, gamma: float, lam: float) -> None:
-        """GAE over the full buffer; ``last_values`` (E,) = V(observation after the last step)."""
-        if not self.full:
-            raise ValueError(f"RolloutBuffer.finish: only {self.t} of {self.n_steps} steps stored")
-        next_values = np.concatenate([self.values[1:], np.asarray(last_values, np.float32)[None]], axis=0)
-        next_values = np.where(self.truncated, self.final_values, next_values)
-        self.advantages, self.returns = compute_gae(self.rewards, self.values, next_values,
-                                                    self.terminated, self.truncated, gamma, lam)
-
-    def reset(self) -> None:
-        self.t = 0
-
-    def flat(self) -> dict[str, torch.Tensor]:
-        """The rollout flattened to (T·E, ...) torch tensors (obs, actions, logprobs, values,
-        advantages, returns)."""
-        n = self.n_steps * self.n_envs
-        return {"obs": torch.from_numpy(self.obs.reshape(n, self.obs_dim)),
-                "actions": torch.from_numpy(self.actions.reshape(n)),
-                "logprobs": torch.from_numpy(self.logprobs.reshape(n)),
-                "values": torch.from_numpy(self.values.reshape(n)),
-                "advantages": torch.from_numpy(self.advantages.reshape(n)),
-                "returns": torch.from_numpy(self.returns.reshape(n))}
-
-    def minibatches(self, batch_size: int, rng: torch.Generator):
-        """Yield index tensors of a random permutation of T·E in chunks of ``batch_size``
-        (the last may be smaller)."""
-        n = self.n_steps * self.n_envs
-        perm = torch.randperm(n, generator=rng)
-        for i in range(0, n, batch_size):
-            yield perm[i:i + batch_size]
+    def finish(self, gamma: float, lam: float) -> dict[str, torch.Tensor]:
+        """GAE over every closed episode; returns flat tensors obs (N, obs_dim), actions,
+        logprobs, values, advantages, returns (N,) and empties the rollout."""
+        if self.open_rows:
+            raise ValueError(f"EpisodeRollout.finish: envs {self.open_rows} are mid-episode")
+        if not self._closed:
+            raise ValueError("EpisodeRollout.finish: no closed episode")
+        cat = {k: np.concatenate([ep[k] for ep in self._closed]) for k in self._closed[0]}
+        adv, ret = compute_gae(*(cat[k][:, None] for k in ("rewards", "values", "next_values",
+                                                            "terminated", "truncated")), gamma, lam)
+        self._closed, self.n_closed_steps = [], 0
+        return {"obs": torch.from_numpy(cat["obs"]), "actions": torch.from_numpy(cat["actions"]),
+                "logprobs": torch.from_numpy(cat["logprobs"]), "values": torch.from_numpy(cat["values"]),
+                "advantages": torch.from_numpy(adv[:, 0]), "returns": torch.from_numpy(ret[:, 0])}

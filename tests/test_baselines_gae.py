@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-import torch
 
-from shieldkit.agents.rollout import RolloutBuffer, compute_gae
+from shieldkit.agents.rollout import EpisodeRollout, compute_gae
 
 # One env, 5 steps, γ = λ = 0.5 (γλ = 0.25), every reward 1, V(s_t) = 1, 2, 3, 4, 5.
-# Step 1 terminates; step 3 is truncated with V(final obs) = 8; V(obs after the rollout) = 2.
+# Step 1 terminates; step 3 is truncated with V(final obs) = 8; step 4 bootstraps with 2.
 #   δ0 = 1 + .5·2 − 1 = 1     δ1 = 1 − 2 = −1 (terminal: no bootstrap)
 #   δ2 = 1 + .5·4 − 3 = 0     δ3 = 1 + .5·8 − 4 = 1 (truncated: bootstrap V(final))
 #   δ4 = 1 + .5·2 − 5 = −3
@@ -19,14 +18,24 @@ TRUNC = np.array([False, False, False, True, False])
 ADV = np.array([0.75, -1.0, 0.25, 1.0, -3.0])
 
 
-def test_gae_hand_example_through_the_buffer():
-    buf = RolloutBuffer(5, 1)
-    for t in range(5):
-        buf.add(np.zeros((1, 4)), [0], [0.0], [VALUES[t]], [REWARDS[t]], [TERM[t]], [TRUNC[t]],
-                final_values=[8.0 if TRUNC[t] else -99.0])
-    buf.finish(last_values=[2.0], gamma=0.5, lam=0.5)
-    assert buf.advantages[:, 0] == pytest.approx(ADV)
-    assert buf.returns[:, 0] == pytest.approx(ADV + VALUES)
+def test_gae_hand_example_through_the_episode_rollout():
+    # the same numbers as whole episodes of two envs stepped together:
+    # env 0: steps 0-1 (terminated); env 1: steps 2-3 (truncated, V(final) = 8);
+    # env 0 again: step 4 alone (truncated, V(final) = 2, the value the rollout ended on)
+    ro = EpisodeRollout(2)
+    for t in (0, 1):
+        ro.add([0, 1], np.zeros((2, 4)), [0, 1], [0.0, 0.0], [VALUES[t], VALUES[t + 2]], [1.0, 1.0])
+    assert ro.end_episode(0, terminated=True, final_value=-99.0) == 2  # ignored: terminal
+    ro.end_episode(1, terminated=False, final_value=8.0)
+    ro.add([0], np.zeros((1, 4)), [1], [0.0], [VALUES[4]], [1.0])
+    with pytest.raises(ValueError):
+        ro.finish(0.5, 0.5)  # env 0 is mid-episode
+    ro.end_episode(0, terminated=False, final_value=2.0)
+    out = ro.finish(gamma=0.5, lam=0.5)
+    assert out["advantages"].numpy() == pytest.approx(ADV)
+    assert out["returns"].numpy() == pytest.approx(ADV + VALUES)
+    assert out["actions"].tolist() == [0, 0, 1, 1, 1]
+    assert ro.n_closed_steps == 0 and ro.open_rows == []
 
 
 def test_truncation_differs_from_termination():
@@ -77,19 +86,3 @@ def test_lambda_one_is_bootstrapped_discounted_return():
     nv = np.array([[-1.0], [2.0], [10.0]])
     _, ret = compute_gae(r, v, nv, np.zeros((3, 1), bool), np.zeros((3, 1), bool), 0.9, 1.0)
     assert ret[0, 0] == pytest.approx(1 + 0.9 * 2 + 0.81 * 3 + 0.729 * 10)
-
-
-def test_buffer_shapes_and_minibatches():
-    buf = RolloutBuffer(4, 2)
-    with pytest.raises(ValueError):
-        buf.finish(np.zeros(2), 0.99, 0.95)
-    for t in range(4):
-        buf.add(np.full((2, 4), t), [0, 1], [0.0, 0.0], [0.0, 0.0], [1.0, 1.0], [False] * 2, [False] * 2)
-    with pytest.raises(IndexError):
-        buf.add(np.zeros((2, 4)), [0, 1], [0, 0], [0, 0], [0, 0], [False] * 2, [False] * 2)
-    buf.finish(np.zeros(2), 0.99, 0.95)
-    flat = buf.flat()
-    assert flat["obs"].shape == (8, 4) and flat["actions"].tolist() == [0, 1] * 4
-    chunks = list(buf.minibatches(3, torch.Generator().manual_seed(0)))
-    assert [len(c) for c in chunks] == [3, 3, 2]
-    assert sorted(torch.cat(chunks).tolist()) == list(range(8))
