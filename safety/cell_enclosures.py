@@ -1,0 +1,188 @@
+r"""Successor enclosures of the cart-pole's Euler step over grid cells, for the cell safe set.
+
+Gymnasium's ``CartPole-v1`` step (explicit Euler, old velocities):
+
+    x⁺ = x + τ ẋ,    ẋ⁺ = ẋ + τ ẍ(θ, θ̇, F, p),    θ⁺ = θ + τ θ̇,    θ̇⁺ = θ̇ + τ θ̈(θ, θ̇, F, p).
+
+The pole part (θ, θ̇) is autonomous given the forces, and the cart part is affine in its own
+start.  So the image of a cell under an open-loop plan of L constant actions (L = 1: one
+step) is, coordinatewise, the exact interval sum of the cart's start interval and pole-cell
+increments, and the pole's own box: everything that overestimates lives on a 2-D table over
+(θ cell, θ̇ cell, plan), iterated with the centered (mean-value) interval enclosure of
+:mod:`shieldkit.safety.intervals` over the whole parameter box (sound: outward rounding, and
+Gymnasium's float64 evaluation is contained).  The rest is index arithmetic broadcast over the
+4-D grid, each sum rounded outward.
+
+These are *true-cell* successors (start set: the closed cell itself, no noise); the noise
+enters in :func:`shieldkit.safety.cells.greatest_fixed_point` through the measured cells, with
+the float32 rounding of the observation added to δ (:func:`observation_noise`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldkit.safety.cells import INDEX_SLACK
+from shieldkit.safety.grid import Grid
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
+
+#: float32 observation rounding: |fl32(v) − v| ≤ 2⁻²⁴ |v| (round to nearest), + subnormal floor
+F32_REL = 2.0**-24
+F32_ABS = 1e-38
+#: outward rounding of the float64 sums (relative + absolute), far above the few ulps needed
+ROUND_REL = 1e-12
+ROUND_ABS = 1e-15
+
+def observation_noise(noise, grid: Grid) -> np.ndarray:
+    """δ plus the float32 rounding of an observation anywhere on the grid, (4,)."""
+    amax = np.maximum(np.abs(grid.lo), np.abs(grid.hi))
+    return np.asarray(noise, float) + F32_REL * (amax + np.asarray(noise, float)) + F32_ABS
+
+
+def _down(v):
+    return v - ROUND_REL * np.abs(v) - ROUND_ABS
+
+
+def _up(v):
+    return v + ROUND_REL * np.abs(v) + ROUND_ABS
+
+
+def start_intervals(grid: Grid, k: int, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n_k,) lower/upper ends of the measured cells' start intervals C ⊕ δ along axis k."""
+    e = grid.lo[k] + np.arange(grid.shape[k] + 1) * grid.spacing[k]
+    lo = np.maximum(e[:-1] - noise[k], grid.lo[k])
+    hi = np.minimum(e[1:] + noise[k], grid.hi[k])
+    return _down(lo), _up(hi)
+
+
+def axis_index(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray):
+    """Inclusive cell-index bounds along axis k of intervals [lo, hi]; inside = within the grid."""
+    rl = (lo - grid.lo[k]) / grid.spacing[k]
+    rh = (hi - grid.lo[k]) / grid.spacing[k]
+    inside = (lo >= grid.lo[k]) & (hi <= grid.hi[k])
+    il = np.clip(np.floor(rl - INDEX_SLACK), 0, grid.shape[k] - 1).astype(np.int16)
+    ih = np.clip(np.floor(rh + INDEX_SLACK), 0, grid.shape[k] - 1).astype(np.int16)
+    return il, ih, inside
+
+
+def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL):
+    """Pole boxes and cart increments of open-loop plans from every (θ, θ̇) cell.
+
+    The pole part (θ, θ̇) of the Euler step is autonomous given the forces, so its k-step
+    image of a (θ, θ̇) cell is a 2-d table, iterated with the centered interval enclosure of
+    :mod:`shieldkit.safety.intervals`.  The cart part is affine in its own start:
+
+        ẋ_j = ẋ_0 + Σ_{i<j} τẍ_i,    x_j = x_0 + j τ ẋ_0 + τ Σ_{i<j} (ẋ_i − ẋ_0),
+
+    so only the increments D_v(j) = Σ_{i<j} τẍ_i and D_x(j) = τ Σ_{i<j} D_v(i) are tabled
+    (each τẍ_i enclosed over the pole box of step i and the whole parameter box; sums are
+    rounded outward).
+
+    Args:
+        plans: (P, K) int action indices, −1 padded (a plan of length L uses its first L).
+        param_box: intervals for :func:`shieldkit.safety.intervals.param_dict`.
+
+    Returns:
+        dict of arrays over (nθ, nθ̇, P): ``pole_lo``/``pole_hi`` (…, 2) final (θ, θ̇) box,
+        ``theta_ok`` (every intermediate θ within the grid's θ range), ``dv_lo/hi``, and
+        ``dx_lo/hi`` (…, K + 1) increments after j steps, ``length`` (P,).
+    """
+    from shieldkit.safety.intervals import cartpole_step_centered, param_dict
+
+    pd = param_dict(params, param_box)
+    plans = np.atleast_2d(np.asarray(plans, np.int64))
+    forces = np.asarray(forces, float)
+    P, K = plans.shape
+    length = (plans >= 0).sum(axis=1)
+    tau = params.tau
+    nt, nw = int(grid.shape[2]), int(grid.shape[3])
+    (tl, th), (wl, wh) = (start_intervals(grid, k, np.zeros(4)) for k in (2, 3))
+    TL, WL = np.meshgrid(tl, wl, indexing="ij")
+    TH, WH = np.meshgrid(th, wh, indexing="ij")
+    m = nt * nw
+    out = {k: np.empty((nt, nw, P) + s) for k, s in (("pole_lo", (2,)), ("pole_hi", (2,)),
+                                                        ("dv_lo", (K + 1,)), ("dv_hi", (K + 1,)),
+                                                        ("dx_lo", (K + 1,)), ("dx_hi", (K + 1,)))}
+    out["theta_ok"] = np.ones((nt, nw, P), bool)
+    zeros = np.zeros(m)
+    for p in range(P):
+        lo = np.stack([zeros, zeros, TL.ravel(), WL.ravel()], -1)
+        hi = np.stack([zeros, zeros, TH.ravel(), WH.ravel()], -1)
+        dv = [np.zeros(m), np.zeros(m)]
+        dx = [np.zeros(m), np.zeros(m)]
+        out["dv_lo"][..., p, 0] = out["dv_hi"][..., p, 0] = 0.0
+        out["dx_lo"][..., p, 0] = out["dx_hi"][..., p, 0] = 0.0
+        ok = np.ones(m, bool)
+        for j in range(K):
+            if j < length[p]:
+                # x_{j+1} − x_j − τẋ_0 = τ D_v(j);  D_v(j+1) = D_v(j) + τẍ_j
+                dx = [_down(dx[0] + _down(tau * dv[0])), _up(dx[1] + _up(tau * dv[1]))]
+                nlo, nhi = cartpole_step_centered(lo, hi, forces[plans[p, j]] * np.ones(m), pd)
+                dv = [_down(dv[0] + nlo[:, 1]), _up(dv[1] + nhi[:, 1])]  # ẋ-box was [0, 0]
+                lo = np.stack([zeros, zeros, nlo[:, 2], nlo[:, 3]], -1)
+                hi = np.stack([zeros, zeros, nhi[:, 2], nhi[:, 3]], -1)
+                ok &= (nlo[:, 2] >= grid.lo[2]) & (nhi[:, 2] <= grid.hi[2]) & np.isfinite(nlo).all(1) & np.isfinite(nhi).all(1)
+            out["dv_lo"][..., p, j + 1] = dv[0].reshape(nt, nw)
+            out["dv_hi"][..., p, j + 1] = dv[1].reshape(nt, nw)
+            out["dx_lo"][..., p, j + 1] = dx[0].reshape(nt, nw)
+            out["dx_hi"][..., p, j + 1] = dx[1].reshape(nt, nw)
+        out["pole_lo"][..., p, :] = lo[:, 2:].reshape(nt, nw, 2)
+        out["pole_hi"][..., p, :] = hi[:, 2:].reshape(nt, nw, 2)
+        out["theta_ok"][..., p] = ok.reshape(nt, nw)
+    out["length"] = length
+    return out
+
+
+def cartpole_plan_successors(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL):
+    """True-cell successor index boxes of every plan from every cell of a 4-d grid.
+
+    A plan's successor is the cell box reached after its L steps; it is *valid* only if every
+    intermediate state stays inside the grid's x and θ ranges (the constraints) and the end
+    box lies in the grid.  Returns (succ_lo, succ_hi, valid) over (cells, P).
+    """
+    if grid.dim != 4:
+        raise ConfigError(f"cells grid: the cart-pole needs a 4-d grid, got {grid.dim}")
+    t = pole_plan_tables(grid, plans, forces, param_box, params)
+    tau = params.tau
+    L = t["length"]
+    P = L.size
+    n = tuple(int(s) for s in grid.shape)
+    (xl, xh), (vl, vh) = (start_intervals(grid, k, np.zeros(4)) for k in (0, 1))
+    lo = np.empty(n + (P, 4), np.int16)
+    hi = np.empty(n + (P, 4), np.int16)
+    valid = np.broadcast_to(t["theta_ok"][None, None], n + (P,)).copy()
+    for p in range(P):
+        Lp = int(L[p])
+        # intermediate x within the constraints (j = 1 … L − 1; j = L is the grid check below)
+        for j in range(1, Lp):
+            xa = _down(_down(xl[:, None] + _down(j * tau * vl)[None, :])[:, :, None, None]
+                       + t["dx_lo"][None, None, :, :, p, j])
+            xb = _up(_up(xh[:, None] + _up(j * tau * vh)[None, :])[:, :, None, None]
+                     + t["dx_hi"][None, None, :, :, p, j])
+            valid[..., p] &= (xa >= grid.lo[0]) & (xb <= grid.hi[0])
+        xa = _down(_down(xl[:, None] + _down(Lp * tau * vl)[None, :])[:, :, None, None] + t["dx_lo"][None, None, :, :, p, Lp])
+        xb = _up(_up(xh[:, None] + _up(Lp * tau * vh)[None, :])[:, :, None, None] + t["dx_hi"][None, None, :, :, p, Lp])
+        i0, i1, iok = axis_index(grid, 0, xa, xb)
+        j0, j1, jok = axis_index(grid, 1, _down(vl[:, None, None] + t["dv_lo"][None, :, :, p, Lp]),
+                                 _up(vh[:, None, None] + t["dv_hi"][None, :, :, p, Lp]))
+        k0, k1, kok = axis_index(grid, 2, t["pole_lo"][..., p, 0], t["pole_hi"][..., p, 0])
+        l0, l1, lok = axis_index(grid, 3, t["pole_lo"][..., p, 1], t["pole_hi"][..., p, 1])
+        lo[..., p, 0], hi[..., p, 0] = i0, i1
+        lo[..., p, 1], hi[..., p, 1] = j0[None], j1[None]
+        lo[..., p, 2], hi[..., p, 2] = k0[None, None], k1[None, None]
+        lo[..., p, 3], hi[..., p, 3] = l0[None, None], l1[None, None]
+        valid[..., p] &= iok & jok[None] & (kok & lok)[None, None]
+    cells = int(np.prod(n))
+    return lo.reshape(cells, P, 4), hi.reshape(cells, P, 4), valid.reshape(cells, P)
+
+
+def all_plans(n_actions: int, max_len: int) -> np.ndarray:
+    """Every action sequence of length 1 … max_len, (P, max_len) int8, −1 padded, shortest first."""
+    import itertools
+
+    rows = []
+    for L in range(1, max_len + 1):
+        for seq in itertools.product(range(n_actions), repeat=L):
+            rows.append(list(seq) + [-1] * (max_len - L))
+    return np.array(rows, np.int8)
