@@ -73,18 +73,22 @@ class Profile:
     final_eval_episodes: int = 100  # greedy episodes of the learned policy after training
     overestimation_episodes: int = 5  # greedy roll-outs for max-Q vs measured return
     train: Mapping = field(default_factory=dict)
+    lmi_taus: tuple[int, ...] = (0, 1, 2, 3, 5, 7)  # the report's LMI sweep against τ
+    lmi_bisect: int = 6  # bisection steps for the largest certified decay rate
     note: str = ""
 
 
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
         "tiny", episodes=2, seeds=(42, 123), methods=("dqn", "hybrid-d3qn"),
-        ablations=("Complete hybrid", "w/o Double"), ablation_seeds=(42, 123),
-        sensitivity=("balanced",), sensitivity_seeds=(42, 123),
-        final_eval_episodes=4, overestimation_episodes=2,
-        train={"max_steps": 60, "agent": {"learning_starts": 32, "batch_size": 32},
+        ablations=("Complete hybrid", "w/o Double"), ablation_seeds=(42,),
+        sensitivity=("balanced",), sensitivity_seeds=(42,),
+        final_eval_episodes=4, overestimation_episodes=2, lmi_taus=(0, 1), lmi_bisect=1,
+        train={"max_steps": 60, "checkpoint_every": 1,
+               "agent": {"hidden": [32, 32], "stream_hidden": 16, "buffer_size": 5000,
+                         "learning_starts": 32, "batch_size": 32},
                "eval": {"n_episodes": 2, "every_until": 2, "every": 1}},
-        note="for tests: two methods, two seeds, two 60-step episodes per run"),
+        note="for tests: two methods, two seeds, two 60-step episodes per run, a 32-32 network"),
     "quick": Profile(
         "quick", episodes=20, seeds=(42, 123, 456), ablation_seeds=(42, 123),
         sensitivity_seeds=(42, 123), final_eval_episodes=50, overestimation_episodes=3,

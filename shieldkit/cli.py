@@ -149,6 +149,8 @@ def schema() -> None:
 
 from shieldkit.cmd_train import train as _train  # noqa: E402, I001
 app.command("train")(_user_errors(_train))
+from shieldkit.cmd_experiment import experiment as _experiment  # noqa: E402, I001
+app.command("experiment")(_user_errors(_experiment))
 
 if __name__ == "__main__":  # pragma: no cover
     app()
