@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 CONFIG  ?= configs/cartpole.toml
 
-.PHONY: run test lint bench falsify clean
+.PHONY: run test lint bench falsify clean experiment report
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -30,6 +30,18 @@ bench: $(STAMP)
 falsify: $(STAMP)
 	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 100000 --horizon 500
 	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500
+
+# The paper's experiment (all methods x seeds, ablations, reward sensitivity) and its report.
+# PROFILE: tiny | quick (<= 15 min on 2 cores) | paper (<= 90 min) | full (the paper's budgets)
+PROFILE ?= quick
+experiment: $(STAMP)
+	$(BIN)/shieldkit experiment --profile $(PROFILE) --out runs/experiment-$(PROFILE)
+
+# Regenerates the committed reproduction report reports/cartpole/ (resumes finished runs)
+REPORT_PROFILE ?= paper
+report: $(STAMP)
+	$(BIN)/shieldkit experiment --profile $(REPORT_PROFILE) --out runs/experiment-$(REPORT_PROFILE) \
+		--report reports/cartpole
 
 clean:
 	rm -rf $(VENV) artifacts runs .pytest_cache
