@@ -13,11 +13,25 @@ The band is ``|g_k − μ_k(z)| ≤ β σ_k(z)`` for every output ``k``.
   new observation, not of the latent mean).  That is what a band on observed
   targets needs: the per-episode parameter variation that the features do not
   see shows up as that noise.
-* ``β`` is either fixed (``beta=2.0``, paper-like) or, with ``beta=None``, the
-  Bonferroni-corrected two-sided Gaussian quantile for a stated confidence
-  over the ``d`` outputs: ``β = Φ⁻¹(1 − (1 − confidence) / (2 d))``.  With a
-  fixed β the stored confidence is the one the caller states, or, when none is
-  given, the Bonferroni-implied ``max(0, 1 − 2 d (1 − Φ(β)))``.
+* ``β`` (``beta_mode``; the assumption each states is :data:`BETA_ASSUMPTIONS`):
+
+  - ``"fixed"``: a given β (``beta=2.0``, paper-like); the stored confidence is the one the
+    caller states, or the Bonferroni-implied ``max(0, 1 − 2 d (1 − Φ(β)))``.
+  - ``"bonferroni"``: ``β = Φ⁻¹(1 − (1 − confidence) / (2 d))``, a *pointwise* statement
+    (one input, all d outputs).  Not a bound over a set.
+  - ``"union"``: ``β = Φ⁻¹(1 − (1 − confidence) / (2 d N))``, a union bound over the N
+    points at which a certificate evaluates the band (e.g. its grid cells × actions):
+    holds simultaneously at all of them, under the Bayesian assumption that g is a sample
+    of the fitted GP.
+  - ``"rkhs"``: the frequentist bound of Chowdhury & Gopalan (2017), in the data-dependent
+    form of Fiedler, Scherer & Trimpe (2021, Thm. 1): if each normalized output has RKHS
+    norm ≤ B under the fitted kernel and the observation noise is R-sub-Gaussian, then with
+    probability ≥ 1 − δ/d, for *every* input, |g − μ| ≤ β σ with
+    ``β = B + (R/√λ) sqrt(ln det(λ̄/λ K + λ̄ I) + 2 ln(d/δ))`` (λ the noise variance of the
+    posterior, λ̄ = max(1, λ), K the training Gram matrix).  σ here is the predictive std
+    (≥ the latent one the theorem uses), so the band is conservative.  B and R are stated
+    assumptions (``rkhs_norm``, ``noise_subgaussian``; R defaults to the fitted noise std).
+    The largest β over the outputs is stored.
 
 **Exact outputs.**  Under Gymnasium's explicit Euler step the position rows
 are ``x⁺ = x + τ ẋ`` and ``θ⁺ = θ + τ θ̇`` for every value of the physical
@@ -63,7 +77,20 @@ from threadpoolctl import threadpool_limits
 
 from shieldkit.synthesis.errors import ArtifactError, ConfigError, GPFitError
 
-__all__ = ["GPBand", "fit_gp_band", "bonferroni_beta", "implied_confidence"]
+__all__ = ["GPBand", "fit_gp_band", "bonferroni_beta", "implied_confidence", "union_beta", "rkhs_beta",
+           "BETA_ASSUMPTIONS"]
+
+BETA_MODES = ("fixed", "bonferroni", "union", "rkhs")
+BETA_ASSUMPTIONS = {
+    "fixed": "a fixed band width; its confidence is stated by the user, not derived",
+    "bonferroni": "pointwise: holds at one input (all outputs) with the stated probability if g is "
+                  "a sample of the fitted GP; not uniform over a set",
+    "union": "simultaneously at the certificate's N evaluation points (union bound) with the stated "
+             "probability, if g is a sample of the fitted GP (Bayesian, hyperparameters taken as known)",
+    "rkhs": "uniformly over every input with the stated probability, if each normalized output has "
+            "RKHS norm <= B under the fitted kernel and the noise is R-sub-Gaussian (Chowdhury & "
+            "Gopalan 2017; Fiedler et al. 2021); B and R are assumptions",
+}
 
 ZSTATE_NAMES = ("x", "x_dot", "theta", "theta_dot", "u")
 FORMAT_VERSION = 1
@@ -83,6 +110,38 @@ def bonferroni_beta(confidence: float, n_outputs: int = 4) -> float:
     if n_outputs < 1:
         raise ConfigError(f"gp.n_outputs: must be >= 1, got {n_outputs!r}")
     return float(norm.ppf(1.0 - (1.0 - confidence) / (2.0 * n_outputs)))
+
+
+def union_beta(confidence: float, n_outputs: int, n_points: int) -> float:
+    """``Φ⁻¹(1 − (1 − confidence) / (2 d N))``: Bonferroni over d outputs and N evaluation points."""
+    if int(n_points) < 1:
+        raise ConfigError(f"gp.n_points: the union bound needs >= 1 evaluation point, got {n_points!r}")
+    if not (0.0 < confidence < 1.0):
+        raise ConfigError(f"gp.confidence: must lie in (0, 1), got {confidence!r}")
+    return float(norm.isf((1.0 - confidence) / (2.0 * n_outputs * int(n_points))))
+
+
+def rkhs_beta(band: GPBand, confidence: float, rkhs_norm, noise_subgaussian=None) -> tuple[float, list]:
+    """RKHS-style uniform β (module docstring) for a fitted band: (max over outputs, per output)."""
+    if not (0.0 < confidence < 1.0):
+        raise ConfigError(f"gp.confidence: must lie in (0, 1), got {confidence!r}")
+    d = band.n_outputs
+    B = np.broadcast_to(np.asarray(rkhs_norm, float), (d,))
+    if not np.all(np.isfinite(B)) or np.any(B < 0):
+        raise ConfigError(f"gp.rkhs_norm: need finite values >= 0, got {rkhs_norm!r}")
+    per = []
+    for j, mod in enumerate(band._models):
+        if mod.exact_zero:
+            per.append(0.0)
+            continue
+        lam = mod.noise + band.jitter  # the posterior's noise variance (normalized units)
+        R = math.sqrt(lam) if noise_subgaussian is None else float(np.broadcast_to(noise_subgaussian, (d,))[j])
+        lam_bar = max(1.0, lam)
+        n = mod.low.shape[0]
+        # ln det(λ̄/λ K + λ̄ I) = n ln(λ̄/λ) + ln det(K + λ I), and K + λ I = L Lᵀ
+        logdet = n * math.log(lam_bar / lam) + 2.0 * float(np.log(np.diag(mod.low)).sum())
+        per.append(float(B[j] + R / math.sqrt(lam) * math.sqrt(max(logdet, 0.0) + 2.0 * math.log(d / (1 - confidence)))))
+    return max(per), per
 
 
 def implied_confidence(beta: float, n_outputs: int = 4) -> float:
@@ -151,7 +210,7 @@ class GPBand:
         y_mean, y_std: per-output target normalization.
         exact_zero: (d,) bool, outputs with the constant-zero model (μ = σ = 0).
         beta, confidence: band width and its stated confidence.
-        beta_mode: ``"fixed"`` or ``"bonferroni"``.
+        beta_mode: one of ``BETA_MODES`` (module docstring; ``BETA_ASSUMPTIONS`` states each).
         input_dim: number of columns ``Z`` must have.
     """
 
@@ -206,6 +265,8 @@ class GPBand:
                           ("x_scale", self.x_scale)]:
             if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
                 raise ArtifactError(f"GP band: {name} must be finite and > 0, got {arr.tolist()}")
+        if self.beta_mode not in BETA_MODES:
+            raise ArtifactError(f"GP band: beta_mode {self.beta_mode!r} not in {BETA_MODES}")
         if not (np.isfinite(self.beta) and self.beta > 0 and 0 <= self.confidence < 1):
             raise ArtifactError(
                 f"GP band: beta {self.beta!r} must be > 0 and confidence {self.confidence!r} in [0, 1)"
@@ -418,6 +479,7 @@ class GPBand:
             "beta": float(self.beta),
             "confidence": float(self.confidence),
             "beta_mode": self.beta_mode,
+            "assumption": BETA_ASSUMPTIONS[self.beta_mode],
             "jitter": float(self.jitter),
             "outputs": outs,
             "fit": _json_safe(self.info),
@@ -443,6 +505,7 @@ class GPBand:
             f"{p}beta": np.array(float(self.beta)),
             f"{p}confidence": np.array(float(self.confidence)),
             f"{p}beta_fixed": np.array(1.0 if self.beta_mode == "fixed" else 0.0),
+            f"{p}beta_mode_code": np.array(float(BETA_MODES.index(self.beta_mode))),
             f"{p}jitter": np.array(float(self.jitter)),
         }
 
@@ -485,9 +548,19 @@ class GPBand:
             length_scale=a["length_scale"], noise_level=a["noise_level"], y_mean=a["y_mean"],
             y_std=a["y_std"], exact_zero=a["exact_zero"] > 0.5, beta=float(a["beta"]),
             confidence=float(a["confidence"]),
-            beta_mode="fixed" if a["beta_fixed"] > 0.5 else "bonferroni",
+            beta_mode=_mode_of(arrays, p, a["beta_fixed"]),
             input_dim=int(a["input_dim"]), jitter=float(a["jitter"]),
         )
+
+
+def _mode_of(arrays, p, beta_fixed) -> str:
+    """β mode from the optional code array (older bands: the fixed flag only)."""
+    if f"{p}beta_mode_code" not in arrays:
+        return "fixed" if beta_fixed > 0.5 else "bonferroni"
+    code = float(np.asarray(arrays[f"{p}beta_mode_code"]))
+    if code not in range(len(BETA_MODES)):
+        raise ArtifactError(f"GP band: '{p}beta_mode_code' is {code}, expected 0..{len(BETA_MODES) - 1}")
+    return BETA_MODES[int(code)]
 
 
 def _json_safe(obj):
@@ -517,6 +590,10 @@ def fit_gp_band(
     exact_outputs: Sequence[int] = (0, 2),
     zero_tol: float = 1e-12,
     blas_threads: int | None = 1,
+    beta_mode: str | None = None,
+    n_points: int | None = None,
+    rkhs_norm=None,
+    noise_subgaussian=None,
 ) -> GPBand:
     """Fit the model-error band.
 
@@ -533,6 +610,9 @@ def fit_gp_band(
         n_restarts: scikit-learn ``n_restarts_optimizer``.
         exact_outputs: outputs the nominal structure says are exact (see module doc).
         zero_tol: all-|targets| bound for the exact-zero model of those outputs.
+        beta_mode: ``BETA_MODES`` (module docstring); default "fixed" with ``beta``, else
+            "bonferroni".  n_points: N of the "union" mode.  rkhs_norm: B (scalar or (d,)) of
+            the "rkhs" mode; noise_subgaussian: its R (default: the fitted noise std).
         blas_threads: BLAS threads during the fit (``None``: library default).  The
             fit is many small O(n³) factorizations, for which one thread is
             several times faster than two on a shared machine.
@@ -566,12 +646,25 @@ def fit_gp_band(
     if max_points < MIN_POINTS:
         raise ConfigError(f"gp.max_points: must be >= {MIN_POINTS}, got {max_points}")
     d = g.shape[1]
+    if beta_mode is not None and beta_mode not in BETA_MODES:
+        raise ConfigError(f"gp.beta_mode: expected one of {BETA_MODES}, got {beta_mode!r}")
+    if beta is not None and beta_mode not in (None, "fixed"):
+        raise ConfigError(f"gp: a fixed beta and beta_mode={beta_mode!r} exclude each other")
     if beta is None:
         if confidence is None:
-            raise ConfigError("gp: give beta (fixed band width) or confidence (Bonferroni β)")
-        beta_v = bonferroni_beta(float(confidence), d)
+            raise ConfigError("gp: give beta (fixed band width) or confidence (β from it)")
+        mode = beta_mode or "bonferroni"
         conf_v = float(confidence)
-        mode = "bonferroni"
+        if mode == "fixed":
+            raise ConfigError("gp: beta_mode='fixed' needs beta")
+        if mode == "union":
+            if n_points is None:
+                raise ConfigError("gp: beta_mode='union' needs n_points (the certificate's evaluation points)")
+            beta_v = union_beta(conf_v, d, n_points)
+        else:
+            if mode == "rkhs" and rkhs_norm is None:
+                raise ConfigError("gp: beta_mode='rkhs' needs rkhs_norm (the assumed RKHS norm bound B)")
+            beta_v = bonferroni_beta(conf_v, d)  # rkhs: replaced after the fit
     else:
         beta_v = float(beta)
         if not (np.isfinite(beta_v) and beta_v > 0):
@@ -672,9 +765,15 @@ def fit_gp_band(
                                 if issubclass(w.category, Warning)}),
         })
     fit_info["fit_seconds"] = time.perf_counter() - t0
-    return GPBand(
+    band = GPBand(
         feature_index=fi, x_mean=x_mean, x_scale=x_scale, x_train=xs, y_train=y,
         constant=constant, length_scale=length_scale, noise_level=noise, y_mean=y_mean,
         y_std=y_std, exact_zero=exact_zero, beta=beta_v, confidence=conf_v, beta_mode=mode,
         input_dim=int(z.shape[1]), info=fit_info,
     )
+    if mode == "rkhs":  # needs the fitted Gram matrices
+        band.beta, per = rkhs_beta(band, conf_v, rkhs_norm, noise_subgaussian)
+        band.info["rkhs"] = {"beta_per_output": per, "rkhs_norm": np.broadcast_to(rkhs_norm, (d,)).tolist(),
+                             "noise_subgaussian": None if noise_subgaussian is None else
+                             np.broadcast_to(noise_subgaussian, (d,)).tolist()}
+    return band
