@@ -43,6 +43,9 @@ ABLATIONS: dict[str, dict] = {
     "w/o adaptive alpha": {"gate": {"adaptive": False}},
     "Teacher only": {"teacher_only": True},
     "D3QN + shaping, no teacher": {"teacher": "none"},
+    # beyond the paper: our hybrid adds a DQfD large-margin loss on teacher steps (DESIGN §9);
+    # this row is the paper's own loss
+    "w/o teacher margin (paper's loss)": {"losses": {"teacher_margin": 0.0}},
 }
 
 #: Reward-sensitivity scenarios (paper §3, Fig. 12): (w_θ, w_θ̇, w_x) of Eq. 14.
@@ -92,16 +95,19 @@ PROFILES: dict[str, Profile] = {
     "quick": Profile(
         "quick", episodes=20, seeds=(42, 123, 456), ablation_seeds=(42, 123),
         sensitivity_seeds=(42, 123), final_eval_episodes=50, overestimation_episodes=3,
-        train={"eval": {"n_episodes": 10, "every_until": 20, "every": 2}},
-        note="<= 15 min on 2 cores: 20 episodes per run, 3 seeds (2 for ablations and sensitivity)"),
+        train={"eval": {"n_episodes": 10, "every_until": 20, "every": 1}},
+        note="<= 15 min on 2 idle cores: 20 episodes per run, 3 seeds for Table 4, 2 for the "
+             "ablations and the sensitivity runs, 10-episode greedy evaluations"),
     "paper": Profile(
         "paper", episodes=60, final_eval_episodes=100,
-        train={"eval": {"n_episodes": 20, "every_until": 30, "every": 5}},
-        note="the full protocol (all methods, ablations and sensitivity x 5 seeds) sized to "
-             "<= 90 min on 2 cores: 60 episodes per run"),
+        train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
+        note="the full protocol (all methods, ablations and sensitivity runs x 5 seeds, DESIGN's "
+             "evaluation schedule) sized to <= 90 min on 2 idle cores: 60 episodes per run"),
     "full": Profile(
         "full", episodes=500, final_eval_episodes=100,
-        note="the paper's budget: 500 episodes per run (Table 6); for Ray or a bigger machine"),
+        train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
+        note="the paper's budget, 500 episodes per run (its Table 6); about 20 M env steps, "
+             "for Ray or a bigger machine"),
 }
 
 

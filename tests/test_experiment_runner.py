@@ -40,12 +40,12 @@ SMALL = replace(PROFILES["tiny"], name="small")
 def test_task_list_covers_the_protocol_once():
     paper = task_list(PROFILES["paper"])
     roles = [r for s in paper for r in s.roles]
-    # Table 4: 8 methods x 5 seeds; Table 3: 8 rows x 5 seeds; sensitivity: 3 x 5
+    # Table 4: 8 methods x 5 seeds; Table 3: the paper's 8 rows + ours (the paper's loss) x 5
     assert sum(t == "table4" for t, _ in roles) == 40
-    assert sum(t == "table3" for t, _ in roles) == len(ABLATIONS) * 5 == 40
+    assert sum(t == "table3" for t, _ in roles) == len(ABLATIONS) * 5 == 45
     assert sum(t == "sensitivity" for t, _ in roles) == len(SENSITIVITY) * 5
     # the complete hybrid is Table 4's hybrid: trained once, feeding both tables
-    assert len(paper) == 40 + 35 + 15
+    assert len(paper) == 40 + 40 + 15
     hyb = [s for s in paper if s.run_id == "hybrid-d3qn/s42"][0]
     assert hyb.roles == (("table4", "hybrid-d3qn"), ("table3", "Complete hybrid"))
     assert hyb.shield and not [s for s in paper if s.run_id == "dqn/s42"][0].shield
