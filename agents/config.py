@@ -109,6 +109,10 @@ class TrainConfig(_Section):
     shaping: ShapingConfig = ShapingConfig()
     losses: LossConfig = LossConfig()
     eval: EvalConfig = EvalConfig()
+    residual: bool = Field(False, description="residual mode: u = u_IT2(x) + Δu_k on "
+                           "shieldkit/CartPoleContinuous-v0, the agent picks k")
+    residual_deltas: tuple[float, ...] = Field((-3.0, -1.0, 0.0, 1.0, 3.0), min_length=2,
+                                               description="force corrections Δu_k (N)")
     checkpoint_every: int = Field(10, ge=1, description="episodes between checkpoints")
     checkpoint_buffer: bool = Field(True, description="include the replay buffer (exact resume)")
     threads: int = Field(1, ge=1, description="torch threads")
@@ -117,6 +121,8 @@ class TrainConfig(_Section):
     def _eps(self):
         if self.agent.eps_end > self.agent.eps_start:
             raise ValueError("agent.eps_end must be <= agent.eps_start")
+        if self.residual and self.env_id != "shieldkit/CartPoleContinuous-v0":
+            raise ValueError("residual = true needs env_id = 'shieldkit/CartPoleContinuous-v0'")
         return self
 
 

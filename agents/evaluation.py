@@ -25,16 +25,20 @@ class EvalResult(NamedTuple):
 def evaluate_greedy(act_fn: Callable[[np.ndarray], np.ndarray], n_episodes: int = 20,
                     seed: int = 0, env_id: str = "CartPole-v1",
                     max_steps: int = 500) -> EvalResult:
-    """Run ``n_episodes`` greedy episodes; ``act_fn`` maps obs (N, 4) float32 → actions (N,)."""
+    """Run ``n_episodes`` greedy episodes; ``act_fn`` maps obs (N, 4) float32 → actions (N,)
+    (discrete) or (N, m) forces (continuous-force envs, e.g. residual mode)."""
     envs = gym.vector.SyncVectorEnv(
         [lambda: gym.make(env_id, max_episode_steps=max_steps) for _ in range(n_episodes)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     try:
+        discrete = isinstance(envs.single_action_space, gym.spaces.Discrete)
         obs, _ = envs.reset(seed=[seed + i for i in range(n_episodes)])
         lengths = np.zeros(n_episodes, dtype=np.int64)
         alive = np.ones(n_episodes, dtype=bool)
         while alive.any():
-            actions = np.asarray(act_fn(obs.astype(np.float32)), dtype=np.int64).reshape(-1)
+            actions = np.asarray(act_fn(obs.astype(np.float32)))
+            actions = (actions.astype(np.int64).reshape(-1) if discrete
+                       else actions.astype(np.float32).reshape(envs.action_space.shape))
             obs, _, term, trunc, _ = envs.step(actions)
             lengths += alive
             alive &= ~(term | trunc)

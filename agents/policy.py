@@ -26,10 +26,14 @@ class PolicyError(ShieldkitError):
 class GreedyPolicy:
     """Greedy policy of a Q- (or actor-critic) network in eval mode."""
 
-    def __init__(self, network: torch.nn.Module, spec: dict, method: str = "unknown"):
+    def __init__(self, network: torch.nn.Module, spec: dict, method: str = "unknown",
+                 residual: dict | None = None):
         self.network = network.eval()
         self.spec = dict(spec)
         self.method = method
+        #: residual mode: {"deltas", "max_force", "teacher"}; act() then returns the index k
+        #: of the force correction Δu_k added to the fuzzy controller's force
+        self.residual = residual
         self.obs_dim, self.n_actions = int(spec["obs_dim"]), int(spec["n_actions"])
 
     def q_values(self, obs) -> np.ndarray:
@@ -65,4 +69,4 @@ def load_policy(run_dir: str | os.PathLike) -> GreedyPolicy:
     except Exception as err:  # truncated file, wrong shapes or keys
         raise PolicyError(f"{pt} cannot be loaded into the network of {pj}: "
                           f"{str(err).splitlines()[0][:300]}") from None
-    return GreedyPolicy(net, spec, str(meta.get("method", "unknown")))
+    return GreedyPolicy(net, spec, str(meta.get("method", "unknown")), meta.get("residual"))

@@ -68,6 +68,8 @@ def _make_teacher(kind: str):
 
 
 def _make_env(cfg: TrainConfig, artifact):
+    if cfg.env_id.startswith("shieldkit/"):
+        import shieldkit.safety.variants  # noqa: F401  (registers the continuous-force env)
     env = gym.make(cfg.env_id, max_episode_steps=cfg.max_steps)
     if artifact is None or not cfg.shield:
         return env, None
@@ -127,7 +129,16 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         from shieldkit.safety.artifact import Artifact, read_artifact
         art = artifact if isinstance(artifact, Artifact) else read_artifact(artifact)
     env, art = _make_env(cfg, art)
-    n_actions = int(env.action_space.n)
+    res = None
+    if cfg.residual:
+        from shieldkit.agents.residual import ResidualActions
+        res = ResidualActions(_make_teacher(cfg.teacher if cfg.teacher == "type1" else "it2"),
+                              cfg.residual_deltas, float(env.action_space.high[0]))
+        n_actions = res.n
+    elif not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ConfigError(f"{cfg.env_id} has a continuous action space: set train.residual = true")
+    else:
+        n_actions = int(env.action_space.n)
     out = Path(out)
     ckpt_path = out / "checkpoints" / "last.pt"
     run_info = _run_json(method, seed, episodes, cfg, art, art is not None)
@@ -162,6 +173,7 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
 
     ac, gate, shaping, ev = cfg.agent, cfg.gate, cfg.shaping, cfg.eval
     shield = env.shield if art is not None else None
+    act_fn = agent.act_batch if res is None else (lambda o: res.forces_batch(o, agent.act_batch(o)))
     bar = _Progress(episodes, start, progress)
     t0 = time.perf_counter() - c["wall_s"]
     for e in range(start, episodes):
@@ -175,16 +187,16 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         t = 0
         while True:
             if teacher is not None and (cfg.teacher_only or np_rng.random() < alpha):
-                prop, src = teacher.act(obs), _T
+                prop, src = (teacher.act(obs) if res is None else res.zero), _T
             elif np_rng.random() < eps:
                 prop, src = int(np_rng.integers(n_actions)), _R
             else:
                 prop, src = agent.greedy(obs), _G
-            next_obs, r, term, trunc, info = env.step(prop)
+            next_obs, r, term, trunc, info = env.step(prop if res is None else res.force(obs, prop))
             t += 1
             if shield is not None:
                 rec = info["shield"]
-                executed = rec.executed
+                executed = rec.executed if res is None else res.index(obs, rec.executed)
                 interventions += rec.intervened
                 src = action_source(src, rec.reason, shield.plan_running)
             else:
@@ -217,12 +229,12 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
                "q_mean": float(q_sum / n_up) if n_up else None}
         row.update({f"src_{name}": counts[i] for i, name in enumerate(SOURCES)})
         if ep <= ev.every_until or ep % ev.every == 0:
-            res = evaluate_greedy(agent.act_batch, ev.n_episodes, seed + ev.seed_offset,
-                                  cfg.env_id, cfg.max_steps)
+            r_ev = evaluate_greedy(act_fn, ev.n_episodes, seed + ev.seed_offset, cfg.env_id,
+                                   cfg.max_steps)
             evals.append(log.log_eval({"episode": ep, "env_steps": c["env_steps"],
-                                       "success_rate": res.success_rate,
-                                       "mean_length": res.mean_length}))
-            row["eval_success"], row["eval_mean_length"] = res.success_rate, res.mean_length
+                                       "success_rate": r_ev.success_rate,
+                                       "mean_length": r_ev.mean_length}))
+            row["eval_success"], row["eval_mean_length"] = r_ev.success_rate, r_ev.mean_length
         c["wall_s"] = time.perf_counter() - t0
         row["wall_s"] = c["wall_s"]
         log.log_episode(row)
@@ -237,17 +249,20 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
             break
     bar.close()
     env.close()
-    return TrainResult(out, _finish(out, agent, method, cfg, seed, c, evals))
+    return TrainResult(out, _finish(out, agent, method, cfg, seed, c, evals, act_fn,
+                                    None if res is None else res.spec()))
 
 
 def _finish(out: Path, agent: ValueAgent, method: str, cfg: TrainConfig, seed: int, c: dict,
-            evals: list[dict]) -> dict:
+            evals: list[dict], act_fn=None, residual: dict | None = None) -> dict:
     """Final 100-episode greedy eval, policy.pt/.json and summary.json."""
     from shieldkit.agents.checkpoints import save_checkpoint as _save
     _save(out / "policy.pt", agent.online.state_dict())
-    (out / "policy.json").write_text(json.dumps({"method": method, "network": agent.spec}, indent=2),
-                                     encoding="utf-8")
-    final = evaluate_greedy(agent.act_batch, cfg.eval.final_episodes, seed + 2 * cfg.eval.seed_offset,
+    meta = {"method": method, "network": agent.spec}
+    if residual is not None:
+        meta["residual"] = residual
+    (out / "policy.json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
+    final = evaluate_greedy(act_fn or agent.act_batch, cfg.eval.final_episodes, seed + 2 * cfg.eval.seed_offset,
                             cfg.env_id, cfg.max_steps)
     conv = convergence_episode(evals)
     conv_steps = next((r["env_steps"] for r in evals if r["episode"] == conv), None)

@@ -204,3 +204,23 @@ def test_short_hybrid_run_learns_with_zero_terminations(tmp_path):
     assert s["train_terminations"] == 0
     random_len = 22.4  # mean CartPole-v1 episode length of the uniform random policy
     assert s["final_greedy_mean_length"] > 10 * random_len, s
+
+
+def test_residual_mode_on_the_continuous_certificate(tmp_path):
+    cont = ART.parent / "continuous"
+    if not (cont / "manifest.json").is_file():
+        pytest.skip("continuous artifact not built")
+    cfg = parse_train_config({"env_id": "shieldkit/CartPoleContinuous-v0", "residual": True,
+                              "agent": {"hidden": [8, 8], "stream_hidden": 4, "learning_starts": 32,
+                                        "batch_size": 16},
+                              "eval": {"n_episodes": 2, "every_until": 1, "final_episodes": 2}})
+    s = train("hybrid-d3qn", cont, cfg, 1, seed=0, out=tmp_path / "r", resume=False,
+              progress=False).summary
+    assert s["train_terminations"] == 0
+    pol = load_policy(tmp_path / "r")
+    assert pol.residual["deltas"] == [-3.0, -1.0, 0.0, 1.0, 3.0] and pol.n_actions == 5
+    with pytest.raises(ConfigError, match="residual"):
+        parse_train_config({"residual": True})
+    with pytest.raises(ConfigError, match="continuous action space"):
+        train("dqn", None, parse_train_config({"env_id": "shieldkit/CartPoleContinuous-v0"}), 1,
+              out=tmp_path / "x", progress=False)
