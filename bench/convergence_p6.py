@@ -1,0 +1,95 @@
+"""P6: convergence episode of the hybrid D3QN's greedy policy alone, 5 seeds, default artifact.
+
+Run: ``.venv/bin/python -m bench.convergence_p6 [--episodes 30] [--seeds 42 123 456 789 999]
+[--artifact DIR] [--sb3-zoo]``. Writes ``bench/results/convergence.json``.
+
+Per seed: ``shieldkit.agents.train.train("hybrid-d3qn", artifact, TrainConfig())`` with the
+default config (256-256 dueling, Double DQN, IT2 teacher gate, DQfD margin, shield, Eq. 14),
+greedy evaluation (20 episodes, no teacher, no shield) after every episode; reported: the
+DESIGN §10 convergence episode and its env steps, final greedy success over 100 episodes,
+training terminations, intervention rate, env steps/s.
+
+``--sb3-zoo`` also trains Stable-Baselines3 DQN with RL-Zoo's CartPole-v1 hyper-parameters
+(unshielded, no shaping) for 50k steps, evaluating the greedy policy the same way every
+1000 env steps, and reports the env steps at which the same criterion is met.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+from pathlib import Path
+
+import torch
+
+ZOO_DQN = dict(learning_rate=2.3e-3, batch_size=64, buffer_size=100_000, learning_starts=1000,
+               gamma=0.99, target_update_interval=10, train_freq=256, gradient_steps=128,
+               exploration_fraction=0.16, exploration_final_eps=0.04,
+               policy_kwargs=dict(net_arch=[256, 256]))
+
+
+def hybrid(seed: int, episodes: int, artifact: str, out: Path) -> dict:
+    from shieldkit.agents.train import TrainConfig, train
+    s = train("hybrid-d3qn", artifact, TrainConfig(), episodes, seed, out / f"hybrid_{seed}",
+              resume=False, progress=False).summary
+    return {k: s[k] for k in ("convergence_episode", "convergence_env_steps", "final_greedy_success",
+                              "train_terminations", "intervention_rate", "env_steps", "steps_per_s")}
+
+
+def sb3_zoo(seed: int, steps: int = 50_000, every: int = 1000) -> dict:
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from shieldkit.agents.evaluation import convergence_episode, evaluate_greedy
+
+    evals: list[dict] = []
+
+    class Eval(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % every == 0:
+                res = evaluate_greedy(lambda o: self.model.predict(o, deterministic=True)[0], 20,
+                                      seed + 100_000)
+                evals.append({"episode": self.num_timesteps, "success_rate": res.success_rate})
+            return True
+
+    model = DQN("MlpPolicy", "CartPole-v1", seed=seed, device="cpu", verbose=0, **ZOO_DQN)
+    model.learn(total_timesteps=steps, callback=Eval())
+    final = evaluate_greedy(lambda o: model.predict(o, deterministic=True)[0], 100, seed + 200_000)
+    return {"convergence_env_steps": convergence_episode(evals), "final_greedy_success": final.success_rate,
+            "evals": evals}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[42, 123, 456, 789, 999])
+    ap.add_argument("--artifact", default="artifacts/cartpole/discrete")
+    ap.add_argument("--sb3-zoo", action="store_true")
+    ap.add_argument("--skip-hybrid", action="store_true", help="only the SB3 runs")
+    ap.add_argument("--out", type=Path, default=None, help="keep the run directories here")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    tmp = None if args.out else tempfile.TemporaryDirectory()
+    out = args.out or Path(tmp.name)
+    payload: dict = {"episodes": args.episodes, "seeds": args.seeds, "hybrid": {}, "sb3_zoo": {}}
+    for seed in args.seeds:
+        if not args.skip_hybrid:
+            payload["hybrid"][seed] = r = hybrid(seed, args.episodes, args.artifact, out)
+            print("hybrid", seed, r, flush=True)
+        if args.sb3_zoo:
+            payload["sb3_zoo"][seed] = z = sb3_zoo(seed)
+            print("sb3-zoo", seed, {k: v for k, v in z.items() if k != "evals"}, flush=True)
+    conv = [r["convergence_episode"] for r in payload["hybrid"].values()]
+    payload["median_convergence_episode"] = (statistics.median(conv) if conv and None not in conv
+                                             else None)
+    print("convergence episodes", conv, "median", payload["median_convergence_episode"])
+    if not args.no_write:
+        from bench.common import write_result
+        write_result("convergence_sb3" if args.skip_hybrid else "convergence", payload)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
