@@ -30,6 +30,7 @@ import tempfile
 import zipfile
 from collections.abc import Mapping
 from datetime import UTC, datetime
+from importlib.resources import files
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal, NamedTuple
@@ -37,13 +38,15 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, ValidationError, field_validator
 
+from shieldkit.safety.bits import pack_admissible, unpack_admissible  # noqa: F401  (pack_admissible: re-exported)
 from shieldkit.safety.grid import Grid
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
 SCHEMA_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 ARRAYS_FILE = "arrays.npz"
-SCHEMA_PATH = Path(__file__).resolve().parent.parent / "shieldkit" / "schema" / "manifest.schema.json"
+#: the packaged manifest schema (importlib.resources: valid in a wheel as in the repository)
+SCHEMA_PATH = Path(str(files("shieldkit").joinpath("schema", "manifest.schema.json")))
 
 # dtype kinds allowed in arrays.npz: bool, signed/unsigned int, float.  Never objects.
 _ALLOWED_KINDS = frozenset("biuf")
@@ -774,7 +777,7 @@ class Artifact:
         cell = self.cell_index(x)
         bits = np.where(cell >= 0, self.arrays[name][np.maximum(cell, 0)], 0).astype(np.int64)
         bits = np.where((cell >= 0) & (self.cell_backup[np.maximum(cell, 0)] >= 0), bits, 0)
-        return ((bits[:, None] >> np.arange(self.n_actions)[None, :]) & 1).astype(bool)
+        return unpack_admissible(bits, self.n_actions)
 
 
 def _bits_name(mode: str) -> str:
@@ -783,14 +786,6 @@ def _bits_name(mode: str) -> str:
     if mode == "decrease":
         return "cell_admissible_decrease"
     raise ConfigError(f"shield.mode: expected 'invariance' or 'decrease', got {mode!r}")
-
-
-def pack_admissible(mask: np.ndarray) -> np.ndarray:
-    """(cells, k) bool → (cells,) uint8 with bit a set ⇔ action a admissible."""
-    mask = np.asarray(mask, bool)
-    return (mask.astype(np.uint8) << np.arange(mask.shape[1], dtype=np.uint8)).sum(
-        axis=1, dtype=np.uint8
-    )
 
 
 if __name__ == "__main__":  # pragma: no cover

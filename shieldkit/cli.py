@@ -27,8 +27,6 @@ app = typer.Typer(
 console = Console()
 err_console = Console(stderr=True)
 
-DEFAULT_CONFIG = Path("configs/cartpole.toml")
-
 
 class Stage(StrEnum):
     lmi = "lmi"
@@ -56,17 +54,20 @@ def _user_errors(fn: Callable) -> Callable:
     return wrapper
 
 
-def _config_path(config: Path | None) -> Path | None:
-    if config is not None:
-        return config
-    return DEFAULT_CONFIG if DEFAULT_CONFIG.is_file() else None
+def _config_path(config: Path | None) -> Path:
+    """``--config``, else the packaged default (the same in every working directory)."""
+    from shieldkit.resources import default_config_path
+
+    path = config if config is not None else default_config_path()
+    console.print(f"config: {path}", highlight=False)
+    return path
 
 
 @app.command()
 @_user_errors
 def synthesize(
     config: Path | None = typer.Option(
-        None, "--config", "-c", help="TOML config (default: configs/cartpole.toml, else built-ins)."
+        None, "--config", "-c", help="TOML config (default: the packaged shieldkit/configs/cartpole.toml)."
     ),
     out: Path | None = typer.Option(
         None, "--out", "-o", help="Artifact directory (default: artifacts/<name>)."
@@ -128,7 +129,8 @@ def falsify(
 @app.command()
 @_user_errors
 def run(
-    config: Path | None = typer.Option(None, "--config", "-c", help="TOML config."),
+    config: Path | None = typer.Option(None, "--config", "-c",
+                                       help="TOML config (default: the packaged shieldkit/configs/cartpole.toml)."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Artifact directory."),
 ) -> None:
     """The main job, as far as the pipeline exists: synthesize -> certify -> falsify -> summary."""

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shieldkit.safety.bits import MAX_ACTIONS, pack_admissible
 from shieldkit.safety.grid import Grid
 from shieldkit.synthesis.errors import ConfigError
 
@@ -49,13 +50,12 @@ class CertificateResult:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         k = self.admissible.shape[1]
-        if k > 8:
-            raise ConfigError(f"to_arrays: at most 8 actions fit the uint8 bit table, got {k}")
-        bits = (1 << np.arange(k)).astype(np.uint8)
+        if k > MAX_ACTIONS:
+            raise ConfigError(f"to_arrays: at most {MAX_ACTIONS} actions fit the uint8 bit table, got {k}")
         out = {
             "cell_backup": self.cell_backup.astype(np.int8),
-            "cell_admissible": (self.admissible.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
-            "cell_admissible_decrease": (self.admissible_decrease.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
+            "cell_admissible": pack_admissible(self.admissible),
+            "cell_admissible_decrease": pack_admissible(self.admissible_decrease),
             "noise_bound": np.asarray(self.noise, float),
             "P": np.asarray(self.P, float),
         }
