@@ -214,6 +214,23 @@ def _certificate(art) -> tuple[list[str], dict | None]:
     return items, cert
 
 
+def _estimate(data: ExperimentData) -> str:
+    """Wall time of the other profiles, scaled by their training episodes (a lower bound:
+    longer runs learn, and learned episodes are longer)."""
+    from shieldkit.agents.experiment import PROFILES, task_list
+
+    wall = sum(s["wall_s"] for s in data.meta.get("sessions", []))
+    done = sum(d["episodes"] for d in data.meta["tasks"])
+    if not wall or not done:
+        return "no timing to extrapolate from."
+    parts = []
+    for name in ("paper", "full"):
+        eps = sum(s.episodes for s in task_list(PROFILES[name]))
+        parts.append(f"'{name}' ≈ {wall * eps / done / 60:.0f} min ({eps:,} training episodes)")
+    return (f"scaled by training episodes from this run ({done:,} episodes in {wall / 60:.1f} min) that is "
+            + " and ".join(parts) + " on the same machine, a lower bound (learned episodes are longer).")
+
+
 def write_report(experiment: str | Path, out: str | Path, artifact: str | Path | None = None,
                  console=None) -> ReportResult:
     """Render the report of experiment folder ``experiment`` into ``out``."""
@@ -253,7 +270,15 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
     doc.p("Two kinds of success are reported separately. Training success (teacher and shield on for the "
           "hybrid) is near 100 % from the first episode because of the shield; it is not evidence of learning. "
           "Greedy success is the learned network alone.")
+    if prof["name"] != "paper":
+        doc.p(f"This report comes from the '{prof['name']}' profile, not the 'paper' profile: fewer episodes "
+              f"and seeds than the paper's protocol, so learning-speed claims are judged within that budget "
+              f"only. `make report` regenerates it from the 'paper' profile; {_estimate(data)}")
     doc.h(2, "Paper claims: reproduced or not")
+    for verdict in ("reproduced", "not reproduced", "not decided"):
+        hits = [c["claim"] for c in claims if c["verdict"].split(" (")[0] == verdict]
+        if hits:
+            doc.p(f"{verdict.capitalize()}: " + "; ".join(hits) + ".")
     doc.table(["claim", "paper", "measured here", "verdict"],
               [[c["claim"], c["paper"], c["measured"], c["verdict"]] for c in claims])
     for key, title in (("table4", "Table 4 — all methods (mean ± std over seeds)"),
