@@ -89,8 +89,6 @@ class EvalConfig(_Section):
     every: int = Field(10, ge=1, description="then every this many episodes")
     final_episodes: int = Field(100, ge=1, description="final greedy evaluation")
     seed_offset: int = Field(100_000, ge=0, description="eval env seeds: seed + offset + i")
-    stop_on_convergence: bool = Field(False, description="stop once 'every_until' evaluations "
-                                      "after a 100 % one stayed >= 95 %")
 
 
 class TrainConfig(_Section):
