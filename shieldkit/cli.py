@@ -153,6 +153,8 @@ from shieldkit.cmd_train import train as _train  # noqa: E402, I001
 app.command("train")(_user_errors(_train))
 from shieldkit.cmd_experiment import experiment as _experiment  # noqa: E402, I001
 app.command("experiment")(_user_errors(_experiment))
+from shieldkit.cmd_verify import verify as _verify  # noqa: E402, I001
+app.command("verify")(_user_errors(_verify))
 
 if __name__ == "__main__":  # pragma: no cover
     app()
