@@ -117,6 +117,20 @@ class BackupSpec(_Strict):
     )
 
 
+class SafeSetSpec(_Strict):
+    """The set the certificate keeps the true state in (absent: the ellipsoid V(x) ≤ c_n).
+
+    ``cells``: a fibered cell set (docs/artifact.md): cells of a grid over every state axis but
+    ``fiber_axis``, each carrying an exact interval of that axis (arrays ``cells_*``).
+    """
+
+    kind: Literal["ellipsoid", "cells"] = "ellipsoid"
+    fiber_axis: int = Field(0, ge=0, description="cells: the state axis kept exact (0 = cart position x)")
+    radius: list[int] = Field(default_factory=list, description="cells: measurement radius in cells per grid axis")
+    fiber_eps: float = Field(0.0, ge=0, description="cells: bound on |x̂ − x| along the fiber axis")
+    certificate: dict[str, JsonValue] = Field(default_factory=dict, description="cells: statistics")
+
+
 class ActionSpaceSpec(_Strict):
     kind: Literal["discrete", "continuous"]
     n: int | None = Field(None, ge=1, description="discrete: number of actions")
@@ -166,6 +180,7 @@ class Manifest(_Strict):
         None, description="L_Δv·τ; continuous decrease mode requires V(x⁺) ≤ V(x) − this"
     )
     grid: GridSpec
+    safe_set: SafeSetSpec | None = Field(None, description="absent: the ellipsoid V(x) <= c_n")
     lipschitz: dict[str, float] = Field(default_factory=dict)
     beta: float | None = None
     confidence: float | None = None
@@ -262,7 +277,8 @@ def _validation_message(exc: ValidationError, root: str = "manifest") -> str:
 
 def manifest_digest(manifest: Manifest) -> str:
     """SHA-256 of the canonical JSON of ``manifest`` without ``integrity`` and ``created``."""
-    body = manifest.model_dump(mode="json", exclude={"integrity", "created"})
+    skip = {"integrity", "created"} | ({"safe_set"} if manifest.safe_set is None else set())
+    body = manifest.model_dump(mode="json", exclude=skip)  # an absent safe_set: as before the field
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -539,6 +555,9 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
                 f"'{manifest.plant.name}'"
             )
 
+    if manifest.safe_set is not None and manifest.safe_set.kind == "cells":
+        _cell_set(manifest, arrays)
+
     if bk.kind == "it2-lmi":
         c = manifest.controller
         for fld in ("gains", "breakpoints", "lower", "upper", "premise_index"):
@@ -588,6 +607,18 @@ def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.nda
             raise ArtifactError("array 'cell_plan_margin': a certified plan has a negative margin")
     if np.any(has != (tb >= 0)) or np.any(tb[has] != p[has, 0]):
         raise ArtifactError("array 'cell_backup': must be the first plan action where a plan exists, -1 elsewhere")
+
+
+def _cell_set(manifest: Manifest, arrays: Mapping[str, np.ndarray]):
+    """Validate and build the fibered cell set of a ``safe_set.kind = "cells"`` artifact."""
+    from shieldkit.safety.cells_fibered import fiber_set_from_arrays
+
+    ss = manifest.safe_set
+    if manifest.action_space.kind != "discrete":
+        raise ArtifactError("manifest.safe_set.kind: 'cells' needs a discrete action space")
+    return fiber_set_from_arrays(
+        arrays, manifest.noise_bound, ss.fiber_axis, ss.radius, ss.fiber_eps, int(manifest.action_space.n),
+        float(manifest.plant.parameters.get("x_threshold", 2.4)), ArtifactError)
 
 
 def read_artifact(directory: str | os.PathLike) -> Artifact:
@@ -682,6 +713,9 @@ class Artifact:
             self.action_dim = self.low.size
             self.cell_backup = None
             self.cell_plan = self.cell_plan_length = None
+        ss = manifest.safe_set
+        #: the fibered cell set (FiberSet: .contains(x), .admissible(x̂)) or None (ellipsoid)
+        self.cell_set = _cell_set(manifest, frozen) if ss is not None and ss.kind == "cells" else None
 
     def __repr__(self) -> str:
         m = self.manifest
@@ -698,8 +732,13 @@ class Artifact:
         return np.einsum("...i,ij,...j->...", x, self.P, x)
 
     def in_safe_set(self, x: np.ndarray) -> np.ndarray:
-        """Finite and V(x) ≤ c_n, on a batch (…, n) → (…) bool."""
+        """Finite and V(x) ≤ c_n, on a batch (…, n) → (…) bool; with ``safe_set.kind = "cells"``
+        the cell set instead (true states: x in the fiber of its cell)."""
         x = np.asarray(x, float)
+        if self.cell_set is not None:
+            flat = x.reshape(-1, x.shape[-1])
+            ok = np.all(np.isfinite(flat), axis=-1) & self.cell_set.contains(np.nan_to_num(flat))
+            return ok.reshape(x.shape[:-1])
         fin = np.all(np.isfinite(x), axis=-1)
         v = self.V(np.where(np.isfinite(x), x, 0.0))
         return fin & (v <= self.c_n)
@@ -770,6 +809,8 @@ class Artifact:
         or in an uncertified cell)."""
         if not self.discrete:
             raise ArtifactError("admissible_mask: artifact has a continuous action space")
+        if self.cell_set is not None:  # cells: x̂ inside the cell's admitted interval of each action
+            return self.cell_set.admissible(np.atleast_2d(np.asarray(x, float)))
         name = _bits_name(mode)
         if name not in self.arrays:
             raise ArtifactError(f"manifest.arrays: mode '{mode}' needs array '{name}', absent")

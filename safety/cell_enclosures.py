@@ -186,3 +186,54 @@ def all_plans(n_actions: int, max_len: int) -> np.ndarray:
         for seq in itertools.product(range(n_actions), repeat=L):
             rows.append(list(seq) + [-1] * (max_len - L))
     return np.array(rows, np.int8)
+
+
+def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_limit: float = 2.4,
+                              params: CartPoleParams = NOMINAL):
+    """Successors of plans from every (ẋ, θ, θ̇) cell, with the cart position x kept exact.
+
+    For :mod:`shieldkit.safety.cells_fibered`: the cart position never enters the dynamics, so a
+    cell is a z-cell Z over (ẋ, θ, θ̇) and x is carried as a real number.  From x and any z ∈ Z,
+    plan p ends in a z-cell of the index box [zlo, zhi] and at x + s with s ∈ [s_lo, s_hi], and
+    every intermediate cart position lies in [−x_limit, x_limit] if x ∈ [c_lo, c_hi].
+
+    Returns:
+        dict of arrays over (z cells, P): ``zlo``/``zhi`` (…, 3) int16, ``valid`` (pole within
+        θ limits and the end box inside the z-grid), ``s_lo``/``s_hi``, ``c_lo``/``c_hi``.
+    """
+    if zgrid.dim != 3:
+        raise ConfigError(f"fiber grid: need a 3-d (x_dot, theta, theta_dot) grid, got {zgrid.dim}")
+    g4 = Grid(np.r_[-x_limit, zgrid.lo], np.r_[x_limit, zgrid.hi], np.r_[1, zgrid.shape])
+    t = pole_plan_tables(g4, plans, forces, param_box, params)
+    tau = params.tau
+    L = t["length"]
+    P = L.size
+    nv, nt, nw = (int(s) for s in zgrid.shape)
+    vl, vh = start_intervals(g4, 1, np.zeros(4))
+    shape = (nv, nt, nw, P)
+    out = {k: np.empty(shape + (3,), np.int16) for k in ("zlo", "zhi")}
+    for k in ("s_lo", "s_hi", "c_lo", "c_hi"):
+        out[k] = np.empty(shape)
+    valid = np.broadcast_to(t["theta_ok"][None], shape).copy()
+    for p in range(P):
+        Lp = int(L[p])
+        # x_j − x ∈ [jτẋ_lo + D_x(j)_lo, jτẋ_hi + D_x(j)_hi]
+        sj_lo = np.stack([_down(_down(j * tau * vl)[:, None, None] + t["dx_lo"][None, :, :, p, j])
+                          for j in range(1, Lp + 1)])
+        sj_hi = np.stack([_up(_up(j * tau * vh)[:, None, None] + t["dx_hi"][None, :, :, p, j])
+                          for j in range(1, Lp + 1)])
+        out["s_lo"][..., p], out["s_hi"][..., p] = sj_lo[-1], sj_hi[-1]
+        out["c_lo"][..., p] = _up(-x_limit - sj_lo.min(axis=0))
+        out["c_hi"][..., p] = _down(x_limit - sj_hi.max(axis=0))
+        j0, j1, jok = axis_index(g4, 1, _down(vl[:, None, None] + t["dv_lo"][None, :, :, p, Lp]),
+                                 _up(vh[:, None, None] + t["dv_hi"][None, :, :, p, Lp]))
+        k0, k1, kok = axis_index(g4, 2, t["pole_lo"][..., p, 0], t["pole_hi"][..., p, 0])
+        l0, l1, lok = axis_index(g4, 3, t["pole_lo"][..., p, 1], t["pole_hi"][..., p, 1])
+        out["zlo"][..., p, 0], out["zhi"][..., p, 0] = j0, j1
+        out["zlo"][..., p, 1], out["zhi"][..., p, 1] = k0[None], k1[None]
+        out["zlo"][..., p, 2], out["zhi"][..., p, 2] = l0[None], l1[None]
+        valid[..., p] &= jok & (kok & lok)[None]
+    n = nv * nt * nw
+    res = {k: v.reshape((n, P) + v.shape[4:]) for k, v in out.items()}
+    res["valid"] = valid.reshape(n, P)
+    return res

@@ -1,0 +1,275 @@
+r"""Fibered cell safe sets: grid cells in (ẋ, θ, θ̇), the cart position x kept exact.
+
+Why.  A uniform 4-D grid at CartPole's τ = 0.02 s is empty (measured: 20⁴ … 40⁴ and
+80×40×24×30 cells, with or without noise, and with plans of up to 10 steps).  The cart moves
+τẋ ≈ 0.01 m per step, far less than an x cell, so a box successor covers the neighbouring x
+cell whenever ẋ's cell touches 0, and the abstraction's adversary walks x one cell per step
+while the real cart stands still.  x never enters the dynamics (x⁺ = x + τẋ), so it does not
+have to be gridded: S is stored as one x-interval [a(Z), b(Z)] per cell Z of a 3-D grid over
+z = (ẋ, θ, θ̇) — an adaptive grid in x, exact to the float.
+
+**Certificate.**  S = {(x, z) : z ∈ Z, a(Z) ≤ x ≤ b(Z)}.  For z-cell Z and action (or plan) u
+(:func:`shieldkit.safety.cell_enclosures.cartpole_fiber_successors`): z⁺ ∈ box(Z, u),
+x⁺ − x ∈ [s_lo, s_hi], intermediate x in the limits iff x ∈ [c_lo, c_hi].  Then u is safe from
+(x, Z) iff x ∈ I_u(Z) = [max_{box} a − s_lo, min_{box} b − s_hi] ∩ [c_lo, c_hi].
+
+Noise (z only; x̂ = x up to float32 rounding ε): the shield in measured cell M with measured x̂
+may use u iff x̂ ∈ [P_u(M), Q_u(M)], a single interval that avoids every *forbidden* piece
+[a, b] \ I_u(Z') of every true cell Z' within ``radius`` of M (lower pieces lie below P, upper
+pieces above Q, an empty I_u forbids the whole fiber on both sides), shrunk by ε.  The true
+cell Z keeps the x that every measured cell M within ``radius`` allows for some u
+(∪_u [P_u, Q_u], taken as one interval: the hull where the two overlap, else the piece that
+keeps more of [a, b]).  Iterate until nothing changes; endpoints move on a lattice of step
+``quantum`` (a moved endpoint moves at least one step), so the iteration stops.
+
+At the fixed point every true state of S measured anywhere has an admissible u, and every
+admissible u keeps the true state in S and every step in the limits: an induction.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from shieldkit.safety.grid import Grid
+
+
+@dataclass(frozen=True)
+class FiberSet:
+    """A certified fibered cell set (docs/artifact.md, ``safe_set.kind = "cells"``).
+
+    Attributes:
+        zgrid: 3-d grid over (ẋ, θ, θ̇).
+        a, b: (Z,) x-interval of S per z-cell (a > b: empty).
+        adm_lo, adm_hi: (Z, U) measured cell M admits u for x̂ ∈ [adm_lo, adm_hi].
+        radius: (3,) measurement radius in z cells; x_eps: x measurement error bound.
+    """
+
+    zgrid: Grid
+    a: np.ndarray
+    b: np.ndarray
+    adm_lo: np.ndarray
+    adm_hi: np.ndarray
+    radius: np.ndarray
+    x_eps: float
+    stats: dict = field(default_factory=dict)
+
+    def contains(self, states: np.ndarray) -> np.ndarray:
+        """(N,) bool: true states (N, 4) in S."""
+        s = np.atleast_2d(np.asarray(states, float))
+        z = self.zgrid.cell_index(s[:, 1:])
+        zc = np.maximum(z, 0)
+        return (z >= 0) & (self.a[zc] <= s[:, 0]) & (s[:, 0] <= self.b[zc])
+
+    def admissible(self, measured: np.ndarray) -> np.ndarray:
+        """(N, U) bool: actions admissible at measured states (N, 4)."""
+        s = np.atleast_2d(np.asarray(measured, float))
+        z = self.zgrid.cell_index(s[:, 1:])
+        zc = np.maximum(z, 0)
+        x = s[:, :1]
+        fin = np.isfinite(s).all(axis=1)
+        return ((z >= 0) & fin)[:, None] & (self.adm_lo[zc] <= x) & (x <= self.adm_hi[zc])
+
+    def volume_fraction(self, box_lo, box_hi) -> float:
+        """Volume of S ∩ box / volume of box, box (4,) in state units."""
+        g = self.zgrid
+        w = np.ones(tuple(g.shape))
+        for k in range(3):
+            e = g.lo[k] + np.arange(g.shape[k] + 1) * g.spacing[k]
+            frac = np.clip(e[1:], box_lo[k + 1], box_hi[k + 1]) - np.clip(e[:-1], box_lo[k + 1], box_hi[k + 1])
+            w = w * frac.reshape([-1 if j == k else 1 for j in range(3)])
+        length = np.clip(np.minimum(self.b, box_hi[0]) - np.maximum(self.a, box_lo[0]), 0, None)
+        return float((w.ravel() * length).sum() / np.prod(np.asarray(box_hi) - np.asarray(box_lo)))
+
+    def extents(self) -> list[tuple[float, float]]:
+        ne = self.a <= self.b
+        if not ne.any():
+            return [(0.0, 0.0)] * 4
+        g = self.zgrid
+        idx = g.unravel(np.flatnonzero(ne))
+        lo = g.lo + idx.min(axis=0) * g.spacing
+        hi = g.lo + (idx.max(axis=0) + 1) * g.spacing
+        return [(float(self.a[ne].min()), float(self.b[ne].max()))] + [
+            (float(p), float(q)) for p, q in zip(lo, hi, strict=True)]
+
+
+def _box_extreme(values: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, fn, reach) -> np.ndarray:
+    """fn (np.maximum / np.minimum) of ``values`` (Z,) over inclusive index boxes (N, 3)."""
+    v = values.reshape(shape)
+    out = None
+    for off in itertools.product(*[range(r) for r in reach]):
+        idx = np.minimum(lo + np.asarray(off), hi)  # clamping repeats a cell: harmless for max/min
+        g = v[idx[:, 0], idx[:, 1], idx[:, 2]]
+        out = g if out is None else fn(out, g)
+    return out
+
+
+def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
+                        quantum: float = 1e-3, max_iter: int = 20_000, progress=None) -> FiberSet:
+    """Greatest fixed point of the fibered abstraction (module docstring).
+
+    Args:
+        zgrid: (ẋ, θ, θ̇) grid; succ: :func:`cartpole_fiber_successors` output.
+        radius: (3,) measurement radius in z cells.
+        x_eps: bound on |x̂ − x| (float32 rounding of the cart position).
+        quantum: lattice step of the fiber endpoints (m).
+        progress: optional ``progress(iteration, nonempty_cells, changed_cells)`` callback.
+    """
+    t0 = time.perf_counter()
+    shape = tuple(int(s) for s in zgrid.shape)
+    n = int(np.prod(shape))
+    U = succ["valid"].shape[1]
+    a = np.full(n, -x_limit)
+    b = np.full(n, x_limit)
+    zlo, zhi = succ["zlo"].astype(np.int64), succ["zhi"].astype(np.int64)
+    valid = succ["valid"]
+    reach = tuple(int(r) for r in (zhi - zlo).max(axis=(0, 1)) + 1)
+    foot = tuple(2 * int(r) + 1 for r in radius)
+    history = []
+    for it in range(1, max_iter + 1):
+        empty = a > b
+        Plo = np.empty((n, U))
+        Qhi = np.empty((n, U))
+        for u in range(U):
+            A = _box_extreme(a, zlo[:, u], zhi[:, u], shape, np.maximum, reach)
+            B = _box_extreme(b, zlo[:, u], zhi[:, u], shape, np.minimum, reach)
+            L = np.maximum(A - succ["s_lo"][:, u], succ["c_lo"][:, u])
+            H = np.minimum(B - succ["s_hi"][:, u], succ["c_hi"][:, u])
+            bad = ~valid[:, u] | (L > H) | (np.maximum(L, a) > np.minimum(H, b))
+            # forbidden pieces of true cell Z': [a, L) below, (H, b] above; all of it if bad
+            low_end = np.where(empty, -np.inf, np.where(bad, b, np.where(L > a, L, -np.inf)))
+            high_start = np.where(empty, np.inf, np.where(bad, a, np.where(H < b, H, np.inf)))
+            # (true cells off the grid hold no state of S: they forbid nothing)
+            Plo[:, u] = ndimage.maximum_filter(low_end.reshape(shape), size=foot, mode="constant",
+                                               cval=-np.inf).ravel() + x_eps
+            Qhi[:, u] = ndimage.minimum_filter(high_start.reshape(shape), size=foot, mode="constant",
+                                               cval=np.inf).ravel() - x_eps
+        # the true cell keeps the x every measured neighbour allows (one interval per M)
+        lo_m, hi_m = _one_interval(Plo, Qhi, a, b)
+        lo_m, hi_m = lo_m + x_eps, hi_m - x_eps  # every x̂ within ε of a kept x is admitted
+        # measured cells off the grid allow nothing: pad with an empty interval
+        lo_t = ndimage.maximum_filter(lo_m.reshape(shape), size=foot, mode="constant", cval=np.inf).ravel()
+        hi_t = ndimage.minimum_filter(hi_m.reshape(shape), size=foot, mode="constant", cval=-np.inf).ravel()
+        na = np.maximum(a, np.ceil(np.maximum(lo_t, -1e9) / quantum) * quantum)
+        nb = np.minimum(b, np.floor(np.minimum(hi_t, 1e9) / quantum) * quantum)
+        na = np.where(na > a, na, a)
+        nb = np.where(nb < b, nb, b)
+        dead = na > nb
+        na[dead], nb[dead] = np.inf, -np.inf
+        changed = int(((na != a) | (nb != b)).sum())
+        a, b = na, nb
+        history.append(int((a <= b).sum()))
+        if progress is not None:
+            progress(it, history[-1], changed)
+        if changed == 0:
+            break
+    stats = {"iterations": it, "seconds": time.perf_counter() - t0, "nonempty_history": history[-5:]}
+    return FiberSet(zgrid, a, b, Plo, Qhi, np.asarray(radius, np.int64), float(x_eps), stats)
+
+
+def _one_interval(P: np.ndarray, Q: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """∪_u [P_u, Q_u] as one sound interval per row: the hull of overlapping pieces, else the
+    piece that keeps most of [a, b] (rows: measured cells; a, b: the cell's own fiber)."""
+    order = np.argsort(P, axis=1)
+    Ps = np.take_along_axis(P, order, 1)
+    Qs = np.take_along_axis(Q, order, 1)
+    lo, hi = Ps[:, 0].copy(), Qs[:, 0].copy()
+    best_lo, best_hi = lo.copy(), hi.copy()
+    for u in range(1, P.shape[1]):
+        joins = (Ps[:, u] <= hi) & (Ps[:, u] <= Qs[:, u])
+        lo = np.where(joins, lo, Ps[:, u])
+        hi = np.where(joins, np.maximum(hi, Qs[:, u]), Qs[:, u])
+        keep = np.clip(np.minimum(hi, b) - np.maximum(lo, a), -1, None) > np.clip(
+            np.minimum(best_hi, b) - np.maximum(best_lo, a), -1, None)
+        best_lo = np.where(keep, lo, best_lo)
+        best_hi = np.where(keep, hi, best_hi)
+    return best_lo, best_hi
+
+
+# --------------------------------------------------------------------------- artifact arrays
+
+ARRAY_NAMES = ("cells_grid_lo", "cells_grid_hi", "cells_grid_shape", "cells_fiber_lo", "cells_fiber_hi",
+               "cells_admissible_lo", "cells_admissible_hi")
+
+
+def fiber_arrays(fs: FiberSet) -> dict[str, np.ndarray]:
+    """The artifact arrays of a fibered cell set (docs/artifact.md, safe_set.kind = "cells")."""
+    empty = ~(fs.a <= fs.b)
+    return {"cells_grid_lo": fs.zgrid.lo, "cells_grid_hi": fs.zgrid.hi,
+            "cells_grid_shape": fs.zgrid.shape.astype(np.int64),
+            "cells_fiber_lo": np.where(empty, np.inf, fs.a), "cells_fiber_hi": np.where(empty, -np.inf, fs.b),
+            "cells_admissible_lo": np.asarray(fs.adm_lo, float), "cells_admissible_hi": np.asarray(fs.adm_hi, float)}
+
+
+def _covered(lo, hi, P, Q):
+    """(N,) bool: [lo, hi] ⊆ ∪_u [P_u, Q_u] (rows of P, Q (N, U)), by a sweep over sorted pieces."""
+    order = np.argsort(P, axis=1)
+    Ps, Qs = np.take_along_axis(P, order, 1), np.take_along_axis(Q, order, 1)
+    cov = np.asarray(lo, float).copy()  # the union covers [lo, cov] once ``started``
+    started = np.zeros(cov.shape, bool)
+    for u in range(P.shape[1]):
+        take = (Ps[:, u] <= cov) & (Qs[:, u] >= cov)
+        cov = np.where(take, Qs[:, u], cov)
+        started |= take
+    return started & (cov >= hi)
+
+
+def fiber_set_from_arrays(arrays, noise, fiber_axis: int, radius, fiber_eps: float, n_actions: int,
+                          x_limit: float, error) -> FiberSet:
+    """Validate the cell arrays of an artifact and build the :class:`FiberSet`.
+
+    Refused (``error(message)`` is raised) when shapes or dtypes are wrong, a fiber leaves the
+    x limits, the radius is smaller than the noise needs, or the set is inconsistent: some
+    true state of S can be measured in a cell (within ``radius``) where no action is admitted.
+    """
+    for name in ARRAY_NAMES:
+        if name not in arrays:
+            raise error(f"manifest.arrays: required array '{name}' is missing (safe_set.kind 'cells')")
+    shape = np.asarray(arrays["cells_grid_shape"])
+    if shape.dtype.kind not in "iu" or shape.ndim != 1:
+        raise error("array 'cells_grid_shape': must be a 1-d integer array")
+    try:
+        g = Grid(arrays["cells_grid_lo"], arrays["cells_grid_hi"], shape)
+    except Exception as exc:  # ConfigError from Grid
+        raise error(f"arrays cells_grid_*: {exc}") from None
+    n = g.dim + 1
+    if not 0 <= fiber_axis < n or fiber_axis != 0:
+        raise error(f"manifest.safe_set.fiber_axis: only axis 0 (x) is supported, got {fiber_axis}")
+    Z, k = g.n_cells, n_actions
+    for name, want in (("cells_fiber_lo", (Z,)), ("cells_fiber_hi", (Z,)),
+                       ("cells_admissible_lo", (Z, k)), ("cells_admissible_hi", (Z, k))):
+        a = arrays[name]
+        if a.shape != want or a.dtype.kind != "f":
+            raise error(f"array '{name}': shape {a.shape} dtype {a.dtype}, expected float {want}")
+        if np.isnan(a).any():
+            raise error(f"array '{name}': NaN entries")
+    lo, hi = arrays["cells_fiber_lo"], arrays["cells_fiber_hi"]
+    ne = lo <= hi
+    if np.any(~ne & ~((lo == np.inf) & (hi == -np.inf))):
+        raise error("array 'cells_fiber_lo': an empty fiber must be (+inf, -inf)")
+    if np.any(ne & ((lo < -x_limit) | (hi > x_limit))):
+        raise error(f"array 'cells_fiber_lo': a fiber leaves the limits ±{x_limit}")
+    radius = np.asarray(radius, np.int64)
+    need = np.ceil(np.asarray(noise, float)[1:] / g.spacing - 1e-9).clip(0)
+    if radius.shape != (g.dim,) or np.any(radius < need):
+        raise error(f"manifest.safe_set.radius: {radius.tolist()} is smaller than the noise needs ({need.astype(int).tolist()})")
+    P, Q = arrays["cells_admissible_lo"], arrays["cells_admissible_hi"]
+    idx = g.unravel(np.flatnonzero(ne))
+    tl, th = lo[ne] - fiber_eps, hi[ne] + fiber_eps
+    for off in itertools.product(*[range(-int(r), int(r) + 1) for r in radius]):
+        m = idx + np.asarray(off)
+        on = np.all((m >= 0) & (m < g.shape), axis=1)
+        if not on.all():
+            raise error("array 'cells_fiber_lo': a state of S can be measured off the cell grid")
+        mf = np.ravel_multi_index(tuple(m.T), tuple(g.shape))
+        ok = _covered(tl, th, P[mf], Q[mf])
+        if not ok.all():
+            bad = int(np.flatnonzero(ne)[np.flatnonzero(~ok)[0]])
+            raise error(f"array 'cells_admissible_lo': inconsistent cell set: states of S in cell {bad} can be "
+                        f"measured in cell {int(mf[np.flatnonzero(~ok)[0]])}, which admits no action for them")
+    return FiberSet(g, np.where(ne, lo, np.inf), np.where(ne, hi, -np.inf), P.copy(), Q.copy(), radius,
+                    float(fiber_eps))
