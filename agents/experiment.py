@@ -94,11 +94,11 @@ PROFILES: dict[str, Profile] = {
                "eval": {"n_episodes": 2, "every_until": 2, "every": 1}},
         note="for tests: two methods, two seeds, two 60-step episodes per run, a 32-32 network"),
     "quick": Profile(
-        "quick", episodes=20, seeds=(42, 123, 456), ablation_seeds=(42, 123),
-        sensitivity_seeds=(42, 123), final_eval_episodes=50, overestimation_episodes=3,
-        train={"eval": {"n_episodes": 10, "every_until": 20, "every": 1}},
-        note="<= 15 min on 2 idle cores: 20 episodes per run, 3 seeds for Table 4, 2 for the "
-             "ablations and the sensitivity runs, 10-episode greedy evaluations"),
+        "quick", episodes=15, seeds=(42, 123, 456), ablation_seeds=(42,),
+        sensitivity_seeds=(42,), final_eval_episodes=50, overestimation_episodes=3,
+        train={"eval": {"n_episodes": 10, "every_until": 15, "every": 1}},
+        note="<= 15 min on 2 idle cores: 15 episodes per run, 3 seeds for Table 4, seed 42 only for "
+             "the ablations and the sensitivity runs, 10-episode greedy evaluations"),
     "paper": Profile(
         "paper", episodes=60, final_eval_episodes=100,
         train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
@@ -240,6 +240,25 @@ def _machine() -> dict:
             "cpu_count": os.cpu_count(), "python": platform.python_version()}
 
 
+def _commit() -> str | None:
+    """The source commit the runs were made with (None outside a git checkout)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds of reaped child processes (the local pool's workers)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def run_experiment(profile: Profile | str, out: str | os.PathLike, artifact: str | os.PathLike | None,
                    backend: str = "local", workers: int = 2, ray_address: str | None = None,
                    task_fn: Callable | None = None, progress: bool = True, console=None) -> dict:
@@ -273,7 +292,7 @@ def run_experiment(profile: Profile | str, out: str | os.PathLike, artifact: str
             "tasks": [s.to_dict() for s in specs], "sessions": old.get("sessions", [])}
     atomic_json(meta_path, meta)
     pending = [s for s in specs if task_done(root, s) is None]
-    t0 = time.perf_counter()
+    t0, cpu0, load0 = time.perf_counter(), _children_cpu_s(), os.getloadavg()[0]
     failures: dict[str, str] = {}
     gen = (local_pool(task_fn, pending, root, art, workers) if backend == "local"
            else ray_tasks(task_fn, pending, root, art, workers, ray_address))
@@ -284,8 +303,12 @@ def run_experiment(profile: Profile | str, out: str | os.PathLike, artifact: str
                     failures[spec.run_id] = f"{type(res).__name__}: {res}"
                 disp.finished(spec, failed=isinstance(res, BaseException))
             disp.poll(root, pending)
+    # the pool's workers are reaped children: their CPU time is the load-independent cost
+    # (Ray's workers are not our children, so a Ray session records none)
     meta["sessions"].append({"ran": len(pending), "failed": len(failures),
                              "wall_s": time.perf_counter() - t0,
+                             "cpu_s": _children_cpu_s() - cpu0 if backend == "local" else None,
+                             "load_avg": [load0, os.getloadavg()[0]], "commit": _commit(),
                              "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
     atomic_json(meta_path, meta)
     if failures:

@@ -263,10 +263,16 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
           f"for the sensitivity runs; the learned policy is evaluated greedily (no teacher, no shield) on "
           f"{prof['final_eval_episodes']} episodes at the end. {len(data.runs)} runs finished"
           + (f", {len(data.missing)} missing: {', '.join(data.missing)}" if data.missing else "") + ".")
+    cpu = [s.get("cpu_s") for s in sessions]
+    cpu_txt = (f"; CPU time of the runs {sum(cpu) / 60:.1f} min, i.e. {sum(cpu) / 60 / data.meta['workers']:.1f} "
+               f"min on {data.meta['workers']} dedicated cores" if cpu and None not in cpu else "")
+    loads = ", ".join(f"{a:.1f}→{b:.1f}" for a, b in (s.get("load_avg", (0, 0)) for s in sessions))
+    commits = sorted({s.get("commit") or "?" for s in sessions})
     doc.p(f"Experiment wall time {run_wall / 60:.1f} min over {len(sessions)} session(s) on {mach['cpu_count']} "
           f"CPUs ({mach['processor']}, {mach['platform']}, Python {mach['python']}), backend "
-          f"{data.meta['backend']} with {data.meta['workers']} workers. The machine was shared with other jobs: "
-          "times are upper bounds.")
+          f"{data.meta['backend']} with {data.meta['workers']} workers{cpu_txt}. The machine was shared with "
+          f"other jobs (load average at start→end of each session: {loads}), so wall times are upper bounds. "
+          f"Source commit(s): {', '.join(commits)}.")
     doc.p("Two kinds of success are reported separately. Training success (teacher and shield on for the "
           "hybrid) is near 100 % from the first episode because of the shield; it is not evidence of learning. "
           "Greedy success is the learned network alone.")
