@@ -122,7 +122,7 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
     cfg = cfg or TrainConfig()
     if agent is not None:
         cfg = cfg.model_copy(update={"agent": agent.cfg})
-    cfg = resolve("hybrid-d3qn" if method == "custom" else method, cfg)
+    cfg = resolve("dqn" if method == "custom" else method, cfg)  # custom: no teacher unless set
     torch.set_num_threads(cfg.threads)
     art = None
     if artifact is not None and cfg.shield:

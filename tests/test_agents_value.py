@@ -79,3 +79,13 @@ def test_save_load_predict(tmp_path):
     (tmp_path / "bad.pt").write_bytes(p.read_bytes()[:50])
     with pytest.raises(CheckpointError, match="bad.pt"):
         ValueAgent.load(tmp_path / "bad.pt")
+
+
+def test_learn_is_the_training_loop(tmp_path):
+    from shieldkit.agents.config import parse_train_config
+    a = _agent("dqn", learning_starts=16)
+    cfg = parse_train_config({"eval": {"n_episodes": 2, "every_until": 2, "final_episodes": 2}})
+    res = a.learn(2, out=tmp_path / "run", train_cfg=cfg)
+    assert res.summary["env_steps"] > 0 and a.n_updates > 0
+    run = (tmp_path / "run" / "run.json").read_text()
+    assert '"teacher": "none"' in run and '"shield": false' in run
