@@ -24,17 +24,22 @@ Plans of length 1 are the classic one-step table.  The runtime shield
 executing it to the end without looking at the (noisy) measurements.  By induction the true
 state is in S at every decision and in X at every step: zero terminations.
 
-**Bounds (sound, per measured cell and action sequence).**  The start set is a zonotope
-x_0 = x_c + G d, d ∈ [−1, 1]^q, with G = [T⁻¹ diag(h_y), diag(δ)] (the cell in grid
-coordinates y = T x plus the noise box).  For each parameter sample p_s (regular grid of
-the box, spacing s_p) the center trajectory z_j = F(z_{j−1}, a_j; p_s), z_0 = x_c, and the
-Jacobian product M_j = J_j M_{j−1} (J_j = ∂F/∂x at z_{j−1}) give
+**Bounds (sound, per measured cell and action sequence; docs/soundness.md).**  The start
+set is a zonotope x_0 = x_c + G d, d ∈ [−1, 1]^q, with G = [T⁻¹ diag(h_y), diag(δ + r)] (the
+cell in grid coordinates y = T x, the noise box and the float32 rounding r of the
+observation).  The parameter box is covered by sub-boxes p_s + diag(r_p) d_p, |d_p| ≤ 1; the
+parameters are interval variables, not samples.  Per sub-box the center trajectory
+z_j = F(z_{j−1}, a_j; p_s), z_0 = x_c, and M_j = J_j M_{j−1} + [0, ∂F/∂p·diag(r_p)]
+(J_j = ∂F/∂x at (z_{j−1}, p_s); the last columns are the parameter directions) give
 
-    x_j = z_j + M_j G d + ε_j,   |ε_j| ≤ e_j := |J_j| e_{j−1} + ρ_j + D̄_p s_p / 2,
+    x_j = z_j + M_j [d; d_p] + ε_j,   |ε_j| ≤ e_j := |J_j| e_{j−1} + ρ_j + η_j,
 
-where ρ_j is the Taylor remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = |M_{j−1}G|1 + e_{j−1}
-and H̄ the Hessian bound of :mod:`shieldkit.safety.lipschitz`, in (θ, θ̇)) and D̄_p the
-bound of |∂F/∂p| (every true p is within s_p/2 of a sample, per coordinate).  Then
+where ρ_j is the Lagrange remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = (|M_{j−1}[G,0]|1 +
+e_{j−1} in θ, θ̇; r_p) and H̄ the interval enclosure of the Hessian in (θ, θ̇, p) over the
+region |θ| ≤ θ_max + m, |θ̇| ≤ θ̇_max, p in the box (:mod:`shieldkit.safety.lipschitz`)) and
+η_j the stated floating-point floor.  The remainder needs the segment from (z_{j−1}, p_s) to
+(x_{j−1}, p) in that region: the box check keeps the true states in it, and every z_j and
+every start center is required to lie in it too.  Then
 
 * **return**, the smallest of three sound bounds: (i) increment form (keeps the cell size out at
   first order, decisive at the boundary of S):
@@ -48,9 +53,9 @@ bound of |∂F/∂p| (every true p is within s_p/2 of a sample, per coordinate).
   b_i + |z_j − x_c|_i + (|(M_j − I)G|1)_i + e_{j,i}) with b_i = sqrt(c (P⁻¹)_ii) (x_0 ∈ S)
   must respect X, and (θ, θ̇) must stay in the region on which H̄ and D̄_p were computed.
 
-Everything is checked at every parameter sample, the worst case taken.  The one
-non-rigorous factor is the ×2 ``safety`` on the sampled Hessian (as for every grid bound
-here).  Plans are found by iterative deepening over the 2 + 4 + … + 2^H sequences with
+Everything is checked for every parameter sub-box, the worst case taken; every final
+comparison keeps the relative slack ``SLACK``.  No sampled constant or safety factor enters.
+Plans are found by iterative deepening over the 2 + 4 + … + 2^H sequences with
 the cells that already have a plan dropped, chunked over cells and mapped over
 :mod:`shieldkit.safety.backends`.
 """
@@ -124,6 +129,9 @@ class PlanCertificate:
         upper_next_v: (cells, k) certified bound of V(x⁺) over the cell's starts in S (inf: none).
         plan_ratio: (cells,) certified bound of V at the end of the cell's plan, / c (inf: no plan).
         needed: (cells,) bool.  certified: every needed cell has a plan.
+        reset_box: r of the extra start box R = [−r, r]⁴; in the cells a state of R can be
+            measured in, plans and one-step bits hold for every start in S ∪ R.
+            reset_covered: certified, and every measurement of R lies in the grid.
     """
 
     P: np.ndarray
@@ -150,6 +158,8 @@ class PlanCertificate:
     levels_tried: list
     timing: dict = field(default_factory=dict)
     param_box: dict = field(default_factory=dict)
+    reset_box: float = 0.0
+    reset_covered: bool = False
 
     @property
     def empty(self) -> bool:
@@ -190,7 +200,8 @@ class PlanCertificate:
                 "n_cells": int(self.grid.n_cells), "n_needed": self.n_needed, "n_failed": self.n_failed,
                 "worst_return_ratio": self.worst_return_ratio, "plan_lengths": self.length_histogram(),
                 "one_step_fraction": float(self.one_step[self.needed].any(axis=1).mean()) if self.n_needed else 0.0,
-                "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing}
+                "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing,
+                "reset_box": self.reset_box, "reset_covered": self.reset_covered}
 
 
 @dataclass(frozen=True)
@@ -210,8 +221,9 @@ class _PlanCtx:
     H3: np.ndarray
     bound: np.ndarray  # (4,) |x_i| limit of the true states (inf = none); includes the region
     valid: np.ndarray  # (4,) |z_i| limit of the Taylor points (the derivative-bound region)
-    sb: np.ndarray  # (4,) half widths of S's bounding box (outward)
+    sb: np.ndarray  # (4,) half widths of the bounding box of the start region S ∪ R (outward)
     horizon: int
+    reset: float = 0.0  # half width r of the extra start box R = [−r, r]⁴ (0: none)
 
 
 def _quad(P, x):
@@ -283,7 +295,7 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     q = G.shape[1]
     err = 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e)
     base = _quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + err
-    cap = np.minimum(ctx.c, vmax0)[:, None]
+    cap = vmax0[:, None]  # V(x_0) ≤ cap for every start (min(c, V_max) for starts in S)
     # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
     # where it decides (both are sound; _box_quad_sup takes their minimum)
     eye = np.eye(q, dtype=bool)
@@ -341,9 +353,18 @@ def _plan_chunk(ctx: _PlanCtx, job):
     # and its center (the first Taylor point) in the derivative-bound region
     alive_in = (np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound * (1 - SLACK), axis=1)
                 & np.all(np.abs(X) <= ctx.valid, axis=1))
+    vmax = (nz + r0) ** 2 * (1 + SLACK)
+    cap0 = np.minimum(ctx.c, vmax)
+    if ctx.reset > 0:
+        # reset cells: the starts are (cell ⊕ δ) ∩ (S ∪ R); R-starts may lie outside S, so only
+        # V ≤ V_max is known for them
+        reset_cell = np.all(np.abs(xc_cell) - np.abs(ctx.G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
+        meets_r = reset_cell[owner] & np.all(np.abs(X) - np.abs(G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
+        alive |= meets_r
+        cap0 = np.where(reset_cell[owner], vmax, cap0)
     bad_cell = np.zeros(n, bool)
     np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
-    X, owner, vmax0 = X[alive], owner[alive], ((nz + r0) ** 2 * (1 + SLACK))[alive]
+    X, owner, vmax0 = X[alive], owner[alive], cap0[alive]
     # a cell whose every sub-start misses S holds no measurement of a state of S
     vacuous = np.bincount(owner, minlength=n) == 0
     plan = np.full((n, H), -1, np.int8)
@@ -414,14 +435,18 @@ def _split_schedule(P, G, levels):
     return [1 + (lev + top) // 2 for lev in range(levels + 1)]
 
 
-def _needed_cells(P, grid, Tinv, G, c, chunk=262_144):
+def _needed_cells(P, grid, Tinv, G, c, reset=0.0, chunk=262_144):
+    """Cells whose start set (cell ⊕ δ) may meet S, or the reset box R = [−reset, reset]⁴."""
     out = np.zeros(grid.n_cells, bool)
     q = G.shape[1]
     r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ P @ G) @ np.ones(q))
+    g1 = np.abs(G).sum(-1)
     for idx in grid.chunks(chunk):
         xc = grid.centers(idx) @ Tinv.T
         nz = np.sqrt(np.maximum(_quad(P, xc), 0.0))
         out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c * (1 + SLACK)  # more cells needed: conservative
+        if reset > 0:
+            out[idx] |= np.all(np.abs(xc) - g1 <= reset * (1 + SLACK), axis=1)
     return out
 
 
@@ -458,7 +483,7 @@ def certify_backup_plans(
     horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
     n_param: int = 1, backend: str = "local", n_workers: int = 2,
     ray_address: str | None = None, chunk_size: int = 4096, theta_dot_margin: float = 1.5,
-    theta_margin: float = 0.03, float32_obs: bool = True,
+    theta_margin: float = 0.03, float32_obs: bool = True, reset_box: float = 0.05,
     require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
@@ -477,6 +502,10 @@ def certify_backup_plans(
             or Taylor points leave that region fail.
         float32_obs: add the float32 rounding of the observation (Gymnasium returns float32)
             to the noise box.
+        reset_box: half width r of the env's reset box R = [−r, r]⁴ (CartPole-v1: 0.05), an
+            extra start set: cells that a reset state can be measured in get plans and
+            one-step bits valid for every start in (cell ⊕ δ) ∩ (S ∪ R), so every episode
+            starts covered even where R leaves S.  0 disables it.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
@@ -487,6 +516,9 @@ def certify_backup_plans(
         raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
     if not 1 <= int(horizon) <= 10:
         raise ConfigError(f"horizon: must be in 1..10, got {horizon}")
+    reset = float(reset_box)
+    if not 0.0 <= reset <= 0.5:
+        raise ConfigError(f"reset_box: half width must be in [0, 0.5], got {reset_box}")
     if not 0.0 <= float(theta_margin) <= 0.5:
         raise ConfigError(f"theta_margin: must be in [0, 0.5] rad, got {theta_margin}")
     T = resolve_transform(transform, P)
@@ -523,10 +555,15 @@ def certify_backup_plans(
         t1 = time.perf_counter()
         grid = certification_grid(P, noise + rounding, cells=cells, c_max=lev, params=params, transform=T)
         G = _start_generators(Tinv, Tm, grid.half_widths, noise, rounding)  # measured cell ⊕ noise box
-        sb = np.sqrt(lev * np.diag(Pinv)) * (1 + SLACK)
+        sb = np.maximum(np.sqrt(lev * np.diag(Pinv)), reset) * (1 + SLACK)
         ctx = _PlanCtx(P=P, absP=np.abs(P), c=float(lev), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
-                       S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid, sb=sb, horizon=int(horizon))
-        needed = _needed_cells(P, grid, Tinv, G, lev)
+                       S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid, sb=sb, horizon=int(horizon),
+                       reset=reset)
+        # every measurement of a reset state must fall in the grid
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=4)))
+        reset_meas = (corners * reset)[:, None, :] + (corners * (noise + rounding))[None]
+        reset_in_grid = bool(np.all(grid.cell_index(reset_meas.reshape(-1, 4) @ Tm.T) >= 0)) if reset > 0 else True
+        needed = _needed_cells(P, grid, Tinv, G, lev, reset)
         plan = np.full((grid.n_cells, horizon), -1, np.int8)
         length = np.zeros(grid.n_cells, np.int8)
         one = np.zeros((grid.n_cells, forces.size), bool)
@@ -565,7 +602,8 @@ def certify_backup_plans(
         result = dict(c=float(lev) if ok else 0.0, c_tried=float(lev), grid=grid, plan=plan, plan_length=length,
                       one_step=one & needed[:, None], one_step_decrease=one_dec & needed[:, None], needed=needed,
                       upper_next_v=upper, plan_ratio=np.where(length > 0, ratio, np.inf), certified=ok, worst_return_ratio=worst,
-                      n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures)
+                      n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures,
+                      reset_box=reset, reset_covered=bool(ok and reset > 0 and reset_in_grid))
         if ok:
             break
     timing["total_s"] = time.perf_counter() - t0
