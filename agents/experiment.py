@@ -67,7 +67,8 @@ class Profile:
     (e.g. the evaluation schedule); episodes are per run."""
 
     name: str
-    episodes: int
+    episodes: int  # shielded runs (the hybrid, its ablations and sensitivity runs): 500 steps each
+    baseline_episodes: int | None = None  # Table 4's unshielded baselines (None: ``episodes``)
     seeds: tuple[int, ...] = SEEDS
     methods: tuple[str, ...] = METHODS
     ablations: tuple[str, ...] = tuple(ABLATIONS)
@@ -94,16 +95,18 @@ PROFILES: dict[str, Profile] = {
                "eval": {"n_episodes": 2, "every_until": 2, "every": 1}},
         note="for tests: two methods, two seeds, two 60-step episodes per run, a 32-32 network"),
     "quick": Profile(
-        "quick", episodes=15, seeds=(42, 123, 456), ablation_seeds=(42,),
+        "quick", episodes=15, baseline_episodes=100, seeds=(42, 123, 456), ablation_seeds=(42,),
         sensitivity_seeds=(42,), final_eval_episodes=50, overestimation_episodes=3,
-        train={"eval": {"n_episodes": 10, "every_until": 15, "every": 1}},
-        note="<= 15 min on 2 idle cores: 15 episodes per run, 3 seeds for Table 4, seed 42 only for "
-             "the ablations and the sensitivity runs, 10-episode greedy evaluations"),
+        train={"eval": {"n_episodes": 10, "every_until": 100, "every": 10}},
+        note="<= 15 min on 2 idle cores: 15 episodes per shielded run (hybrid, ablations, sensitivity), "
+             "100 per unshielded baseline (they do not update before 500 env steps), 3 seeds for "
+             "Table 4, seed 42 only for the ablations and the sensitivity runs, 10-episode greedy evaluations"),
     "paper": Profile(
-        "paper", episodes=60, final_eval_episodes=100,
+        "paper", episodes=50, baseline_episodes=200, final_eval_episodes=100,
         train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
         note="the full protocol (all methods, ablations and sensitivity runs x 5 seeds, DESIGN's "
-             "evaluation schedule) sized to <= 90 min on 2 idle cores: 60 episodes per run"),
+             "evaluation schedule) sized to <= 90 min on 2 idle cores: 50 episodes per shielded run "
+             "(500 steps each), 200 per unshielded baseline"),
     "full": Profile(
         "full", episodes=500, final_eval_episodes=100,
         train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
@@ -182,11 +185,15 @@ def task_list(profile: Profile) -> list[RunSpec]:
                                       "eval": {"final_episodes": profile.final_eval_episodes}})
         overrides = _merge(base, ov)
         folder = method if not ov else f"{method}-{_slug(label)}"
-        spec = RunSpec(f"{folder}/s{seed}", method, seed, profile.episodes, overrides,
-                       method in SHIELDED, ((table, label),), post)
+        shield = method in SHIELDED
+        # a shielded episode lasts 500 steps from the start; a failing baseline's ~20, and a
+        # baseline does not update before learning_starts env steps: it gets more episodes
+        episodes = profile.episodes if shield else (profile.baseline_episodes or profile.episodes)
+        spec = RunSpec(f"{folder}/s{seed}", method, seed, episodes, overrides, shield,
+                       ((table, label),), post)
         old = specs.get(spec.key)
         if old is not None:  # the same run feeds another table row: train it once
-            spec = RunSpec(old.run_id, method, seed, profile.episodes, overrides, old.shield,
+            spec = RunSpec(old.run_id, method, seed, episodes, overrides, shield,
                            old.roles + spec.roles, post)
         specs[spec.key] = spec
     return list(specs.values())

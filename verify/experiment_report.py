@@ -250,7 +250,7 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
     st4, st3 = statistics(data, "table4"), statistics(data, "table3")
     sweep = _cached_sweep(root, prof.get("lmi_taus", (0, 1, 2, 3, 5, 7)), int(prof.get("lmi_bisect", 6)))
     cert_items, cert = _certificate(art)
-    claims = paper_claims(tabs["table4"][2], tabs["table3"][2], st4["train_final"], cert, prof["episodes"])
+    claims = paper_claims(tabs["table4"][2], tabs["table3"][2], st4["train_final"], cert)
     figures = _figures(data, out / "figures", art, sweep)
 
     sessions = data.meta.get("sessions", [])
@@ -258,7 +258,8 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
     mach = data.meta["machine"]
     doc = _Doc(out)
     doc.h(1, f"shieldkit reproduction of the hybrid IT2-fuzzy D3QN paper — profile '{prof['name']}'")
-    doc.p(f"Profile '{prof['name']}': {prof['note']}. {prof['episodes']} training episodes per run; seeds "
+    doc.p(f"Profile '{prof['name']}': {prof['note']}. {prof['episodes']} training episodes per shielded run, "
+          f"{prof.get('baseline_episodes') or prof['episodes']} per unshielded baseline; seeds "
           f"{prof['seeds']} for Table 4, {prof['ablation_seeds']} for the ablations, {prof['sensitivity_seeds']} "
           f"for the sensitivity runs; the learned policy is evaluated greedily (no teacher, no shield) on "
           f"{prof['final_eval_episodes']} episodes at the end. {len(data.runs)} runs finished"

@@ -146,7 +146,7 @@ def fmt_conv(n: dict) -> str:
 
 def table4(data: ExperimentData) -> tuple[list[str], list[list[str]], dict]:
     """Table 4: every method, ours beside the paper's."""
-    head = ["method", "greedy success % (learned policy alone)", "training success % (last 50)",
+    head = ["method", "episodes", "greedy success % (learned policy alone)", "training success % (last 50)",
             "max episode reward (Eq. 14)", "mean reward, last 50", "convergence episode",
             "env steps to converge (median)", "paper: success %", "paper: max reward",
             "paper: convergence"]
@@ -155,7 +155,7 @@ def table4(data: ExperimentData) -> tuple[list[str], list[list[str]], dict]:
         n = nums[lab] = row_numbers(data.group("table4", lab))
         p = PAPER_TABLE4.get(lab, ("", "", ""))
         st = "never" if not math.isfinite(n["conv_steps_median"]) else f"{n['conv_steps_median']:.0f}"
-        rows.append([lab, fmt(n["greedy_success"]), fmt(n["train_success"]), fmt(n["max_return"]),
+        rows.append([lab, str(n["episodes"]), fmt(n["greedy_success"]), fmt(n["train_success"]), fmt(n["max_return"]),
                      fmt(n["last_return"]), fmt_conv(n), st, *p])
     return head, rows, nums
 

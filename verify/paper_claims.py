@@ -58,7 +58,7 @@ def shaping_check() -> float:
     return float(sum(shape(cfg, s, s, 1.0, False, t == 500, t) for t in range(1, 501)))
 
 
-def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None, episodes: int) -> list[dict]:
+def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None) -> list[dict]:
     """Claim rows from measured facts and the experiment's numbers (``t4``/``t3`` = the
     per-row numbers of :func:`~shieldkit.verify.experiment_tables.table4` / ``table3``)."""
     rows = []
@@ -97,9 +97,9 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None, episode
         ok = n["n_converged"] > 0 or sc > 0
         rows.append({"claim": f"\"{m.upper()} fails with 0 % success\"", "paper": "0 % success, negative rewards",
                      "measured": f"greedy success {sc:.0f} %, max reward {n['max_return'][0]:.0f}, "
-                                 f"{n['n_converged']}/{n['n']} seeds converged within {episodes} episodes",
+                                 f"{n['n_converged']}/{n['n']} seeds converged within {n['episodes']} episodes",
                      "verdict": "not reproduced (it learns)" if ok else
-                     f"not decided (no success within our {episodes}-episode budget)"})
+                     f"not decided (no success within our {n['episodes']}-episode budget)"})
     if art_meta is not None and art_meta.get("plans"):
         p = art_meta["plans"]
         rows.append({"claim": "one-step Lyapunov certificate of the bang-bang backup",
@@ -113,9 +113,9 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None, episode
         rows.append({"claim": "hybrid converges in about 20 episodes (100 % success)",
                      "paper": "21 ± 3 episodes", "measured": f"median convergence episode "
                      f"{'never' if not math.isfinite(med) else f'{med:.0f}'} ({hy['n_converged']}/{hy['n']} "
-                     f"seeds within {episodes}); learned policy alone {hy['greedy_success'][0]:.0f} % greedy success",
+                     f"seeds within {hy['episodes']}); learned policy alone {hy['greedy_success'][0]:.0f} % greedy success",
                      "verdict": "reproduced" if math.isfinite(med) and med <= 25 else
-                     ("not reproduced" if episodes >= 100 else "not decided")})
+                     ("not reproduced" if hy["episodes"] >= 25 else "not decided")})
         base = [t4[m]["conv_median"] for m in t4 if m != "hybrid-d3qn" and math.isfinite(t4[m]["conv_median"])]
         if math.isfinite(med) and base:
             rows.append({"claim": "4–5× faster convergence than the best baseline", "paper": "21 vs 95 episodes",
