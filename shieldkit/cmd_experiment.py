@@ -86,8 +86,8 @@ def experiment(
     out = out or Path("runs") / f"experiment-{profile.value}"
     art = ensure_artifact(artifact, console)
     prof = PROFILES[profile.value]
-    console.print(f"[bold]experiment {prof.name}[/]: {len(task_list(prof))} runs of {prof.episodes} episodes "
-                  f"into {out} ({backend.value}, {workers} workers); {prof.note}")
+    console.print(f"[bold]experiment {prof.name}[/]: {len(task_list(prof))} runs into {out} "
+                  f"({backend.value}, {workers} workers); {prof.note}")
     t0 = time.perf_counter()
     run_experiment(prof, out, art, backend=backend.value, workers=workers, ray_address=ray_address,
                    progress=progress, console=console)

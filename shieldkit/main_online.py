@@ -58,10 +58,12 @@ def print_summary(online: dict, synth: dict, wall_s: float, console: Console) ->
     """The main job's last words: a few lines, then where the HTML report is."""
     t = Table(title="shieldkit run: summary", show_header=False)
     for kind in ("discrete", "continuous"):
-        if kind in synth:
-            f = synth[kind]
-            t.add_row(f"{kind} certificate", f"falsification: {f.get('n_terminated', '?')} terminations, "
-                      f"{f.get('n_exits', '?')} exits from V(c_n) in {f.get('n_starts', '?')} starts")
+        # every falsification of the artifact (backup, random and adversarial agents via the shield)
+        runs = [v for v in synth.get(kind, {}).values() if isinstance(v, dict) and "n_terminated" in v]
+        if runs:
+            t.add_row(f"{kind} certificate", f"falsification: {sum(r['n_terminated'] for r in runs)} "
+                      f"terminations, {sum(r.get('n_exits', 0) for r in runs)} exits from V(c_n) in "
+                      f"{sum(r['n_starts'] for r in runs):,} starts ({len(runs)} searches)")
     tr = online["train"]
     conv = tr["convergence_episode"]
     t.add_row("training (teacher + shield)", f"{tr['env_steps']:,} env steps, {tr['train_terminations']} "
