@@ -158,7 +158,7 @@ def _slug(text: str) -> str:
 
 
 def task_list(profile: Profile) -> list[RunSpec]:
-    """Every unique run of ``profile`` (stable order: Table 4, Table 3, sensitivity)."""
+    """Every unique run of ``profile``, seed by seed (Table 4, Table 3, sensitivity within a seed)."""
     for m in profile.methods:
         if m not in METHODS:
             raise ConfigError(f"profile {profile.name!r}: unknown method {m!r}; known: {', '.join(METHODS)}")
@@ -176,6 +176,11 @@ def task_list(profile: Profile) -> list[RunSpec]:
         w_t, w_td, w_x = SENSITIVITY[name]
         ov = {"shaping": {"w_theta": w_t, "w_theta_dot": w_td, "w_pos": w_x}}
         wanted += [("sensitivity", name, "hybrid-d3qn", s, ov) for s in profile.sensitivity_seeds]
+    # seed-major order: an experiment cut short holds whole seeds of every table, not whole
+    # tables of some; the pool runs tasks in this order
+    order = {sd: i for i, sd in enumerate(dict.fromkeys(profile.seeds + profile.ablation_seeds
+                                                        + profile.sensitivity_seeds))}
+    wanted = sorted(wanted, key=lambda w: order[w[3]])  # stable: table order within a seed
     post = {"final_eval_episodes": profile.final_eval_episodes,
             "overestimation_episodes": profile.overestimation_episodes}
     specs: dict[str, RunSpec] = {}
