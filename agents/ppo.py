@@ -50,6 +50,8 @@ class PPOConfig(BaseModel):
     vf_coef: float = Field(0.5, ge=0)
     max_grad_norm: float | None = Field(0.5, gt=0, description="per network (actor, critic)")
     normalize_advantages: bool = True
+    normalize_rewards: bool = Field(True, description="divide rewards by the running std of the "
+                                    "discounted return (rollout.RewardScaler)")
     target_kl: float | None = Field(None, gt=0, description="stop the epochs early above this KL")
     hidden: tuple[int, ...] = Field((256, 256), min_length=1)
     n_envs: int = Field(4, ge=1, description="envs stepped together (one batched forward pass)")

@@ -40,7 +40,7 @@ from shieldkit.agents.config import TrainConfig, resolve
 from shieldkit.agents.evaluation import evaluate_greedy
 from shieldkit.agents.metrics import MetricsLogger, read_jsonl
 from shieldkit.agents.ppo import PPO, PPOConfig
-from shieldkit.agents.rollout import EpisodeRollout
+from shieldkit.agents.rollout import EpisodeRollout, RewardScaler
 from shieldkit.agents.shaping import shape
 from shieldkit.agents.train import (
     TrainResult,
@@ -120,6 +120,9 @@ def run_ppo(artifact=None, cfg: TrainConfig | None = None, episodes: int = 100, 
         agent.load_state_dict(st["agent"])
         set_rng_states(st["rng"], np_rng)
         done, c = int(st["episode"]), json.loads(st["counters"])
+    scaler = RewardScaler(pc.n_envs, pc.gamma) if pc.normalize_rewards else None
+    if scaler is not None and "reward_scaler" in c:
+        scaler.load_state_dict(c["reward_scaler"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps(run_info, indent=2), encoding="utf-8")
     log = MetricsLogger(out, resume_episode=done if done else None)
@@ -185,6 +188,9 @@ def run_ppo(artifact=None, cfg: TrainConfig | None = None, episodes: int = 100, 
                 e.obs = np.asarray(nxt, np.float32)
                 if term or trunc:
                     ended.append((i, bool(term), bool(trunc)))
+            if scaler is not None:
+                ends = np.isin(rows, [i for i, _, _ in ended])
+                rewards = scaler(rows, rewards, ends)  # metrics keep the unscaled returns
             ro.add(rows, obs, executed, logp_all[np.arange(len(rows)), executed], values, rewards)
             c["env_steps"] += len(rows)
             cut = [i for i, term, _ in ended if not term]
@@ -214,6 +220,8 @@ def run_ppo(artifact=None, cfg: TrainConfig | None = None, episodes: int = 100, 
         last = done >= budget
         if done - c["last_ckpt"] >= cfg.checkpoint_every or last:
             c["last_ckpt"] = done
+            if scaler is not None:
+                c["reward_scaler"] = scaler.state_dict()
             c["wall_s"] = time.perf_counter() - t0
             save_checkpoint(ckpt_path, {"run": json.dumps(run_info), "episode": done,
                                         "counters": json.dumps(c), "agent": agent.state_dict(),

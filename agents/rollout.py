@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["compute_gae", "EpisodeRollout"]
+__all__ = ["compute_gae", "EpisodeRollout", "RewardScaler"]
 
 
 def compute_gae(rewards, values, next_values, terminated, truncated, gamma: float,
@@ -124,3 +124,42 @@ class EpisodeRollout:
         return {"obs": torch.from_numpy(cat["obs"]), "actions": torch.from_numpy(cat["actions"]),
                 "logprobs": torch.from_numpy(cat["logprobs"]), "values": torch.from_numpy(cat["values"]),
                 "advantages": torch.from_numpy(adv[:, 0]), "returns": torch.from_numpy(ret[:, 0])}
+
+
+class RewardScaler:
+    """Divide rewards by the running standard deviation of the discounted return.
+
+    The usual PPO reward scaling (SB3's ``VecNormalize(norm_reward=True)``; Engstrom et al.
+    2020): each env keeps R_t = γ R_{t−1} + r_t (reset at episode ends), the running variance
+    of R over all steps seen is updated with every step's batch (Chan et al.'s parallel
+    formula), and r_t / sqrt(var + eps) is returned, clipped to ±``clip``. The scale is
+    the same for every reward of a batch, so advantages keep their sign and ordering; only
+    the learning signal's magnitude is tamed (Eq. 14 returns are in the hundreds).
+    """
+
+    def __init__(self, n_envs: int, gamma: float, eps: float = 1e-8, clip: float = 10.0):
+        self.gamma, self.eps, self.clip = float(gamma), float(eps), float(clip)
+        self.ret = np.zeros(int(n_envs))
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
+    def __call__(self, rows, rewards, ended) -> np.ndarray:
+        """Scaled rewards (k,) of env ``rows`` (k,); ``ended`` (k,) bool resets those returns."""
+        rows = np.asarray(rows, dtype=np.int64)
+        r = np.asarray(rewards, dtype=np.float64)
+        self.ret[rows] = self.ret[rows] * self.gamma + r
+        x = self.ret[rows]
+        n, m, v = x.size, float(x.mean()), float(x.var())
+        tot = self.count + n
+        delta = m - self.mean
+        self.var = (self.var * self.count + v * n + delta ** 2 * self.count * n / tot) / tot
+        self.mean += delta * n / tot
+        self.count = tot
+        self.ret[rows[np.asarray(ended, bool)]] = 0.0
+        return np.clip(r / np.sqrt(self.var + self.eps), -self.clip, self.clip)
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean, "var": self.var, "count": self.count, "ret": self.ret.tolist()}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.mean, self.var, self.count = float(s["mean"]), float(s["var"]), float(s["count"])
+        self.ret = np.asarray(s["ret"], dtype=np.float64)

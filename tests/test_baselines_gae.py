@@ -86,3 +86,27 @@ def test_lambda_one_is_bootstrapped_discounted_return():
     nv = np.array([[-1.0], [2.0], [10.0]])
     _, ret = compute_gae(r, v, nv, np.zeros((3, 1), bool), np.zeros((3, 1), bool), 0.9, 1.0)
     assert ret[0, 0] == pytest.approx(1 + 0.9 * 2 + 0.81 * 3 + 0.729 * 10)
+
+
+def test_reward_scaler_tracks_return_variance_and_resets_at_episode_ends():
+    from shieldkit.agents.rollout import RewardScaler
+    rng = np.random.default_rng(1)
+    sc = RewardScaler(2, gamma=0.9, clip=1e9)
+    ret, seen = np.zeros(2), []
+    for _ in range(400):
+        r = rng.normal(3.0, 1.0, size=2)
+        ends = rng.random(2) < 0.1
+        ret = ret * 0.9 + r
+        seen.extend(ret)
+        out = sc([0, 1], r, ends)
+        ret[ends] = 0.0
+        # every reward of the batch is divided by the same current scale
+        assert out == pytest.approx(r / np.sqrt(sc.var + 1e-8))
+    assert sc.var == pytest.approx(np.var(seen), rel=1e-3)
+    assert sc.mean == pytest.approx(np.mean(seen), rel=1e-3)
+    assert sc.ret == pytest.approx(ret)
+    back = RewardScaler(2, 0.9, clip=1e9)
+    back.load_state_dict(sc.state_dict())
+    assert back([1], [2.0], [False]) == pytest.approx(sc([1], [2.0], [False]))
+    # the first rewards, before any variance is known, are clipped to ±clip
+    assert RewardScaler(1, 0.9, clip=10.0)([0], [50.0], [False]).tolist() == [10.0]

@@ -108,8 +108,9 @@ def test_shielded_teacher_run_stores_executed_actions(tmp_path, monkeypatch):
     assert json.loads((res.run_dir / "run.json").read_text())["shield"] is True
 
 
-# Fast learner for the test (found by a small sweep; the Table 5 defaults also solve CartPole,
-# in ~20k steps, see bench/ppo_cartpole.py): raw reward, 64-unit layers.
+# Fast learner for the test, from a small sweep (seed 42: first 100 % greedy eval after ~10k
+# env steps, stable after): raw reward, 64-unit layers, lr 1e-3, rollouts of >= 512 steps.
+# The Table 5 defaults also solve CartPole, more slowly (bench/bench_ppo.py measures them).
 FAST = dict(hidden=(64, 64), lr=1e-3, n_envs=4, n_steps=512, batch_size=128)
 
 
@@ -120,7 +121,7 @@ def _cfg(max_env_steps=None, **eval_kw):
 
 def test_ppo_learns_cartpole_to_500(tmp_path):
     agent = PPO(PPOConfig(**FAST), seed=42)
-    res = agent.learn(1000, out=tmp_path / "run", seed=42, train_cfg=_cfg(max_env_steps=30_000))
+    res = agent.learn(1000, out=tmp_path / "run", seed=42, train_cfg=_cfg(max_env_steps=20_000))
     s = res.summary
     assert s["first_100_episode"] is not None  # a 20-episode greedy eval with all 500 steps
     assert s["final_greedy_success"] >= 0.9  # 100 greedy episodes of the final policy
@@ -172,7 +173,7 @@ def test_determinism_and_resume_after_sigkill(tmp_path):
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(killed), "23", cfg.model_dump_json(),
                            SMALL.model_dump_json(), str(episodes)], capture_output=True, text=True,
                           timeout=300, env={**os.environ, "PYTHONHASHSEED": "0"})
-    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    assert proc.returncode == -signal.SIGKILL, (proc.returncode, proc.stdout[-1000:], proc.stderr[-3000:])
     rows = read_jsonl(killed / "metrics.jsonl")
     ck = torch.load(killed / "checkpoints" / "last.pt", weights_only=True)["episode"]
     assert len(rows) == 23 and 0 < ck < 23  # killed after rows the checkpoint does not cover
