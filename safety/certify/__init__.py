@@ -51,7 +51,7 @@ elementwise absolute value, ‖y‖_P = sqrt(yᵀPy)):
    that item 4 loses term by term.  w is taken at every parameter sample, with
    f(z) ∈ ŷ ± ε, plus the parameter-sampling margin of G (from the sound
    derivative bound of the Jacobian entries); |ρ_i| ≤ ½ hᵀH̄_i h with H̄ the
-   (safety-factored) Hessian bound of :mod:`shieldkit.safety.lipschitz`.
+   interval-enclosed Hessian bound of :mod:`shieldkit.safety.lipschitz` (no safety factor).
    The remaining quadratic terms are those of item 4.
 
 **Grid coordinates.**  ``transform=T`` (or ``"cholesky"``: T = Lᵀ, P = LLᵀ)
