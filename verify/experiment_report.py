@@ -215,20 +215,30 @@ def _certificate(art) -> tuple[list[str], dict | None]:
 
 
 def _estimate(data: ExperimentData) -> str:
-    """Wall time of the other profiles, scaled by their training episodes (a lower bound:
-    longer runs learn, and learned episodes are longer)."""
+    """Wall time of the other profiles, scaled by env steps: a shielded episode is 500 steps,
+    a baseline episode as long as this run's baselines averaged (a lower bound: longer runs
+    learn, and a learned baseline's episodes are longer)."""
     from shieldkit.agents.experiment import PROFILES, task_list
 
-    wall = sum(s["wall_s"] for s in data.meta.get("sessions", []))
-    done = sum(d["episodes"] for d in data.meta["tasks"])
-    if not wall or not done:
+    sessions = data.meta.get("sessions", [])
+    wall = sum(s["wall_s"] for s in sessions)
+    cpu = [s.get("cpu_s") for s in sessions]
+    runs = list(data.runs.values())
+    steps = sum(r.rec["summary"]["env_steps"] for r in runs)
+    base = [r for r in runs if not r.rec["spec"]["shield"]]
+    per_base_ep = (sum(r.rec["summary"]["env_steps"] for r in base) / max(1, sum(len(r.rows) for r in base))
+                   if base else 50.0)
+    if not wall or not steps:
         return "no timing to extrapolate from."
+    rate = (sum(cpu) / data.meta["workers"] if cpu and None not in cpu else wall) / steps
     parts = []
     for name in ("paper", "full"):
-        eps = sum(s.episodes for s in task_list(PROFILES[name]))
-        parts.append(f"'{name}' ≈ {wall * eps / done / 60:.0f} min ({eps:,} training episodes)")
-    return (f"scaled by training episodes from this run ({done:,} episodes in {wall / 60:.1f} min) that is "
-            + " and ".join(parts) + " on the same machine, a lower bound (learned episodes are longer).")
+        need = sum(s.episodes * (500 if s.shield else per_base_ep) for s in task_list(PROFILES[name]))
+        parts.append(f"'{name}' ≈ {rate * need / 60:.0f} min on {data.meta['workers']} cores "
+                     f"({need / 1e6:.1f} M env steps)")
+    return (f"scaled by env steps from this run ({steps:,} steps; baselines averaged {per_base_ep:.0f} steps "
+            f"per episode) that is " + " and ".join(parts) + ", lower bounds (learned baselines run longer "
+            "episodes).")
 
 
 def write_report(experiment: str | Path, out: str | Path, artifact: str | Path | None = None,
