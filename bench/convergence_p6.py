@@ -80,7 +80,9 @@ def main(argv=None) -> dict:
             print("hybrid", seed, r, flush=True)
         if args.sb3_zoo:
             payload["sb3_zoo"][seed] = z = sb3_zoo(seed)
-            print("sb3-zoo", seed, {k: v for k, v in z.items() if k != "evals"}, flush=True)
+            print("sb3-zoo", seed, {k: v for k, v in z.items() if k != "evals"},
+                  "evals (env steps: success)", {e["episode"]: e["success_rate"] for e in z["evals"]},
+                  flush=True)
     conv = [r["convergence_episode"] for r in payload["hybrid"].values()]
     payload["median_convergence_episode"] = (statistics.median(conv) if conv and None not in conv
                                              else None)
