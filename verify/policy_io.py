@@ -125,6 +125,10 @@ def load_run(run_dir: Path) -> VerifiedPolicy:
     except ImportError as exc:  # pragma: no cover - agents not installed
         raise PolicyFileError(f"policy '{run_dir}': shieldkit.agents.policy is not available ({exc})") from None
     gp = load_policy(run_dir)
+    if getattr(gp, "residual", None):
+        raise PolicyFileError(f"policy '{run_dir}': a residual policy (its actions are force corrections "
+                              "added to the fuzzy controller) is not a plain greedy cart-pole policy; "
+                              "verify supports direct discrete policies only")
     return policy_from_network(gp.network, dict(gp.spec), name=str(run_dir))
 
 
