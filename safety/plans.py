@@ -224,6 +224,7 @@ class _PlanCtx:
     sb: np.ndarray  # (4,) half widths of the bounding box of the start region S ∪ R (outward)
     horizon: int
     reset: float = 0.0  # half width r of the extra start box R = [−r, r]⁴ (0: none)
+    reset_vmax: float = np.inf  # max(c, max over R of V)
 
 
 def _quad(P, x):
@@ -361,7 +362,9 @@ def _plan_chunk(ctx: _PlanCtx, job):
         reset_cell = np.all(np.abs(xc_cell) - np.abs(ctx.G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
         meets_r = reset_cell[owner] & np.all(np.abs(X) - np.abs(G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
         alive |= meets_r
-        cap0 = np.where(reset_cell[owner], vmax, cap0)
+        # V ≤ max(c, max_R V) on S ∪ R (V convex: its max on R is at a vertex); sub-starts that
+        # miss R hold states of S only
+        cap0 = np.where(meets_r, np.minimum(vmax, ctx.reset_vmax * (1 + SLACK)), cap0)
     bad_cell = np.zeros(n, bool)
     np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
     X, owner, vmax0 = X[alive], owner[alive], cap0[alive]
@@ -433,6 +436,12 @@ def _split_schedule(P, G, levels):
     top = np.zeros(G.shape[1], np.int64)
     top[np.argsort(-size)[:3]] = 1
     return [1 + (lev + top) // 2 for lev in range(levels + 1)]
+
+
+def _box_vmax(P, r: float) -> float:
+    """max of xᵀPx over the box [−r, r]⁴ (a convex function: the largest vertex value)."""
+    corners = np.array(list(itertools.product((-r, r), repeat=P.shape[0])))
+    return float(_quad(P, corners).max())
 
 
 def _needed_cells(P, grid, Tinv, G, c, reset=0.0, chunk=262_144):
@@ -558,7 +567,7 @@ def certify_backup_plans(
         sb = np.maximum(np.sqrt(lev * np.diag(Pinv)), reset) * (1 + SLACK)
         ctx = _PlanCtx(P=P, absP=np.abs(P), c=float(lev), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
                        S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid, sb=sb, horizon=int(horizon),
-                       reset=reset)
+                       reset=reset, reset_vmax=max(float(lev), _box_vmax(P, reset)))
         # every measurement of a reset state must fall in the grid
         corners = np.array(list(itertools.product((-1.0, 1.0), repeat=4)))
         reset_meas = (corners * reset)[:, None, :] + (corners * (noise + rounding))[None]
