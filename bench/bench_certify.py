@@ -1,45 +1,51 @@
-"""P5: grid-certification throughput, peak memory and parallel speedup.
+"""P5: one-step grid certification WITH the GP band — points/s, peak RSS, 1 vs 2 workers, local vs Ray.
 
-Run: ``.venv/bin/python -m bench.bench_certify``  (about 3–5 minutes on 2 cores).
+Run: ``.venv/bin/python -m bench.bench_certify [--sizes 18 32 56] [--quick]``
+(about 10–20 minutes on 2 idle cores with the 10⁷-cell grid; ``--quick``: 10⁴ and 10⁵ cells).
+Writes ``bench/results/certify.json``.
 
-* throughput (cells/s and cell×action evaluations/s) of ``certify_discrete`` at three
-  grid sizes that differ by 10× in cell count (refinement off, so every size does the
-  same work per cell);
-* peak traced memory (tracemalloc; numpy buffers are traced) per size — the per-cell
-  output arrays grow with the grid, the temporaries do not;
-* process-pool speedup, 2 workers vs 1, and Ray 2 workers vs 1 (if Ray is installed);
-* the same with a fitted GP band (evaluated once on the (θ, θ̇) × action table).
+Every measurement runs in its own child process (``--child``), so its peak resident memory
+(``ru_maxrss`` of the child, and of the child's pool workers) is its own and the sizes do not
+share caches. Each child fits the same GP band (300 transitions of a 0.11 kg pole against the
+nominal model, β = 2) and runs ``certify_discrete`` with it, refinement off so every grid size
+does the same work per cell. "Points" are cells; ``cell_action_evals`` counts cell × action.
+``cells_per_cpu_s`` divides by the CPU seconds of the child and its pool workers, which is
+what the code does per core while other processes load the machine. One row without the
+band on the Ray grid shows what the band costs.
+
+Grids: 18⁴ = 1.05·10⁵, 32⁴ = 1.05·10⁶, 56⁴ = 9.8·10⁶ cells. 1 vs 2 workers on every size, the
+Ray backend (2 CPUs) with 1 and 2 workers on the 10⁶ grid; the 2-worker result is compared
+bit for bit with the 1-worker result.
 """
 
 from __future__ import annotations
 
+import argparse
+import hashlib
+import json
+import os
+import resource
+import subprocess
+import sys
 import time
-import tracemalloc
 
 import numpy as np
-
-from shieldkit.safety.certify import certification_grid, certify_discrete
-from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
-from shieldkit.synthesis.plant import NOMINAL, linearize_upright, step
 
 NOISE = np.array([0.0, 0.0, 0.01, 0.01])
 BOX = {"masspole": (0.08, 0.12)}
 
 
 def _P():
+    from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
+    from shieldkit.synthesis.plant import linearize_upright
+
     A, B = linearize_upright()
     return lqr_design(A, B, SAMPLED_LOOP_Q, SAMPLED_LOOP_R).P
 
 
-def _run(P, cells, **kw):
-    g = certification_grid(P, NOISE, cells=cells)
-    t = time.perf_counter()
-    r = certify_discrete(P, g, param_box=BOX, noise=NOISE, refine=0, **kw)
-    return r, time.perf_counter() - t
-
-
 def _band():
     from shieldkit.safety.gp import fit_gp_band
+    from shieldkit.synthesis.plant import NOMINAL, step
 
     rng = np.random.default_rng(0)
     n = 300
@@ -50,73 +56,124 @@ def _band():
     return fit_gp_band(np.column_stack([X, u]), G, beta=2.0, seed=0, n_restarts=0)
 
 
-def main() -> dict:
+def _cpu() -> float:
+    """CPU seconds of this process and its (finished or waited-for) pool workers; Ray's
+    workers are not children, so Ray rows count the driver only."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
+def child(spec: dict) -> dict:
+    """One certification (``spec``: cells, workers, backend); returns the measurement."""
+    from shieldkit.safety.certify import certification_grid, certify_discrete
+
     P = _P()
-    sizes = [10, 18, 32]  # 1e4, 1.05e5, 1.05e6 cells
-    rows = []
-    for n in sizes:
-        tracemalloc.start()
-        r, dt = _run(P, n, n_workers=1)
-        _, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-        k = r.admissible.shape[1]
-        cell_s = r.timing["cells_s"]
-        rows.append({
-            "cells_per_dim": n, "n_cells": r.n_cells, "seconds_total": dt, "seconds_cells": cell_s,
-            "cells_per_s": r.n_cells / cell_s, "cell_action_evals_per_s": r.n_cells * k / cell_s,
-            "cells_per_s_end_to_end": r.n_cells / dt,
-            "peak_traced_MB": peak / 2**20, "peak_bytes_per_cell": peak / r.n_cells, "c_n": r.c_n,
-            "timing": r.timing,
-        })
-        print(rows[-1], flush=True)
-    # parallel speedup on the largest grid (cell evaluation phase and end to end)
-    n = sizes[-1]
-    r1, t1 = _run(P, n, n_workers=1)
-    r2, t2 = _run(P, n, n_workers=2, backend="local")
-    same = bool(np.array_equal(r1.upper_next_v, r2.upper_next_v))
-    par = {"cells_per_dim": n, "local_1_s": t1, "local_2_s": t2, "local_speedup": t1 / t2,
-           "local_cells_phase_speedup": r1.timing["cells_s"] / r2.timing["cells_s"], "identical": same}
-    try:
+    band = _band() if spec.get("gp", True) else None
+    g = certification_grid(P, NOISE, cells=spec["cells"])
+    ray_started = 0.0
+    if spec["backend"] == "ray":
         import ray
 
+        t = time.perf_counter()
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        try:
-            ra, ta = _run(P, n, backend="ray", n_workers=1)
-            rb, tb = _run(P, n, backend="ray", n_workers=2)
-        finally:
-            ray.shutdown()
-        par.update({"ray_1_s": ta, "ray_2_s": tb, "ray_speedup": ta / tb,
-                    "ray_cells_phase_speedup": ra.timing["cells_s"] / rb.timing["cells_s"],
-                    "ray_identical": bool(np.array_equal(ra.upper_next_v, r1.upper_next_v))})
-    except ImportError:
-        par["ray"] = "not installed"
-    print(par, flush=True)
-    # with the GP band (mid grid)
-    band = _band()
-    g = certification_grid(P, NOISE, cells=sizes[1])
-    t = time.perf_counter()
-    rg = certify_discrete(P, g, param_box=BOX, noise=NOISE, gp=band, refine=0, n_workers=1)
-    dtg = time.perf_counter() - t
-    gp = {"cells_per_dim": sizes[1], "n_cells": rg.n_cells, "seconds_total": dtg,
-          "cells_per_s": rg.n_cells / rg.timing["cells_s"], "n_train": int(getattr(band, "n_train", 0) or 0)}
-    print(gp, flush=True)
-    payload = {
-        "what": "certify_discrete, cart-pole, 2 actions ±10 N, pole mass 0.08–0.12, δ=(0,0,0.01,0.01), refine=0",
-        "sizes": rows, "parallel": par, "gp_band": gp,
-        "target_P5": "1e6 points/s over 2 cores; memory flat in grid size; Ray >= 1.8x on 2 workers",
-        "note": "peak memory includes the per-cell outputs (a few float64 per cell and action); "
-                "temporaries are bounded by chunk_size",
-    }
+        ray_started = time.perf_counter() - t
     try:
-        from bench.common import write_result
+        t, c0 = time.perf_counter(), _cpu()
+        r = certify_discrete(P, g, param_box=BOX, noise=NOISE, gp=band, refine=0,
+                             n_workers=spec["workers"], backend=spec["backend"],
+                             chunk_size=spec.get("chunk", 65_536))
+        dt, cpu = time.perf_counter() - t, _cpu() - c0
+    finally:
+        if spec["backend"] == "ray":
+            import ray
 
-        write_result("certify", payload)
-    except ImportError:  # pragma: no cover
-        import json
-        from pathlib import Path
+            ray.shutdown()
+    k = r.admissible.shape[1]
+    cs = r.timing["cells_s"]
+    return {**spec, "n_cells": r.n_cells, "seconds_total": dt, "seconds_cells_phase": cs,
+            "cells_per_s_cells_phase": r.n_cells / cs, "cells_per_s_end_to_end": r.n_cells / dt,
+            "cell_action_evals_per_s_cells_phase": r.n_cells * k / cs, "timing": r.timing,
+            "c_n": r.c_n, "ray_init_s": ray_started, "cpu_s_self_and_pool": cpu,
+            "cells_per_cpu_s": r.n_cells / cpu,
+            "peak_rss_MB_self": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_MB_workers": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+            "upper_next_v_sha256": hashlib.sha256(np.ascontiguousarray(r.upper_next_v).tobytes()).hexdigest()}
 
-        Path("bench/results").mkdir(parents=True, exist_ok=True)
-        Path("bench/results/certify.json").write_text(json.dumps(payload, indent=2, default=float))
+
+def _spawn(spec: dict) -> dict:
+    out = subprocess.run([sys.executable, "-m", "bench.bench_certify", "--child", json.dumps(spec)],
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        return {**spec, "error": out.stderr.strip().splitlines()[-1] if out.stderr.strip() else "failed"}
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"  {spec}: {row['n_cells']} cells, {row['seconds_total']:.1f} s, "
+          f"{row['cells_per_cpu_s']:.3g} cells/CPU-s, "
+          f"{row['cells_per_s_cells_phase']:.3g} cells/s (cells phase), "
+          f"{row['cells_per_s_end_to_end']:.3g} end to end, RSS {row['peak_rss_MB_self']:.0f} MB "
+          f"(+ workers {row['peak_rss_MB_workers']:.0f} MB); load {os.getloadavg()[0]:.1f}", flush=True)
+    return row
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[18, 32, 56], help="cells per dimension")
+    ap.add_argument("--ray-size", type=int, default=32, help="grid (cells per dim) of the Ray runs")
+    ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="10⁴ and 10⁵ cells, Ray on 10⁴")
+    ap.add_argument("--child", type=str, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child is not None:
+        print(json.dumps(child(json.loads(args.child))))
+        return {}
+    if args.quick:
+        args.sizes, args.ray_size = [10, 18], 10
+    load0 = os.getloadavg()
+    rows = [_spawn({"cells": n, "workers": w, "backend": "local"}) for n in args.sizes for w in (1, 2)]
+    ray_rows = [] if args.no_ray else [_spawn({"cells": args.ray_size, "workers": w, "backend": "ray"})
+                                       for w in (1, 2)]
+    # the same grid without the band: what the band costs
+    ref_rows = [_spawn({"cells": args.ray_size, "workers": 1, "backend": "local", "gp": False})]
+    # chunk_size 32768 instead of the default 65536 (temporaries stay below malloc's mmap
+    # threshold: 2.5x fewer CPU seconds per cell in the smoke run; perf_findings.md)
+    chunk_rows = [_spawn({"cells": args.ray_size, "workers": w, "backend": "local", "chunk": 32_768})
+                  for w in (1, 2)]
+    ok = [r for r in rows + ray_rows if "error" not in r]
+
+    def pick(n, w, b="local"):
+        return next((r for r in ok if r["cells"] == n and r["workers"] == w and r["backend"] == b), None)
+
+    speedup = {}
+    for n in args.sizes:
+        a, b = pick(n, 1), pick(n, 2)
+        if a and b:
+            speedup[f"local_{n}^4"] = {"end_to_end": a["seconds_total"] / b["seconds_total"],
+                                       "cells_phase": a["seconds_cells_phase"] / b["seconds_cells_phase"],
+                                       "identical": a["upper_next_v_sha256"] == b["upper_next_v_sha256"]}
+    a, b = pick(args.ray_size, 1, "ray"), pick(args.ray_size, 2, "ray")
+    if a and b:
+        ref = pick(args.ray_size, 1)
+        speedup[f"ray_{args.ray_size}^4"] = {
+            "end_to_end": a["seconds_total"] / b["seconds_total"],
+            "cells_phase": a["seconds_cells_phase"] / b["seconds_cells_phase"],
+            "identical_to_local": bool(ref and b["upper_next_v_sha256"] == ref["upper_next_v_sha256"])}
+    best2 = max((r["cells_per_s_cells_phase"] for r in ok if r["workers"] == 2), default=None)
+    rss = {r["n_cells"]: r["peak_rss_MB_self"] for r in ok if r["workers"] == 1 and r["backend"] == "local"}
+    payload = {
+        "what": "certify_discrete with a fitted GP band (β = 2, 300 transitions), cart-pole, 2 actions "
+                "±10 N, pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01), refine = 0, one child process per row",
+        "load_avg_start": load0, "load_avg_end": os.getloadavg(), "rows": rows, "ray_rows": ray_rows,
+        "no_gp_reference_rows": ref_rows, "chunk_32768_rows": chunk_rows,
+        "speedup_2_over_1_worker": speedup, "peak_rss_MB_by_cells_1_worker": rss,
+        "best_cells_per_s_2_workers_cells_phase": best2,
+        "target_P5": "1e6 points/s over 2 cores; memory flat in grid size; Ray >= 1.8x on 2 workers",
+        "met": {"throughput_1e6_per_s": bool(best2 and best2 >= 1e6),
+                "ray_speedup_ge_1.8": bool(speedup.get(f"ray_{args.ray_size}^4", {}).get("cells_phase", 0) >= 1.8)},
+        "note": "peak RSS includes the per-cell outputs (a few float64 per cell and action), so it "
+                "grows with the grid by design of the result type; temporaries are bounded by chunk_size",
+    }
+    from bench.common import write_result
+
+    print(write_result("certify_quick" if args.quick else "certify", payload))
     return payload
 
 

@@ -40,8 +40,10 @@ LEARNING_STARTS = 500
 
 
 # ------------------------------------------------------------------ compute limit
-def matmul_gflops(seconds: float = 0.5) -> float:
-    """1-thread float32 GFLOP/s of a 128×256 @ 256×256 matmul (median of 5 timed blocks)."""
+def matmul_gflops(seconds: float = 0.5) -> tuple[float, float]:
+    """1-thread float32 GFLOP/s of a 128×256 @ 256×256 matmul, by wall clock and by process
+    CPU time (medians of 5 timed blocks; on a loaded machine the CPU-time figure is what
+    one core does while this process runs)."""
     import torch
 
     a, b = torch.randn(128, 256), torch.randn(256, 256)
@@ -52,13 +54,14 @@ def matmul_gflops(seconds: float = 0.5) -> float:
     while time.perf_counter() - t < seconds / 5:
         for _ in range(n):
             torch.mm(a, b, out=out)
-    reps = []
+    wall, cpu = [], []
     for _ in range(5):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(n):
             torch.mm(a, b, out=out)
-        reps.append(n * flops / (time.perf_counter() - t) / 1e9)
-    return statistics.median(reps)
+        wall.append(n * flops / (time.perf_counter() - t) / 1e9)
+        cpu.append(n * flops / max(time.process_time() - c, 1e-9) / 1e9)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def forward_flops(net) -> int:
@@ -77,16 +80,33 @@ def step_flops(kind: str, double: bool, batch: int = 128) -> int:
 
 
 # ------------------------------------------------------------------ trials
-def sb3_trial(steps: int, seed: int, n_envs: int = 1) -> float:
+class _Clock:
+    """Wall and process-CPU seconds of a block (CPU time is robust to other processes' load)."""
+
+    def __enter__(self):
+        self.w, self.c = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall, self.cpu = time.perf_counter() - self.w, time.process_time() - self.c
+
+
+def sb3_trial(steps: int, seed: int, n_envs: int = 1) -> tuple[float, float]:
+    """(wall, CPU) env steps/s of SB3 DQN's ``learn``."""
+    import warnings
+
     from bench.peers import sb3_dqn_matched
 
-    model = sb3_dqn_matched(seed, n_envs=n_envs, learning_starts=LEARNING_STARTS)
-    t = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    return model.num_timesteps / (time.perf_counter() - t)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # target update per vector step: intended
+        model = sb3_dqn_matched(seed, n_envs=n_envs, learning_starts=LEARNING_STARTS)
+        with _Clock() as clk:
+            model.learn(total_timesteps=steps)
+    return model.num_timesteps / clk.wall, model.num_timesteps / clk.cpu
 
 
-def ours_trial(method: str, steps: int, seed: int, artifact) -> tuple[float, dict]:
+def ours_trial(method: str, steps: int, seed: int, artifact) -> tuple[float, float, dict]:
+    """(wall, CPU) env steps/s of ``train`` (wall: its own loop clock) and run facts."""
     from shieldkit.agents.train import TrainConfig, train
 
     cfg = TrainConfig.model_validate({
@@ -95,16 +115,16 @@ def ours_trial(method: str, steps: int, seed: int, artifact) -> tuple[float, dic
         "agent": {"learning_starts": LEARNING_STARTS, "batch_size": 128, "train_freq": 1,
                   "gradient_steps": 1, "hidden": [256, 256]},
         "eval": {"every_until": 0, "every": 10**9, "final_episodes": 1}})
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _Clock() as clk:
         res = train(method, artifact=artifact, cfg=cfg, episodes=10**6, seed=seed,
                     out=Path(tmp) / "run", resume=False, progress=False)
     s = res.summary
-    return s["env_steps"] / s["wall_s"], {"env_steps": s["env_steps"],
+    return s["env_steps"] / s["wall_s"], s["env_steps"] / clk.cpu, {"env_steps": s["env_steps"],
                                           "intervention_rate": s["intervention_rate"],
                                           "train_terminations": s["train_terminations"]}
 
 
-def vector_trial(n_envs: int, steps: int, seed: int, art) -> float:
+def vector_trial(n_envs: int, steps: int, seed: int, art) -> tuple[float, float]:
     """Shielded hybrid loop on N vector envs, N gradient steps per vector step (module doc)."""
     import gymnasium as gym
 
@@ -124,7 +144,7 @@ def vector_trial(n_envs: int, steps: int, seed: int, art) -> float:
     done = np.zeros(n_envs, bool)
     t_ep = np.zeros(n_envs, np.int64)
     n = 0
-    t0 = time.perf_counter()
+    clk = _Clock().__enter__()
     while n < steps:
         # fixed α = 0.7, ε = 0.1: the single-env run's mix in its first 20k steps
         u = rng.random(n_envs)
@@ -146,13 +166,29 @@ def vector_trial(n_envs: int, steps: int, seed: int, art) -> float:
             for _ in range(n_envs):
                 agent.update()
         obs = nobs
+    clk.__exit__()
     envs.close()
-    return n / (time.perf_counter() - t0)
+    return n / clk.wall, n / clk.cpu
 
 
 # ------------------------------------------------------------------ main
+def _warm_up() -> None:
+    """Import-time costs out of the first timed trial (fused AdamW pulls in torch._dynamo)."""
+    from shieldkit.agents.config import TrainConfig, resolve
+    from shieldkit.agents.value import ValueAgent
+
+    ValueAgent(resolve("dqn", TrainConfig()).agent, 4, 2, 0)
+    import stable_baselines3  # noqa: F401
+
+
 def _med(xs):
     return statistics.median(xs) if xs else None
+
+
+def _summary(runs: dict) -> dict:
+    """Medians of (wall, CPU) steps/s per side."""
+    return {clock: {k: _med([r[i] for r in v]) for k, v in runs.items()}
+            for i, clock in enumerate(("wall", "cpu"))}
 
 
 def p1(steps: int, repeats: int, artifact) -> dict:
@@ -161,33 +197,36 @@ def p1(steps: int, repeats: int, artifact) -> dict:
     art = read_artifact(artifact)
     runs = {"sb3_dqn": [], "dqn": [], "hybrid_d3qn": []}
     gflops, extra = [], {}
-    for rep in range(repeats):
+    for rep in range(repeats):  # interleaved: every side sees the same load
         seed = 42 + rep
         gflops.append(matmul_gflops())
         runs["sb3_dqn"].append(sb3_trial(steps, seed))
-        runs["dqn"].append(ours_trial("dqn", steps, seed, None)[0])
-        sps, extra = ours_trial("hybrid-d3qn", steps, seed, art)
-        runs["hybrid_d3qn"].append(sps)
+        runs["dqn"].append(ours_trial("dqn", steps, seed, None)[:2])
+        *sps, extra = ours_trial("hybrid-d3qn", steps, seed, art)
+        runs["hybrid_d3qn"].append(tuple(sps))
         gflops.append(matmul_gflops())
-        print(f"  P1 rep {rep}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in runs.items())
-              + f" steps/s; matmul {gflops[-1]:.1f} GFLOP/s; load {os.getloadavg()[0]:.1f}", flush=True)
-    g = _med(gflops)
+        print(f"  P1 rep {rep} (wall/cpu steps/s): " + ", ".join(
+            f"{k} {v[-1][0]:.0f}/{v[-1][1]:.0f}" for k, v in runs.items())
+            + f"; matmul {gflops[-1][0]:.0f}/{gflops[-1][1]:.0f} GFLOP/s; load {os.getloadavg()[0]:.1f}",
+            flush=True)
+    med = _summary(runs)
+    g = {"wall": _med([x[0] for x in gflops]), "cpu": _med([x[1] for x in gflops])}
     flops = {"sb3_dqn": step_flops("q", False), "dqn": step_flops("q", False),
              "hybrid_d3qn": step_flops("dueling", True)}
-    med = {k: _med(v) for k, v in runs.items()}
-    limit = {k: g * 1e9 / flops[k] for k in runs}
+    limit = {clock: {k: g[clock] * 1e9 / flops[k] for k in runs} for clock in g}
+    ratio = {clock: {"dqn_over_sb3": m["dqn"] / m["sb3_dqn"], "hybrid_over_sb3": m["hybrid_d3qn"] / m["sb3_dqn"]}
+             for clock, m in med.items()}
     return {
         "steps_per_trial": steps, "repeats": repeats, "torch_threads": 1,
-        "learning_starts": LEARNING_STARTS, "artifact": str(artifact),
-        "steps_per_s_median": med, "steps_per_s_all": runs,
-        "ratio_dqn_over_sb3": med["dqn"] / med["sb3_dqn"],
-        "ratio_hybrid_over_sb3": med["hybrid_d3qn"] / med["sb3_dqn"],
-        "matmul_gflops_1thread": g, "matmul_gflops_all": gflops, "step_mflop": {k: v / 1e6 for k, v in flops.items()},
+        "learning_starts": LEARNING_STARTS, "artifact": str(artifact), "eval_during_training": False,
+        "steps_per_s_median": med, "steps_per_s_all_wall_cpu": runs, "ratios": ratio,
+        "matmul_gflops_1thread": g, "matmul_gflops_all_wall_cpu": gflops,
+        "step_mflop": {k: v / 1e6 for k, v in flops.items()},
         "compute_limit_steps_per_s": limit,
-        "fraction_of_compute_limit": {k: med[k] / limit[k] for k in runs},
+        "fraction_of_compute_limit": {c: {k: med[c][k] / limit[c][k] for k in runs} for c in g},
         "hybrid_last_trial": extra,
         "targets": {"a_dqn_over_sb3": 2.0, "b_hybrid_over_sb3": 1.5},
-        "met": {"a": med["dqn"] / med["sb3_dqn"] >= 2.0, "b": med["hybrid_d3qn"] / med["sb3_dqn"] >= 1.5},
+        "met_wall": {"a": ratio["wall"]["dqn_over_sb3"] >= 2.0, "b": ratio["wall"]["hybrid_over_sb3"] >= 1.5},
     }
 
 
@@ -195,21 +234,23 @@ def p1b(steps: int, repeats: int, artifact, ns=(1, 2, 4, 8)) -> dict:
     from shieldkit.safety.artifact import read_artifact
 
     art = read_artifact(artifact)
-    ours = {n: [] for n in ns}
-    sb3 = {n: [] for n in ns}
+    runs = {f"ours_{n}": [] for n in ns} | {f"sb3_{n}": [] for n in ns}
     for rep in range(repeats):
         for n in ns:
-            ours[n].append(vector_trial(n, steps, 42 + rep, art))
-            sb3[n].append(sb3_trial(steps, 42 + rep, n_envs=n))
-            print(f"  P1b rep {rep} N={n}: ours {ours[n][-1]:.0f}, sb3 {sb3[n][-1]:.0f} steps/s", flush=True)
-    mo, ms = {n: _med(v) for n, v in ours.items()}, {n: _med(v) for n, v in sb3.items()}
-    return {"steps_per_trial": steps, "repeats": repeats, "gradient_steps_per_env_step": 1,
-            "loop": "bench-composed vector loop (agents.train has no vector-env mode)",
-            "ours_steps_per_s": mo, "sb3_steps_per_s": ms,
-            "ratio_ours_over_sb3": {n: mo[n] / ms[n] for n in ns},
-            "ours_scaling_vs_1_env": {n: mo[n] / mo[ns[0]] for n in ns},
-            "sb3_scaling_vs_1_env": {n: ms[n] / ms[ns[0]] for n in ns},
-            "ours_all": ours, "sb3_all": sb3}
+            runs[f"ours_{n}"].append(vector_trial(n, steps, 42 + rep, art))
+            runs[f"sb3_{n}"].append(sb3_trial(steps, 42 + rep, n_envs=n))
+            print(f"  P1b rep {rep} N={n} (wall/cpu): ours {runs[f'ours_{n}'][-1][0]:.0f}/"
+                  f"{runs[f'ours_{n}'][-1][1]:.0f}, sb3 {runs[f'sb3_{n}'][-1][0]:.0f}/"
+                  f"{runs[f'sb3_{n}'][-1][1]:.0f} steps/s", flush=True)
+    med = _summary(runs)
+    out = {"steps_per_trial": steps, "repeats": repeats, "gradient_steps_per_env_step": 1,
+           "loop": "bench-composed vector loop (agents.train has no vector-env mode)",
+           "steps_per_s_median": med, "steps_per_s_all_wall_cpu": runs}
+    for c, m in med.items():
+        out[f"ratio_ours_over_sb3_{c}"] = {n: m[f"ours_{n}"] / m[f"sb3_{n}"] for n in ns}
+        out[f"ours_scaling_vs_1_env_{c}"] = {n: m[f"ours_{n}"] / m[f"ours_{ns[0]}"] for n in ns}
+        out[f"sb3_scaling_vs_1_env_{c}"] = {n: m[f"sb3_{n}"] / m[f"sb3_{ns[0]}"] for n in ns}
+    return out
 
 
 def main(argv=None) -> dict:
@@ -227,6 +268,7 @@ def main(argv=None) -> dict:
     import torch
 
     torch.set_num_threads(1)
+    _warm_up()
     load0 = os.getloadavg()
     t0 = time.perf_counter()
     payload = {"load_avg_start": load0, "p1": p1(args.steps, args.repeats, args.artifact)}
@@ -237,10 +279,11 @@ def main(argv=None) -> dict:
 
     print(write_result("train_quick" if args.quick else "train", payload))
     r = payload["p1"]
-    print(f"P1: sb3 {r['steps_per_s_median']['sb3_dqn']:.0f}, dqn {r['steps_per_s_median']['dqn']:.0f} "
-          f"({r['ratio_dqn_over_sb3']:.2f}x), hybrid {r['steps_per_s_median']['hybrid_d3qn']:.0f} "
-          f"({r['ratio_hybrid_over_sb3']:.2f}x) steps/s; compute-limit fractions "
-          + ", ".join(f"{k} {v:.1%}" for k, v in r["fraction_of_compute_limit"].items()))
+    for c in ("wall", "cpu"):
+        m = r["steps_per_s_median"][c]
+        print(f"P1 [{c}]: sb3 {m['sb3_dqn']:.0f}, dqn {m['dqn']:.0f} ({r['ratios'][c]['dqn_over_sb3']:.2f}x), "
+              f"hybrid {m['hybrid_d3qn']:.0f} ({r['ratios'][c]['hybrid_over_sb3']:.2f}x) steps/s; "
+              "compute-limit fractions " + ", ".join(f"{k} {v:.1%}" for k, v in r["fraction_of_compute_limit"][c].items()))
     return payload
 
 

@@ -1,0 +1,76 @@
+"""The benchmark helpers that decide figures: convergence judging, FLOP counts, peer settings,
+derived configs. Exact expected answers; no timings."""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # bench/ is a top-level folder of the repo, not part of the package
+
+from bench.bench_p6 import _judge, convergence_index  # noqa: E402
+from bench.bench_pipeline import CONFIG, derived_config, dump_toml  # noqa: E402
+from bench.bench_train import forward_flops, step_flops  # noqa: E402
+
+
+@pytest.mark.parametrize("rates, expected", [
+    ([0.5, 1.0, 0.9, 1.0, 0.95, 1.0], 3),  # the 0.9 after the first 100 % resets it
+    ([1.0, 1.0], 0),
+    ([0.5, 0.8], None),
+    ([1.0, 0.94], None),  # fell back below 95 % at the end of the budget
+    ([], None),
+])
+def test_convergence_index(rates, expected):
+    assert convergence_index(rates) == expected
+
+
+def test_judge_reports_env_steps_and_episodes_of_the_two_points():
+    evals = [{"env_steps": s, "episodes": e, "success_rate": r}
+             for s, e, r in [(500, 1, 0.2), (1000, 2, 1.0), (1500, 3, 0.5), (2000, 4, 1.0), (2500, 5, 1.0)]]
+    j = _judge(evals)
+    assert (j["first_100_episode"], j["first_100_env_steps"]) == (2, 1000)
+    assert (j["convergence_episode"], j["convergence_env_steps"]) == (4, 2000)
+    assert j["final_eval"] == 1.0 and j["n_evals"] == 5
+
+
+def test_step_flops_of_the_p1_networks():
+    # 4→256→256→2: 2·(4·256 + 256·256 + 256·2) per sample
+    q = 2 * (4 * 256 + 256 * 256 + 256 * 2)
+    assert step_flops("q", False, 128) == q * (1 + 128 * 4)  # act + online fwd/bwd (3) + target (1)
+    # dueling: trunk + value 256→128→1 + advantage 256→128→2; double adds online(next)
+    d = 2 * (4 * 256 + 256 * 256 + 256 * 128 + 128 + 256 * 128 + 128 * 2)
+    assert step_flops("dueling", True, 128) == d * (1 + 128 * 5) == 169_839_360
+
+
+def test_forward_flops_counts_linear_layers_only():
+    from torch import nn
+
+    assert forward_flops(nn.Sequential(nn.Linear(3, 5), nn.ReLU(), nn.Linear(5, 2))) == 2 * (15 + 10)
+
+
+def test_dump_toml_round_trips_the_shipped_config(tmp_path):
+    cfg = tomllib.loads(CONFIG.read_text())
+    assert tomllib.loads(dump_toml(cfg)) == cfg
+    d = tomllib.loads(derived_config(tmp_path / "c.toml", 32, False).read_text())
+    assert d["certify"]["continuous"] is False
+    assert d["certify"]["plan_cells"] == [32] * 4 and d["certify"]["cells"] == [32] * 4
+    assert d["lmi"] == cfg["lmi"]
+
+
+def test_rl_zoo_settings_of_the_peers():
+    from bench.peers import sb3_dqn_zoo, sb3_ppo_zoo
+
+    dqn = sb3_dqn_zoo(0)
+    assert (dqn.learning_rate, dqn.batch_size, dqn.buffer_size, dqn.learning_starts) == (2.3e-3, 64, 100_000, 1000)
+    assert (dqn.train_freq.frequency, dqn.gradient_steps, dqn.target_update_interval) == (256, 128, 10)
+    assert (dqn.exploration_fraction, dqn.exploration_final_eps, dqn.gamma) == (0.16, 0.04, 0.99)
+    assert dqn.policy_kwargs["net_arch"] == [256, 256]
+    ppo = sb3_ppo_zoo(0)
+    assert (ppo.n_envs, ppo.n_steps, ppo.batch_size, ppo.n_epochs) == (8, 32, 256, 20)
+    assert (ppo.gae_lambda, ppo.gamma, ppo.ent_coef) == (0.8, 0.98, 0.0)
+    assert ppo.learning_rate(1.0) == pytest.approx(1e-3) and ppo.learning_rate(0.5) == pytest.approx(5e-4)
+    assert ppo.clip_range(1.0) == pytest.approx(0.2)
