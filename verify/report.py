@@ -313,5 +313,8 @@ def _html(blocks) -> str:
             data = base64.b64encode(blk[3]).decode()
             out.append(f"<figure><img alt='{e(blk[1])}' src='data:image/png;base64,{data}'>"
                        f"<figcaption>{e(blk[2])}</figcaption></figure>")
+    # marks each image that decoded (a browser check can read it back from the DOM)
+    out.append("<script>window.addEventListener('load',()=>{for(const i of document.images)"
+               "{i.dataset.loaded=String(i.complete&&i.naturalWidth>0)}});</script>")
     out.append("</body></html>")
     return "\n".join(out)
