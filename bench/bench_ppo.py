@@ -11,13 +11,15 @@ every episode (20 episodes, DESIGN §10), convergence episode as CONTRACTS §B.
 
 ``--sb3``: Stable-Baselines3 PPO with RL-Zoo's CartPole-v1 hyper-parameters (8 envs, n_steps
 32, batch 256, λ 0.8, γ 0.98, 20 epochs, ent 0, lr and clip linear from 1e-3 and 0.2, 1e5
-steps, raw reward), judged by the same evaluation (``evaluate_greedy``, same seeds) after
-every rollout. Throughput excludes evaluation time on both sides; torch on 1 thread.
+steps, raw reward), run by ``bench.bench_p6.run_sb3`` (``bench.peers``) and judged by the same
+evaluation (``evaluate_greedy``, same seeds) every ``--sb3-every`` env steps. Our throughput
+excludes evaluation time; torch on 1 thread. The result file is rewritten after every seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -27,12 +29,12 @@ import torch
 
 from bench.common import write_result
 from shieldkit.agents.config import TrainConfig
-from shieldkit.agents.evaluation import convergence_episode, evaluate_greedy
 from shieldkit.agents.metrics import read_jsonl
 from shieldkit.agents.ppo import PPO, PPOConfig
 from shieldkit.agents.ppo_train import run_ppo
 
 SEEDS = (42, 123, 456, 789, 999)
+KEYS = ("first_100_episode", "first_100_env_steps", "convergence_episode", "convergence_env_steps")
 EVAL_OFFSET = 100_000  # TrainConfig.eval.seed_offset default: both sides use the same eval seeds
 
 
@@ -57,47 +59,12 @@ def ours_throughput(seed: int, episodes: int, reward: str, out: Path, ppo: PPOCo
     return {"episodes": episodes, "env_steps": s["env_steps"], "wall_s": s["wall_s"], "steps_per_s": s["steps_per_s"]}
 
 
-def sb3(seed: int, total_steps: int) -> dict:
-    from stable_baselines3 import PPO as SB3PPO
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.env_util import make_vec_env
+def sb3(seed: int, total_steps: int, every: int) -> dict:
+    """SB3 PPO, RL-Zoo settings, judged by our greedy eval every ``every`` steps (bench_p6's peer run)."""
+    from bench.bench_p6 import run_sb3
 
-    def linear(v):
-        return lambda remaining: remaining * v
-
-    class EvalEveryRollout(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.episodes, self.rows, self.eval_s = 0, [], 0.0
-
-        def _on_step(self) -> bool:
-            self.episodes += int(np.sum(self.locals["dones"]))
-            return True
-
-        def _on_rollout_end(self) -> None:
-            t = time.perf_counter()
-            r = evaluate_greedy(lambda o: self.model.predict(o, deterministic=True)[0], 20, seed + EVAL_OFFSET)
-            self.eval_s += time.perf_counter() - t
-            self.rows.append({"episode": self.episodes, "env_steps": self.num_timesteps,
-                              "success_rate": r.success_rate})
-
-    env = make_vec_env("CartPole-v1", n_envs=8, seed=seed)
-    model = SB3PPO("MlpPolicy", env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98,
-                   n_epochs=20, ent_coef=0.0, learning_rate=linear(1e-3), clip_range=linear(0.2),
-                   seed=seed, device="cpu", verbose=0)
-    cb = EvalEveryRollout()
-    t0 = time.perf_counter()
-    model.learn(total_steps, callback=cb)
-    wall = time.perf_counter() - t0 - cb.eval_s
-    # rollout-end evals see the policy before that rollout's update; the last one after learn
-    final = evaluate_greedy(lambda o: model.predict(o, deterministic=True)[0], 100, seed + 2 * EVAL_OFFSET)
-    first = next((r for r in cb.rows if r["success_rate"] >= 1.0), None)
-    conv = convergence_episode(cb.rows)
-    conv_row = next((r for r in cb.rows if r["episode"] == conv), None)
-    return {"seed": seed, "total_steps": total_steps, "first_100_episode": first and first["episode"],
-            "first_100_env_steps": first and first["env_steps"], "convergence_episode": conv,
-            "convergence_env_steps": conv_row and conv_row["env_steps"],
-            "final_greedy_success": final.success_rate, "steps_per_s": model.num_timesteps / wall}
+    r = run_sb3("ppo", seed, total_steps, every)
+    return {k: v for k, v in r.items() if k != "evals"}
 
 
 def _median(rows, key):
@@ -112,36 +79,35 @@ def main(argv=None) -> dict:
     ap.add_argument("--reward", choices=("eq14", "potential", "none"), default="eq14")
     ap.add_argument("--sb3", action="store_true", help="also SB3 PPO with RL-Zoo settings")
     ap.add_argument("--sb3-steps", type=int, default=100_000)
+    ap.add_argument("--sb3-every", type=int, default=1024, help="env steps between SB3 evals")
     ap.add_argument("--quick", action="store_true", help="2 seeds, 60 episodes (smoke run)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.seeds, args.episodes, args.sb3_steps = args.seeds[:2], 60, 10_000
+        args.seeds, args.episodes, args.sb3_steps, args.sb3_every = args.seeds[:2], 60, 10_000, 512
     torch.set_num_threads(1)
     ppo = PPOConfig()
     out: dict = {"config": {"ours": ppo.model_dump(mode="json"), "reward": args.reward,
-                            "episodes": args.episodes, "seeds": args.seeds}}
+                            "episodes": args.episodes, "seeds": args.seeds},
+                 "load_average_1_5_15_at_start": os.getloadavg()}  # 2 shared cores: read steps/s with it
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
         for s in args.seeds:
             t = time.perf_counter()
             rows.append(ours(s, args.episodes, args.reward, Path(tmp) / f"ours{s}", ppo))
             print(f"ours seed {s}: {rows[-1]} ({time.perf_counter() - t:.0f} s)", flush=True)
-        out["ours"] = {"runs": rows, "first_100_episode": _median(rows, "first_100_episode"),
-                       "first_100_env_steps": _median(rows, "first_100_env_steps"),
-                       "convergence_episode": _median(rows, "convergence_episode")}
+            out["ours"] = {"runs": rows, **{k: _median(rows, k) for k in KEYS}}
+            write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
         out["ours"]["throughput"] = ours_throughput(args.seeds[0], min(args.episodes, 150), args.reward,
                                                     Path(tmp) / "thr", ppo)
         print("ours throughput:", out["ours"]["throughput"], flush=True)
     if args.sb3:
         srows = []
         for s in args.seeds:
-            srows.append(sb3(s, args.sb3_steps))
+            srows.append(sb3(s, args.sb3_steps, args.sb3_every))
             print(f"sb3 seed {s}: {srows[-1]}", flush=True)
-        out["sb3_rlzoo"] = {"runs": srows, "first_100_episode": _median(srows, "first_100_episode"),
-                            "first_100_env_steps": _median(srows, "first_100_env_steps"),
-                            "convergence_episode": _median(srows, "convergence_episode"),
-                            "steps_per_s": float(np.median([r["steps_per_s"] for r in srows]))}
-    path = write_result("ppo", out)
+            out["sb3_rlzoo"] = {"runs": srows, **{k: _median(srows, k) for k in KEYS}}
+            write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
+    path = write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
     print(f"wrote {path}")
     return out
 
