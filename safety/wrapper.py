@@ -15,6 +15,8 @@ get what the plant actually received.  See ``docs/shield.md``.
 from __future__ import annotations
 
 import os
+from fractions import Fraction
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -152,18 +154,19 @@ def check_plant_within_certificate(env: gym.Env, art: Artifact) -> None:
     m = art.manifest
     u = env.unwrapped
     prm = m.plant.parameters
+    # exact comparisons: the certificate's numbers are the plant's numbers, or the plant is not certified
     for attr in _EXACT_ATTRS:
-        if hasattr(u, attr) and attr in prm and not np.isclose(float(getattr(u, attr)), prm[attr]):
+        if hasattr(u, attr) and attr in prm and float(getattr(u, attr)) != float(prm[attr]):
             raise ArtifactError(
-                f"manifest.plant.parameters.{attr}: artifact {prm[attr]} != env {getattr(u, attr)}"
+                f"manifest.plant.parameters.{attr}: artifact {prm[attr]!r} != env {getattr(u, attr)!r}"
             )
     if getattr(u, "kinematics_integrator", "euler") != "euler":
         raise ArtifactError("env kinematics_integrator is not 'euler'; the certificate assumes Euler")
     if hasattr(u, "force_mag"):
         fm = float(u.force_mag)
         if art.discrete and art.n_actions == 2:
-            f0, f1 = art.forces
-            if not (f0 < 0 < f1 and np.isclose(-f0, f1)):
+            f0, f1 = (float(f) for f in art.forces)
+            if not (f0 < 0 < f1 and -f0 == f1):
                 raise ArtifactError(
                     f"manifest.backup.action_map: forces {art.forces.tolist()} do not match a CartPole "
                     "(action 0 = -F, action 1 = +F)"
@@ -171,21 +174,21 @@ def check_plant_within_certificate(env: gym.Env, art: Artifact) -> None:
             nominal = f1
         else:
             nominal = float(prm.get("force_mag", fm))
-        gain = fm / nominal
         glo, ghi = m.uncertainty.get("force_gain", (1.0, 1.0))
-        if not (glo - 1e-9 <= gain <= ghi + 1e-9):
+        gain = Fraction(fm) / Fraction(nominal)  # exact rational: no rounding in the test
+        if not (Fraction(float(glo)) <= gain <= Fraction(float(ghi))):
             raise ArtifactError(
                 f"manifest.uncertainty.force_gain: the env's force_mag {fm} is a force gain of "
-                f"{gain:.4g}, outside the certified [{glo}, {ghi}]"
+                f"{float(gain):.17g}, outside the certified [{glo}, {ghi}]"
             )
     for attr in _BOXED_ATTRS:
         if not hasattr(u, attr) or attr not in prm:
             continue
         val = float(getattr(u, attr))
         lo, hi = m.uncertainty.get(attr, (prm[attr], prm[attr]))
-        if not (lo - 1e-9 <= val <= hi + 1e-9):
+        if not (float(lo) <= val <= float(hi)):
             raise ArtifactError(
-                f"manifest.uncertainty.{attr}: env value {val} is outside the certified interval "
+                f"manifest.uncertainty.{attr}: env value {val!r} is outside the certified interval "
                 f"[{lo}, {hi}] (pass check_plant=False to run it anyway)"
             )
     certified = np.asarray(art.noise_bound, float)
@@ -193,9 +196,81 @@ def check_plant_within_certificate(env: gym.Env, art: Artifact) -> None:
     while isinstance(e, gym.Wrapper):
         if isinstance(e, SensorNoise):
             bound = np.asarray(e.bound, float).reshape(-1)
-            if bound.shape != certified.shape or np.any(bound > certified + 1e-12):
+            if bound.shape != certified.shape or np.any(bound > certified):
                 raise ArtifactError(
                     f"manifest.noise_bound: the env's sensor-noise bound {bound.tolist()} exceeds the "
                     f"certified {certified.tolist()}"
                 )
         e = e.env
+
+
+class ShieldVectorWrapper(gym.vector.VectorWrapper):
+    """Shield a Gymnasium vector env with :meth:`ShieldFilter.filter_batch`.
+
+    Rows reset themselves: a row whose episode ended drops its running backup plan before its
+    next decision (``filter_batch(..., reset=done)``), in both autoreset modes (``NEXT_STEP``,
+    Gymnasium's default: the step after ``done`` is the reset step and its action is ignored,
+    so a plan the shield would start there is dropped too; ``SAME_STEP``: the observation
+    returned with ``done`` already starts the new episode).  ``DISABLED`` is refused (the
+    wrapper could not see the resets).  ``info["shield"]`` holds the records dict of arrays.
+
+    ``check_plant`` needs the sub-envs (a ``SyncVectorEnv``); they are checked at construction
+    and after every reset, as :class:`ShieldWrapper` does.
+    """
+
+    def __init__(self, env, artifact: str | os.PathLike | Artifact, mode: str = "invariance",
+                 check_plant: bool = True):
+        super().__init__(env)
+        art = artifact if isinstance(artifact, Artifact) else read_artifact(artifact)
+        mode_ar = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode_ar not in (gym.vector.AutoresetMode.NEXT_STEP, gym.vector.AutoresetMode.SAME_STEP):
+            raise ArtifactError(f"ShieldVectorWrapper: autoreset_mode {mode_ar} is not supported "
+                                "(NEXT_STEP or SAME_STEP: the wrapper must see every reset)")
+        self._next_step = mode_ar == gym.vector.AutoresetMode.NEXT_STEP
+        self._subenvs = getattr(env, "envs", None)
+        if check_plant and self._subenvs is None:
+            raise ArtifactError("ShieldVectorWrapper: check_plant needs a SyncVectorEnv (its sub-envs); "
+                                "pass check_plant=False to run without the plant check")
+        spaces = SimpleNamespace(observation_space=env.single_observation_space, action_space=env.single_action_space)
+        _check_compatible(spaces, art, False)
+        for e in self._subenvs or ():
+            _check_compatible(e, art, check_plant)
+        self.artifact = art
+        self.check_plant = bool(check_plant)
+        self.shield = ShieldFilter(art, mode=mode)
+        self._box = env.single_action_space if isinstance(env.single_action_space, gym.spaces.Box) else None
+        self._obs = None
+        self._done = np.zeros(env.num_envs, bool)
+
+    def _check_rows(self, rows) -> None:
+        if self.check_plant:
+            for i in np.flatnonzero(rows):
+                check_plant_within_certificate(self._subenvs[i], self.artifact)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.shield.reset_batch()
+        self._check_rows(np.ones(self.num_envs, bool))
+        self._obs = obs
+        self._done = np.zeros(self.num_envs, bool)
+        return obs, info
+
+    def step(self, actions):
+        if self._obs is None:
+            raise ArtifactError("ShieldVectorWrapper.step before reset()")
+        resetting = self._done if self._next_step else np.zeros(self.num_envs, bool)
+        executed, records = self.shield.filter_batch(self._obs, actions, reset=self._done)
+        if self._box is not None:
+            executed = np.asarray(executed, dtype=self._box.dtype).reshape((self.num_envs,) + self._box.shape)
+        obs, reward, terminated, truncated, info = self.env.step(executed)
+        if resetting.any():  # this step reset those rows: whatever the shield decided there is void
+            self.shield.reset_batch(resetting)
+            self._check_rows(resetting)
+        done = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        if not self._next_step and done.any():  # SAME_STEP: reset happened now
+            self._check_rows(done)
+        self._done = done
+        self._obs = obs
+        info = dict(info)
+        info["shield"] = records
+        return obs, reward, terminated, truncated, info

@@ -18,8 +18,6 @@ import numpy as np
 from shieldkit.safety.artifact import array_sha256
 from shieldkit.synthesis.errors import ArtifactError
 
-STAGES = ("lmi", "gp", "certify")
-
 
 def _paths(out: Path, stage: str) -> tuple[Path, Path]:
     d = Path(out) / "stages"

@@ -17,7 +17,6 @@ from shieldkit.safety.shield import (
     REASONS,
     ShieldFilter,
     ShieldRecord,
-    _cartpole_affine_one,
     admissible_interval,
     cartpole_affine,
     project_interval,
@@ -202,7 +201,7 @@ def test_pure_python_cell_index_equals_grid(disc):
             pts.append(p)
     pts = np.vstack([np.array(pts), rng.uniform(LO * 1.2, HI * 1.2, (2000, 4))])
     for p in pts:
-        assert f._cell_V(p.tolist())[0] == g.cell_index(p)
+        assert f._cell4(*p.tolist()) == g.cell_index(p)
     # the unrolled 4-d fast path (ndarray input) agrees with the vectorized path on faces too
     exb, recb = f.filter_batch(pts, np.zeros(len(pts), int))
     for i, p in enumerate(pts):
@@ -481,13 +480,8 @@ def test_affine_model_equals_plant_step():
     rng = np.random.default_rng(3)
     X = rng.uniform(LO, HI, (200, 4))
     a, b = cartpole_affine(X, NOMINAL.as_dict())
-    prm = tuple(NOMINAL.as_dict()[k] for k in ("gravity", "masscart", "masspole", "length", "tau"))
     for u in (-10.0, -3.3, 0.0, 7.0):
         np.testing.assert_allclose(a + b * u, step(X, np.full(200, u)), rtol=0, atol=1e-12)
-    for i in range(5):
-        a1, b1 = _cartpole_affine_one(X[i].tolist(), prm)
-        np.testing.assert_allclose(a1, a[i], atol=1e-15)
-        np.testing.assert_allclose(b1, b[i], atol=1e-15)
 
 
 def _random_case(rng):
@@ -900,7 +894,7 @@ def test_transformed_grid_single_batch_and_cells_agree(tmp_path, disc):
     f = ShieldFilter(art)
     exb, recb = f.filter_batch(X, A)
     for i in range(len(X)):
-        assert f._cell_V(X[i].tolist())[0] == art.cell_index(X[i])
+        assert f._cell4(*X[i].tolist()) == art.cell_index(X[i])
         ex, rec = f.filter(X[i], A[i])
         assert ex == exb[i] and rec.reason == recb["reason"][i]
     assert {"admissible", "outside_certificate"} <= set(recb["reason"])

@@ -1,4 +1,8 @@
-"""Falsification of a grid certificate: Monte Carlo, adversarial search, bound checks.
+"""Falsification of a grid certificate's backup table: Monte Carlo, adversarial search, bound checks.
+
+The shield itself (keep / alternative / backup / plans) is falsified by
+:mod:`shieldkit.verify.falsify_shield`, which drives ``ShieldFilter.filter_batch``; this module
+tests the *certificate's claims* about its backup table and plant bounds.
 
 * :func:`falsify_backup` simulates many starts sampled uniformly in V(c_n) under
   the certified per-cell backup, looked up at the *measured* state, with the true
@@ -13,6 +17,10 @@
 * :func:`check_plant_within_bounds` tests whether a plant's transitions lie in
   the model-error bound the certificate was built on (parameter box or GP
   band): a certificate used on a plant outside its stated bounds is detected.
+
+Inputs are typed: a :class:`BackupTable` built by :func:`backup_table` from a
+:class:`~shieldkit.safety.certify.CertificateResult` or an
+:class:`~shieldkit.safety.artifact.Artifact`.
 """
 
 from __future__ import annotations
@@ -22,9 +30,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize as so
 
-from shieldkit.safety.lipschitz import PARAM_NAMES, _param_intervals
+from shieldkit.safety.artifact import Artifact
+from shieldkit.safety.certify.result import CertificateResult
+from shieldkit.safety.grid import Grid
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, is_terminal, step
+from shieldkit.synthesis.validate import PARAM_NAMES, param_intervals
+from shieldkit.verify.falsify_shield import sample_ellipsoid, sample_params
 
 
 @dataclass(frozen=True)
@@ -51,49 +63,46 @@ class FalsificationReport:
                 "worst_start": [float(v) for v in self.worst_start], "worst_params": dict(self.worst_params)}
 
 
-def _unpack(cert, grid, P, c_n, cell_backup, forces, noise):
-    if cert is not None:
-        grid = cert.grid if grid is None else grid
-        P = cert.P if P is None else P
-        c_n = cert.c_n if c_n is None else c_n
-        cell_backup = cert.cell_backup if cell_backup is None else cell_backup
-        forces = cert.forces if forces is None else forces
-        if noise is None:
-            noise = getattr(cert, "noise", None)
-            if noise is None:
-                noise = getattr(cert, "noise_bound", None)  # an artifact (safety.artifact.Artifact)
-    if grid is None or P is None or c_n is None or cell_backup is None:
-        raise ConfigError("falsify: give a certificate or grid, P, c_n and cell_backup")
-    if not c_n > 0:
+@dataclass(frozen=True)
+class BackupTable:
+    """A certified per-cell backup table: what :func:`falsify_backup` and :func:`adversarial_search` test.
+
+    Build it from a :class:`CertificateResult` or an :class:`Artifact` with :func:`backup_table`.
+    """
+
+    grid: Grid
+    P: np.ndarray
+    c_n: float
+    cell_backup: np.ndarray  # (cells,) int, −1 = no certified action
+    forces: np.ndarray  # (k,) force of each action
+    noise: np.ndarray  # (d,) δ
+    transform: np.ndarray | None = None  # cells live in y = T x
+    param_box: dict | None = None  # the certified parameter box
+
+
+def backup_table(source: CertificateResult | Artifact | BackupTable) -> BackupTable:
+    """The backup table of a certificate result or a (discrete) artifact."""
+    if isinstance(source, BackupTable):
+        return source
+    if isinstance(source, CertificateResult):
+        box = source.info.get("param_box") or None
+        return BackupTable(source.grid, np.asarray(source.P, float), float(source.c_n), np.asarray(source.cell_backup),
+                           np.asarray(source.forces, float), np.asarray(source.noise, float), source.transform,
+                           None if box is None else {k: tuple(v) for k, v in box.items()})
+    if isinstance(source, Artifact):
+        if not source.discrete:
+            raise ConfigError("falsify: the artifact has a continuous action space (use falsify_saturated_linear)")
+        return BackupTable(source.grid, source.P, source.c_n, np.asarray(source.cell_backup), source.forces,
+                           source.noise_bound, source.transform,
+                           {k: tuple(v) for k, v in source.manifest.uncertainty.items()} or None)
+    raise ConfigError(f"falsify: expected a CertificateResult, Artifact or BackupTable, got {type(source).__name__}")
+
+
+def _table_and_box(source, param_box):
+    t = backup_table(source)
+    if not t.c_n > 0:
         raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
-    forces = np.array([-10.0, 10.0]) if forces is None else np.asarray(forces, float)
-    noise = np.zeros(np.shape(P)[0]) if noise is None else np.asarray(noise, float)
-    return grid, np.asarray(P, float), float(c_n), np.asarray(cell_backup), forces, noise
-
-
-def _param_box_of(cert):
-    info = getattr(cert, "info", None)
-    if isinstance(info, dict) and info.get("param_box"):
-        return {k: tuple(v) for k, v in info["param_box"].items()}
-    man = getattr(cert, "manifest", None)
-    if man is not None and getattr(man, "uncertainty", None):
-        return {k: tuple(v) for k, v in man.uncertainty.items()}
-    return None
-
-
-def sample_ellipsoid(P, c, n, rng):
-    """Uniform samples in {xᵀPx <= c}: uniform in the unit ball mapped by sqrt(c) P^{-1/2}."""
-    d = P.shape[0]
-    u = rng.normal(size=(n, d))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    u *= rng.random((n, 1)) ** (1.0 / d)
-    L = np.linalg.cholesky(P)  # P = L Lᵀ, x = sqrt(c) L^{-T} u has xᵀPx = c |u|²
-    return np.sqrt(c) * np.linalg.solve(L.T, u.T).T
-
-
-def _sample_params(params, param_box, n, rng):
-    pint = _param_intervals(params, param_box)
-    return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint, strict=False)}
+    return t, (t.param_box if param_box is None else param_box)
 
 
 def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step_fn=None):
@@ -109,23 +118,22 @@ def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step
     return xn, missing
 
 
-def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
-                   params: CartPoleParams = NOMINAL, param_box=None, noise=None, n_starts: int = 10_000,
-                   horizon: int = 500, seed: int = 0, transform=None, step_fn=None, terminal_fn=None
-                   ) -> FalsificationReport:
-    """Monte Carlo falsification of the certified backup (see module docstring).
+def falsify_backup(cert, *, params: CartPoleParams = NOMINAL, param_box=None, n_starts: int = 10_000,
+                   horizon: int = 500, seed: int = 0, step_fn=None, terminal_fn=None) -> FalsificationReport:
+    """Monte Carlo falsification of a certified backup table (see module docstring).
 
-    ``step_fn(states, forces, param_values) -> next_states`` replaces the cart-pole
-    (``param_values``: dict of per-start arrays of PARAM_NAMES); ``terminal_fn(states)``
-    then replaces the Gymnasium termination test (default: never terminal).
+    ``cert``: a :class:`CertificateResult`, a table :class:`Artifact` or a :class:`BackupTable`;
+    ``param_box`` defaults to the certified one.  ``step_fn(states, forces, param_values) ->
+    next_states`` replaces the cart-pole (``param_values``: dict of per-start arrays of
+    PARAM_NAMES); ``terminal_fn(states)`` then replaces the Gymnasium termination test
+    (default: never terminal).
     """
     import time
 
     t0 = time.perf_counter()
-    grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
-    if param_box is None and cert is not None:
-        param_box = _param_box_of(cert)
-    T = _transform_of(cert, transform)
+    tab, param_box = _table_and_box(cert, param_box)
+    grid, P, c_n, backup, forces, noise, T = (tab.grid, tab.P, tab.c_n, tab.cell_backup, tab.forces, tab.noise,
+                                              tab.transform)
     if step_fn is not None and terminal_fn is None:
         terminal_fn = lambda s: np.zeros(s.shape[0], bool)  # noqa: E731
     if step_fn is None:
@@ -133,7 +141,7 @@ def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, 
     rng = np.random.default_rng(seed)
     x = sample_ellipsoid(P, c_n, n_starts, rng)
     x0 = x.copy()
-    pv = _sample_params(params, param_box, n_starts, rng)
+    pv = sample_params(params, param_box, n_starts, rng)
     exited = np.zeros(n_starts, bool)
     term = np.zeros(n_starts, bool)
     n_missing = 0
@@ -152,13 +160,6 @@ def falsify_backup(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, 
         n_uncertified_lookups=n_missing, max_v_ratio=float(vmax.max() / c_n), worst_start=x0[i],
         worst_params={k: float(v[i]) for k, v in pv.items()}, seconds=time.perf_counter() - t0,
     )
-
-
-def falsify_artifact_backup(art, param_box=None, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
-                            **kw) -> FalsificationReport:
-    """:func:`falsify_backup` on a read artifact (``safety.artifact.read_artifact``); the parameter
-    box defaults to the manifest's uncertainty intervals."""
-    return falsify_backup(art, param_box=param_box, n_starts=n_starts, horizon=horizon, seed=seed, **kw)
 
 
 def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: float = 10.0,
@@ -182,8 +183,8 @@ def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: floa
         P = cert.P if P is None else P
         c_n = cert.c_n if c_n is None else c_n
         noise = cert.noise if noise is None else noise
-        if param_box is None:
-            param_box = _param_box_of(cert)
+        if param_box is None and cert.info.get("param_box"):
+            param_box = {k: tuple(v) for k, v in cert.info["param_box"].items()}
     if P is None or c_n is None or K is None:
         raise ConfigError("falsify_saturated_linear: need P, c_n (or cert) and K")
     if noise_mode not in ("uniform", "worst"):
@@ -198,7 +199,7 @@ def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: floa
     if start == "shell":
         x *= np.sqrt(c_n / np.maximum(np.einsum("ni,ij,nj->n", x, P, x), 1e-300))[:, None]
     x0 = x.copy()
-    pv = _sample_params(params, param_box, n_starts, rng)
+    pv = sample_params(params, param_box, n_starts, rng)
     kw = dict(masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
     nz = np.flatnonzero(noise > 0)
     verts = np.array(list(itertools.product((-1.0, 1.0), repeat=nz.size))) if nz.size else np.zeros((1, 0))
@@ -254,12 +255,6 @@ class AdversarialReport:
                 "exceeds_level": bool(self.worst_v_ratio > 1.0)}
 
 
-def _transform_of(cert, transform):
-    if transform is not None:
-        return np.asarray(transform, float)
-    return None if cert is None else getattr(cert, "transform", None)
-
-
 def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, step_fn=None):
     """z (N, 4 + 4 + 4k) in [-1, 1]: start (unit-ball coords), params, noise seq → V(x_k)/c_n (N,)."""
     n, d = z.shape[0], P.shape[0]
@@ -278,16 +273,14 @@ def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, st
     return worst, x
 
 
-def adversarial_search(cert=None, *, grid=None, P=None, c_n=None, cell_backup=None, forces=None,
-                       params: CartPoleParams = NOMINAL, param_box=None, noise=None, ks=(1, 2, 5, 10, 20),
+def adversarial_search(cert, *, params: CartPoleParams = NOMINAL, param_box=None, ks=(1, 2, 5, 10, 20),
                        n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3, seed: int = 0,
-                       transform=None, step_fn=None) -> AdversarialReport:
+                       step_fn=None) -> AdversarialReport:
     """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring)."""
-    grid, P, c_n, backup, forces, noise = _unpack(cert, grid, P, c_n, cell_backup, forces, noise)
-    if param_box is None and cert is not None:
-        param_box = _param_box_of(cert)
-    pint = _param_intervals(params, param_box)
-    T = _transform_of(cert, transform)
+    tab, param_box = _table_and_box(cert, param_box)
+    grid, P, c_n, backup, forces, noise, T = (tab.grid, tab.P, tab.c_n, tab.cell_backup, tab.forces, tab.noise,
+                                              tab.transform)
+    pint = param_intervals(params, param_box)
     roll = lambda Z, k: _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n, T, step_fn)  # noqa: E731
     rng = np.random.default_rng(seed)
     per_k, best = {}, (-np.inf, None, None, None)
@@ -376,7 +369,7 @@ def check_plant_within_bounds(cert=None, *, states, forces, next_states, params:
     bounds" when the violating fraction exceeds ``max_fraction``.
     """
     if param_box is None and cert is not None:
-        param_box = _param_box_of(cert)
+        param_box = backup_table(cert).param_box
     x = np.atleast_2d(np.asarray(states, float))
     xn = np.atleast_2d(np.asarray(next_states, float))
     y, e = model_error_bound(x, forces, params, param_box, gp)
@@ -393,132 +386,3 @@ def check_plant_within_bounds(cert=None, *, states, forces, next_states, params:
         max_excess=float(np.max(np.where(e + tolerance > 0, ratio, 0.0))) if viol.size else 0.0,
         verdict="outside certified bounds" if frac > max_fraction else "ok",
     )
-
-
-@dataclass(frozen=True)
-class PlanFalsificationReport:
-    """Monte Carlo run of the plan shield (:func:`falsify_backup_plans`)."""
-
-    n_starts: int
-    horizon: int
-    agent: str
-    n_terminated: int  # trajectories that hit the Gymnasium termination test
-    n_decision_exits: int  # decisions (plan boundaries / free steps) with the true state outside V(c)
-    n_uncertified_lookups: int  # decisions whose measured cell had no plan
-    max_v_ratio_decisions: float  # max V(x)/c at decision points
-    max_v_ratio_any: float  # max V(x)/c at any step (mid-plan excursions are allowed, inside X)
-    intervention_rate: float
-    plan_steps_fraction: float
-    seconds: float
-
-    @property
-    def sound(self) -> bool:
-        return self.n_terminated == 0 and self.n_decision_exits == 0 and self.n_uncertified_lookups == 0
-
-    def summary(self) -> dict:
-        return {k: getattr(self, k) for k in ("n_starts", "horizon", "agent", "n_terminated", "n_decision_exits",
-                                              "n_uncertified_lookups", "max_v_ratio_decisions", "max_v_ratio_any",
-                                              "intervention_rate", "plan_steps_fraction", "seconds")} | {
-            "sound": self.sound}
-
-
-def falsify_backup_plans(cert, param_box=None, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
-                         agent: str = "random", params: CartPoleParams = NOMINAL, noise_mode: str = "uniform",
-                         starts: np.ndarray | None = None) -> PlanFalsificationReport:
-    """Simulate the plan shield of a :class:`~shieldkit.safety.plans.PlanCertificate`.
-
-    Starts uniform in V(c) (or ``starts``), true parameters uniform in the box per start,
-    sensor noise in ±δ every step (``noise_mode``: "uniform" or "vertex", a random corner).
-    At a decision the agent proposes (``agent``: "random", "adversarial" = argmax of the
-    nominal next V, "backup" = never admissible so every decision starts a plan); the
-    proposal runs when ``one_step[cell, a]``, else the cell's plan runs to its end.
-    """
-    import time as _time
-
-    if agent not in ("random", "adversarial", "backup"):
-        raise ConfigError(f"agent: expected 'random', 'adversarial' or 'backup', got {agent!r}")
-    if noise_mode not in ("uniform", "vertex"):
-        raise ConfigError(f"noise_mode: expected 'uniform' or 'vertex', got {noise_mode!r}")
-    if not cert.c > 0:
-        raise ConfigError("falsify: the plan certificate is empty (c = 0); nothing to falsify")
-    t0 = _time.perf_counter()
-    rng = np.random.default_rng(seed)
-    P, c = np.asarray(cert.P, float), float(cert.c)
-    forces, noise = np.asarray(cert.forces, float), np.asarray(cert.noise, float)
-    box = param_box if param_box is not None else {k: tuple(v) for k, v in cert.param_box.items()}
-    X = sample_ellipsoid(P, c, n_starts, rng) if starts is None else np.array(starts, float)
-    n = X.shape[0]
-    pv = _sample_params(params, box, n, rng)
-    queue = np.full((n, cert.horizon), -1, np.int64)
-    qpos = np.zeros(n, np.int64)
-    qlen = np.zeros(n, np.int64)
-    alive = np.ones(n, bool)
-    n_term = n_exit = n_unc = 0
-    vmax_dec = vmax_any = 0.0
-    n_int = n_plan = n_total = 0
-    k = forces.size
-    for _ in range(horizon):
-        v = np.einsum("ni,ij,nj->n", X, P, X) / c
-        vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
-        deciding = alive & (qpos >= qlen)
-        if deciding.any():
-            vmax_dec = max(vmax_dec, float(v[deciding].max()))
-            n_exit += int((v[deciding] > 1.0).sum())
-            nz = rng.uniform(-1, 1, (n, X.shape[1])) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], (n, X.shape[1]))
-            M = X + nz * noise
-            cell = cert.cell_of(M)
-            ok_cell = (cell >= 0) & (np.where(cell >= 0, cert.plan_length[np.maximum(cell, 0)], 0) > 0)
-            n_unc += int((deciding & ~ok_cell).sum())
-            c0 = np.maximum(cell, 0)
-            if agent == "random":
-                prop = rng.integers(0, k, n)
-            elif agent == "adversarial":
-                vn = np.stack([np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, f, params) for f in forces)], 1)
-                prop = vn.argmax(axis=1)
-            else:
-                prop = np.full(n, -1)
-            keep = deciding & ok_cell & (prop >= 0) & cert.one_step[c0, np.maximum(prop, 0)]
-            start = deciding & ok_cell & ~keep
-            queue[start] = cert.plan[c0[start]]
-            qlen[start] = cert.plan_length[c0[start]]
-            qpos[start] = 0
-            n_int += int((start & (queue[:, 0] != prop)).sum())
-            act = np.where(keep, prop, 0)
-        else:
-            keep = np.zeros(n, bool)
-            act = np.zeros(n, np.int64)
-        running = alive & ~keep & (qpos < qlen)
-        act = np.where(running, queue[np.arange(n), np.minimum(qpos, cert.horizon - 1)], act)
-        if not deciding.all():
-            n_int += int((running & ~deciding).sum())  # agent overridden mid-plan
-        n_plan += int(running.sum())
-        n_total += int(alive.sum())
-        qpos = np.where(running, qpos + 1, qpos)
-        force = forces[np.maximum(act, 0)] * pv["force_gain"]
-        X = step(X, force, params, masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
-        term = alive & is_terminal(X, params)
-        n_term += int(term.sum())
-        alive &= ~term
-        qpos = np.where(term, qlen, qpos)
-    return PlanFalsificationReport(
-        n_starts=n, horizon=horizon, agent=agent, n_terminated=n_term, n_decision_exits=n_exit,
-        n_uncertified_lookups=n_unc, max_v_ratio_decisions=vmax_dec, max_v_ratio_any=vmax_any,
-        intervention_rate=n_int / max(n_total, 1), plan_steps_fraction=n_plan / max(n_total, 1),
-        seconds=_time.perf_counter() - t0)
-
-
-def falsify_artifact_plans(art, param_box=None, **kw) -> PlanFalsificationReport:
-    """:func:`falsify_backup_plans` on a plan-table artifact (read with ``read_artifact``)."""
-    from types import SimpleNamespace
-
-    if art.cell_plan is None:
-        raise ConfigError("falsify: the artifact has no backup plans (backup.kind != 'plan-table')")
-    bits = art.arrays["cell_admissible"].astype(np.int64)
-    k = art.n_actions
-    cert = SimpleNamespace(
-        P=art.P, c=art.c_n, forces=art.forces, noise=art.noise_bound,
-        param_box={kk: tuple(v) for kk, v in art.manifest.uncertainty.items()},
-        horizon=int(art.cell_plan.shape[1]), plan=art.cell_plan.astype(np.int64),
-        plan_length=art.cell_plan_length.astype(np.int64),
-        one_step=((bits[:, None] >> np.arange(k)[None, :]) & 1).astype(bool), cell_of=art.cell_index)
-    return falsify_backup_plans(cert, param_box=param_box, **kw)

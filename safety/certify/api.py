@@ -1,5 +1,10 @@
 r"""Entry points of the grid certificate (semantics: :mod:`shieldkit.safety.certify`).
 
+The core is :func:`certify` on two small frozen dataclasses: a :class:`CertificationProblem`
+(what is certified: P, grid, plant, uncertainty, noise, level cap, coordinates) and
+:class:`ExecutionOptions` (how: refinement, chunking, backend).  The keyword functions are
+thin conveniences that build them:
+
 ``certify_discrete`` (per-cell constant-action table), ``certify_policy`` (a given policy's
 action sets), ``certify_saturated_linear`` (u = clip(K m, ±u_max), with the continuous
 shield's radius) and ``certify_generic`` (any x⁺ = step_fn(x, u)).
@@ -8,7 +13,7 @@ shield's radius) and ``certify_generic`` (any x⁺ = step_fn(x, u)).
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -30,80 +35,132 @@ from shieldkit.synthesis.plant import CartPoleParams
 from shieldkit.synthesis.validate import check_noise, check_P
 
 
-def certify_discrete(
-    P, grid: Grid, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None, noise=None,
-    c_max=None, refine: int = 2, backend: str = "local", n_workers: int = 2, ray_address: str | None = None,
-    chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
-    max_refine: int = 200_000, transform=None,
-) -> CertificateResult:
-    """Certify invariance of V(c_n) under a per-cell constant-action table (module docstring).
+@dataclass(frozen=True)
+class CertificationProblem:
+    """What a cart-pole certificate is about.
 
     Args:
         P: (4, 4) Lyapunov matrix.  grid: the cell grid (see :func:`certification_grid`).
-        forces: nominal force of each discrete action (action a ↔ forces[a]; default 0 = −10 N).
-        plant: :class:`CartPoleParams` (class → nominal) — the nominal model h.
-        param_box: intervals of the true parameters, keys in ``PARAM_NAMES``
-            (``force_gain`` multiplies the force).  gp: band with ``predict``/``beta``/
-            ``feature_index`` or None (then the parameter worst case is the model error).
+        forces: nominal force of each discrete action (action a ↔ forces[a]); unused by the
+            saturated law.
+        plant: the nominal model h (None = CartPole-v1's constants).
+        param_box: intervals of the true parameters, keys in ``PARAM_NAMES`` (``force_gain``
+            multiplies the force).  gp: band with ``predict``/``beta``/``feature_index`` or
+            None (then the parameter worst case is the model error).
         noise: (4,) sensor-noise bound δ.  c_max: optional cap on the level.
-        refine: adaptive refinement levels.  backend/n_workers/ray_address: see backends.
-        require_nonempty: raise :class:`CertificationError` instead of returning c_n = 0.
+        state_bounds: {index: bound} constraints (None = CartPole-v1's termination box).
+        n_param: parameter samples per uncertain axis.  transform: grid coordinates
+            (None, "cholesky" or a (4, 4) matrix).
     """
+
+    P: np.ndarray
+    grid: Grid
+    forces: tuple = (-10.0, 10.0)
+    plant: CartPoleParams | None = None
+    param_box: dict | None = None
+    gp: object | None = None
+    noise: np.ndarray | None = None
+    c_max: float | None = None
+    state_bounds: dict | None = None
+    n_param: int = 5
+    transform: object | None = None
+
+
+@dataclass(frozen=True)
+class ExecutionOptions:
+    """How a certificate is computed (results do not depend on backend, workers or chunk size)."""
+
+    refine: int = 2
+    max_refine: int = 200_000
+    backend: str = "local"
+    n_workers: int = 2
+    ray_address: str | None = None
+    chunk_size: int = 65_536
+    require_nonempty: bool = False
+
+
+@dataclass(frozen=True)
+class _Law:
+    """The backup being certified: a table (``sets`` None), a policy's action sets, or clip(K m)."""
+
+    kind: str = "table"  # "table" | "policy" | "saturated-linear"
+    sets: np.ndarray | None = None
+    K: np.ndarray | None = None
+    u_max: float = 0.0
+    L_pi: float = 0.0
+    radius: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+def certify(problem: CertificationProblem, options: ExecutionOptions = ExecutionOptions(),
+            law: _Law = _Law()) -> CertificateResult:
+    """Certify a cart-pole problem (the one preamble of every cart-pole entry point)."""
     t0 = time.perf_counter()
-    P = check_P(P, 4)
-    noise = check_noise(noise, 4)
-    forces = np.asarray(forces, float).ravel()
-    if forces.size < 1 or forces.size > 8:
+    pr, op = problem, options
+    P = check_P(pr.P, 4)
+    noise = check_noise(pr.noise, 4)
+    grid = pr.grid
+    saturated = law.kind == "saturated-linear"
+    forces = (0.0,) if saturated else np.asarray(pr.forces, float).ravel()
+    if not saturated and not 1 <= forces.size <= 8:
         raise ConfigError(f"forces: need 1 to 8 discrete actions, got {forces.size}")
-    T = resolve_transform(transform, P)
-    ctx, params, abar_x = cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine,
-                                        T=T)
+    if saturated and not law.u_max > 0:
+        raise ConfigError(f"u_max: must be positive, got {law.u_max}")
+    if law.sets is not None and law.sets.shape != (grid.n_cells, forces.size):
+        raise ConfigError(f"policy_action_sets: expected shape {(grid.n_cells, forces.size)}, got {law.sets.shape}")
+    T = resolve_transform(pr.transform, P)
+    ctx, params, abar_x = cartpole_model(P, grid, forces, pr.plant, pr.param_box, pr.gp, noise, pr.n_param,
+                                         op.refine, kind="saturated" if saturated else "cartpole", K=law.K,
+                                         u_max=law.u_max, T=T)
     timing = {"bounds_s": time.perf_counter() - t0}
-    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise), np.inf if c_max is None else float(c_max))
-    nbr = neighbour_radius(grid, ctx.noise)
-    out, info, L_pi = run_certification(ctx, grid, nbr, refine, backend, n_workers, ray_address, chunk_size,
-                                         c_cap, require_nonempty, max_refine=max_refine, timing=timing)
-    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
-    return to_result(P, grid, noise, forces, out, info, timing, 0.0, abar_x, T=T)
+    sb = cartpole_state_bounds(params) if pr.state_bounds is None else pr.state_bounds
+    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise),
+                np.inf if pr.c_max is None else float(pr.c_max))
+    # the saturated law's noise enters through the input (K n): no neighbour search
+    nbr = (0,) * 4 if saturated else neighbour_radius(grid, ctx.noise)
+    out, info, _ = run_certification(ctx, grid, nbr, op.refine, op.backend, op.n_workers, op.ray_address,
+                                     op.chunk_size, c_cap, op.require_nonempty, action_sets=law.sets,
+                                     max_refine=op.max_refine, timing=timing)
+    info["param_box"] = {k: list(v) for k, v in (pr.param_box or {}).items()}
+    res = to_result(P, grid, noise, forces, out, info, timing, law.L_pi, abar_x, P_kind=law.kind, T=T)
+    if saturated and law.radius:
+        t3 = time.perf_counter()
+        rad, rinfo = continuous_radius(res, ctx, params, pr.param_box, pr.gp, law.K, law.u_max, pr.n_param,
+                                       op.chunk_size)
+        timing["radius_s"] = time.perf_counter() - t3
+        res = replace(res, cell_radius=rad, info={**res.info, **rinfo})
+    return res
 
 
-def certify_policy(
-    P, grid: Grid, policy_action_sets, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, gp=None,
-    noise=None, c_max=None, refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None,
-    chunk_size: int = 65_536, require_nonempty: bool = False, n_param: int = 5, state_bounds=None,
-    L_pi: float = 0.0, max_refine: int = 200_000, transform=None,
-) -> CertificateResult:
+def certify_discrete(P, grid: Grid, forces=(-10.0, 10.0), plant=None, param_box=None, gp=None, noise=None,
+                     c_max=None, refine: int = 2, n_param: int = 5, state_bounds=None, transform=None,
+                     **execution) -> CertificateResult:
+    """Certify invariance of V(c_n) under a per-cell constant-action table.
+
+    Problem fields as in :class:`CertificationProblem`; ``execution``: the other fields of
+    :class:`ExecutionOptions` (backend, n_workers, ray_address, chunk_size, max_refine,
+    require_nonempty — raise :class:`CertificationError` instead of returning c_n = 0).
+    """
+    pr = CertificationProblem(P, grid, forces, plant, param_box, gp, noise, c_max, state_bounds, n_param, transform)
+    return certify(pr, ExecutionOptions(refine=refine, **execution))
+
+
+def certify_policy(P, grid: Grid, policy_action_sets, forces=(-10.0, 10.0), plant=None, param_box=None, gp=None,
+                   noise=None, c_max=None, refine: int = 1, n_param: int = 5, state_bounds=None, L_pi: float = 0.0,
+                   transform=None, **execution) -> CertificateResult:
     """Certify a given policy: measured cell m passes iff EVERY action in its set keeps V(c) invariant.
 
     ``policy_action_sets``: (cells, k) bool, the actions the policy may take on measured states
     in each cell (e.g. :func:`linear_policy_action_sets`).
     """
-    t0 = time.perf_counter()
-    P = check_P(P, 4)
-    noise = check_noise(noise, 4)
-    forces = np.asarray(forces, float).ravel()
-    sets = np.asarray(policy_action_sets, bool)
-    if sets.shape != (grid.n_cells, forces.size):
-        raise ConfigError(f"policy_action_sets: expected shape {(grid.n_cells, forces.size)}, got {sets.shape}")
-    T = resolve_transform(transform, P)
-    ctx, params, abar_x = cartpole_model(P, grid, forces, plant, param_box, gp, noise, n_param, refine, T=T)
-    timing = {"bounds_s": time.perf_counter() - t0}
-    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise), np.inf if c_max is None else float(c_max))
-    nbr = neighbour_radius(grid, ctx.noise)
-    out, info, _ = run_certification(ctx, grid, nbr, refine, backend, n_workers, ray_address, chunk_size, c_cap,
-                                      require_nonempty, action_sets=sets, max_refine=max_refine, timing=timing)
-    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
-    return to_result(P, grid, noise, forces, out, info, timing, L_pi, abar_x, P_kind="policy", T=T)
+    pr = CertificationProblem(P, grid, forces, plant, param_box, gp, noise, c_max, state_bounds, n_param, transform)
+    law = _Law("policy", sets=np.asarray(policy_action_sets, bool), L_pi=L_pi)
+    return certify(pr, ExecutionOptions(refine=refine, **execution), law)
 
 
-def certify_saturated_linear(
-    P, K, u_max: float, grid: Grid, plant=CartPoleParams, param_box=None, gp=None, noise=None, c_max=None,
-    refine: int = 1, backend: str = "local", n_workers: int = 2, ray_address=None, chunk_size: int = 65_536,
-    require_nonempty: bool = False, n_param: int = 5, state_bounds=None, max_refine: int = 200_000,
-    transform=None, radius: bool = True,
-) -> CertificateResult:
+def certify_saturated_linear(P, K, u_max: float, grid: Grid, plant=None, param_box=None, gp=None, noise=None,
+                             c_max=None, refine: int = 1, n_param: int = 5, state_bounds=None, transform=None,
+                             radius: bool = True, **execution) -> CertificateResult:
     """Continuous-force variant: invariance of V(c_n) under u = clip(K m, ±u_max), m the measured state.
 
     The result has one action column (index 0 = the saturated linear law).  ``transform``
@@ -111,32 +168,10 @@ def certify_saturated_linear(
     ``certification_grid(P, noise, cells, transform="cholesky")``).  ``radius``: also compute
     the per-cell error radius of the continuous shield (``cell_radius``, docs/artifact.md).
     """
-    t0 = time.perf_counter()
-    P = check_P(P, 4)
-    noise = check_noise(noise, 4)
-    if not u_max > 0:
-        raise ConfigError(f"u_max: must be positive, got {u_max}")
-    T = resolve_transform(transform, P)
-    ctx, params, abar_x = cartpole_model(P, grid, (0.0,), plant, param_box, gp, noise, n_param, refine,
-                                        kind="saturated", K=K, u_max=u_max, T=T)
-    timing = {"bounds_s": time.perf_counter() - t0}
-    sb = cartpole_state_bounds(params) if state_bounds is None else state_bounds
-    c_cap = min(constraint_level(P, sb), grid_level(ctx.P, grid, ctx.noise),
-                np.inf if c_max is None else float(c_max))
-    nbr = (0,) * 4  # the noise enters through the input: no neighbour search
-    out, info, _ = run_certification(ctx, grid, nbr, refine, backend, n_workers, ray_address, chunk_size, c_cap,
-                                      require_nonempty, max_refine=max_refine, timing=timing)
-    info["param_box"] = {k: list(v) for k, v in (param_box or {}).items()}
-    res = to_result(P, grid, noise, (0.0,), out, info, timing, float(np.linalg.norm(np.asarray(K, float), 2)),
-                  abar_x, P_kind="saturated-linear", T=T)
-    if radius:
-        t3 = time.perf_counter()
-        rad, rinfo = continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_size)
-        timing["radius_s"] = time.perf_counter() - t3
-        res = replace(res, cell_radius=rad, info={**res.info, **rinfo})
-    return res
-
-
+    pr = CertificationProblem(P, grid, (0.0,), plant, param_box, gp, noise, c_max, state_bounds, n_param, transform)
+    law = _Law("saturated-linear", K=K, u_max=u_max, L_pi=float(np.linalg.norm(np.asarray(K, float), 2)),
+               radius=radius)
+    return certify(pr, ExecutionOptions(refine=refine, **execution), law)
 
 
 def certify_generic(
@@ -165,5 +200,5 @@ def certify_generic(
     nbr = neighbour_radius(grid, noise)
     sets = None if action_sets is None else np.asarray(action_sets, bool)
     out, info, _ = run_certification(ctx, grid, nbr, refine, backend, n_workers, None, chunk_size, c_cap,
-                                      require_nonempty, action_sets=sets, timing=timing)
+                                     require_nonempty, action_sets=sets, timing=timing)
     return to_result(P, grid, noise, forces, out, info, timing, 0.0, ab)

@@ -28,11 +28,13 @@ def grid_level(P, grid: Grid, noise) -> float:
 
 
 def certification_grid(P, noise=None, cells=32, c_max=None, params: CartPoleParams = NOMINAL,
-                       state_bounds=None, pad: float = 1e-9, transform=None) -> Grid:
+                       state_bounds=None, pad: float = 1e-9, transform=None, margin_cells: int = 0) -> Grid:
     """Grid box = bounding box of the candidate ellipsoid V(c_max) inflated by δ.
 
     ``c_max`` defaults to the constraint level (ii); ``cells`` is an int or (d,) cells per dimension.
     With ``transform`` T the box is in grid coordinates y = T x (ellipsoid yᵀ T⁻ᵀPT⁻¹ y ≤ c, noise |T|δ).
+    ``margin_cells``: that many spare cells on each side of the box (the box is widened so the
+    ellipsoid's bounding box spans ``cells − 2·margin_cells`` cells).
     """
     P = np.asarray(P, float)
     d = P.shape[0]
@@ -44,8 +46,13 @@ def certification_grid(P, noise=None, cells=32, c_max=None, params: CartPolePara
         Tinv = np.linalg.inv(T)
         P, noise = Tinv.T @ P @ Tinv, np.abs(T) @ noise
     half = np.sqrt(c * np.diag(np.linalg.inv(P))) + noise
-    half = half * (1 + pad) + pad
     shape = np.broadcast_to(np.asarray(cells, np.int64), (d,))
+    if margin_cells:
+        if np.any(shape <= 2 * margin_cells):
+            raise ConfigError(f"certification_grid: {margin_cells} spare cells per side need more than "
+                              f"{2 * margin_cells} cells per dimension, got {shape.tolist()}")
+        half = half * shape / (shape - 2 * margin_cells)
+    half = half * (1 + pad) + pad
     return Grid(-half, half, shape)
 
 

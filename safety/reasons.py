@@ -1,0 +1,19 @@
+"""The shield's record vocabulary: why an action was executed (CONTRACTS §F; docs/shield.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+REASONS = (
+    "admissible",  # proposal kept
+    "alternative",  # another admissible action (discrete) / projection onto the interval (continuous)
+    "backup",  # no other admissible action: the certified backup
+    "outside_certificate",  # off-grid, uncertified cell or beyond the (δ-inflated) safe set
+    "qp_failed",  # continuous: empty admissible interval or solver failure -> backup
+    "nan_observation",  # NaN/inf or malformed observation -> backup
+    "backup_plan",  # plan-table artifact: a committed backup plan continues (measurement not used)
+)
+REASON_CODE = {r: i for i, r in enumerate(REASONS)}
+ADM, ALT, BAK, OUT, QPF, NAN_OBS, PLAN = range(len(REASONS))
+#: backup_used by reason code
+IS_BACKUP = np.array([False, False, True, True, True, True, True])

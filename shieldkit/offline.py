@@ -1,0 +1,455 @@
+"""The offline stages: LMI/LQR → GP band → grid certificates → artifact (interface: :mod:`shieldkit.pipeline`).
+
+Every stage is ``run_<name>(cfg, inp) -> StageResult``: it reads earlier results with
+``inp.get(name)``, reports progress through ``inp.report`` and never prints; the driver
+(:func:`shieldkit.pipeline.synthesize`) writes each result to ``<out>/stages/``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shieldkit.config import RunConfig
+from shieldkit.report import QUIET, Reporter
+from shieldkit.stages import read_stage
+from shieldkit.synthesis import plant
+from shieldkit.synthesis.ellipsoid import cartpole_state_bounds, constraint_level
+from shieldkit.synthesis.errors import CertificationError
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """One stage's output: JSON-safe ``meta`` (stages/<name>.json) and numeric ``arrays`` (.npz)."""
+
+    name: str
+    meta: dict
+    arrays: dict = field(default_factory=dict)
+
+
+@dataclass
+class StageInputs:
+    """What a stage may read: earlier results (from memory, else from ``<out>/stages/``) and the reporter."""
+
+    out: Path
+    report: Reporter = QUIET
+    results: dict = field(default_factory=dict)
+
+    def get(self, name: str) -> StageResult:
+        if name not in self.results:
+            meta, arrays = read_stage(self.out, name)
+            self.results[name] = StageResult(name, meta, arrays)
+        return self.results[name]
+
+
+def plant_params(cfg: RunConfig) -> plant.CartPoleParams:
+    p = cfg.plant
+    return plant.CartPoleParams(gravity=p.gravity, masscart=p.masscart, masspole=p.masspole, length=p.length,
+                                force_mag=p.force_mag, tau=p.tau)
+
+
+def param_box(cfg: RunConfig) -> dict[str, tuple[float, float]]:
+    """Certified parameter intervals, as ``{name: (lo, hi)}``."""
+    u = cfg.uncertainty
+    box = {"masspole": tuple(u.masspole)}
+    if u.length is not None:
+        box["length"] = tuple(u.length)
+    if u.force_gain is not None:
+        box["force_gain"] = tuple(u.force_gain)
+    return box
+
+
+def run_lmi(cfg: RunConfig, inp: StageInputs) -> StageResult:
+    """IT2 T-S model + sub-FOU LMIs (re-checked), and the LQR alternative."""
+    from shieldkit.synthesis.lmi import synthesize_it2_lmi
+    from shieldkit.synthesis.lqr import lqr_design
+    from shieldkit.synthesis.ts_model import (
+        cartpole_ts_model,
+        default_cartpole_controller,
+        model_residual,
+    )
+
+    params = plant_params(cfg)
+    lc = cfg.lmi
+    with inp.report.step(f"IT2 T-S model + sub-FOU LMIs (tau = {lc.tau})"):
+        model = cartpole_ts_model(
+            params,
+            theta_max=lc.theta_max,
+            masspole_interval=tuple(cfg.uncertainty.masspole),
+            rules=lc.model_rules,
+        )
+        controller = default_cartpole_controller(lc.theta_max, c=lc.controller_rules)
+        res = synthesize_it2_lmi(
+            model,
+            controller,
+            tau=lc.tau,
+            decay=lc.decay,
+            u_max=lc.u_max,
+            state_bounds=np.asarray(lc.state_bounds, float),
+            solver=lc.solver,
+            n_random=lc.n_recheck,
+            rng=cfg.seed,
+        )
+        lo, hi = cfg.uncertainty.masspole
+        region = np.array([[-1.0, 1.0], [-1.5, 1.5], [-lc.theta_max, lc.theta_max], [-2.0, 2.0]])
+        residual = model_residual(
+            model,
+            [params.with_(masspole=m) for m in np.linspace(lo, hi, 5)],
+            region,
+            u_max=params.force_mag,
+            rng=cfg.seed,
+        )
+    A, B = plant.linearize_upright(params)
+    q, r = cfg.lqr.resolved()
+    lq = lqr_design(A, B, q, r)
+    k_lmi = res.blended_gain(controller, 0.0)
+    meta = {
+        "lmi": {
+            "status": res.status,
+            "solver": res.solver,
+            "certified": bool(res.certified),
+            "tau": res.tau,
+            "decay": res.decay,
+            "solve_time_s": res.solve_time,
+            "recheck_time_s": res.recheck_time,
+            "recheck": res.recheck.summary() if res.recheck is not None else None,
+            "gains": res.G.tolist(),
+            "model_residual": residual,
+            "theta_max": lc.theta_max,
+            "model_rules": lc.model_rules,
+            "controller_rules": lc.controller_rules,
+        },
+        "lqr": {
+            "Q": list(q),
+            "R": r,
+            "weights": cfg.lqr.weights,
+            "K": lq.K.tolist(),
+            "poles": [[float(p.real), float(p.imag)] for p in lq.poles],
+            "stable": lq.stable,
+        },
+    }
+    ctrl_arrays = controller.to_arrays()
+    arrays = {
+        "X_lmi": res.X,
+        "P_lmi": res.P,
+        "G": res.G,
+        "K_lmi": k_lmi,
+        "K_lqr": lq.K,
+        "P_lqr": lq.P,
+        **ctrl_arrays,
+    }
+    return StageResult("lmi", meta, arrays)
+
+
+def choose_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """P and K of the discrete certificate (DESIGN §7 item 2)."""
+    if cfg.lyapunov.source == "lqr":
+        return (
+            lmi_arrays["P_lqr"],
+            lmi_arrays["K_lqr"],
+            {"source": "lqr", "weights": cfg.lqr.weights, "Q": list(cfg.lqr.resolved()[0]),
+             "R": cfg.lqr.resolved()[1]},
+        )
+    from shieldkit.synthesis.sampled_lyapunov import select_sampled_loop_lyapunov
+
+    sel = select_sampled_loop_lyapunov(
+        params=plant_params(cfg),
+        param_box=param_box(cfg),
+        noise=np.asarray(cfg.uncertainty.noise, float),
+        budget=cfg.lyapunov.search_budget,
+        seed=cfg.seed,
+    )
+    return sel.P, sel.K, {"source": "search", **sel.record}
+
+
+def gp_consumed(cfg: RunConfig) -> bool:
+    """Whether a certificate of this config uses the GP band (only the one-step table does today)."""
+    return cfg.gp.enabled and cfg.certify.discrete_backup == "table"
+
+
+def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
+    """Safe data on the true plant variant → GP model-error band (skipped when nothing consumes it)."""
+    from shieldkit.safety.data import collect_transitions, linear_backup, model_error_targets
+    from shieldkit.safety.gp import fit_gp_band
+    from shieldkit.safety.variants import make_true_plant
+
+    gc = cfg.gp
+    if not gc.enabled:
+        return StageResult("gp", {"enabled": False}, {})
+    if not gp_consumed(cfg):
+        return StageResult("gp", {"enabled": False, "skipped": "no certificate of this config consumes the GP band "
+                                  "(the backup plans and the continuous law use the parameter box)"}, {})
+    P, K, _ = choose_lyapunov(cfg, inp.get("lmi").arrays)
+    params = plant_params(cfg)
+    c_box = constraint_level(P, cartpole_state_bounds(params))
+    with inp.report.step(f"safe data: {gc.n_transitions} transitions on the true plant"):
+        Z, Xn = collect_transitions(
+            lambda: make_true_plant({"masspole": list(cfg.uncertainty.masspole)}),
+            linear_backup(K),
+            gc.n_transitions,
+            starts_in_ellipsoid=(P, c_box),
+            exploration=gc.exploration,
+            seed=cfg.seed,
+            policy_input="state",
+        )
+        G = model_error_targets(Z, Xn, params)
+    with inp.report.step(f"GP model-error band ({min(gc.max_points, len(Z))} points x 4 outputs)"):
+        band = fit_gp_band(
+            Z,
+            G,
+            feature_index=gc.feature_index,
+            beta=gc.beta,
+            confidence=None if gc.beta is not None else gc.confidence,
+            seed=cfg.seed,
+            max_points=gc.max_points,
+        )
+    meta = {"enabled": True, "n_transitions": int(len(Z)), **band.hyperparameters()}
+    return StageResult("gp", meta, band.to_arrays(prefix="gp_"))
+
+
+def _certify_common(cfg: RunConfig, band) -> dict:
+    cc = cfg.certify
+    return dict(plant=plant_params(cfg), param_box=param_box(cfg), gp=band, noise=np.asarray(cfg.uncertainty.noise, float),
+                backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, chunk_size=cc.chunk_size)
+
+
+def run_certify(cfg: RunConfig, inp: StageInputs) -> StageResult:
+    """The discrete grid certificate: backup plans (default) or the one-step +/-F table."""
+    from shieldkit.safety.certify import certification_grid, certify_discrete
+
+    lmi_arrays = inp.get("lmi").arrays
+    if cfg.certify.discrete_backup == "plans":
+        return _certify_plans(cfg, inp, lmi_arrays, _certify_common(cfg, None))
+    P, K, how = choose_lyapunov(cfg, lmi_arrays)
+    common = _certify_common(cfg, load_gp(inp.get("gp")))
+    params, cc = common["plant"], cfg.certify
+    # one spare cell on each side so the level search is never limited by the grid edge
+    grid = certification_grid(P, common["noise"], cells=cc.cells, params=params, margin_cells=1)
+    c_box = constraint_level(P, cartpole_state_bounds(params))
+    with inp.report.step(f"discrete certificate ({grid.n_cells:,} cells x 2 actions)"):
+        t0 = time.perf_counter()
+        res = certify_discrete(P, grid, forces=(-params.force_mag, params.force_mag), refine=cc.refine, **common)
+        meta = _certificate_meta(res, how, c_box, time.perf_counter() - t0)
+    return StageResult("certify", meta, _certificate_arrays(res, P, K))
+
+
+def load_gp(gp: StageResult):
+    """The fitted GP band of the gp stage, or None when it is disabled or skipped."""
+    from shieldkit.safety.gp import GPBand
+
+    return GPBand.from_arrays(gp.arrays, prefix="gp_") if gp.meta.get("enabled", False) else None
+
+
+def _certificate_meta(res, how: dict, c_box: float, elapsed: float) -> dict:
+    return {
+        "lyapunov": how,
+        "c_box": c_box,
+        "c_n": float(res.c_n),
+        "c_0": float(res.c_0),
+        "n_cells": int(res.n_cells),
+        "n_inside": int(res.n_inside),
+        "n_failing": int(res.n_failing),
+        "worst_margin": float(res.worst_margin) if np.isfinite(res.worst_margin) else None,
+        "lipschitz": {k: float(v) for k, v in res.lipschitz.items() if np.ndim(v) == 0},
+        "failures": [[list(map(float, s)), float(m)] for s, m in list(res.failures)[:10]],
+        "time_s": elapsed,
+    }
+
+
+def _certificate_arrays(res, P, K) -> dict:
+    arrays = {**res.to_arrays(), "P": np.asarray(P, float), "K": np.atleast_2d(np.asarray(K, float))}
+    arrays["cell_upper_next_v"] = np.asarray(res.upper_next_v, float)
+    if "J_bar" in res.lipschitz:
+        arrays["J_bar"] = np.asarray(res.lipschitz["J_bar"], float)
+    return arrays
+
+
+def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
+    """Continuous-force variant: u = clip(K x̂, ±F) with K the re-checked IT2 gain at θ = 0.
+
+    The continuous-time LMI's P is not one-step invariant under measurement noise (the
+    noise acts as an input disturbance K n), so P is re-designed for the sampled loop with
+    the same K by a discrete-time invariant-ellipsoid LMI; only the grid certificate decides.
+    The model error is the robust worst case over the parameter box (no GP band here).
+    """
+    from shieldkit.safety.certify import certification_grid, certify_saturated_linear
+    from shieldkit.synthesis.sampled_lyapunov import noise_invariant_lyapunov
+
+    lmi = inp.get("lmi")
+    lmi_arrays = lmi.arrays
+    if not lmi.meta["lmi"]["certified"]:
+        return StageResult("certify_continuous", {"skipped": "the LMI controller was not certified by the re-check"}, {})
+    common = _certify_common(cfg, None)
+    cc = cfg.certify
+    params = common["plant"]
+    noise = common["noise"]
+    K = np.asarray(lmi_arrays["K_lmi"], float).ravel()
+    with inp.report.step("P for the sampled continuous loop (invariant-ellipsoid LMI)"):
+        des = noise_invariant_lyapunov(K, noise, u_max=params.force_mag, params=params,
+                                       param_box=common["param_box"])
+    P = des["P"]
+    grid = certification_grid(P, noise, cells=cc.continuous_cells, params=params, transform="cholesky")
+    kw = {**common, "gp": None}
+    with inp.report.step(f"continuous certificate ({grid.n_cells:,} cells, u = clip(K x))"):
+        t0 = time.perf_counter()
+        res = certify_saturated_linear(P, K, params.force_mag, grid, refine=max(cc.refine, 2),
+                                       transform="cholesky", **kw)
+        how = {"source": "noise-invariant-lmi", "K": "IT2 LMI gains at theta = 0",
+               "lmi_decay": cfg.lmi.decay, "lam": float(des["lam"]), "mu": float(des["mu"]),
+               "u_max": params.force_mag, "model_error": "robust over the parameter box"}
+        meta = _certificate_meta(res, how, float(res.c_cap), time.perf_counter() - t0)
+    return StageResult("certify_continuous", meta, _certificate_arrays(res, P, K))
+
+
+def _certify_plans(cfg: RunConfig, inp: StageInputs, lmi_arrays: dict, common: dict) -> StageResult:
+    """Discrete ±F backup plans (safety/plans.py): P reshaped for the sampled loop, then certified.
+
+    The model error is the robust worst case over the parameter box (the GP band is not used
+    by this certificate); the noise enters once per plan, at its start.
+    """
+    from shieldkit.safety.plans import PLAN_P, certify_backup_plans, select_plan_lyapunov
+
+    cc = cfg.certify
+    params = common["plant"]
+    forces = (-params.force_mag, params.force_mag)
+    P0, K = lmi_arrays["P_lqr"], lmi_arrays["K_lqr"]
+    if cfg.lyapunov.source == "plan-search":
+        with inp.report.step("P for the sampled two-action loop (seeded Nelder-Mead, pointwise)"):
+            P, rec = select_plan_lyapunov(P0, forces, params, common["param_box"], common["noise"],
+                                          seed=cfg.seed, maxiter=100 * cfg.lyapunov.search_budget)
+        how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
+    elif cfg.lyapunov.source == "plan-fixed":
+        P = np.array(PLAN_P)
+        how = {"source": "plan-fixed", "how": "safety.plans.PLAN_P: stored result of an offline Nelder-Mead "
+               "search over a Cholesky factor of P (pointwise one-step worst case under noise and mass)"}
+    else:
+        P, K, how = choose_lyapunov(cfg, lmi_arrays)
+    c_box = constraint_level(P, cartpole_state_bounds(params))
+    with inp.report.step(f"discrete backup plans ({int(np.prod(cc.plan_cells)):,} cells, horizon "
+                        f"{cc.plan_horizon}, levels {list(cc.plan_levels)} x c_box)"):
+        t0 = time.perf_counter()
+        res = certify_backup_plans(
+            P, cells=cc.plan_cells, forces=forces, plant=params, param_box=common["param_box"],
+            noise=common["noise"], horizon=cc.plan_horizon, level_fractions=cc.plan_levels,
+            backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, max_split=cc.plan_split,
+            progress=lambda e: inp.report.note(f"    {json.dumps(e, default=float)}"))
+    summ = res.summary()
+    meta = {
+        "kind": "plans", "lyapunov": how, "c_box": c_box, "c_n": res.c, "c_0": res.c,
+        "n_cells": int(res.grid.n_cells), "n_inside": res.n_needed, "n_failing": res.n_failed,
+        "worst_margin": None if not np.isfinite(res.worst_return_ratio) else float(res.worst_return_ratio - 1.0),
+        "lipschitz": {k: float(v) for k, v in res.region.items()},
+        "failures": [[list(map(float, s)), float(m)] for s, m in res.failures[:10]],
+        "time_s": time.perf_counter() - t0,
+        "plans": {k: v for k, v in summ.items() if k not in ("region",)},
+    }
+    arrays = {**res.to_arrays(), "K": np.atleast_2d(np.asarray(K, float))}
+    return StageResult("certify", meta, arrays)
+
+
+def _common_fields(cfg: RunConfig, lmi_meta: dict, gp_meta: dict, cert_meta: dict) -> dict:
+    params = plant_params(cfg)
+    return dict(
+        plant={"name": "cartpole", "parameters": params.as_dict()},
+        uncertainty={k: list(v) for k, v in param_box(cfg).items()},
+        ts_model={
+            "kind": "cartpole-sector",
+            "premise": "theta",
+            "theta_max": cfg.lmi.theta_max,
+            "rules": cfg.lmi.model_rules,
+            "tau": cfg.lmi.tau,
+            "lmi_certified": lmi_meta["lmi"]["certified"],
+            "model_residual": lmi_meta["lmi"]["model_residual"],
+        },
+        c_n=cert_meta["c_n"],
+        c_0=cert_meta["c_0"],
+        lipschitz=cert_meta["lipschitz"],
+        beta=gp_meta.get("beta"),
+        confidence=gp_meta.get("confidence"),
+        gp_hyperparameters=gp_meta,
+        solver={
+            "name": lmi_meta["lmi"]["solver"],
+            "status": lmi_meta["lmi"]["status"],
+            "recheck_margins": {
+                k: float(v)
+                for k, v in (lmi_meta["lmi"]["recheck"] or {}).items()
+                if isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)
+            },
+            "details": {"lmi": lmi_meta["lmi"], "lqr": lmi_meta["lqr"]},
+        },
+        certificate={k: v for k, v in cert_meta.items() if k != "lyapunov"},
+    )
+
+
+def _empty_message(kind: str, meta: dict) -> str:
+    return (
+        f"the {kind} certificate is empty (c_n = 0): {meta['n_failing']:,} needed cells fail, "
+        f"worst margin {meta['worst_margin']}. Try a finer grid (certify.cells), more "
+        "refinement (certify.refine), a smaller uncertainty or noise, or lyapunov.source = 'search'."
+    )
+
+
+def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
+    """Write ``<out>/discrete`` and ``<out>/continuous``: one artifact per non-empty certificate."""
+    from shieldkit.safety.artifact import write_artifact
+
+    out = inp.out
+    lmi_meta = inp.get("lmi").meta
+    gp = inp.get("gp") if cfg.certify.discrete_backup == "table" else StageResult("gp", {}, {})
+    gp_meta, gp_arrays = gp.meta, gp.arrays
+    params = plant_params(cfg)
+    fm = params.force_mag
+    noise = np.asarray(cfg.uncertainty.noise, float)
+    written: dict[str, Path] = {}
+    refused: dict[str, str] = {}
+
+    cert = inp.get("certify")
+    cert_meta, cert_arrays = cert.meta, cert.arrays
+    if cert_meta["c_n"] > 0 and cert_meta.get("kind") == "plans":
+        # the plan certificate covers the model error by the parameter-box worst case: no GP arrays
+        arrays = {"noise_bound": noise, **cert_arrays}
+        fields = _common_fields(cfg, lmi_meta, {}, cert_meta)
+        fields.update(
+            backup={"kind": "plan-table", "gain": "K", "table": "cell_backup",
+                    "plan_horizon": int(cert_arrays["cell_plan"].shape[1]),
+                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+            action_space={"kind": "discrete", "n": 2},
+        )
+        written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
+    elif cert_meta["c_n"] > 0:
+        arrays = {"noise_bound": noise, **cert_arrays, **gp_arrays}
+        fields = _common_fields(cfg, lmi_meta, gp_meta, cert_meta)
+        fields.update(
+            backup={"kind": "table", "gain": "K", "table": "cell_backup",
+                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+            action_space={"kind": "discrete", "n": 2},
+        )
+        written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
+    else:
+        refused["discrete"] = _empty_message("discrete (+/-10 N table backup)", cert_meta)
+
+    if cfg.certify.continuous and "skipped" not in inp.get("certify_continuous").meta:
+        cc = inp.get("certify_continuous")
+        cmeta, carrays = cc.meta, cc.arrays
+        if cmeta["c_n"] > 0:
+            # this certificate covers the model error by the robust parameter-box worst case,
+            # so the GP band is not part of its contract
+            arrays = {"noise_bound": noise, **carrays}
+            fields = _common_fields(cfg, lmi_meta, {}, cmeta)
+            fields.update(
+                backup={"kind": "lqr", "gain": "K", "design": {
+                    **cmeta["lyapunov"], "law": "u = clip(K x, -u_max, u_max), K = IT2 gains at theta = 0"}},
+                action_space={"kind": "continuous", "low": [-fm], "high": [fm]},
+            )
+            written["continuous"] = write_artifact(out / "continuous", arrays, **fields)
+        else:
+            refused["continuous"] = _empty_message("continuous (saturated linear law)", cmeta)
+    for kind, msg in refused.items():
+        inp.report.note(f"[yellow]no {kind} artifact:[/] {msg}")
+    if not written:
+        raise CertificationError("no artifact written: " + " ".join(refused.values()))
+    return StageResult("artifact", {"written": {k: str(v) for k, v in written.items()}, "refused": refused}, {})

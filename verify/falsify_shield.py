@@ -1,0 +1,165 @@
+r"""Falsification of the shield users run: the true plant driven through ``ShieldFilter.filter_batch``.
+
+No copy of the shield's logic lives here: every action executed on the simulated plant is the
+one :meth:`~shieldkit.safety.shield.ShieldFilter.filter_batch` returns for the *measured*
+states, with its own plan state (rows reset through ``reset=``).  The falsifier only samples
+starts, parameters, noise and proposals, steps the plant and counts.
+
+Setting (the certificate's assumptions): starts uniform in V(c_n) (or given), true parameters
+drawn per start uniformly from the artifact's uncertainty box (or a given box, e.g. one
+outside it), sensor noise in ±δ every step (``noise_mode``: "uniform" or "vertex", a random
+corner of the δ box).
+
+Agents (the proposer at every step): "random" (uniform actions / forces), "adversarial" (the
+action whose nominal next V at the measurement is largest; continuous: the larger of ±u_max),
+"backup" (the artifact's backup action at the measurement), "none" (a malformed proposal:
+the shield decides alone).
+
+Counted: terminations (Gymnasium's test on the true state); *decisions* (steps whose reason is
+not ``backup_plan``) with the true state outside V(c_n); decisions the shield made outside
+the certificate (``outside_certificate``/``nan_observation``: the measured state was outside
+— for a sound certificate and starts inside it, never); max V/c_n at decisions and at any step
+(mid-plan excursions are allowed, inside the constraints).  Sound ⇔ all counts are 0.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from shieldkit.safety.artifact import Artifact
+from shieldkit.safety.shield import REASON_CODE, REASONS, ShieldFilter
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import CartPoleParams, is_terminal, step
+from shieldkit.synthesis.validate import PARAM_NAMES, param_intervals
+
+AGENTS = ("random", "adversarial", "backup", "none")
+
+
+@dataclass(frozen=True)
+class ShieldFalsificationReport:
+    n_starts: int
+    horizon: int
+    agent: str
+    noise_mode: str
+    n_terminated: int
+    n_decision_exits: int  # decisions with the true state outside V(c_n)
+    n_outside_decisions: int  # decisions flagged outside_certificate / nan_observation
+    max_v_ratio_decisions: float
+    max_v_ratio_any: float
+    intervention_rate: float
+    plan_steps_fraction: float
+    reasons: dict  # reason -> count over all live steps
+    seconds: float
+
+    @property
+    def sound(self) -> bool:
+        return self.n_terminated == 0 and self.n_decision_exits == 0 and self.n_outside_decisions == 0
+
+    def summary(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)} | {"sound": self.sound}
+
+
+def plant_params(art: Artifact) -> CartPoleParams:
+    """The artifact's nominal plant constants as :class:`CartPoleParams`."""
+    prm = art.manifest.plant.parameters
+    return CartPoleParams(**{f.name: float(prm[f.name]) for f in fields(CartPoleParams) if f.name in prm})
+
+
+def sample_ellipsoid(P, c, n, rng):
+    """Uniform samples in {xᵀPx <= c}: uniform in the unit ball mapped by sqrt(c) P^{-1/2}."""
+    d = P.shape[0]
+    u = rng.normal(size=(n, d))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u *= rng.random((n, 1)) ** (1.0 / d)
+    L = np.linalg.cholesky(P)  # P = L Lᵀ, x = sqrt(c) L^{-T} u has xᵀPx = c |u|²
+    return np.sqrt(c) * np.linalg.solve(L.T, u.T).T
+
+
+def sample_params(params: CartPoleParams, param_box, n: int, rng) -> dict:
+    """Per-start true parameters, uniform in the box: {name: (n,) array} over PARAM_NAMES."""
+    pint = param_intervals(params, param_box)
+    return {name: rng.uniform(lo, hi, n) for name, (lo, hi) in zip(PARAM_NAMES, pint, strict=True)}
+
+
+def _proposals(agent, art, M, params, rng):
+    n = M.shape[0]
+    P = art.P
+    if art.discrete:
+        if agent == "random":
+            return rng.integers(0, art.n_actions, n)
+        if agent == "adversarial":
+            vn = np.stack([np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, f, params) for f in art.forces)], 1)
+            return vn.argmax(axis=1)
+        if agent == "backup":
+            return art.backup_action(M).action
+        return np.full(n, -1)
+    lo, hi = float(art.low[0]), float(art.high[0])
+    if agent == "random":
+        return rng.uniform(lo, hi, (n, 1))
+    if agent == "adversarial":
+        v = [np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, u, params) for u in (lo, hi))]
+        return np.where(v[0] >= v[1], lo, hi)[:, None]
+    if agent == "backup":
+        return art.backup_action(M).action
+    return np.full((n, 1), np.nan)
+
+
+def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000, horizon: int = 500,
+                   seed: int = 0, param_box: dict | None = None, noise_mode: str = "uniform",
+                   starts: np.ndarray | None = None, mode: str = "invariance") -> ShieldFalsificationReport:
+    """Run the real shield on the true plant (module docstring); ``param_box`` defaults to the manifest's."""
+    if not isinstance(art, Artifact):
+        raise ConfigError(f"falsify_shield: expected an Artifact (read_artifact), got {type(art).__name__}")
+    if agent not in AGENTS:
+        raise ConfigError(f"agent: expected one of {AGENTS}, got {agent!r}")
+    if noise_mode not in ("uniform", "vertex"):
+        raise ConfigError(f"noise_mode: expected 'uniform' or 'vertex', got {noise_mode!r}")
+    if not art.c_n > 0:
+        raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    shield = ShieldFilter(art, mode=mode)
+    params = plant_params(art)
+    P, c, noise = art.P, art.c_n, art.noise_bound
+    box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()} if param_box is None else param_box
+    X = sample_ellipsoid(P, c, n_starts, rng) if starts is None else np.array(starts, float)
+    n = X.shape[0]
+    pv = sample_params(params, box, n, rng)
+    kw = dict(masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
+    alive = np.ones(n, bool)
+    counts = np.zeros(len(REASONS), np.int64)
+    n_term = n_exit = n_out = n_int = n_total = 0
+    vmax_dec = vmax_any = 0.0
+    code_plan, outside = REASON_CODE["backup_plan"], (REASON_CODE["outside_certificate"], REASON_CODE["nan_observation"])
+    for _ in range(horizon):
+        if not alive.any():
+            break
+        v = np.einsum("ni,ij,nj->n", X, P, X) / c
+        nz = rng.uniform(-1, 1, X.shape) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], X.shape)
+        M = X + nz * noise
+        ex, rec = shield.filter_batch(M, _proposals(agent, art, M, params, rng))
+        code = rec["reason_code"]
+        dec = alive & (code != code_plan)
+        vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
+        vmax_dec = max(vmax_dec, float(v[dec].max(initial=0.0)))
+        n_exit += int((v[dec] > 1.0).sum())
+        n_out += int(np.isin(code[dec], outside).sum())
+        counts += np.bincount(code[alive], minlength=len(REASONS))
+        n_int += int(rec["intervened"][alive].sum())
+        n_total += int(alive.sum())
+        force = (art.forces[ex] if art.discrete else ex[:, 0]) * pv["force_gain"]
+        Xn = step(X, force, params, **kw)
+        X = np.where(alive[:, None], Xn, X)  # a terminated row stays where it ended
+        term = alive & is_terminal(X, params)
+        n_term += int(term.sum())
+        alive &= ~term
+    return ShieldFalsificationReport(
+        n_starts=n, horizon=horizon, agent=agent, noise_mode=noise_mode, n_terminated=n_term,
+        n_decision_exits=n_exit, n_outside_decisions=n_out, max_v_ratio_decisions=vmax_dec,
+        max_v_ratio_any=vmax_any, intervention_rate=n_int / max(n_total, 1),
+        plan_steps_fraction=float(counts[code_plan]) / max(n_total, 1),
+        reasons={r: int(k) for r, k in zip(REASONS, counts, strict=True) if k},
+        seconds=time.perf_counter() - t0)
