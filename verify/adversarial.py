@@ -17,29 +17,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import differential_evolution
 
 from shieldkit.safety.shield import ShieldFilter
 from shieldkit.verify.robustness import simulate
-
-
-@dataclass(frozen=True)
-class WorstCase:
-    target: str  # "unshielded" | "shielded"
-    score: float
-    terminated: bool
-    length: int
-    max_v_ratio: float
-    start: list[float]
-    masspole: float
-    noise_segments: list[list[float]]  # (n_segments, 4) noise values (absolute)
-    segment: int  # steps per noise segment
-    length_m: float  # pole half-length (nominal: not searched)
-    evaluations: int
-    seconds: float
+from shieldkit.verify.schema import WorstCaseModel as WorstCase
 
 
 def _decode(z, art, n_seg):
@@ -86,7 +70,7 @@ def falsify_policy(policy, art, *, shielded: bool, seed: int = 0, horizon: int =
 
     differential_evolution(score_pop, [(-1.0, 1.0)] * D, vectorized=True, updating="deferred",
                            popsize=popsize, maxiter=maxiter, seed=seed, polish=False, tol=0.0)
-    return WorstCase("shielded" if shielded else "unshielded", best["score"], best["terminated"],
-                     best["length"], best["vmax"], best["start"], best["mp"], best["noise"], segment, length,
-                     count[0],
-                     time.perf_counter() - t0)
+    return WorstCase(target="shielded" if shielded else "unshielded", score=best["score"],
+                     terminated=best["terminated"], length=best["length"], max_v_ratio=best["vmax"],
+                     start=best["start"], masspole=best["mp"], noise_segments=best["noise"], segment=segment,
+                     length_m=length, evaluations=count[0], seconds=time.perf_counter() - t0)

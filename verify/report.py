@@ -37,11 +37,9 @@ from shieldkit.verify.schema import (
     CertificateInfo,
     CheckSummary,
     PolicyInfo,
-    RobustRow,
     Timing,
     VerifyConfig,
     VerifySummary,
-    WorstCaseModel,
 )
 
 QUICK = {"depth": 1, "inflate_noise_check": False, "episodes": 20, "falsify_popsize": 5, "falsify_maxiter": 3,
@@ -163,8 +161,7 @@ def verify_policy(artifact, policy, out, quick: bool = False, progress: bool = T
                               layers=[list(w.shape) for w in pol.chain.weights] if pol.chain else [],
                               activation=pol.chain.activation if pol.chain else "none"),
             check=_check_summary(check, art), check_inflated=_check_summary(check_inf, art) if check_inf else None,
-            robustness=[RobustRow(**r.as_dict()) for r in rob],
-            falsification=[WorstCaseModel(**w.__dict__) for w in worst],
+            robustness=rob, falsification=worst,
             attribution=None if attr is None else AttributionModel(
                 names=list(attr.names), phi=attr.phi.tolist(), raw=attr.raw.tolist(), n_states=len(attr.states)),
             timing=Timing(**t))

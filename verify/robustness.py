@@ -13,13 +13,14 @@ Clopper–Pearson) 95 % from ``scipy.stats.binomtest``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import binomtest
 
 from shieldkit.safety.shield import ShieldFilter
 from shieldkit.synthesis.plant import NOMINAL, action_to_force, is_terminal, step
+from shieldkit.verify.schema import RobustRow
 
 
 @dataclass(frozen=True)
@@ -77,27 +78,6 @@ def simulate(policy, art, starts: np.ndarray, masspole: np.ndarray, length: np.n
     return Episodes(length_, ~alive, lim, vmax, inter)
 
 
-@dataclass(frozen=True)
-class RobustnessRow:
-    kind: str  # "noise" (value = multiple of δ) | "masspole" (kg) | "length" (m, half-length)
-    value: float
-    in_box: bool  # inside what the certificate was built for
-    shielded: bool
-    n: int
-    successes: int
-    terminations: int
-    success_rate: float
-    wilson_lo: float
-    wilson_hi: float
-    cp_lo: float
-    cp_hi: float
-    mean_length: float
-    intervention_rate: float
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
 def proportion_ci(k: int, n: int) -> tuple[float, float, float, float]:
     """(Wilson lo, hi, Clopper–Pearson lo, hi), 95 %."""
     r = binomtest(int(k), int(n))
@@ -123,7 +103,7 @@ def settings(art, noise_levels=(0.0, 0.5, 1.0, 2.0, 3.0), masspoles=None, length
 
 def robustness_sweep(policy, art, *, n_episodes: int = 100, seed: int = 0, horizon: int = 500,
                      noise_levels=(0.0, 0.5, 1.0, 2.0, 3.0), masspoles=None, lengths=None,
-                     progress: Callable[[str], None] | None = None) -> list[RobustnessRow]:
+                     progress: Callable[[str], None] | None = None) -> list[RobustRow]:
     """Every sweep point × {unshielded, shielded} in two batched runs (one per shield setting)."""
     pts = settings(art, noise_levels, masspoles, lengths)
     n = n_episodes
@@ -146,9 +126,11 @@ def robustness_sweep(policy, art, *, n_episodes: int = 100, seed: int = 0, horiz
             sl = slice(i * n, (i + 1) * n)
             succ = int(np.sum(ep.length[sl] >= horizon))
             term = int(np.sum(ep.terminated[sl]))
-            out.append(RobustnessRow(kind, float(value), bool(in_box), shielded, n, succ, term, succ / n,
-                                     *proportion_ci(succ, n), float(ep.length[sl].mean()),
-                                     float(ep.interventions[sl].sum() / max(1, ep.length[sl].sum()))))
+            wl, wh, cl, ch = proportion_ci(succ, n)
+            out.append(RobustRow(kind=kind, value=float(value), in_box=bool(in_box), shielded=shielded, n=n,
+                                 successes=succ, terminations=term, success_rate=succ / n, wilson_lo=wl,
+                                 wilson_hi=wh, cp_lo=cl, cp_hi=ch, mean_length=float(ep.length[sl].mean()),
+                                 intervention_rate=float(ep.interventions[sl].sum() / max(1, ep.length[sl].sum()))))
         if progress is not None:
             progress("shielded" if shielded else "unshielded")
     return out

@@ -92,6 +92,8 @@ class CheckSummary(_M):
 
 
 class RobustRow(_M):
+    """One sweep point × shield setting of the Monte Carlo (verify.robustness)."""
+
     kind: str
     value: float
     in_box: bool
@@ -109,6 +111,8 @@ class RobustRow(_M):
 
 
 class WorstCaseModel(_M):
+    """The worst case an adversarial search found (verify.adversarial); score > 1 = counterexample."""
+
     target: str
     score: float
     terminated: bool
