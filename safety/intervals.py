@@ -129,7 +129,7 @@ class Interval:
 
     # -- arithmetic
     def _other(self, o):
-        if isinstance(o, Jet | _Err):
+        if isinstance(o, _Ops):
             return None
         return Interval.of(o)
 
@@ -220,15 +220,41 @@ class Interval:
         return self._trig(np.cos, 0.0, np.pi)
 
 
+class _Ops:
+    """Reflected and derived operators of the lifted number types (Jet, _Err)."""
+
+    __slots__ = ()
+    __array_ufunc__ = None
+
+    def __radd__(self, o):
+        return self + o
+
+    def __sub__(self, o):
+        return self + (-self._lift(o))
+
+    def __rsub__(self, o):
+        return self._lift(o) - self
+
+    def __rmul__(self, o):
+        return self * o
+
+    def __rtruediv__(self, o):
+        return self._lift(o) / self
+
+    def __pow__(self, k):
+        if k != 2:
+            raise ConfigError(f"{type(self).__name__}: only x**2 is supported")
+        return self.sqr()
+
+
 def _outer(a: Interval, b: Interval) -> Interval:
     return a[..., :, None] * b[..., None, :]
 
 
-class Jet:
+class Jet(_Ops):
     """Interval-valued Taylor coefficients: value (…), grad (…, n), hess (…, n, n) or None."""
 
     __slots__ = ("v", "g", "h")
-    __array_ufunc__ = None
 
     def __init__(self, v: Interval, g: Interval, h: Interval | None):
         self.v, self.g, self.h = v, g, h
@@ -256,14 +282,6 @@ class Jet:
         o = self._lift(o)
         return Jet(self.v + o.v, self.g + o.g, None if self.h is None else self.h + o.h)
 
-    __radd__ = __add__
-
-    def __sub__(self, o):
-        return self + (-self._lift(o))
-
-    def __rsub__(self, o):
-        return self._lift(o) - self
-
     def __mul__(self, o):
         o = self._lift(o)
         v = self.v * o.v
@@ -274,8 +292,6 @@ class Jet:
                  + _outer(self.g, o.g) + _outer(o.g, self.g))
         return Jet(v, g, h)
 
-    __rmul__ = __mul__
-
     def __truediv__(self, o):
         o = self._lift(o)
         w = self.v / o.v
@@ -284,14 +300,6 @@ class Jet:
         if self.h is not None:  # from u = w v: w'' = (u'' − w v'' − w'⊗v' − v'⊗w') / v
             h = (self.h - w[..., None, None] * o.h - _outer(g, o.g) - _outer(o.g, g)) / o.v[..., None, None]
         return Jet(w, g, h)
-
-    def __rtruediv__(self, o):
-        return self._lift(o) / self
-
-    def __pow__(self, k):
-        if k != 2:
-            raise ConfigError("Jet: only x**2 is supported")
-        return self.sqr()
 
     def sqr(self) -> Jet:
         g = 2.0 * (self.v[..., None] * self.g)
@@ -311,11 +319,10 @@ class Jet:
         return self._chain(c, -s, -c)
 
 
-class _Err:
+class _Err(_Ops):
     """Exact value V and float deviation E (both Interval): the IEEE result lies in V + E."""
 
     __slots__ = ("V", "E")
-    __array_ufunc__ = None
 
     def __init__(self, V, E):
         self.V, self.E = V, E
@@ -336,20 +343,10 @@ class _Err:
         o = self._lift(o)
         return self._rounded(self.V + o.V, self.E + o.E)
 
-    __radd__ = __add__
-
-    def __sub__(self, o):
-        return self + (-self._lift(o))
-
-    def __rsub__(self, o):
-        return self._lift(o) - self
-
     def __mul__(self, o):
         o = self._lift(o)
         E = self.V * o.E + o.V * self.E + self.E * o.E
         return self._rounded(self.V * o.V, E, _ETA)
-
-    __rmul__ = __mul__
 
     def __truediv__(self, o):
         o = self._lift(o)
@@ -357,12 +354,7 @@ class _Err:
         E = (self.E * o.V - self.V * o.E) / (o.V * (o.V + o.E))
         return self._rounded(self.V / o.V, E, _ETA)
 
-    def __rtruediv__(self, o):
-        return self._lift(o) / self
-
-    def __pow__(self, k):
-        if k != 2:
-            raise ConfigError("_Err: only x**2 is supported")
+    def sqr(self):
         return self * self  # numpy squares by one multiplication, same rounding
 
     def _libm(self, fn, dfn_mag):

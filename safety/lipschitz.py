@@ -52,50 +52,35 @@ PARAM_NAMES = ("masspole", "length", "masscart", "force_gain")
 VARIABLE_ENTRIES = ((1, 2), (1, 3), (3, 2), (3, 3))
 
 
-@lru_cache(maxsize=8)
-def _entry_function(tau: float, gravity: float) -> ca.Function:
-    """casadi ``v -> (E, dE/dv)`` with v = (theta, theta_dot, u, masspole, length, masscart, gain).
-
-    E = [4 variable entries of J - I, d f1/d p (4), d f3/d p (4), d f1/du, d f3/du] (14,).
-    """
+def _symbolic_entries(tau: float, gravity: float):
+    """casadi symbol v = (theta, theta_dot, u, masspole, length, masscart, gain) and E(v) (14,)."""
     v = ca.SX.sym("v", 7)
     th, thd, u, mp, ln, mc, gain = (v[i] for i in range(7))
     xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln, lib=ca)
-    f1 = tau * xacc  # row 1 of f - x, minus the x_dot part (constant Jacobian)
-    f3 = tau * thacc
-    e = ca.vertcat(
-        ca.jacobian(f1, th),
-        ca.jacobian(f1, thd),
-        ca.jacobian(f3, th),
-        ca.jacobian(f3, thd),
-        ca.jacobian(f1, v[3:7]).T,
-        ca.jacobian(f3, v[3:7]).T,
-        ca.jacobian(f1, u),
-        ca.jacobian(f3, u),
-    )
+    f1, f3 = tau * xacc, tau * thacc  # rows 1 and 3 of f - x, minus the constant x_dot / theta_dot parts
+    e = ca.vertcat(ca.jacobian(f1, th), ca.jacobian(f1, thd), ca.jacobian(f3, th), ca.jacobian(f3, thd),
+                   ca.jacobian(f1, v[3:7]).T, ca.jacobian(f3, v[3:7]).T, ca.jacobian(f1, u), ca.jacobian(f3, u))
+    return v, e
+
+
+@lru_cache(maxsize=8)
+def _entry_function(tau: float, gravity: float) -> ca.Function:
+    """casadi ``v -> (E, dE/dv)`` (point values; the tests' reference for the enclosures)."""
+    v, e = _symbolic_entries(tau, gravity)
     return ca.Function("E", [v], [e, ca.jacobian(e, v)])
 
 
 @lru_cache(maxsize=8)
 def _jac_function(tau: float, gravity: float) -> ca.Function:
     """casadi ``v -> the 4 variable entries of J - I`` (no derivatives; the hot path)."""
-    v = ca.SX.sym("v", 7)
-    th, thd, u, mp, ln, mc, gain = (v[i] for i in range(7))
-    xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln, lib=ca)
-    f1, f3 = tau * xacc, tau * thacc
-    e = ca.vertcat(ca.jacobian(f1, th), ca.jacobian(f1, thd), ca.jacobian(f3, th), ca.jacobian(f3, thd))
-    return ca.Function("J4", [v], [e])
+    v, e = _symbolic_entries(tau, gravity)
+    return ca.Function("J4", [v], [e[:4]])
 
 
 @lru_cache(maxsize=8)
 def _point_function(tau: float, gravity: float) -> ca.Function:
     """casadi ``v -> E (14,)`` at a point (no derivatives of E; the plan certificate's hot path)."""
-    v = ca.SX.sym("v", 7)
-    th, thd, u, mp, ln, mc, gain = (v[i] for i in range(7))
-    xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln, lib=ca)
-    f1, f3 = tau * xacc, tau * thacc
-    e = ca.vertcat(ca.jacobian(f1, th), ca.jacobian(f1, thd), ca.jacobian(f3, th), ca.jacobian(f3, thd),
-                   ca.jacobian(f1, v[3:7]).T, ca.jacobian(f3, v[3:7]).T, ca.jacobian(f1, u), ca.jacobian(f3, u))
+    v, e = _symbolic_entries(tau, gravity)
     return ca.Function("E14", [v], [e])
 
 
