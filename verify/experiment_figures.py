@@ -29,6 +29,11 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _legend(ax, **kw) -> None:
+    if ax.get_legend_handles_labels()[0]:  # an empty legend only warns
+        ax.legend(**kw)
+
+
 def _stack(series: list[np.ndarray]) -> np.ndarray:
     n = max((len(s) for s in series), default=0)
     out = np.full((len(series), n), np.nan)
@@ -76,7 +81,7 @@ def curves(data, table: str, column: str, path: Path, title: str, ylabel: str,
     if log:
         ax.set_yscale("log")
     ax.set(xlabel="training episode", ylabel=ylabel, title=title)
-    ax.legend(fontsize=7, ncol=2)
+    _legend(ax, fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -93,7 +98,7 @@ def success_curves(data, table: str, path: Path, title: str) -> Path:
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.set_ylim(-0.05, 1.05)
-    a2.legend(fontsize=7, ncol=2)
+    _legend(a2, fontsize=7, ncol=2)
     fig.suptitle(title)
     return _save(fig, path)
 
@@ -108,7 +113,7 @@ def action_sources(runs, path: Path, title: str) -> Path:
         x = np.arange(1, len(shares[0]) + 1)
         ax.stackplot(x, np.nan_to_num(np.array(shares)), labels=SOURCES, alpha=0.85)
     ax.set(xlabel="training episode", ylabel="share of steps", title=title, ylim=(0, 1))
-    ax.legend(fontsize=7, loc="lower right")
+    _legend(ax, fontsize=7, loc="lower right")
     return _save(fig, path)
 
 
@@ -123,7 +128,7 @@ def schedules(data, path: Path) -> Path:
             band(ax, [r.col("alpha") for r in runs], f"α {lab}")
     ax.set(xlabel="training episode", ylabel="probability", title="exploration ε and teacher share α",
            ylim=(0, 1.05))
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -135,7 +140,7 @@ def overestimation(data, path: Path) -> Path:
     for lab in ("dqn", "dueling-ddqn", "hybrid-d3qn"):
         band(a1, [r.col("q_mean") for r in data.group("table4", lab)], lab)
     a1.set(xlabel="training episode", ylabel="mean Q (replay batches)", title="Q estimates during training")
-    a1.legend(fontsize=7)
+    _legend(a1, fontsize=7)
     a1.grid(alpha=0.3)
     labs, q, g = [], [], []
     for lab in data.labels("table4"):
@@ -151,7 +156,7 @@ def overestimation(data, path: Path) -> Path:
            label="measured discounted return")
     a2.set_xticks(x, labs, rotation=30, fontsize=7)
     a2.set(title="final greedy policy: estimate vs measured", ylabel="shaped return (γ = 0.99)")
-    a2.legend(fontsize=7)
+    _legend(a2, fontsize=7)
     return _save(fig, path)
 
 
@@ -205,7 +210,7 @@ def intervention_rate(data, path: Path) -> Path:
         band(ax, [100 * r.col("intervention_rate") for r in data.group(table, lab)], lab)
     ax.set(xlabel="training episode", ylabel="shield interventions (% of steps)",
            title="shield intervention rate over training")
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 

@@ -84,6 +84,7 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None) -> list
                  "verdict": "not reproduced"})
     perfect = shaping_check()
     hy = t4.get("hybrid-d3qn")
+    hy = hy if hy is not None and hy["n"] > 0 else None
     got = "" if hy is None or not math.isfinite(hy["max_return"][0]) else \
         f"; our hybrid's max episode reward {hy['max_return'][0]:.0f}"
     rows.append({"claim": "shaped episode rewards", "paper": "650–700 for a stable 500-step episode",
@@ -91,7 +92,7 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None) -> list
                  "verdict": "not reproduced (Eq. 14 cannot give 650–700 over 500 steps)"})
     for m in ("ppo", "qrdqn"):
         n = t4.get(m)
-        if n is None:
+        if n is None or n["n"] == 0:  # not run (or not finished) in this experiment
             continue
         sc = n["greedy_success"][0]
         ok = n["n_converged"] > 0 or sc > 0
