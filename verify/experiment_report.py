@@ -316,6 +316,10 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
     doc.h(2, "Certificate")
     doc.ul(cert_items)
     doc.h(2, "LMI feasibility against τ")
+    doc.p("Sub-FOU LMIs of the default design (θ_max = 0.2, pole mass 0.08–0.12 kg, |u| <= 10 N), every "
+          "solution re-checked in numpy. Refining the partition can only enlarge the feasible set "
+          "(synthesis/lmi.py), so a τ whose largest certified decay falls below a smaller τ's marks a "
+          "solver failure at that decay (Clarabel often ends 'optimal_inaccurate' here), not a property of τ.")
     doc.table(["τ", "re-check certified", "log det X", "largest certified decay (1/s)", "s"],
               [[s["tau"], s["certified"], "n/a" if s["logdet_X"] is None else f"{s['logdet_X']:.4f}",
                 "n/a" if s["max_decay"] is None else f"{s['max_decay']:.3f}", f"{s['seconds']:.1f}"] for s in sweep])
