@@ -311,7 +311,8 @@ def _certify_plans(cfg: RunConfig, inp: StageInputs, lmi_arrays: dict, common: d
     The model error is the robust worst case over the parameter box (the GP band is not used
     by this certificate); the noise enters once per plan, at its start.
     """
-    from shieldkit.safety.plans import PLAN_P, certify_backup_plans, select_plan_lyapunov
+    from shieldkit.safety.plans import certify_backup_plans
+    from shieldkit.synthesis.plan_lyapunov import PLAN_P, select_plan_lyapunov
 
     cc = cfg.certify
     params = common["plant"]
@@ -324,7 +325,7 @@ def _certify_plans(cfg: RunConfig, inp: StageInputs, lmi_arrays: dict, common: d
         how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
     elif cfg.lyapunov.source == "plan-fixed":
         P = np.array(PLAN_P)
-        how = {"source": "plan-fixed", "how": "safety.plans.PLAN_P: stored result of an offline Nelder-Mead "
+        how = {"source": "plan-fixed", "how": "synthesis.plan_lyapunov.PLAN_P: stored result of an offline Nelder-Mead "
                "search over a Cholesky factor of P (pointwise one-step worst case under noise and mass)"}
     else:
         P, K, how = choose_lyapunov(cfg, lmi_arrays)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from shieldkit.safety.plans import certify_backup_plans, select_plan_lyapunov, sequences
+from shieldkit.safety.plans import certify_backup_plans, sequences
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.lqr import SAMPLED_LOOP_Q, SAMPLED_LOOP_R, lqr_design
+from shieldkit.synthesis.plan_lyapunov import select_plan_lyapunov
 from shieldkit.synthesis.plant import NOMINAL, is_terminal, linearize_upright, step
 from shieldkit.verify.falsify import sample_ellipsoid
 

@@ -12,6 +12,7 @@ config and ``inspect`` from a directory without ``configs/``.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -44,8 +45,15 @@ def _run(args, cwd, timeout=120):
 @pytest.fixture(scope="module")
 def wheel_env(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wheel")
+    # build from a clean copy of the sources: setuptools' in-tree build/ would carry stale modules
+    src = tmp / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, src / name)
+    for pkg in ("shieldkit", "synthesis", "safety", "agents", "verify"):
+        shutil.copytree(REPO / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-              str(tmp / "dist"), str(REPO)], cwd=tmp, timeout=180)
+              str(tmp / "dist"), str(src)], cwd=tmp, timeout=180)
     assert r.returncode == 0, r.stderr
     (whl,) = (tmp / "dist").glob("shieldkit-*.whl")
     env = tmp / "venv"
