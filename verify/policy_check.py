@@ -166,10 +166,10 @@ def action_sets(policy: VerifiedPolicy, art, cells, *, depth: int = 4, inflate_n
     for level in range(depth + 1):
         poss, attack = decide(yc, hh)
         wit = _witness(policy, Ti, yc, hh, rng, 2 if level == 0 else 1)
-        if not inflate_noise:  # attack points lie in the box: the policy's input set
-            for r in range(attack.shape[1]):
-                p = yc + np.clip(attack[:, r] - yc, -hh * 0.999, hh * 0.999)
-                wit |= np.eye(A, dtype=bool)[policy.act((p @ Ti.T).astype(np.float32))]
+        for r in range(attack.shape[1]):  # the vertex minimizing each pair's linear lower bound
+            # it lies in the input set (the box, or the δ-inflated zonotope); keep box points interior
+            p = attack[:, r] if inflate_noise else yc + np.clip(attack[:, r] - yc, -hh * 0.999, hh * 0.999)
+            wit |= np.eye(A, dtype=bool)[policy.act((p @ Ti.T).astype(np.float32))]
         np.logical_or.at(witnessed, owner, wit)
         undecided = (poss & ~witnessed[owner]).any(1)  # a cell with every possible action seen is exact
         last = level == depth or 2 * int(undecided.sum()) > max_boxes
@@ -193,7 +193,7 @@ def action_sets(policy: VerifiedPolicy, art, cells, *, depth: int = 4, inflate_n
 def invariant_level(art, possible_all: np.ndarray) -> tuple[float | None, str, np.ndarray]:
     """Largest c ≤ c_n kept invariant by a policy with per-cell possible actions (cells, A).
 
-    Returns (level or None, explanation, flat cells failing invariance of V(c_n)).
+    Returns (level or None, the reason in words, flat cells failing invariance of V(c_n)).
     """
     g = art.grid
     cb = art.cell_backup
@@ -221,8 +221,10 @@ def invariant_level(art, possible_all: np.ndarray) -> tuple[float | None, str, n
     needed_cn = dmin <= math.sqrt(art.c_n) + rho
     failing = np.flatnonzero(needed_cn & (worst > art.c_n))
     if not ok.any():
-        return None, how, failing
-    return float(cand[ok].max()), how, failing
+        return None, (f"none: the cells around the origin alone need c ≥ {pm[0]:.4g} (worst next-V of the "
+                      f"policy's possible actions, {how}), and at every c up to c_n some cell read within "
+                      "√c + ρ_δ has a larger bound or no certified action"), failing
+    return float(cand[ok].max()), f"largest level from {how}", failing
 
 
 def check_policy(policy: VerifiedPolicy, art, *, depth: int = 4, inflate_noise: bool = False,
@@ -238,9 +240,7 @@ def check_policy(policy: VerifiedPolicy, art, *, depth: int = 4, inflate_noise: 
     vol = ball_volume_share(art, cells)
     poss_all = np.zeros((art.grid.n_cells, art.n_actions), bool)
     poss_all[cells] = possible
-    level, how, failing = invariant_level(art, poss_all)
-    reason = (f"largest level from {how}" if level is not None
-              else f"none: a cell near the origin already fails ({how})")
+    level, reason, failing = invariant_level(art, poss_all)
     return PolicyCheck(
         cells=cells, possible=possible, witnessed=witnessed, admissible=adm, status=status, volume=vol,
         certified_share=float(vol[status == 0].sum()), flagged_share=float(vol[status == 1].sum()),
