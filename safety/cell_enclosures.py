@@ -66,7 +66,8 @@ def axis_index(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray):
     return il, ih, inside
 
 
-def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL):
+def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL,
+                     inflate=None, theta_offset: int | None = None):
     """Pole boxes and cart increments of open-loop plans from every (θ, θ̇) cell.
 
     The pole part (θ, θ̇) of the Euler step is autonomous given the forces, so its k-step
@@ -82,6 +83,8 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
     Args:
         plans: (P, K) int action indices, −1 padded (a plan of length L uses its first L).
         param_box: intervals for :func:`shieldkit.safety.intervals.param_dict`.
+        inflate: (4,) start-box inflation (measured cells: C ⊕ δ, clipped to the grid); None: 0.
+        theta_offset: o: the start θ interval is (C ⊕ δ) ∩ θ cell (k + o) (empty: never valid).
 
     Returns:
         dict of arrays over (nθ, nθ̇, P): ``pole_lo``/``pole_hi`` (…, 2) final (θ, θ̇) box,
@@ -97,7 +100,15 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
     length = (plans >= 0).sum(axis=1)
     tau = params.tau
     nt, nw = int(grid.shape[2]), int(grid.shape[3])
-    (tl, th), (wl, wh) = (start_intervals(grid, k, np.zeros(4)) for k in (2, 3))
+    infl = np.zeros(4) if inflate is None else np.asarray(inflate, float)
+    (tl, th), (wl, wh) = (start_intervals(grid, k, infl) for k in (2, 3))
+    if theta_offset is not None:  # the part of C ⊕ δ inside the true θ cell k + o
+        e = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
+        k = np.arange(grid.shape[2]) + theta_offset
+        kc = np.clip(k, 0, grid.shape[2] - 1)
+        lo_o, hi_o = np.maximum(tl, _down(e[kc])), np.minimum(th, _up(e[kc + 1]))
+        void = (k < 0) | (k >= grid.shape[2]) | (lo_o > hi_o)  # no such part: never valid
+        tl, th = np.where(void, tl, lo_o), np.where(void, th, hi_o)
     TL, WL = np.meshgrid(tl, wl, indexing="ij")
     TH, WH = np.meshgrid(th, wh, indexing="ij")
     m = nt * nw
@@ -130,6 +141,8 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
         out["pole_lo"][..., p, :] = lo[:, 2:].reshape(nt, nw, 2)
         out["pole_hi"][..., p, :] = hi[:, 2:].reshape(nt, nw, 2)
         out["theta_ok"][..., p] = ok.reshape(nt, nw)
+    if theta_offset is not None:
+        out["theta_ok"] &= ~void[:, None, None]
     out["length"] = length
     return out
 
@@ -189,13 +202,20 @@ def all_plans(n_actions: int, max_len: int) -> np.ndarray:
 
 
 def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_limit: float = 2.4,
-                              params: CartPoleParams = NOMINAL):
+                              params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None):
     """Successors of plans from every (ẋ, θ, θ̇) cell, with the cart position x kept exact.
 
     For :mod:`shieldkit.safety.cells_fibered`: the cart position never enters the dynamics, so a
     cell is a z-cell Z over (ẋ, θ, θ̇) and x is carried as a real number.  From x and any z ∈ Z,
     plan p ends in a z-cell of the index box [zlo, zhi] and at x + s with s ∈ [s_lo, s_hi], and
     every intermediate cart position lies in [−x_limit, x_limit] if x ∈ [c_lo, c_hi].
+
+    ``theta_offset``: only the part of that start set in the true θ cell k + o (the shield's
+    measured cell k, a true state in cell k + o; see :func:`pole_plan_tables`).
+
+    ``inflate`` (3,): the start set of each z-cell is the cell ⊕ inflate (clipped to the grid):
+    with the measurement bound δ (plus float32 rounding) these are the successors of every true
+    state that can be *measured* in the cell.
 
     Returns:
         dict of arrays over (z cells, P): ``zlo``/``zhi`` (…, 3) int16, ``valid`` (pole within
@@ -204,12 +224,13 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     if zgrid.dim != 3:
         raise ConfigError(f"fiber grid: need a 3-d (x_dot, theta, theta_dot) grid, got {zgrid.dim}")
     g4 = Grid(np.r_[-x_limit, zgrid.lo], np.r_[x_limit, zgrid.hi], np.r_[1, zgrid.shape])
-    t = pole_plan_tables(g4, plans, forces, param_box, params)
+    infl = np.zeros(4) if inflate is None else np.r_[0.0, np.asarray(inflate, float)]
+    t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset)
     tau = params.tau
     L = t["length"]
     P = L.size
     nv, nt, nw = (int(s) for s in zgrid.shape)
-    vl, vh = start_intervals(g4, 1, np.zeros(4))
+    vl, vh = start_intervals(g4, 1, infl)
     shape = (nv, nt, nw, P)
     out = {k: np.empty(shape + (3,), np.int16) for k in ("zlo", "zhi")}
     for k in ("s_lo", "s_hi", "c_lo", "c_hi"):

@@ -97,19 +97,44 @@ class FiberSet:
             (float(p), float(q)) for p, q in zip(lo, hi, strict=True)]
 
 
-def _box_extreme(values: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, fn, reach) -> np.ndarray:
-    """fn (np.maximum / np.minimum) of ``values`` (Z,) over inclusive index boxes (N, 3)."""
-    v = values.reshape(shape)
-    out = None
-    for off in itertools.product(*[range(r) for r in reach]):
-        idx = np.minimum(lo + np.asarray(off), hi)  # clamping repeats a cell: harmless for max/min
-        g = v[idx[:, 0], idx[:, 1], idx[:, 2]]
-        out = g if out is None else fn(out, g)
+def _shifted(v: np.ndarray, axis: int, e: int, fill: float) -> np.ndarray:
+    """v moved by −e along ``axis`` (out[i] = v[i + e]), padded with ``fill``."""
+    out = np.full_like(v, fill)
+    src = [slice(None)] * v.ndim
+    dst = [slice(None)] * v.ndim
+    src[axis], dst[axis] = slice(e, None), slice(0, v.shape[axis] - e)
+    out[tuple(dst)] = v[tuple(src)]
     return out
 
 
+def window_extremes(values: np.ndarray, shape, reach, fn, fill: float) -> np.ndarray:
+    """W (r0·r1·r2, Z): W[(e0−1, e1−1, e2−1), cell] = fn of ``values`` over the box of extents
+    (e0, e1, e2) anchored at the cell (lower corner).  Built axis by axis, one ``fn`` pass per
+    extent, so a box query is one gather (the boxes of the successors are small)."""
+    layers = [values.reshape(shape)]
+    for axis, r in enumerate(reach):
+        nxt = []
+        for base in layers:
+            acc = base
+            nxt.append(acc)
+            for e in range(1, r):
+                acc = fn(acc, _shifted(base, axis, e, fill))
+                nxt.append(acc)
+        layers = nxt
+    return np.stack([w.ravel() for w in layers])
+
+
+def _box_query(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, reach) -> np.ndarray:
+    """fn over inclusive index boxes [lo, hi] (N, 3) from :func:`window_extremes` tables."""
+    e = hi - lo  # extents − 1, each < reach
+    combo = (e[:, 0] * reach[1] + e[:, 1]) * reach[2] + e[:, 2]
+    flat = np.ravel_multi_index(tuple(lo.T), tuple(shape))
+    return W[combo, flat]
+
+
 def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
-                        quantum: float = 1e-3, max_iter: int = 20_000, progress=None) -> FiberSet:
+                        quantum: float = 1e-3, max_iter: int = 20_000, progress=None,
+                        measured: dict | list | None = None) -> FiberSet:
     """Greatest fixed point of the fibered abstraction (module docstring).
 
     Args:
@@ -118,6 +143,12 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
         x_eps: bound on |x̂ − x| (float32 rounding of the cart position).
         quantum: lattice step of the fiber endpoints (m).
         progress: optional ``progress(iteration, nonempty_cells, changed_cells)`` callback.
+        measured: optional successors of the *measured* cells (``inflate`` = δ): the admitted
+            x̂ range of M and u is then read off them directly (every true state measured in M
+            is covered by M ⊕ δ), instead of from the true cells near M.  ``succ`` is unused
+            but for the reach; ``radius`` still says which M a true cell can be seen in.  A list
+            of parts (``theta_offset`` o each: the true states of M ⊕ δ in θ cell k + o) is the
+            tighter form: a part whose true cells hold no state of S is skipped.
     """
     t0 = time.perf_counter()
     shape = tuple(int(s) for s in zgrid.shape)
@@ -125,18 +156,29 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
     U = succ["valid"].shape[1]
     a = np.full(n, -x_limit)
     b = np.full(n, x_limit)
-    zlo, zhi = succ["zlo"].astype(np.int64), succ["zhi"].astype(np.int64)
     valid = succ["valid"]
+    zlo = succ["zlo"].astype(np.int64)
+    zhi = np.where(valid[..., None], succ["zhi"], succ["zlo"]).astype(np.int64)  # invalid: never used
     reach = tuple(int(r) for r in (zhi - zlo).max(axis=(0, 1)) + 1)
     foot = tuple(2 * int(r) + 1 for r in radius)
+    if measured is not None:
+        parts = [measured] if isinstance(measured, dict) else list(measured)
+        mtabs = []
+        for part in parts:
+            mv = part["valid"]
+            ml = part["zlo"].astype(np.int64)
+            mh = np.where(mv[..., None], part["zhi"], part["zlo"]).astype(np.int64)
+            mtabs.append((mv, ml, mh, tuple(int(r) for r in (mh - ml).max(axis=(0, 1)) + 1)))
     history = []
     for it in range(1, max_iter + 1):
         empty = a > b
+        Wa = window_extremes(a, shape, reach, np.maximum, np.inf)
+        Wb = window_extremes(b, shape, reach, np.minimum, -np.inf)
         Plo = np.empty((n, U))
         Qhi = np.empty((n, U))
-        for u in range(U):
-            A = _box_extreme(a, zlo[:, u], zhi[:, u], shape, np.maximum, reach)
-            B = _box_extreme(b, zlo[:, u], zhi[:, u], shape, np.minimum, reach)
+        for u in range(U if measured is None else 0):
+            A = _box_query(Wa, zlo[:, u], zhi[:, u], shape, reach)
+            B = _box_query(Wb, zlo[:, u], zhi[:, u], shape, reach)
             L = np.maximum(A - succ["s_lo"][:, u], succ["c_lo"][:, u])
             H = np.minimum(B - succ["s_hi"][:, u], succ["c_hi"][:, u])
             bad = ~valid[:, u] | (L > H) | (np.maximum(L, a) > np.minimum(H, b))
@@ -148,6 +190,8 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
                                                cval=-np.inf).ravel() + x_eps
             Qhi[:, u] = ndimage.minimum_filter(high_start.reshape(shape), size=foot, mode="constant",
                                                cval=np.inf).ravel() - x_eps
+        if measured is not None:
+            Plo[:], Qhi[:] = _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U)
         # the true cell keeps the x every measured neighbour allows (one interval per M)
         lo_m, hi_m = _one_interval(Plo, Qhi, a, b)
         lo_m, hi_m = lo_m + x_eps, hi_m - x_eps  # every x̂ within ε of a kept x is admitted
@@ -167,8 +211,55 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             progress(it, history[-1], changed)
         if changed == 0:
             break
-    stats = {"iterations": it, "seconds": time.perf_counter() - t0, "nonempty_history": history[-5:]}
+    stats = {"reach": list(reach), "iterations": it, "seconds": time.perf_counter() - t0, "nonempty_history": history[-5:]}
     return FiberSet(zgrid, a, b, Plo, Qhi, np.asarray(radius, np.int64), float(x_eps), stats)
+
+
+def _shift3(v: np.ndarray, off, fill: float) -> np.ndarray:
+    """out[i] = v[i + off] over a 3-d array (off a 3-tuple of ints), ``fill`` off the grid."""
+    out = np.full_like(v, fill)
+    src, dst = [], []
+    for o, n in zip(off, v.shape, strict=True):
+        src.append(slice(max(o, 0), n + min(o, 0)))
+        dst.append(slice(max(-o, 0), n - max(o, 0)))
+    out[tuple(dst)] = v[tuple(src)]
+    return out
+
+
+def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
+    """Admitted x̂ range [P, Q] (Z, U) of every measured cell M.
+
+    A true state of S measured in M lies in a nonempty true cell T' = M + (dv, o, dw) (within
+    ``radius``), and its part of M ⊕ δ lies in the start box of part o of the measured cell
+    M' = M + (dv, 0, dw) (same ẋ and θ̇ cells as T', θ inside cell k + o).  So M admits u for
+    x̂ in the intersection, over the nonempty T', of the ranges that part (M', o) guarantees.
+    """
+    n = a.size
+    P = np.full((n, U), -np.inf)
+    Q = np.full((n, U), np.inf)
+    full = (~empty).reshape(shape)
+    for part, (mv, ml, mh, mr) in zip(parts, mtabs, strict=True):
+        o = int(part.get("theta_offset", 0))
+        Wa = window_extremes(a, shape, mr, np.maximum, np.inf)
+        Wb = window_extremes(b, shape, mr, np.minimum, -np.inf)
+        for u in range(U):
+            A = _box_query(Wa, ml[:, u], mh[:, u], shape, mr)
+            B = _box_query(Wb, ml[:, u], mh[:, u], shape, mr)
+            p_ = np.maximum(A - part["s_lo"][:, u], part["c_lo"][:, u]) + x_eps
+            q_ = np.minimum(B - part["s_hi"][:, u], part["c_hi"][:, u]) - x_eps
+            dead_u = ~mv[:, u] | (p_ > q_)
+            p_[dead_u], q_[dead_u] = np.inf, -np.inf
+            p3, q3 = p_.reshape(shape), q_.reshape(shape)
+            for dv in range(-int(radius[0]), int(radius[0]) + 1):
+                for dw in range(-int(radius[2]), int(radius[2]) + 1):
+                    occ = _shift3(full, (dv, o, dw), False).ravel()
+                    if not occ.any():
+                        continue
+                    pp = _shift3(p3, (dv, 0, dw), np.inf).ravel()
+                    qq = _shift3(q3, (dv, 0, dw), -np.inf).ravel()
+                    P[occ, u] = np.maximum(P[occ, u], pp[occ])
+                    Q[occ, u] = np.minimum(Q[occ, u], qq[occ])
+    return P, Q
 
 
 def _one_interval(P: np.ndarray, Q: np.ndarray, a: np.ndarray, b: np.ndarray):

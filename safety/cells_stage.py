@@ -1,0 +1,165 @@
+"""The cart-pole cell certificate in one call: grid, plans, successors, fixed point, statistics.
+
+Used by ``bench/bench_cells.py`` and by the pipeline stage ``certify.discrete_backup = "cells"``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import resource
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shieldkit.safety.cell_enclosures import cartpole_fiber_successors, observation_noise
+from shieldkit.safety.cells import noise_radius_cells
+from shieldkit.safety.cells_fibered import FiberSet, fibered_fixed_point
+from shieldkit.safety.grid import Grid
+
+#: the reference box R of the volume figure: |x| ≤ 2.4, |ẋ| ≤ 2, |θ| ≤ 0.2095, |θ̇| ≤ 2
+REFERENCE_BOX = np.array([2.4, 2.0, 0.2095, 2.0])
+
+
+def plan_family(lengths, n_actions: int = 2) -> np.ndarray:
+    """Every action sequence of each length in ``lengths``, (P, max) int8, −1 padded."""
+    H = max(lengths)
+    rows = [list(s) + [-1] * (H - L) for L in lengths for s in itertools.product(range(n_actions), repeat=L)]
+    return np.array(rows, np.int8)
+
+
+@dataclass(frozen=True)
+class CellCertificate:
+    """Outcome of :func:`certify_cartpole_cells`: the set, its plans and the measured figures."""
+
+    cells: FiberSet
+    plans: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def empty(self) -> bool:
+        return not np.any(self.cells.a <= self.cells.b)
+
+
+def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_max: float = 2.2,
+                           plan_lengths=(1, 5), noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12),
+                           x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
+                           progress=None) -> CellCertificate:
+    """Certify the fibered cell set of CartPole-v1 (±10 N) under noise ``noise`` and the mass box.
+
+    Measured cells are split by the true θ cell they can hide (``theta_offset`` parts), the other
+    axes are inflated by δ (+ float32 rounding).  Returns the set and figures: volume fraction
+    of :data:`REFERENCE_BOX`, extents, cells, iterations, seconds, peak memory.
+    """
+    t0 = time.perf_counter()
+    zg = Grid([-xdot_max, -theta_limit, -thetadot_max], [xdot_max, theta_limit, thetadot_max], shape)
+    g4 = Grid(np.r_[-x_limit, zg.lo], np.r_[x_limit, zg.hi], np.r_[1, zg.shape])
+    d = observation_noise(noise, g4)
+    r = noise_radius_cells(zg, d[1:])
+    plans = plan_family(plan_lengths)
+    box = {"masspole": tuple(masspole)}
+    parts = []
+    for o in range(-int(r[1]), int(r[1]) + 1):
+        p = cartpole_fiber_successors(zg, plans, forces, box, x_limit=x_limit, inflate=d[1:], theta_offset=o)
+        p["theta_offset"] = o
+        parts.append(p)
+    t1 = time.perf_counter()
+    fs = fibered_fixed_point(zg, parts[len(parts) // 2], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
+                             progress=progress)
+    R = REFERENCE_BOX
+    stats = {
+        "grid_shape": [int(s) for s in zg.shape], "z_cells": int(zg.n_cells),
+        "nonempty_cells": int((fs.a <= fs.b).sum()), "volume_fraction_R": fs.volume_fraction(-R, R),
+        "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
+        "noise": list(map(float, noise)), "radius": r.tolist(), "iterations": fs.stats["iterations"],
+        "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
+        "seconds": time.perf_counter() - t0,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    return CellCertificate(fs, plans, stats)
+
+
+class CellShield:
+    """Decisions on a cell certificate (the runtime side of :class:`CellCertificate`).
+
+    At a decision the measured state x̂ admits the plans p with ``cells.admissible(x̂)[p]``.
+    The proposal is kept if a one-step plan with it is admitted, else the first admitted plan
+    that starts with it runs to its end, else the shortest admitted plan (an alternative).
+    Between decisions a running plan is executed without looking at the measurement.
+    """
+
+    def __init__(self, cert: CellCertificate):
+        self.cells = cert.cells
+        self.plans = np.asarray(cert.plans, np.int64)
+        self.length = (self.plans >= 0).sum(axis=1)
+        self.order = np.argsort(self.length, kind="stable")
+        self.queue: list[int] = []
+
+    def reset(self) -> None:
+        self.queue = []
+
+    def filter(self, obs, proposed: int) -> tuple[int, str]:
+        """→ (executed action, reason): admissible | plan | alternative | outside_certificate | backup_plan."""
+        if self.queue:
+            return self.queue.pop(0), "backup_plan"
+        adm = self.cells.admissible(np.asarray(obs, float)[None])[0]
+        if not adm.any():
+            return int(proposed), "outside_certificate"
+        for p in self.order:
+            if adm[p] and self.plans[p, 0] == proposed:
+                self.queue = [int(a) for a in self.plans[p, 1:self.length[p]]]
+                return int(proposed), "admissible" if self.length[p] == 1 else "plan"
+        p = next(int(p) for p in self.order if adm[p])
+        self.queue = [int(a) for a in self.plans[p, 1:self.length[p]]]
+        return int(self.plans[p, 0]), "alternative"
+
+
+def falsify_cells(cert: CellCertificate, agent: str, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
+                  noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12), K=(2.0, 4.0, 50.0, 10.0)) -> dict:
+    """Gymnasium's own CartPole from starts uniform in S, through :class:`CellShield`.
+
+    ``agent``: "random", "wrong-sign" (the negated bang-bang sign(Kx̂), pushes the pole over) or
+    "adversarial" (each step the action the shield would *not* pick at the noise vertex that
+    moves θ̂ toward the set's edge).  Pole mass drawn per episode from ``masspole``'s ends and
+    inside, noise uniform in ±δ (worst-case vertices for "adversarial").  Counts terminations
+    and decisions made while the true state is outside S.
+    """
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    rng = np.random.default_rng(seed)
+    fs = cert.cells
+    lo, hi = -REFERENCE_BOX * np.array([1, 1.1, 1, 1.1]), REFERENCE_BOX * np.array([1, 1.1, 1, 1.1])
+    starts = []
+    while len(starts) < n_starts:
+        X = rng.uniform(lo, hi, (20 * n_starts, 4))
+        starts.extend(X[fs.contains(X)][: n_starts - len(starts)])
+    env = CartPoleEnv()
+    env.reset(seed=seed)
+    shield = CellShield(cert)
+    d = np.asarray(noise, float)
+    Kv = np.asarray(K, float)
+    out = {"agent": agent, "starts": n_starts, "horizon": horizon, "terminations": 0, "decisions_outside": 0,
+           "decisions": 0, "interventions": 0, "steps": 0}
+    for s0 in starts:
+        m = float(rng.choice([masspole[0], masspole[1], rng.uniform(*masspole)]))
+        env.masspole, env.total_mass, env.polemass_length = m, m + env.masscart, m * env.length
+        env.state = np.array(s0, np.float64)
+        env.steps_beyond_terminated = None
+        shield.reset()
+        for _ in range(horizon):
+            x = np.array(env.state, float)
+            e = (np.sign(rng.uniform(-1, 1, 4)) if agent == "adversarial" else rng.uniform(-1, 1, 4)) * d
+            obs = (x + e).astype(np.float32).astype(float)
+            a = {"random": int(rng.integers(2)), "wrong-sign": int(Kv @ obs < 0),
+                 "adversarial": int(rng.integers(2))}[agent]
+            if not shield.queue:
+                out["decisions"] += 1
+                out["decisions_outside"] += int(not fs.contains(x[None])[0])
+            ex, reason = shield.filter(obs, a)
+            out["interventions"] += int(ex != a)
+            _, _, term, _, _ = env.step(ex)
+            out["steps"] += 1
+            if term:
+                out["terminations"] += 1
+                break
+    return out
