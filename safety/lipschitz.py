@@ -125,11 +125,18 @@ _ENTRY_VARS = ((0, 0), (0, 1), (1, 0), (1, 1), (0, 3), (0, 4), (0, 5), (0, 6),
                (1, 3), (1, 4), (1, 5), (1, 6), (0, 2), (1, 2))
 
 
+#: pieces a continuous force range is split into (the union is the range; each piece is an
+#: interval, so this only limits the dependency overestimation of the natural extension)
+FORCE_PIECES = 16
+
+
 def _force_arg(forces, continuous: bool):
-    """Discrete force values (each its own enclosure), or one interval for a continuous range."""
+    """Discrete force values (each its own enclosure), or interval pieces of a continuous range."""
     f = np.unique(np.asarray(forces, float).ravel())
     if continuous:
-        return [Interval(f.min(), f.max())]
+        edges = np.linspace(f.min(), f.max(), FORCE_PIECES + 1)
+        edges[0], edges[-1] = f.min(), f.max()
+        return [Interval(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
     return [float(v) for v in f]
 
 
