@@ -287,10 +287,12 @@ ARRAY_NAMES = ("cells_grid_lo", "cells_grid_hi", "cells_grid_shape", "cells_fibe
                "cells_admissible_lo", "cells_admissible_hi")
 
 
-def fiber_arrays(fs: FiberSet) -> dict[str, np.ndarray]:
-    """The artifact arrays of a fibered cell set (docs/artifact.md, safe_set.kind = "cells")."""
+def fiber_arrays(fs: FiberSet, plans: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The artifact arrays of a fibered cell set (docs/artifact.md, safe_set.kind = "cells");
+    ``plans`` (U, H): choice u is that open-loop plan (absent: choice u is action u)."""
     empty = ~(fs.a <= fs.b)
-    return {"cells_grid_lo": fs.zgrid.lo, "cells_grid_hi": fs.zgrid.hi,
+    extra = {} if plans is None else {"cells_plans": np.asarray(plans, np.int8)}
+    return {**extra, "cells_grid_lo": fs.zgrid.lo, "cells_grid_hi": fs.zgrid.hi,
             "cells_grid_shape": fs.zgrid.shape.astype(np.int64),
             "cells_fiber_lo": np.where(empty, np.inf, fs.a), "cells_fiber_hi": np.where(empty, -np.inf, fs.b),
             "cells_admissible_lo": np.asarray(fs.adm_lo, float), "cells_admissible_hi": np.asarray(fs.adm_hi, float)}
@@ -331,6 +333,15 @@ def fiber_set_from_arrays(arrays, noise, fiber_axis: int, radius, fiber_eps: flo
     if not 0 <= fiber_axis < n or fiber_axis != 0:
         raise error(f"manifest.safe_set.fiber_axis: only axis 0 (x) is supported, got {fiber_axis}")
     Z, k = g.n_cells, n_actions
+    if "cells_plans" in arrays:  # the choices are open-loop plans of actions 0..n−1, −1 padded
+        pl = np.asarray(arrays["cells_plans"])
+        if pl.ndim != 2 or pl.dtype.kind != "i" or pl.shape[0] < 1:
+            raise error(f"array 'cells_plans': need a 2-d integer array, got {pl.shape} {pl.dtype}")
+        L = (pl >= 0).sum(axis=1)
+        inside = np.arange(pl.shape[1])[None, :] < L[:, None]
+        if np.any(L < 1) or np.any(inside & (pl >= n_actions)) or np.any(~inside & (pl != -1)):
+            raise error(f"array 'cells_plans': each row is 1..{pl.shape[1]} actions in 0..{n_actions - 1}, then -1")
+        k = pl.shape[0]
     for name, want in (("cells_fiber_lo", (Z,)), ("cells_fiber_hi", (Z,)),
                        ("cells_admissible_lo", (Z, k)), ("cells_admissible_hi", (Z, k))):
         a = arrays[name]

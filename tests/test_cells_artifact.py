@@ -120,3 +120,20 @@ def test_without_safe_set_the_digest_is_unchanged(tmp_path):
     assert man.get("safe_set") is None
     art = read_artifact(d)
     assert art.cell_set is None
+
+
+def test_plan_choices_round_trip_and_refusals(tmp_path):
+    fs, arrays, fields = _base()
+    Z = fs.a.size
+    fs3 = FiberSet(fs.zgrid, fs.a, fs.b, np.c_[fs.adm_lo, np.full(Z, -0.5)], np.c_[fs.adm_hi, np.full(Z, 0.5)],
+                   fs.radius, fs.x_eps)
+    plans = np.array([[0, -1], [1, -1], [0, 1]], np.int8)
+    arrays.update(fiber_arrays(fs3, plans))
+    art = read_artifact(write_artifact(tmp_path / "a", arrays, created=None, **fields))
+    assert art.admissible_mask(np.array([[0.0, 0.0, 0.0, 0.0]])).shape == (1, 3)
+    for bad in (np.array([[0, -1], [2, -1]], np.int8), np.array([[-1, 0]], np.int8)):
+        arrays["cells_plans"] = bad
+        arrays["cells_admissible_lo"] = np.zeros((Z, len(bad)))
+        arrays["cells_admissible_hi"] = np.zeros((Z, len(bad)))
+        with pytest.raises(ArtifactError, match="cells_plans"):
+            write_artifact(tmp_path / "b", arrays, created=None, **fields)
