@@ -55,7 +55,7 @@ class PPOConfig(BaseModel):
     target_kl: float | None = Field(None, gt=0, description="stop the epochs early above this KL")
     hidden: tuple[int, ...] = Field((256, 256), min_length=1)
     n_envs: int = Field(4, ge=1, description="envs stepped together (one batched forward pass)")
-    n_steps: int = Field(1024, ge=1, description="min transitions per rollout (whole episodes)")
+    n_steps: int = Field(256, ge=1, description="min transitions per rollout (whole episodes)")
 
 
 class ActorCritic(nn.Module):

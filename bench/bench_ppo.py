@@ -5,9 +5,10 @@ Run: ``.venv/bin/python -m bench.bench_ppo [--seeds 42 123 ...] [--episodes 300]
 
 Ours: :func:`shieldkit.agents.ppo_train.run_ppo` with the seed paper's Table 5 settings
 (:class:`PPOConfig` defaults: lr 3e-4, minibatch 64, γ 0.99, λ 0.95, clip 0.2, 10 epochs,
-256-unit layers; 4 envs, rollouts of ≥ 1024 steps of whole episodes), no teacher, no shield,
-the chosen reward (Eq. 14 shaping by default, the paper's protocol). Greedy evaluation after
-every episode (20 episodes, DESIGN §10), convergence episode as CONTRACTS §B.
+256-unit layers; 4 envs, rollouts of ≥ 256 steps of whole episodes), no teacher, no shield,
+the chosen reward (Eq. 14 shaping by default, the paper's protocol). Greedy evaluation of 20
+episodes after every episode up to 100, then every 10 (DESIGN §10); convergence episode as
+CONTRACTS §B.
 
 ``--sb3``: Stable-Baselines3 PPO with RL-Zoo's CartPole-v1 hyper-parameters (8 envs, n_steps
 32, batch 256, λ 0.8, γ 0.98, 20 epochs, ent 0, lr and clip linear from 1e-3 and 0.2, 1e5
@@ -21,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,8 @@ EVAL_OFFSET = 100_000  # TrainConfig.eval.seed_offset default: both sides use th
 
 
 def ours(seed: int, episodes: int, reward: str, out: Path, ppo: PPOConfig) -> dict:
-    cfg = TrainConfig(shaping={"mode": reward}, eval={"every_until": episodes, "every": 1})
+    torch.set_num_threads(1)
+    cfg = TrainConfig(shaping={"mode": reward})  # DESIGN §10 eval schedule: every episode to 100, then every 10
     res = run_ppo(None, cfg, episodes, seed, out, resume=False, progress=False, agent=PPO(ppo, seed=seed))
     evals = read_jsonl(out / "evals.jsonl")
     first = next((r for r in evals if r["success_rate"] >= 1.0), None)
@@ -63,6 +64,7 @@ def sb3(seed: int, total_steps: int, every: int) -> dict:
     """SB3 PPO, RL-Zoo settings, judged by our greedy eval every ``every`` steps (bench_p6's peer run)."""
     from bench.bench_p6 import run_sb3
 
+    torch.set_num_threads(1)
     r = run_sb3("ppo", seed, total_steps, every)
     return {k: v for k, v in r.items() if k != "evals"}
 
@@ -75,7 +77,8 @@ def _median(rows, key):
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
-    ap.add_argument("--episodes", type=int, default=300, help="episodes per run of ours")
+    ap.add_argument("--episodes", type=int, default=250, help="episodes per run of ours")
+    ap.add_argument("--workers", type=int, default=2, help="seeds run in parallel processes")
     ap.add_argument("--reward", choices=("eq14", "potential", "none"), default="eq14")
     ap.add_argument("--sb3", action="store_true", help="also SB3 PPO with RL-Zoo settings")
     ap.add_argument("--sb3-steps", type=int, default=100_000)
@@ -89,24 +92,32 @@ def main(argv=None) -> dict:
     out: dict = {"config": {"ours": ppo.model_dump(mode="json"), "reward": args.reward,
                             "episodes": args.episodes, "seeds": args.seeds},
                  "load_average_1_5_15_at_start": os.getloadavg()}  # 2 shared cores: read steps/s with it
-    with tempfile.TemporaryDirectory() as tmp:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    # seeds in parallel worker processes (spawn: fresh torch thread pools), one thread each
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(
+            args.workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = [pool.submit(ours, s, args.episodes, args.reward, Path(tmp) / f"ours{s}", ppo)
+                for s in args.seeds]
+        if args.sb3:
+            sfuts = [pool.submit(sb3, s, args.sb3_steps, args.sb3_every) for s in args.seeds]
         rows = []
-        for s in args.seeds:
-            t = time.perf_counter()
-            rows.append(ours(s, args.episodes, args.reward, Path(tmp) / f"ours{s}", ppo))
-            print(f"ours seed {s}: {rows[-1]} ({time.perf_counter() - t:.0f} s)", flush=True)
+        for f in futs:
+            rows.append(f.result())
+            print("ours:", rows[-1], flush=True)
             out["ours"] = {"runs": rows, **{k: _median(rows, k) for k in KEYS}}
             write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
+        if args.sb3:
+            srows = []
+            for f in sfuts:
+                srows.append(f.result())
+                print("sb3:", srows[-1], flush=True)
+                out["sb3_rlzoo"] = {"runs": srows, **{k: _median(srows, k) for k in KEYS}}
+                write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
         out["ours"]["throughput"] = ours_throughput(args.seeds[0], min(args.episodes, 150), args.reward,
                                                     Path(tmp) / "thr", ppo)
         print("ours throughput:", out["ours"]["throughput"], flush=True)
-    if args.sb3:
-        srows = []
-        for s in args.seeds:
-            srows.append(sb3(s, args.sb3_steps, args.sb3_every))
-            print(f"sb3 seed {s}: {srows[-1]}", flush=True)
-            out["sb3_rlzoo"] = {"runs": srows, **{k: _median(srows, k) for k in KEYS}}
-            write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
     path = write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
     print(f"wrote {path}")
     return out
