@@ -110,9 +110,9 @@ def falsify(
     masspole: tuple[float, float] | None = typer.Option(
         None, help="Pole-mass interval of the plant under test (default: the certified one)."
     ),
-    adversarial: bool = typer.Option(True, help="Also run the adversarial worst-start search."),
+    adversarial: bool = typer.Option(True, help="Also run a random and an adversarial agent through the shield."),
 ) -> None:
-    """Try to break the certificate: simulate the backup from many starts on the true plant."""
+    """Try to break the certificate on the true plant, through the real shield (ShieldFilter.filter_batch)."""
     from shieldkit.pipeline import falsify_artifact
 
     falsify_artifact(
