@@ -104,7 +104,8 @@ def synthesize(cfg: RunConfig, out: Path, stage: str = "all", console: Console |
 
 
 def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
-    """``make run``: synthesize -> certify -> artifacts -> falsify -> shielded random agent."""
+    """``make run``: synthesize -> certify -> artifacts -> falsify -> train the hybrid D3QN under
+    the shield -> verify the trained policy -> report (shieldkit/main_online.py)."""
     console = console or Console()
     t0 = time.perf_counter()
     results: dict = {"version": __version__}
@@ -125,7 +126,14 @@ def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
                                seed=cfg.seed, console=console),
             "shield_demo": shield_demo(path, seed=cfg.seed, console=console),
         }
+    if (Path(out) / "discrete" / "manifest.json").is_file():
+        from shieldkit.main_online import print_summary, train_verify_report
+
+        results["online"] = train_verify_report(cfg, Path(out) / "discrete", console=console)
     (Path(out) / "run_summary.json").write_text(json.dumps(results, indent=2, default=float))
+    if "online" in results:
+        print_summary(results["online"], results, time.perf_counter() - t0, console)
+        return results
     console.print(f"[bold]main job finished in {time.perf_counter() - t0:.1f} s[/]; "
                   f"summary in {Path(out) / 'run_summary.json'}")
     return results
