@@ -49,32 +49,41 @@ def _aug(ctx):
 # --------------------------------------------------------------------------- the error recursion
 
 
+GAIN_BOX = {"masspole": (0.08, 0.12), "force_gain": (0.9, 1.1)}
+
+
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.tuples(st.floats(-0.3, 0.3), st.floats(-1.0, 1.0), st.floats(-0.18, 0.18), st.floats(-1.5, 1.5)),
-       st.floats(1e-4, 0.02), st.lists(st.integers(0, 1), min_size=1, max_size=7), st.integers(0, 2**31 - 1))
-def test_true_trajectories_stay_inside_the_propagated_zonotope(xc, h, seq, seed):
-    """|x_j − z_j − M_j [d; d_p]| ≤ e_j for true starts, true pole masses in the box, every step
-    where the Taylor points and the true states are in the region (where the bound is claimed)."""
+       st.floats(1e-4, 0.02), st.lists(st.integers(0, 1), min_size=1, max_size=7), st.integers(0, 2**31 - 1),
+       st.sampled_from([BOX, GAIN_BOX]), st.sampled_from([1, 2]))
+def test_true_trajectories_stay_inside_the_propagated_zonotope(xc, h, seq, seed, box, n_param):
+    """|x_j − z_j − M_j [d; d_p]| ≤ e_j for true starts, true parameters in the box (pole mass,
+    and force gain), in each parameter sub-box, every step where the Taylor points and the true
+    states are in the region (where the bound is claimed)."""
     rng = np.random.default_rng(seed)
     G = np.diag([h, 2 * h, h / 2, 2 * h]) @ rng.uniform(0.5, 1.0, (4, 4))
-    ctx = _ctx(G)
+    ctx = _ctx(G, n_param=n_param, box=box)
     xc = np.array(xc)[None]
     n = 64
     d = rng.uniform(-1, 1, (n, G.shape[1]))
     d[:16] = np.sign(d[:16])  # zonotope vertices
-    mp = rng.uniform(*BOX["masspole"], n)
-    mp[::4] = BOX["masspole"][1]
-    dp = (mp - ctx.S[0, 0]) / ctx.rp[0]
+    s = rng.integers(ctx.S.shape[0])  # one parameter sub-box; true parameters inside it
+    names = ("masspole", "length", "masscart", "force_gain")
+    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
+    dp[::4] = 1.0  # a corner of the sub-box
+    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
+    p[:, ctx.pidx] += dp * ctx.rp
     x = xc + d @ G.T
     Gaug = _aug(ctx)
     z, MG, e = xc[:, None, :].copy(), Gaug[None, None].copy(), np.zeros((1, 1, 4))
     daug = np.column_stack([d, dp])
-    sub = replace(ctx, **{"G": Gaug})
+    sub = replace(ctx, G=Gaug, S=ctx.S[s : s + 1])
+    assert {names[i] for i in ctx.pidx} == set(box)
     for a in seq:
         if np.any(np.abs(z[0, 0]) > ctx.valid) or np.any(np.abs(x[:, 2]) > THV) or np.any(np.abs(x[:, 3]) > THD):
             break  # outside the region: the certificate refuses such nodes (tested below)
         z, MG, e = _step_node(sub, z, MG, e, a)
-        x = step(x, FORCES[a], NOMINAL, masspole=mp)
+        x = step(x, FORCES[a] * p[:, 3], NOMINAL, masspole=p[:, 0])
         pred = z[0, 0] + daug @ MG[0, 0].T
         assert np.all(np.abs(x - pred) <= e[0, 0]), (np.abs(x - pred).max(0), e[0, 0])
 
