@@ -34,8 +34,6 @@ def _observation(rng, x):
         return np.array([np.nan, 0.0, 0.0, 0.0])
     if r < 0.06:
         return rng.uniform(LO, HI) * 1.5  # often off the grid
-    if r < 0.1:
-        return x.astype(np.float32)
     return x
 
 
@@ -51,10 +49,12 @@ def test_single_state_path_equals_the_vectorized_reference(arts, name):
     seen = set()
     for _ in range(80):
         obs = np.stack([_observation(rng, x) for x in X]).astype(float)
+        obs[::3] = obs[::3].astype(np.float32)  # CartPole's float32 observations, same values for both paths
         prop = rng.choice([0, 1, 1, 0, -1, 5], N)
         exb, recb = batch.filter_batch(obs, prop)
         for i in range(N):
-            ex, rec = singles[i].filter(obs[i] if i % 2 else obs[i].tolist(), int(prop[i]))
+            x_in = (obs[i].astype(np.float32), obs[i], obs[i].tolist())[i % 3]  # float32, float64, list
+            ex, rec = singles[i].filter(x_in, int(prop[i]))
             assert ex == exb[i]
             assert rec.reason == recb["reason"][i]
             assert rec.intervened == recb["intervened"][i] and rec.backup_used == recb["backup_used"][i]
