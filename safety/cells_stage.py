@@ -9,6 +9,7 @@ import itertools
 import resource
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -112,6 +113,95 @@ class CellShield:
         p = next(int(p) for p in self.order if adm[p])
         self.queue = [int(a) for a in self.plans[p, 1:self.length[p]]]
         return int(self.plans[p, 0]), "alternative"
+
+
+def write_cell_artifact(cert: CellCertificate, base, out) -> Path:
+    """The discrete artifact ``base`` (its ellipsoid, tables and plans stay, for comparison) with
+    the cell set as its safe set (``safe_set.kind = "cells"``), written to ``out``."""
+    from shieldkit.safety.artifact import read_artifact, write_artifact
+    from shieldkit.safety.cells_fibered import fiber_arrays
+
+    art = read_artifact(base)
+    plans = None if (cert.plans[:, 1:] < 0).all() and len(cert.plans) == art.n_actions else cert.plans
+    arrays = {k: np.asarray(v) for k, v in art.arrays.items() if not k.startswith("cells_")}
+    arrays.update(fiber_arrays(cert.cells, plans))
+    fields = art.manifest.model_dump(mode="python", exclude={"arrays", "integrity", "created", "grid", "safe_set",
+                                                             "schema_version", "toolkit_version"})
+    # δ of the whole artifact: the cell set's (tables certified for a larger δ hold for it too)
+    noise = np.asarray(cert.stats.get("noise", art.noise_bound), float)
+    arrays["noise_bound"] = noise
+    fields["noise_bound"] = noise.tolist()
+    fields["safe_set"] = {"kind": "cells", "fiber_axis": 0, "radius": [int(r) for r in cert.cells.radius],
+                          "fiber_eps": float(cert.cells.x_eps), "certificate": json_safe(cert.stats)}
+    return write_artifact(out, arrays, **fields)
+
+
+def json_safe(d: dict) -> dict:
+    """The statistics as plain JSON values (floats, ints, lists)."""
+    import json
+
+    return json.loads(json.dumps(d, default=float))
+
+
+def falsify_cells_shield(art, agent: str = "random", n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
+                         noise_mode: str = "uniform", K=(2.0, 4.0, 50.0, 10.0)) -> dict:
+    """The real :class:`~shieldkit.safety.shield.ShieldFilter` on a cells artifact, on the true plant.
+
+    Starts uniform in S (rejection from a box around R), pole mass (and the other intervals of
+    ``uncertainty``) drawn per start, sensor noise in ±δ every step (``"vertex"``: a random corner),
+    proposals from ``agent``: "random", "wrong-sign" (−sign(Kx̂): pushes the pole over) or
+    "adversarial" (the action whose nominal next state is nearest the set's x edge, with vertex
+    noise).  The plant is :func:`shieldkit.synthesis.plant.step`, tested equal to Gymnasium's
+    ``CartPole-v1`` step (tests/test_plant.py).  Counts terminations and decisions (steps that
+    are not ``backup_plan``) with the true state outside S or flagged outside the certificate.
+    """
+    from shieldkit.safety.shield import REASON_CODE, ShieldFilter
+    from shieldkit.synthesis.plant import NOMINAL, is_terminal, step
+
+    rng = np.random.default_rng(seed)
+    shield = ShieldFilter(art)
+    fs = art.cell_set
+    box = np.array([1.0, 1.1, 1.0, 1.1]) * REFERENCE_BOX
+    X = np.empty((0, 4))
+    while len(X) < n_starts:
+        Y = rng.uniform(-box, box, (20 * n_starts, 4))
+        X = np.r_[X, Y[fs.contains(Y)]][:n_starts]
+    lo, hi = art.manifest.uncertainty.get("masspole", (NOMINAL.masspole, NOMINAL.masspole))
+    m = rng.uniform(lo, hi, n_starts)
+    m[: n_starts // 3] = lo  # the ends of the box, where the model error is largest
+    m[n_starts // 3: 2 * n_starts // 3] = hi
+    alive = np.ones(n_starts, bool)
+    noise = art.noise_bound
+    Kv = np.asarray(K, float)
+    plan_code, out_codes = REASON_CODE["backup_plan"], (REASON_CODE["outside_certificate"], REASON_CODE["nan_observation"])
+    res = {"agent": agent, "starts": n_starts, "horizon": horizon, "terminations": 0, "decisions_outside_S": 0,
+           "decisions_flagged_outside": 0, "decisions": 0, "interventions": 0, "steps": 0}
+    t0 = time.perf_counter()
+    for _ in range(horizon):
+        if not alive.any():
+            break
+        e = rng.uniform(-1, 1, X.shape) if noise_mode == "uniform" and agent != "adversarial" else rng.choice([-1.0, 1.0], X.shape)
+        M = (X + e * noise).astype(np.float32).astype(float)
+        if agent == "random":
+            a = rng.integers(0, 2, n_starts)
+        elif agent == "wrong-sign":
+            a = (M @ Kv < 0).astype(int)
+        else:  # adversarial: push toward the nearer x limit's side the set cares about most
+            a = (M[:, 0] + 0.5 * M[:, 1] > 0).astype(int)
+        ex, rec = shield.filter_batch(M, a)
+        dec = alive & (rec["reason_code"] != plan_code)
+        res["decisions"] += int(dec.sum())
+        res["decisions_outside_S"] += int((dec & ~fs.contains(X)).sum())
+        res["decisions_flagged_outside"] += int((dec & np.isin(rec["reason_code"], out_codes)).sum())
+        res["interventions"] += int((alive & rec["intervened"]).sum())
+        res["steps"] += int(alive.sum())
+        Xn = step(X, art.forces[ex], NOMINAL, masspole=m)
+        X = np.where(alive[:, None], Xn, X)
+        term = alive & is_terminal(X)
+        res["terminations"] += int(term.sum())
+        alive &= ~term
+    res["seconds"] = time.perf_counter() - t0
+    return res
 
 
 def falsify_cells(cert: CellCertificate, agent: str, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,

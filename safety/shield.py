@@ -38,6 +38,7 @@ import numpy as np
 
 from shieldkit.safety.artifact import Artifact, _bits_name, read_artifact
 from shieldkit.safety.bits import unpack_admissible
+from shieldkit.safety.cells_shield import decide_cells, init_cells
 from shieldkit.safety.membership import membership_for
 from shieldkit.safety.plan_state import PlanState
 from shieldkit.safety.projection import (  # noqa: F401  (re-exported: the documented import path)
@@ -183,6 +184,9 @@ class ShieldFilter:
             pm = art.arrays.get("cell_plan_margin")
             self._plan_margin_np = np.full(self._plan_len_np.size, np.nan) if pm is None else np.asarray(pm, float)
             self._plan1 = PlanState(1, self._plan_np.shape[1])
+        self._cells = None
+        if art.cell_set is not None:  # a cell safe set decides membership and choices per x̂
+            init_cells(self, art)
 
     def _init_continuous(self, art, mode, solver):
         self.m = art.action_dim
@@ -436,6 +440,8 @@ class ShieldFilter:
 
     def _decide_discrete(self, X, a, plans: PlanState | None):
         """The discrete decision (docs/shield.md, steps 1–5, then the plan state machine)."""
+        if self._cells is not None:  # safe_set.kind = "cells" (safety/cells_shield.py)
+            return decide_cells(self, X, a, plans)
         art = self.artifact
         N = X.shape[0]
         fin, Xs, cell, c0 = self._prepare(X)

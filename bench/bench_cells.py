@@ -1,0 +1,133 @@
+"""Cell safe set of CartPole-v1 (±10 N): volume, extents, cells, iterations, time, memory at
+several grid sizes, with and without sensor noise; slices beside the ellipsoid V(c_n).
+
+    .venv/bin/python -m bench.bench_cells                      # default sizes, δ = (0, 0, 0.01, 0.01) and δ = 0
+    .venv/bin/python -m bench.bench_cells --sizes 60,40,40 --noise 0.01
+    .venv/bin/python -m bench.bench_cells --plot-only          # redraw from bench/results/cells_*.npz
+
+Writes bench/results/cells.json (one row per run), bench/results/cells_<grid>_<noise>.npz (the
+fibers) and bench/results/cells_slices.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shieldkit.safety.cells_fibered import FiberSet
+from shieldkit.safety.cells_stage import (
+    REFERENCE_BOX,
+    CellShield,
+    certify_cartpole_cells,
+    falsify_cells,
+)
+from shieldkit.safety.grid import Grid
+
+RESULTS = Path(__file__).resolve().parent / "results"
+DEFAULT_SIZES = ("40,30,30", "50,36,36", "60,40,40")
+
+
+def decision_cost(cert, n: int = 2000, seed: int = 0) -> dict:
+    """Mean seconds per single-state CellShield decision and per state of a 1000-row batch."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-REFERENCE_BOX, REFERENCE_BOX, (n, 4))
+    sh = CellShield(cert)
+    t = time.perf_counter()
+    for x in X:
+        sh.reset()
+        sh.filter(x, 1)
+    single = (time.perf_counter() - t) / n
+    t = time.perf_counter()
+    cert.cells.admissible(X[:1000])
+    return {"single_s": single, "batch_per_state_s": (time.perf_counter() - t) / 1000}
+
+
+def plot(fs: FiberSet, out: Path, title: str, artifact: str | None = None) -> Path:
+    """(θ, θ̇) slice at x = 0, ẋ = 0 and (x, ẋ) slice at θ = 0, θ̇ = 0, beside V(c_n) if given."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    th, thd = np.meshgrid(np.linspace(-0.2095, 0.2095, 300), np.linspace(-2.2, 2.2, 300))
+    X1 = np.stack([np.zeros(th.size), np.zeros(th.size), th.ravel(), thd.ravel()], 1)
+    x, xd = np.meshgrid(np.linspace(-2.4, 2.4, 300), np.linspace(-2.2, 2.2, 300))
+    X2 = np.stack([x.ravel(), xd.ravel(), np.zeros(x.size), np.zeros(x.size)], 1)
+    P = c_n = None
+    if artifact:
+        from shieldkit.safety.artifact import read_artifact
+
+        art = read_artifact(artifact)
+        P, c_n = art.P, art.c_n
+    for ax, X, (a, b), labels in ((axes[0], X1, (th, thd), ("θ (rad)", "θ̇ (rad/s)")),
+                                  (axes[1], X2, (x, xd), ("x (m)", "ẋ (m/s)"))):
+        ax.contourf(a, b, fs.contains(X).reshape(a.shape).astype(float), levels=[0.5, 1.5], colors=["tab:blue"],
+                    alpha=0.6)
+        if P is not None:
+            V = np.einsum("ni,ij,nj->n", X, P, X).reshape(a.shape)
+            ax.contour(a, b, V, levels=[c_n], colors=["tab:red"])
+        ax.set_xlabel(labels[0])
+        ax.set_ylabel(labels[1])
+    axes[0].set_title("cell set S (blue), V(c_n) (red): x = ẋ = 0")
+    axes[1].set_title("θ = θ̇ = 0")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _save(fs: FiberSet, path: Path) -> None:
+    np.savez(path, lo=fs.zgrid.lo, hi=fs.zgrid.hi, shape=fs.zgrid.shape, a=fs.a, b=fs.b,
+             adm_lo=fs.adm_lo, adm_hi=fs.adm_hi, radius=fs.radius, x_eps=fs.x_eps)
+
+
+def _load(path: Path) -> FiberSet:
+    with np.load(path, allow_pickle=False) as z:
+        return FiberSet(Grid(z["lo"], z["hi"], z["shape"]), z["a"], z["b"], z["adm_lo"], z["adm_hi"], z["radius"],
+                        float(z["x_eps"]))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", nargs="*", default=list(DEFAULT_SIZES), help="z grids 'n_xdot,n_theta,n_thetadot'")
+    ap.add_argument("--noise", nargs="*", type=float, default=[0.01, 0.0], help="δθ = δθ̇ values")
+    ap.add_argument("--plans", default="1,5", help="plan lengths")
+    ap.add_argument("--falsify", type=int, default=10_000, help="starts per agent where S is not empty")
+    ap.add_argument("--artifact", default=None, help="artifact whose V(c_n) is drawn beside S")
+    ap.add_argument("--plot-only", action="store_true")
+    args = ap.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    rows = []
+    best = None
+    for size in ([] if args.plot_only else args.sizes):
+        for d in args.noise:
+            shape = tuple(int(s) for s in size.split(","))
+            cert = certify_cartpole_cells(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")),
+                                          noise=(0.0, 0.0, d, d))
+            row = {**cert.stats, "decision_cost": decision_cost(cert)}
+            if not cert.empty and args.falsify:
+                row["falsification"] = [falsify_cells(cert, ag, n_starts=args.falsify, noise=(0.0, 0.0, d, d))
+                                        for ag in ("random", "wrong-sign", "adversarial")]
+            rows.append(row)
+            print(json.dumps({k: row[k] for k in ("grid_shape", "noise", "volume_fraction_R", "iterations",
+                                                  "seconds", "peak_rss_mb")}), flush=True)
+            _save(cert.cells, RESULTS / f"cells_{size.replace(',', 'x')}_{d:g}.npz")
+            if best is None or row["volume_fraction_R"] > best[0]:
+                best = (row["volume_fraction_R"], size, d)
+    if rows:
+        (RESULTS / "cells.json").write_text(json.dumps(rows, indent=2) + "\n")
+    files = sorted(RESULTS.glob("cells_*.npz"))
+    if files:
+        fs_best = max(((f, _load(f)) for f in files), key=lambda t: t[1].volume_fraction(-REFERENCE_BOX, REFERENCE_BOX))
+        frac = fs_best[1].volume_fraction(-REFERENCE_BOX, REFERENCE_BOX)
+        plot(fs_best[1], RESULTS / "cells_slices.png", f"{fs_best[0].stem}: {100 * frac:.1f} % of R", args.artifact)
+
+
+if __name__ == "__main__":
+    main()
