@@ -51,10 +51,10 @@ def simulate(policy, art, starts: np.ndarray, masspole: np.ndarray, length: np.n
     N = len(x)
     alive = np.ones(N, bool)
     length_ = np.zeros(N, np.int64)
-    lim = np.zeros(N)
+    thr = np.array([NOMINAL.x_threshold, NOMINAL.theta_threshold])
+    lim = np.max(np.abs(x[:, [0, 2]]) / thr, axis=1)  # the start counts too
     vmax = art.V(x) / art.c_n
     inter = np.zeros(N, np.int64)
-    thr = np.array([NOMINAL.x_threshold, NOMINAL.theta_threshold])
     if shield is not None:
         shield.reset()  # also drops the batched plan state of earlier calls
     for t in range(horizon):
