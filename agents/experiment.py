@@ -308,21 +308,26 @@ def run_experiment(profile: Profile | str, out: str | os.PathLike, artifact: str
     failures: dict[str, str] = {}
     gen = (local_pool(task_fn, pending, root, art, workers) if backend == "local"
            else ray_tasks(task_fn, pending, root, art, workers, ray_address))
-    with Display(progress, console, profile, len(specs), len(specs) - len(pending)) as disp:
-        for spec, res in gen:
-            if spec is not None:
-                if isinstance(res, BaseException):
-                    failures[spec.run_id] = f"{type(res).__name__}: {res}"
-                disp.finished(spec, failed=isinstance(res, BaseException))
-            disp.poll(root, pending)
-    # the pool's workers are reaped children: their CPU time is the load-independent cost
-    # (Ray's workers are not our children, so a Ray session records none)
-    meta["sessions"].append({"ran": len(pending), "failed": len(failures),
-                             "wall_s": time.perf_counter() - t0,
-                             "cpu_s": _children_cpu_s() - cpu0 if backend == "local" else None,
-                             "load_avg": [load0, os.getloadavg()[0]], "commit": _commit(),
-                             "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
-    atomic_json(meta_path, meta)
+    ran, interrupted = 0, True
+    try:
+        with Display(progress, console, profile, len(specs), len(specs) - len(pending)) as disp:
+            for spec, res in gen:
+                if spec is not None:
+                    ran += 1
+                    if isinstance(res, BaseException):
+                        failures[spec.run_id] = f"{type(res).__name__}: {res}"
+                    disp.finished(spec, failed=isinstance(res, BaseException))
+                disp.poll(root, pending)
+        interrupted = False
+    finally:  # an interrupted session (Ctrl-C) is recorded too, with what it finished
+        # the pool's workers are reaped children: their CPU time is the load-independent cost
+        # (Ray's workers are not our children, so a Ray session records none)
+        meta["sessions"].append({"ran": ran, "failed": len(failures), "interrupted": interrupted,
+                                 "wall_s": time.perf_counter() - t0,
+                                 "cpu_s": _children_cpu_s() - cpu0 if backend == "local" else None,
+                                 "load_avg": [load0, os.getloadavg()[0]], "commit": _commit(),
+                                 "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
+        atomic_json(meta_path, meta)
     if failures:
         raise ExperimentError(f"{len(failures)} of {len(specs)} runs failed (re-run to resume them): "
                               + "; ".join(f"{k}: {v}" for k, v in failures.items()))

@@ -47,7 +47,8 @@ def local_pool(task_fn, jobs, root, artifact, workers):
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     # spawn: a fresh interpreter per worker; torch's thread pools do not survive fork
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
         futs = {pool.submit(_call, task_fn, s.to_dict(), str(root), artifact): s for s in jobs}
         while futs:
             done, _ = wait(futs, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -57,6 +58,8 @@ def local_pool(task_fn, jobs, root, artifact, workers):
                 yield spec, exc if exc is not None else f.result()
             if not done:
                 yield None, None  # a tick for the progress display
+    finally:  # interrupted: the running runs finish (task.json written), the queued ones are dropped
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def ray_tasks(task_fn, jobs, root, artifact, workers, address):

@@ -214,6 +214,14 @@ def _certificate(art) -> tuple[list[str], dict | None]:
     return items, cert
 
 
+def _file_span(data: ExperimentData) -> float:
+    """Seconds from the first run's start (its task.json time minus its training time) to the
+    last task.json: the experiment's wall time even when a session was killed unrecorded."""
+    ends = [((data.root / "runs" / r.run_id / "task.json").stat().st_mtime, r.rec["train_call_s"])
+            for r in data.runs.values()]
+    return max(e for e, _ in ends) - min(e - d for e, d in ends) if ends else 0.0
+
+
 def _estimate(data: ExperimentData) -> str:
     """Wall time of the other profiles, scaled by env steps: a shielded episode is 500 steps,
     a baseline episode as long as this run's baselines averaged (a lower bound: longer runs
@@ -279,7 +287,10 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
                f"min on {data.meta['workers']} dedicated cores" if cpu and None not in cpu else "")
     loads = ", ".join(f"{a:.1f}→{b:.1f}" for a, b in (s.get("load_avg", (0, 0)) for s in sessions))
     commits = sorted({s.get("commit") or "?" for s in sessions})
-    doc.p(f"Experiment wall time {run_wall / 60:.1f} min over {len(sessions)} session(s) on {mach['cpu_count']} "
+    span = _file_span(data)
+    doc.p(f"Experiment wall time {run_wall / 60:.1f} min over {len(sessions)} recorded session(s); the run "
+          f"files span {span / 60:.1f} min (first run's start to last run's end, killed sessions included); "
+          f"on {mach['cpu_count']} "
           f"CPUs ({mach['processor']}, {mach['platform']}, Python {mach['python']}), backend "
           f"{data.meta['backend']} with {data.meta['workers']} workers{cpu_txt}. The machine was shared with "
           f"other jobs (load average at start→end of each session: {loads}), so wall times are upper bounds. "
