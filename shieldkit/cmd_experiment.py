@@ -76,6 +76,8 @@ def experiment(
     report: Path | None = typer.Option(None, "--report", "-r",
                                        help="Report folder (default <out>/report)."),
     run_report: bool = typer.Option(True, "--report-after/--no-report", help="Write the report at the end."),
+    report_only: bool = typer.Option(False, "--report-only",
+                                     help="Only write the report from the runs finished so far (no training)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Rich progress bars."),
 ) -> None:
     """Run the paper's experiment (resumable: finished runs are never redone) and write its report."""
@@ -84,6 +86,10 @@ def experiment(
     if ray_address and backend != Backend.ray:
         raise ConfigError("--ray-address needs --backend ray")
     out = out or Path("runs") / f"experiment-{profile.value}"
+    if report_only:
+        if not (out / "experiment.json").is_file():
+            raise ConfigError(f"--report-only: {out} holds no experiment (no experiment.json)")
+        return _report(out, report, artifact)
     art = ensure_artifact(artifact, console)
     prof = PROFILES[profile.value]
     console.print(f"[bold]experiment {prof.name}[/]: {len(task_list(prof))} runs into {out} "
@@ -92,10 +98,15 @@ def experiment(
     run_experiment(prof, out, art, backend=backend.value, workers=workers, ray_address=ray_address,
                    progress=progress, console=console)
     console.print(f"runs finished in {(time.perf_counter() - t0) / 60:.1f} min")
-    if not run_report:
-        return
+    if run_report:
+        _report(out, report, art)
+
+
+def _report(out: Path, report: Path | None, artifact: Path | None) -> None:
     from shieldkit.verify.experiment_report import write_report
 
-    res = write_report(out, report or out / "report", art, console=console)
+    t0 = time.perf_counter()
+    res = write_report(out, report or out / "report", artifact, console=console)
     print_headline(res.summary, console)
-    console.print(f"[bold]report[/]: {res.report_html} (Markdown: {res.report_md})")
+    console.print(f"[bold]report[/] ({time.perf_counter() - t0:.0f} s): {res.report_html} "
+                  f"(Markdown: {res.report_md})")
