@@ -44,16 +44,23 @@ def test_sb3_dqn_zip_matches_the_model(sb3_dqn):
     assert (pol.act(obs) == model.predict(obs, deterministic=True)[0]).all()
 
 
-def test_sb3_ppo_zip_tanh_policy_matches(tmp_path):
+@pytest.mark.parametrize("activation", [None, torch.nn.ReLU])
+def test_sb3_ppo_zip_matches_with_default_and_named_activation(tmp_path, activation):
     from stable_baselines3 import PPO
 
+    kw = {"net_arch": [8, 8]} | ({"activation_fn": activation} if activation else {})
     model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=32, batch_size=32, n_epochs=1,
-                policy_kwargs={"net_arch": [8, 8]}, seed=0, device="cpu")
+                policy_kwargs=kw, seed=0, device="cpu")
     model.learn(32)
     model.save(tmp_path / "ppo.zip")
     pol = load_any(tmp_path / "ppo.zip")
-    assert pol.kind == "sb3-ppo" and pol.chain.activation == "tanh"  # SB3's default for PPO
-    obs = np.random.default_rng(1).normal(size=(200, 4)).astype(np.float32)
+    # Tanh is SB3's default for PPO; a named one is read from the readable repr, not unpickled
+    assert pol.kind == "sb3-ppo" and pol.chain.activation == ("relu" if activation else "tanh")
+    obs = np.random.default_rng(1).normal(size=(200, 4)).astype(np.float32) * 3
+    with torch.no_grad():  # log-probabilities differ from the logits by a per-row constant
+        logp = model.policy.get_distribution(torch.as_tensor(obs)).distribution.logits.numpy()
+    q = pol.q_values(obs)
+    assert np.allclose(q[:, 1] - q[:, 0], logp[:, 1] - logp[:, 0], atol=1e-4)
     assert (pol.act(obs) == model.predict(obs, deterministic=True)[0]).all()
 
 
