@@ -119,6 +119,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--sizes", type=int, nargs="+", default=[18, 32, 56], help="cells per dimension")
     ap.add_argument("--ray-size", type=int, default=32, help="grid (cells per dim) of the Ray runs")
     ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--one-worker-max", type=int, default=32,
+                    help="larger grids run with 2 workers only (saves a 10⁷-cell run on a busy machine)")
     ap.add_argument("--quick", action="store_true", help="10⁴ and 10⁵ cells, Ray on 10⁴")
     ap.add_argument("--child", type=str, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -128,7 +130,8 @@ def main(argv=None) -> dict:
     if args.quick:
         args.sizes, args.ray_size = [10, 18], 10
     load0 = os.getloadavg()
-    rows = [_spawn({"cells": n, "workers": w, "backend": "local"}) for n in args.sizes for w in (1, 2)]
+    rows = [_spawn({"cells": n, "workers": w, "backend": "local"}) for n in args.sizes for w in (1, 2)
+            if w == 2 or n <= args.one_worker_max]
     ray_rows = [] if args.no_ray else [_spawn({"cells": args.ray_size, "workers": w, "backend": "ray"})
                                        for w in (1, 2)]
     # the same grid without the band: what the band costs
@@ -157,13 +160,14 @@ def main(argv=None) -> dict:
             "cells_phase": a["seconds_cells_phase"] / b["seconds_cells_phase"],
             "identical_to_local": bool(ref and b["upper_next_v_sha256"] == ref["upper_next_v_sha256"])}
     best2 = max((r["cells_per_s_cells_phase"] for r in ok if r["workers"] == 2), default=None)
-    rss = {r["n_cells"]: r["peak_rss_MB_self"] for r in ok if r["workers"] == 1 and r["backend"] == "local"}
+    rss = {f'{r["n_cells"]}_{r["workers"]}w': r["peak_rss_MB_self"] + r["peak_rss_MB_workers"]
+           for r in ok if r["backend"] == "local"}
     payload = {
         "what": "certify_discrete with a fitted GP band (β = 2, 300 transitions), cart-pole, 2 actions "
                 "±10 N, pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01), refine = 0, one child process per row",
         "load_avg_start": load0, "load_avg_end": os.getloadavg(), "rows": rows, "ray_rows": ray_rows,
         "no_gp_reference_rows": ref_rows, "chunk_32768_rows": chunk_rows,
-        "speedup_2_over_1_worker": speedup, "peak_rss_MB_by_cells_1_worker": rss,
+        "speedup_2_over_1_worker": speedup, "peak_rss_MB_self_plus_largest_worker": rss,
         "best_cells_per_s_2_workers_cells_phase": best2,
         "target_P5": "1e6 points/s over 2 cores; memory flat in grid size; Ray >= 1.8x on 2 workers",
         "met": {"throughput_1e6_per_s": bool(best2 and best2 >= 1e6),

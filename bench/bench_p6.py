@@ -124,13 +124,31 @@ def part(name: str, args) -> dict:
                **{k: _stats(runs, k) for k in ("first_100_episode", "first_100_env_steps",
                                                "convergence_episode", "convergence_env_steps")}}
         # written after every seed: a part cut short keeps the seeds it finished
-        write_result(f"p6_{name}{'_quick' if args.quick else ''}", out)
+        tag = f"_{args.tag}" if args.tag else ""
+        write_result(f"p6_{name}{tag}{'_quick' if args.quick else ''}", out)
     return out
 
 
-def _load(name: str, quick: bool) -> dict | None:
-    p = RESULTS_DIR / f"p6_{name}{'_quick' if quick else ''}.json"
-    return json.loads(p.read_text())["results"] if p.exists() else None
+def _load(name: str, quick: bool, max_episodes: int | None = None) -> dict | None:
+    """One part's result, the runs of its tagged files (``p6_<name>_<tag>.json``, one process
+    per seed group) joined in; ``max_episodes`` judges ours on its first N episodes only."""
+    q = "_quick" if quick else ""
+    files = [f for f in sorted(RESULTS_DIR.glob(f"p6_{name}*{q}.json"))
+             if f.stem == f"p6_{name}{q}" or (f.stem.startswith(f"p6_{name}_") and (quick or "_quick" not in f.stem))]
+    runs = {}
+    for f in files:
+        for r in json.loads(f.read_text())["results"]["runs"]:
+            runs.setdefault(r["seed"], r)
+    if not runs:
+        return None
+    runs = [runs[k] for k in sorted(runs)]
+    if max_episodes is not None:
+        for r in runs:
+            r["evals"] = [e for e in r["evals"] if e["episodes"] <= max_episodes]
+            r.update(_judge(r["evals"]), budget_episodes=min(max_episodes, r.get("budget_episodes", max_episodes)))
+    return {"part": name, "seeds": [r["seed"] for r in runs], "runs": runs, "files": [f.name for f in files],
+            **{k: _stats(runs, k) for k in ("first_100_episode", "first_100_env_steps",
+                                            "convergence_episode", "convergence_env_steps")}}
 
 
 def _ratio(peer: dict | None, ours: dict, key: str):
@@ -142,8 +160,8 @@ def _ratio(peer: dict | None, ours: dict, key: str):
     return "peer never reached it" if p == float("inf") else p / o
 
 
-def merge(quick: bool) -> dict:
-    parts = {n: _load(n, quick) for n in ("ours", "sb3_dqn", "sb3_ppo")}
+def merge(quick: bool, ours_episodes: int | None = None) -> dict:
+    parts = {n: _load(n, quick, ours_episodes if n == "ours" else None) for n in ("ours", "sb3_dqn", "sb3_ppo")}
     ours = parts["ours"]
     if ours is None:
         raise FileNotFoundError("p6_ours result missing: run --part ours first")
@@ -158,7 +176,7 @@ def merge(quick: bool) -> dict:
                "met": {"median_convergence_episode_le_20": med_ep is not None and med_ep <= 20,
                        "ratio_ge_3": {p: {k: (v == "peer never reached it" or (v is not None and v >= 3.0))
                                           for k, v in s.items()} for p, s in summary.items()}},
-               "figure": "p6_curves.png"}
+               "figure": "p6_curves.png", "ours_judged_on_first_episodes": ours_episodes}
     plot(parts, RESULTS_DIR / f"p6_curves{'_quick' if quick else ''}.png")
     write_result(f"p6{'_quick' if quick else ''}", payload)
     return payload
@@ -205,12 +223,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--part", choices=("ours", "sb3_dqn", "sb3_ppo", "merge", "all"), default="all")
     ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), help="seeds of ours")
     ap.add_argument("--peer-seeds", type=int, nargs="+", default=list(SEEDS), help="seeds of the SB3 peers")
-    ap.add_argument("--ours-episodes", type=int, default=50, help="episode budget of ours")
+    ap.add_argument("--ours-episodes", type=int, default=25, help="episode budget of ours (merge: judged on these first episodes)")
     ap.add_argument("--dqn-steps", type=int, default=50_000)
     ap.add_argument("--ppo-steps", type=int, default=100_000)
     ap.add_argument("--dqn-every", type=int, default=500, help="env steps between SB3 DQN evals")
     ap.add_argument("--ppo-every", type=int, default=1024, help="env steps between SB3 PPO evals")
     ap.add_argument("--artifact", type=Path, default=DEFAULT_ARTIFACT)
+    ap.add_argument("--tag", default="", help="suffix of the part's result file (one process per seed group)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny budgets")
     args = ap.parse_args(argv)
     if args.quick:
@@ -226,7 +245,7 @@ def main(argv=None) -> dict:
         if name != "merge":
             out[name] = part(name, args)
     if args.part in ("merge", "all"):
-        out["merge"] = merge(args.quick)
+        out["merge"] = merge(args.quick, args.ours_episodes)
         print(json.dumps(out["merge"]["env_step_ratio_peer_over_ours"]), flush=True)
     return out
 

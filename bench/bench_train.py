@@ -191,7 +191,9 @@ def _summary(runs: dict) -> dict:
             for i, clock in enumerate(("wall", "cpu"))}
 
 
-def p1(steps: int, repeats: int, artifact) -> dict:
+def p1(steps: int, repeats: int, artifact, on_rep=None) -> dict:
+    """P1 trials, interleaved; ``on_rep(partial_result)`` after every repeat (a run cut short
+    keeps the repeats it finished)."""
     from shieldkit.safety.artifact import read_artifact
 
     art = read_artifact(artifact)
@@ -209,6 +211,12 @@ def p1(steps: int, repeats: int, artifact) -> dict:
             f"{k} {v[-1][0]:.0f}/{v[-1][1]:.0f}" for k, v in runs.items())
             + f"; matmul {gflops[-1][0]:.0f}/{gflops[-1][1]:.0f} GFLOP/s; load {os.getloadavg()[0]:.1f}",
             flush=True)
+        if on_rep is not None:
+            on_rep(_p1_result(runs, gflops, extra, steps, rep + 1, artifact))
+    return _p1_result(runs, gflops, extra, steps, repeats, artifact)
+
+
+def _p1_result(runs, gflops, extra, steps, repeats, artifact) -> dict:
     med = _summary(runs)
     g = {"wall": _med([x[0] for x in gflops]), "cpu": _med([x[1] for x in gflops])}
     flops = {"sb3_dqn": step_flops("q", False), "dqn": step_flops("q", False),
@@ -271,13 +279,18 @@ def main(argv=None) -> dict:
     _warm_up()
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    payload = {"load_avg_start": load0, "p1": p1(args.steps, args.repeats, args.artifact)}
+    from bench.common import write_result
+
+    name = "train_quick" if args.quick else "train"
+    payload = {"load_avg_start": load0}
+
+    def partial(res):
+        write_result(name, {**payload, "p1": res, "partial": "P1 repeats done so far; P1b not yet run"})
+    payload["p1"] = p1(args.steps, args.repeats, args.artifact, on_rep=partial)
     if not args.skip_p1b:
         payload["p1b"] = p1b(args.vec_steps, args.vec_repeats, args.artifact)
     payload.update(load_avg_end=os.getloadavg(), seconds=time.perf_counter() - t0, quick=args.quick)
-    from bench.common import write_result
-
-    print(write_result("train_quick" if args.quick else "train", payload))
+    print(write_result(name, payload))
     r = payload["p1"]
     for c in ("wall", "cpu"):
         m = r["steps_per_s_median"][c]
