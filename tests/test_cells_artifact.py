@@ -137,3 +137,19 @@ def test_plan_choices_round_trip_and_refusals(tmp_path):
         arrays["cells_admissible_hi"] = np.zeros((Z, len(bad)))
         with pytest.raises(ArtifactError, match="cells_plans"):
             write_artifact(tmp_path / "b", arrays, created=None, **fields)
+
+
+def test_write_cell_artifact_keeps_the_base_and_adds_the_set(tmp_path):
+    from shieldkit.safety.cells_stage import CellCertificate, write_cell_artifact
+
+    fs, arrays, fields = _base()
+    for k in [k for k in arrays if k.startswith("cells_")]:
+        arrays.pop(k)
+    fields.pop("safe_set")
+    base = write_artifact(tmp_path / "base", arrays, created=None, **fields)
+    cert = CellCertificate(fs, np.array([[0], [1]], np.int8), {"noise": NOISE.tolist(), "volume_fraction_R": 0.1})
+    art = read_artifact(write_cell_artifact(cert, base, tmp_path / "cells"))
+    assert art.manifest.safe_set.kind == "cells" and "cells_plans" not in art.arrays
+    np.testing.assert_array_equal(art.arrays["P"], read_artifact(base).arrays["P"])
+    np.testing.assert_array_equal(art.cell_set.b, fs.b)
+    assert art.manifest.safe_set.certificate["volume_fraction_R"] == 0.1
