@@ -13,17 +13,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from shieldkit.safety.artifact import read_artifact
 from shieldkit.safety.cells_fibered import FiberSet
 from shieldkit.safety.cells_stage import (
     REFERENCE_BOX,
-    CellShield,
     certify_cartpole_cells,
     falsify_cells,
+    write_cell_artifact,
 )
 from shieldkit.safety.grid import Grid
 
@@ -31,18 +33,22 @@ RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_SIZES = ("40,30,30", "50,36,36", "60,40,40")
 
 
-def decision_cost(cert, n: int = 2000, seed: int = 0) -> dict:
-    """Mean seconds per single-state CellShield decision and per state of a 1000-row batch."""
+def decision_cost(art, n: int = 2000, seed: int = 0) -> dict:
+    """Mean seconds per single-state decision of the real ShieldFilter on the cells artifact
+    ``art``, and per state of a 1000-row ``filter_batch``."""
+    from shieldkit.safety.shield import ShieldFilter
+
     rng = np.random.default_rng(seed)
     X = rng.uniform(-REFERENCE_BOX, REFERENCE_BOX, (n, 4))
-    sh = CellShield(cert)
+    sh = ShieldFilter.from_artifact(art)
     t = time.perf_counter()
     for x in X:
         sh.reset()
         sh.filter(x, 1)
     single = (time.perf_counter() - t) / n
+    sh.reset_batch()
     t = time.perf_counter()
-    cert.cells.admissible(X[:1000])
+    sh.filter_batch(X[:1000], np.ones(1000, np.int64))
     return {"single_s": single, "batch_per_state_s": (time.perf_counter() - t) / 1000}
 
 
@@ -99,7 +105,7 @@ def main(argv=None) -> None:
     ap.add_argument("--noise", nargs="*", type=float, default=[0.01, 0.0], help="δθ = δθ̇ values")
     ap.add_argument("--plans", default="1,5", help="plan lengths")
     ap.add_argument("--falsify", type=int, default=10_000, help="starts per agent where S is not empty")
-    ap.add_argument("--artifact", default=None, help="artifact whose V(c_n) is drawn beside S")
+    ap.add_argument("--artifact", default=None, help="base discrete artifact: its V(c_n) is drawn beside S, and the cell set is written onto it for the shield cost and the falsification")
     ap.add_argument("--plot-only", action="store_true")
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -110,10 +116,16 @@ def main(argv=None) -> None:
             shape = tuple(int(s) for s in size.split(","))
             cert = certify_cartpole_cells(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")),
                                           noise=(0.0, 0.0, d, d))
-            row = {**cert.stats, "decision_cost": decision_cost(cert)}
-            if not cert.empty and args.falsify:
-                row["falsification"] = [falsify_cells(cert, ag, n_starts=args.falsify, noise=(0.0, 0.0, d, d))
-                                        for ag in ("random", "wrong-sign", "adversarial")]
+            row = dict(cert.stats)
+            if not cert.empty and args.artifact:
+                # the real shield on a real cells artifact (the --artifact base plus this set)
+                with tempfile.TemporaryDirectory() as tmp:
+                    art = read_artifact(write_cell_artifact(cert, args.artifact, Path(tmp) / "cells"))
+                    row["decision_cost"] = decision_cost(art)
+                    if args.falsify:
+                        row["falsification"] = [falsify_cells(art, ag, n_starts=args.falsify,
+                                                              noise=(0.0, 0.0, d, d))
+                                                for ag in ("random", "wrong-sign", "adversarial")]
             rows.append(row)
             print(json.dumps({k: row[k] for k in ("grid_shape", "noise", "volume_fraction_R", "iterations",
                                                   "seconds", "peak_rss_mb")}), flush=True)

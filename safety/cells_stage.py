@@ -80,41 +80,6 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     return CellCertificate(fs, plans, stats)
 
 
-class CellShield:
-    """Decisions on a cell certificate (the runtime side of :class:`CellCertificate`).
-
-    At a decision the measured state x̂ admits the plans p with ``cells.admissible(x̂)[p]``.
-    The proposal is kept if a one-step plan with it is admitted, else the first admitted plan
-    that starts with it runs to its end, else the shortest admitted plan (an alternative).
-    Between decisions a running plan is executed without looking at the measurement.
-    """
-
-    def __init__(self, cert: CellCertificate):
-        self.cells = cert.cells
-        self.plans = np.asarray(cert.plans, np.int64)
-        self.length = (self.plans >= 0).sum(axis=1)
-        self.order = np.argsort(self.length, kind="stable")
-        self.queue: list[int] = []
-
-    def reset(self) -> None:
-        self.queue = []
-
-    def filter(self, obs, proposed: int) -> tuple[int, str]:
-        """→ (executed action, reason): admissible | plan | alternative | outside_certificate | backup_plan."""
-        if self.queue:
-            return self.queue.pop(0), "backup_plan"
-        adm = self.cells.admissible(np.asarray(obs, float)[None])[0]
-        if not adm.any():
-            return int(proposed), "outside_certificate"
-        for p in self.order:
-            if adm[p] and self.plans[p, 0] == proposed:
-                self.queue = [int(a) for a in self.plans[p, 1:self.length[p]]]
-                return int(proposed), "admissible" if self.length[p] == 1 else "plan"
-        p = next(int(p) for p in self.order if adm[p])
-        self.queue = [int(a) for a in self.plans[p, 1:self.length[p]]]
-        return int(self.plans[p, 0]), "alternative"
-
-
 def write_cell_artifact(cert: CellCertificate, base, out) -> Path:
     """The discrete artifact ``base`` (its ellipsoid, tables and plans stay, for comparison) with
     the cell set as its safe set (``safe_set.kind = "cells"``), written to ``out``."""
@@ -204,20 +169,24 @@ def falsify_cells_shield(art, agent: str = "random", n_starts: int = 10_000, hor
     return res
 
 
-def falsify_cells(cert: CellCertificate, agent: str, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
+def falsify_cells(art, agent: str, n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
                   noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12), K=(2.0, 4.0, 50.0, 10.0)) -> dict:
-    """Gymnasium's own CartPole from starts uniform in S, through :class:`CellShield`.
+    """Gymnasium's own CartPole from starts uniform in S, through the real
+    :class:`~shieldkit.safety.shield.ShieldFilter` of the cells artifact ``art``.
 
     ``agent``: "random", "wrong-sign" (the negated bang-bang sign(Kx̂), pushes the pole over) or
-    "adversarial" (each step the action the shield would *not* pick at the noise vertex that
-    moves θ̂ toward the set's edge).  Pole mass drawn per episode from ``masspole``'s ends and
-    inside, noise uniform in ±δ (worst-case vertices for "adversarial").  Counts terminations
-    and decisions made while the true state is outside S.
+    "adversarial" (random proposals with the noise at the δ-box vertices).  Pole mass drawn per
+    episode from ``masspole``'s ends and inside, noise uniform in ±δ.  Counts terminations and
+    decisions made while the true state is outside S.
     """
     from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
+    from shieldkit.safety.artifact import read_artifact
+    from shieldkit.safety.shield import ShieldFilter
+
+    art = art if not isinstance(art, str | Path) else read_artifact(art)
     rng = np.random.default_rng(seed)
-    fs = cert.cells
+    fs = art.cell_set
     lo, hi = -REFERENCE_BOX * np.array([1, 1.1, 1, 1.1]), REFERENCE_BOX * np.array([1, 1.1, 1, 1.1])
     starts = []
     while len(starts) < n_starts:
@@ -225,7 +194,7 @@ def falsify_cells(cert: CellCertificate, agent: str, n_starts: int = 10_000, hor
         starts.extend(X[fs.contains(X)][: n_starts - len(starts)])
     env = CartPoleEnv()
     env.reset(seed=seed)
-    shield = CellShield(cert)
+    shield = ShieldFilter.from_artifact(art)
     d = np.asarray(noise, float)
     Kv = np.asarray(K, float)
     out = {"agent": agent, "starts": n_starts, "horizon": horizon, "terminations": 0, "decisions_outside": 0,
@@ -239,13 +208,13 @@ def falsify_cells(cert: CellCertificate, agent: str, n_starts: int = 10_000, hor
         for _ in range(horizon):
             x = np.array(env.state, float)
             e = (np.sign(rng.uniform(-1, 1, 4)) if agent == "adversarial" else rng.uniform(-1, 1, 4)) * d
-            obs = (x + e).astype(np.float32).astype(float)
+            obs = (x + e).astype(np.float32)
             a = {"random": int(rng.integers(2)), "wrong-sign": int(Kv @ obs < 0),
                  "adversarial": int(rng.integers(2))}[agent]
-            if not shield.queue:
+            if not shield.plan_running:
                 out["decisions"] += 1
                 out["decisions_outside"] += int(not fs.contains(x[None])[0])
-            ex, reason = shield.filter(obs, a)
+            ex, _ = shield.filter(obs, a)
             out["interventions"] += int(ex != a)
             _, _, term, _, _ = env.step(ex)
             out["steps"] += 1

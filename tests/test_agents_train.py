@@ -2,7 +2,6 @@
 resume, executed plan actions in replay, learning, and clear errors on bad input."""
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -27,9 +26,7 @@ from shieldkit.safety.shield import ShieldFilter
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
 torch.set_num_threads(1)
-ART = Path(os.environ.get("SHIELDKIT_TEST_ARTIFACT", "/work/shared_art/cartpole/discrete"))
-pytestmark = pytest.mark.skipif(not (ART / "manifest.json").is_file(),
-                                reason=f"real plan artifact not built at {ART}")
+# ART / CONT: the session's real discrete / continuous artifacts (tests/conftest.py)
 
 # small network and evaluation: the properties here do not need 256-256
 TINY = {"agent": {"hidden": [16, 16], "stream_hidden": 8, "learning_starts": 64, "batch_size": 32,
@@ -44,14 +41,14 @@ def _rows(run: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def reference(tmp_path_factory, ART):
     out = tmp_path_factory.mktemp("ref") / "run"
     train("hybrid-d3qn", ART, parse_train_config(TINY), EPISODES, seed=3, out=out, resume=False,
           progress=False)
     return out
 
 
-def test_same_seed_same_metrics(reference, tmp_path):
+def test_same_seed_same_metrics(reference, tmp_path, ART):
     train("hybrid-d3qn", ART, parse_train_config(TINY), EPISODES, seed=3, out=tmp_path / "b",
           resume=False, progress=False)
     assert _rows(tmp_path / "b") == _rows(reference)
@@ -73,7 +70,7 @@ train("hybrid-d3qn", {art!r}, cfg, {episodes}, seed=3, out=Path({out!r}), resume
 """
 
 
-def test_sigkill_then_resume_equals_uninterrupted(reference, tmp_path):
+def test_sigkill_then_resume_equals_uninterrupted(reference, tmp_path, ART):
     out = tmp_path / "killed"
     code = _CHILD.format(tiny=TINY, art=str(ART), episodes=EPISODES, out=str(out))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
@@ -112,7 +109,7 @@ class _PushLeft(ValueAgent):
         return 0
 
 
-def test_plan_actions_are_replayed_and_logged_as_shield_plan(tmp_path):
+def test_plan_actions_are_replayed_and_logged_as_shield_plan(tmp_path, ART):
     gym.register("ShieldkitTestPlanStart-v0", entry_point=_PlanStart, max_episode_steps=500)
     cfg = resolve("dqn", parse_train_config(
         {"env_id": "ShieldkitTestPlanStart-v0", "agent": {"hidden": [8, 8], "eps_start": 0.0,
@@ -134,7 +131,7 @@ def test_plan_actions_are_replayed_and_logged_as_shield_plan(tmp_path):
 
 
 # ---------------------------------------------------------------- bad input
-def test_bad_config_and_unknown_method(tmp_path):
+def test_bad_config_and_unknown_method(tmp_path, ART):
     with pytest.raises(ConfigError, match="unknown method"):
         train("sarsa", ART, None, 1, out=tmp_path / "x", progress=False)
     with pytest.raises(ConfigError, match="teacher_only"):
@@ -149,7 +146,7 @@ def test_bad_config_and_unknown_method(tmp_path):
     assert not (tmp_path / "y").exists()
 
 
-def test_missing_tampered_and_mismatched_artifact(tmp_path):
+def test_missing_tampered_and_mismatched_artifact(tmp_path, ART, CONT):
     with pytest.raises(ArtifactError, match="does not exist"):
         train("hybrid-d3qn", tmp_path / "nope", None, 1, out=tmp_path / "x", progress=False)
     bad = tmp_path / "tampered"
@@ -159,14 +156,12 @@ def test_missing_tampered_and_mismatched_artifact(tmp_path):
     (bad / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ArtifactError):
         train("hybrid-d3qn", bad, None, 1, out=tmp_path / "x", progress=False)
-    cont = ART.parent / "continuous"
-    if (cont / "manifest.json").is_file():
-        with pytest.raises(ArtifactError, match="(?i)action"):
-            train("hybrid-d3qn", cont, None, 1, out=tmp_path / "x", progress=False)
+    with pytest.raises(ArtifactError, match="(?i)action"):
+        train("hybrid-d3qn", CONT, None, 1, out=tmp_path / "x", progress=False)
     assert not (tmp_path / "x").exists()  # nothing was written
 
 
-def test_corrupt_checkpoint_and_other_run_refused_without_loss(reference, tmp_path):
+def test_corrupt_checkpoint_and_other_run_refused_without_loss(reference, tmp_path, ART):
     run = tmp_path / "r"
     shutil.copytree(reference, run)
     before = (run / "metrics.jsonl").read_bytes()
@@ -194,7 +189,7 @@ def test_policy_loader_errors(reference, tmp_path):
     assert isinstance(p.act(np.zeros(4)), int) and p.act(np.zeros((3, 4))).shape == (3,)
 
 
-def test_short_hybrid_run_learns_with_zero_terminations(tmp_path):
+def test_short_hybrid_run_learns_with_zero_terminations(tmp_path, ART):
     """3 shielded episodes: the greedy policy alone (no teacher, no shield) beats random by
     far; the training run never terminates on the real plan certificate."""
     cfg = parse_train_config({"agent": {"hidden": [64, 64], "stream_hidden": 32},
@@ -206,10 +201,8 @@ def test_short_hybrid_run_learns_with_zero_terminations(tmp_path):
     assert s["final_greedy_mean_length"] > 10 * random_len, s
 
 
-def test_residual_mode_on_the_continuous_certificate(tmp_path):
-    cont = ART.parent / "continuous"
-    if not (cont / "manifest.json").is_file():
-        pytest.skip("continuous artifact not built")
+def test_residual_mode_on_the_continuous_certificate(tmp_path, CONT):
+    cont = CONT
     cfg = parse_train_config({"env_id": "shieldkit/CartPoleContinuous-v0", "residual": True,
                               "agent": {"hidden": [8, 8], "stream_hidden": 4, "learning_starts": 32,
                                         "batch_size": 16},

@@ -1,0 +1,54 @@
+"""Session fixtures shared by every test file: the real artifacts, built once per session.
+
+The real discrete certificate (backup plans, ±10 N, pole mass 0.08–0.12, δθ = δθ̇ = 0.01)
+and the real continuous-force certificate come from the pipeline's default stages (GP off,
+so the build stays within a few minutes). xdist workers share the base temp's parent: the
+first worker builds under a file lock, the other waits and reuses the files. Nothing is
+skipped when a file is missing — the fixture builds it, on a bare machine too (CI).
+
+``$SHIELDKIT_E2E_ARTIFACT`` (a discrete artifact directory, with an optional sibling
+``continuous/``) skips the build for local iteration.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+
+def _build(out: Path) -> Path:
+    from filelock import FileLock
+    from rich.console import Console
+
+    from shieldkit.config import parse_config
+    from shieldkit.pipeline import synthesize
+
+    with FileLock(str(out) + ".lock"):
+        if not ((out / "discrete" / "manifest.json").is_file()
+                and (out / "continuous" / "manifest.json").is_file()):
+            cfg = parse_config({"gp": {"enabled": False}})
+            synthesize(cfg, out, "all", Console(quiet=True))
+    return out
+
+
+@pytest.fixture(scope="session")
+def real_artifacts(tmp_path_factory) -> Path:
+    """Directory holding ``discrete/`` (plan-table) and ``continuous/`` real artifacts."""
+    env = os.environ.get("SHIELDKIT_E2E_ARTIFACT")
+    if env:
+        return Path(env).parent
+    return _build(tmp_path_factory.getbasetemp().parent / "e2e_real_artifacts")
+
+
+@pytest.fixture(scope="session")
+def ART(real_artifacts) -> Path:  # noqa: N802  (the name the training tests read best with)
+    """The real discrete plan-table artifact directory."""
+    return Path(os.environ.get("SHIELDKIT_E2E_ARTIFACT") or real_artifacts / "discrete")
+
+
+@pytest.fixture(scope="session")
+def CONT(real_artifacts) -> Path:  # noqa: N802
+    """The real continuous-force artifact directory."""
+    return real_artifacts / "continuous"
