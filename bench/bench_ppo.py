@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -53,11 +54,16 @@ def ours(seed: int, episodes: int, reward: str, out: Path, ppo: PPOConfig) -> di
             "wall_s_with_evals": s["wall_s"]}
 
 
-def ours_throughput(seed: int, episodes: int, reward: str, out: Path, ppo: PPOConfig) -> dict:
-    """Training env steps/s with evaluation only at the end (excluded from wall_s)."""
-    cfg = TrainConfig(shaping={"mode": reward}, eval={"every_until": 0, "every": 10**6, "final_episodes": 1})
-    s = run_ppo(None, cfg, episodes, seed, out, resume=False, progress=False, agent=PPO(ppo, seed=seed)).summary
-    return {"episodes": episodes, "env_steps": s["env_steps"], "wall_s": s["wall_s"], "steps_per_s": s["steps_per_s"]}
+def ours_throughput(seed: int, steps: int, reward: str, out: Path, ppo: PPOConfig) -> dict:
+    """Training env steps per wall second and per CPU second (this process: env, policy and
+    updates; the cores are shared, so CPU seconds are the comparable clock), no evaluation."""
+    cfg = TrainConfig(shaping={"mode": reward}, max_env_steps=steps,
+                      eval={"every_until": 0, "every": 10**6, "final_episodes": 1})
+    c0, w0 = time.process_time(), time.perf_counter()
+    s = run_ppo(None, cfg, 10**6, seed, out, resume=False, progress=False, agent=PPO(ppo, seed=seed)).summary
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    return {"env_steps": s["env_steps"], "cpu_s": cpu, "wall_s": wall,
+            "steps_per_cpu_s": s["env_steps"] / cpu, "steps_per_wall_s": s["env_steps"] / wall}
 
 
 def sb3(seed: int, total_steps: int, every: int) -> dict:
@@ -84,7 +90,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--sb3-steps", type=int, default=100_000)
     ap.add_argument("--sb3-every", type=int, default=1024, help="env steps between SB3 evals")
     ap.add_argument("--quick", action="store_true", help="2 seeds, 60 episodes (smoke run)")
+    ap.add_argument("--throughput-steps", type=int, default=8000)
+    ap.add_argument("--throughput-only", action="store_true", help="only the steps/s measurement "
+                    "(bench/results/ppo_throughput.json)")
     args = ap.parse_args(argv)
+    if args.throughput_only:
+        torch.set_num_threads(1)
+        with tempfile.TemporaryDirectory() as tmp:
+            thr = {name: ours_throughput(args.seeds[0], args.throughput_steps, args.reward, Path(tmp) / name, cfg)
+                   for name, cfg in (("table5", PPOConfig()), ("test_fast64", PPOConfig(
+                       hidden=(64, 64), lr=1e-3, n_envs=4, n_steps=512, batch_size=128)))}
+        print(thr)
+        write_result("ppo_throughput", {"seed": args.seeds[0], "reward": args.reward, **thr,
+                                        "load_average_1_5_15": os.getloadavg()})
+        return thr
     if args.quick:
         args.seeds, args.episodes, args.sb3_steps, args.sb3_every = args.seeds[:2], 60, 10_000, 512
     torch.set_num_threads(1)
@@ -115,7 +134,7 @@ def main(argv=None) -> dict:
                 print("sb3:", srows[-1], flush=True)
                 out["sb3_rlzoo"] = {"runs": srows, **{k: _median(srows, k) for k in KEYS}}
                 write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
-        out["ours"]["throughput"] = ours_throughput(args.seeds[0], min(args.episodes, 150), args.reward,
+        out["ours"]["throughput"] = ours_throughput(args.seeds[0], args.throughput_steps, args.reward,
                                                     Path(tmp) / "thr", ppo)
         print("ours throughput:", out["ours"]["throughput"], flush=True)
     path = write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
