@@ -117,22 +117,16 @@ def main(argv=None) -> dict:
     # seeds in parallel worker processes (spawn: fresh torch thread pools), one thread each
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(
             args.workers, mp_context=mp.get_context("spawn")) as pool:
-        futs = [pool.submit(ours, s, args.episodes, args.reward, Path(tmp) / f"ours{s}", ppo)
-                for s in args.seeds]
+        parts = {"ours": [pool.submit(ours, s, args.episodes, args.reward, Path(tmp) / f"ours{s}", ppo)
+                          for s in args.seeds]}
         if args.sb3:
-            sfuts = [pool.submit(sb3, s, args.sb3_steps, args.sb3_every) for s in args.seeds]
-        rows = []
-        for f in futs:
-            rows.append(f.result())
-            print("ours:", rows[-1], flush=True)
-            out["ours"] = {"runs": rows, **{k: _median(rows, k) for k in KEYS}}
-            write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
-        if args.sb3:
-            srows = []
-            for f in sfuts:
-                srows.append(f.result())
-                print("sb3:", srows[-1], flush=True)
-                out["sb3_rlzoo"] = {"runs": srows, **{k: _median(srows, k) for k in KEYS}}
+            parts["sb3_rlzoo"] = [pool.submit(sb3, s, args.sb3_steps, args.sb3_every) for s in args.seeds]
+        for name, futs in parts.items():
+            rows = []
+            for f in futs:  # the result file is rewritten as each seed finishes
+                rows.append(f.result())
+                print(f"{name}:", rows[-1], flush=True)
+                out[name] = {"runs": rows, **{k: _median(rows, k) for k in KEYS}}
                 write_result("ppo", {**out, "load_average_1_5_15_now": os.getloadavg()})
         out["ours"]["throughput"] = ours_throughput(args.seeds[0], args.throughput_steps, args.reward,
                                                     Path(tmp) / "thr", ppo)
