@@ -102,11 +102,12 @@ PROFILES: dict[str, Profile] = {
              "100 per unshielded baseline (they do not update before 500 env steps), 3 seeds for "
              "Table 4, seed 42 only for the ablations and the sensitivity runs, 10-episode greedy evaluations"),
     "paper": Profile(
-        "paper", episodes=50, baseline_episodes=200, final_eval_episodes=100,
+        "paper", episodes=40, baseline_episodes=200, final_eval_episodes=100,
         train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},
         note="the full protocol (all methods, ablations and sensitivity runs x 5 seeds, DESIGN's "
-             "evaluation schedule) sized to <= 90 min on 2 idle cores: 50 episodes per shielded run "
-             "(500 steps each), 200 per unshielded baseline"),
+             "evaluation schedule) sized to <= 90 min on 2 idle cores (about 1.5 M env steps at the "
+             "3 ms per step measured): 40 episodes per shielded run (500 steps each), 200 per "
+             "unshielded baseline"),
     "full": Profile(
         "full", episodes=500, final_eval_episodes=100,
         train={"eval": {"n_episodes": 20, "every_until": 100, "every": 10}},

@@ -229,7 +229,7 @@ def _estimate(data: ExperimentData) -> str:
     from shieldkit.agents.experiment import PROFILES, task_list
 
     sessions = data.meta.get("sessions", [])
-    wall = sum(s["wall_s"] for s in sessions)
+    wall = sum(s["wall_s"] for s in sessions) or _file_span(data)  # killed, unrecorded sessions
     cpu = [s.get("cpu_s") for s in sessions]
     runs = list(data.runs.values())
     steps = sum(r.rec["summary"]["env_steps"] for r in runs)
@@ -286,14 +286,14 @@ def write_report(experiment: str | Path, out: str | Path, artifact: str | Path |
     cpu_txt = (f"; CPU time of the runs {sum(cpu) / 60:.1f} min, i.e. {sum(cpu) / 60 / data.meta['workers']:.1f} "
                f"min on {data.meta['workers']} dedicated cores" if cpu and None not in cpu else "")
     loads = ", ".join(f"{a:.1f}→{b:.1f}" for a, b in (s.get("load_avg", (0, 0)) for s in sessions))
-    commits = sorted({s.get("commit") or "?" for s in sessions})
+    commits = sorted({s.get("commit") or "?" for s in sessions}) or ["not recorded"]
     span = _file_span(data)
     doc.p(f"Experiment wall time {run_wall / 60:.1f} min over {len(sessions)} recorded session(s); the run "
           f"files span {span / 60:.1f} min (first run's start to last run's end, killed sessions included); "
           f"on {mach['cpu_count']} "
           f"CPUs ({mach['processor']}, {mach['platform']}, Python {mach['python']}), backend "
           f"{data.meta['backend']} with {data.meta['workers']} workers{cpu_txt}. The machine was shared with "
-          f"other jobs (load average at start→end of each session: {loads}), so wall times are upper bounds. "
+          f"other jobs (load average at start→end of each session: {loads or 'not recorded'}), so wall times are upper bounds. "
           f"Source commit(s): {', '.join(commits)}.")
     doc.p("Two kinds of success are reported separately. Training success (teacher and shield on for the "
           "hybrid) is near 100 % from the first episode because of the shield; it is not evidence of learning. "

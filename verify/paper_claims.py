@@ -99,8 +99,10 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None) -> list
         rows.append({"claim": f"\"{m.upper()} fails with 0 % success\"", "paper": "0 % success, negative rewards",
                      "measured": f"greedy success {sc:.0f} %, max reward {n['max_return'][0]:.0f}, "
                                  f"{n['n_converged']}/{n['n']} seeds converged within {n['episodes']} episodes",
-                     "verdict": "not reproduced (it learns)" if ok else
-                     f"not decided (no success within our {n['episodes']}-episode budget)"})
+                     "verdict": "not reproduced (it converges)" if n["n_converged"] else
+                     ("not reproduced (non-zero success, positive rewards; not converged within "
+                      f"{n['episodes']} episodes)" if ok else
+                      f"not decided (no success within our {n['episodes']}-episode budget)")})
     if art_meta is not None and art_meta.get("plans"):
         p = art_meta["plans"]
         rows.append({"claim": "one-step Lyapunov certificate of the bang-bang backup",
