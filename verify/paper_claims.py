@@ -119,6 +119,15 @@ def paper_claims(t4: dict, t3: dict, stats_train, art_meta: dict | None) -> list
                      f"seeds within {hy['episodes']}); learned policy alone {hy['greedy_success'][0]:.0f} % greedy success",
                      "verdict": "reproduced" if math.isfinite(med) and med <= 25 else
                      ("not reproduced" if hy["episodes"] >= 25 else "not decided")})
+        own = t3.get("w/o teacher margin (paper's loss)")
+        if own is not None and own["n"] > 0:  # our hybrid adds a DQfD margin; the paper's loss alone
+            om = own["conv_median"]
+            rows.append({"claim": "hybrid with the paper's own loss (no DQfD teacher margin) converges in about 20 episodes", "paper": "21 ± 3 episodes",
+                         "measured": f"median convergence episode {'never' if not math.isfinite(om) else f'{om:.0f}'} "
+                                     f"({own['n_converged']}/{own['n']} seeds within {own['episodes']}); greedy "
+                                     f"success {own['greedy_success'][0]:.0f} %",
+                         "verdict": "reproduced" if math.isfinite(om) and om <= 25 else
+                         ("not reproduced" if own["episodes"] >= 25 else "not decided (budget below 25 episodes)")})
         base = [t4[m]["conv_median"] for m in t4 if m != "hybrid-d3qn" and math.isfinite(t4[m]["conv_median"])]
         if math.isfinite(med) and base:
             rows.append({"claim": "4–5× faster convergence than the best baseline", "paper": "21 vs 95 episodes",
