@@ -133,7 +133,7 @@ def run(
                                        help="TOML config (default: the packaged shieldkit/configs/cartpole.toml)."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Artifact directory."),
 ) -> None:
-    """The main job, as far as the pipeline exists: synthesize -> certify -> falsify -> summary."""
+    """The main job: synthesize -> certify -> falsify -> train the hybrid D3QN under the shield -> verify -> report."""
     from shieldkit.config import load_config
     from shieldkit.pipeline import main_job
 
