@@ -178,9 +178,10 @@ class PlanCertificate:
             out["grid_transform"] = np.asarray(self.transform, float)
         return out
 
-    def length_histogram(self) -> dict[int, int]:
+    def length_histogram(self) -> dict[str, int]:
+        """Needed cells per plan length; string keys, as JSON (and the manifest) keeps them."""
         L = self.plan_length[self.needed]
-        return {int(k): int((L == k).sum()) for k in range(0, self.horizon + 1) if (L == k).any()}
+        return {str(k): int((L == k).sum()) for k in range(0, self.horizon + 1) if (L == k).any()}
 
     def summary(self) -> dict:
         return {"c": self.c, "c_tried": self.c_tried, "certified": self.certified, "horizon": self.horizon,

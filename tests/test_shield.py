@@ -672,31 +672,11 @@ SAMPLED_CELLS = (10, 10, 40, 40)
 
 
 @pytest.fixture(scope="session")
-def real_art(tmp_path_factory):
-    """The real discrete certificate: ``$SHIELDKIT_E2E_ARTIFACT`` if set, else the pipeline's
-    default discrete stage (backup plans, ±10 N, pole mass 0.08–0.12, δθ = δθ̇ = 0.01), built
-    once per session.  The default config must certify: an empty certificate fails the tests."""
-    import os
-
-    from rich.console import Console
-
-    from shieldkit.config import parse_config
-    from shieldkit.pipeline import synthesize
-
-    if os.environ.get("SHIELDKIT_E2E_ARTIFACT"):
-        art = read_artifact(os.environ["SHIELDKIT_E2E_ARTIFACT"])
-        assert art.c_n > 0, "SHIELDKIT_E2E_ARTIFACT has an empty certificate"
-        return art
-    from filelock import FileLock
-
-    # one build per test session: xdist workers share the base temp's parent, and the
-    # second worker waits for the first instead of certifying again
-    out = tmp_path_factory.getbasetemp().parent / "e2e_plan_artifact"
-    with FileLock(str(out) + ".lock"):
-        if not (out / "discrete" / "manifest.json").is_file():
-            cfg = parse_config({"gp": {"enabled": False}, "certify": {"continuous": False}})
-            synthesize(cfg, out, "all", Console(quiet=True))
-    art = read_artifact(out / "discrete")
+def real_art(ART):
+    """The real discrete certificate (tests/conftest.py builds it once per session: the
+    pipeline's default discrete stage, backup plans, ±10 N, pole mass 0.08–0.12,
+    δθ = δθ̇ = 0.01).  The default config must certify: an empty certificate fails the tests."""
+    art = read_artifact(ART)
     assert art.c_n > 0 and art.manifest.backup.kind == "plan-table"
     return art
 
