@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shieldkit.agents.gate import TeacherGate
+from shieldkit.agents.ppo import PPOConfig
 from shieldkit.agents.shaping import ShapingConfig
 from shieldkit.synthesis.errors import ConfigError
 
@@ -64,8 +65,10 @@ class AgentConfig(_Section):
     per_beta_steps: int = Field(50_000, ge=1, description="env steps for beta to reach 1")
     distributional: Literal["none", "c51", "qr"] | None = None
     n_atoms: int = Field(51, ge=2)
-    v_min: float = 0.0
-    v_max: float = 500.0
+    # C51 support: an Eq. 14 step pays up to ~7.5 (and a termination -20), so discounted
+    # returns span about [-100, 850] at gamma = 0.99; a narrower support saturates the top atom
+    v_min: float = -100.0
+    v_max: float = 1000.0
     n_quantiles: int = Field(50, ge=1)
 
 
@@ -107,6 +110,7 @@ class TrainConfig(_Section):
     shaping: ShapingConfig = ShapingConfig()
     losses: LossConfig = LossConfig()
     eval: EvalConfig = EvalConfig()
+    ppo: PPOConfig = Field(PPOConfig(), description="method 'ppo' only: its hyper-parameters")
     residual: bool = Field(False, description="residual mode: u = u_IT2(x) + Δu_k on "
                            "shieldkit/CartPoleContinuous-v0, the agent picks k")
     residual_deltas: tuple[float, ...] = Field((-3.0, -1.0, 0.0, 1.0, 3.0), min_length=2,
