@@ -7,6 +7,7 @@ RNG states are converted to such plain values by :func:`rng_states` and restored
 
 from __future__ import annotations
 
+import json
 import os
 import random
 from pathlib import Path
@@ -50,6 +51,16 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path} does not hold a dict of training state")
     return state
+
+
+def check_same_run(path: str | os.PathLike, state: dict, run_info: dict, keys) -> None:
+    """Refuse to resume from ``state`` (read from ``path``) when it was written for another run:
+    any of ``keys`` of its stored ``run`` record differs from ``run_info``."""
+    old = json.loads(state.get("run", "{}"))
+    for k in keys:
+        if old.get(k) != run_info[k]:
+            raise CheckpointError(f"checkpoint {path} was written for another run "
+                                  f"({k} differs); use a new --out or resume=False")
 
 
 def rng_states(np_rng: np.random.Generator | None = None) -> dict:

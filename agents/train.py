@@ -22,6 +22,7 @@ import torch
 from shieldkit.agents.buffers import SOURCE_CODE, SOURCES
 from shieldkit.agents.checkpoints import (
     CheckpointError,
+    check_same_run,
     load_checkpoint,
     rng_states,
     save_checkpoint,
@@ -156,11 +157,7 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
                    "max_shaped": -np.inf, "shaped": []}
     if resume and ckpt_path.exists():
         st = load_checkpoint(ckpt_path)
-        old = json.loads(st.get("run", "{}"))
-        for k in ("method", "seed", "config"):
-            if old.get(k) != run_info[k]:
-                raise CheckpointError(f"checkpoint {ckpt_path} was written for another run "
-                                      f"({k} differs); use a new --out or resume=False")
+        check_same_run(ckpt_path, st, run_info, ("method", "seed", "config"))
         agent.load_state_dict(st["agent"])
         set_rng_states(st["rng"], np_rng)
         start, c = int(st["episode"]), json.loads(st["counters"])
