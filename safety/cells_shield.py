@@ -84,10 +84,7 @@ def decide_cells(shield, X: np.ndarray, a: np.ndarray, plans: PlanState | None):
     code = np.where(~fin, NAN_OBS, np.where(~inside, OUT, np.where(keep, ADM, ALT))).astype(np.int64)
     margin = np.full(N, np.nan)
     if plans is not None:
-        run = plans.running()
-        if run.any():  # a started plan runs to its end whatever the measurement
-            ex[run] = plans.advance(run)
-            code[run] = PLAN
+        run = plans.override(ex, code, margin, PLAN)  # a started plan runs to its end
         start = ~run & inside & (L[u] > 1)
         if start.any():
             plans.start(start, shield._choice_plans[u[start]], L[u[start]], margin[start])

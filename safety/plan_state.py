@@ -34,6 +34,16 @@ class PlanState:
         self.pos[rows] += 1
         return acts
 
+    def override(self, ex: np.ndarray, code: np.ndarray, margin: np.ndarray, plan_code: int) -> np.ndarray:
+        """Rows with a running plan execute its next action whatever the measurement: set
+        ``ex``, ``code`` (to ``plan_code``) and ``margin`` in place; return those rows' mask."""
+        run = self.running()
+        if run.any():
+            ex[run] = self.advance(run)
+            code[run] = plan_code
+            margin[run] = self.margin[run]
+        return run
+
     def start(self, rows: np.ndarray, plans: np.ndarray, lengths: np.ndarray, margins: np.ndarray) -> None:
         """Rows (mask) start plans whose first action executes now."""
         self.queue[rows] = plans

@@ -466,11 +466,7 @@ class ShieldFilter:
         else:
             margin = np.full(N, np.nan)
         if plans is not None:
-            run = plans.running()
-            if run.any():  # a started plan runs to its end whatever the measurement
-                ex[run] = plans.advance(run)
-                code[run] = _PLAN
-                margin[run] = plans.margin[run]
+            plans.override(ex, code, margin, _PLAN)  # a started plan runs to its end
             # a backup decision inside the certificate starts the cell's plan (never from outside)
             start = (code == _BAK) & (self._plan_len_np[c0] > 0) & (ex == self._plan_np[c0, 0])
             if start.any():
