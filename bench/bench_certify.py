@@ -81,7 +81,7 @@ def child(spec: dict) -> dict:
         t, c0 = time.perf_counter(), _cpu()
         r = certify_discrete(P, g, param_box=BOX, noise=NOISE, gp=band, refine=0,
                              n_workers=spec["workers"], backend=spec["backend"],
-                             chunk_size=spec.get("chunk", 65_536))
+                             chunk_size=spec.get("chunk", 32_768))
         dt, cpu = time.perf_counter() - t, _cpu() - c0
     finally:
         if spec["backend"] == "ray":
@@ -136,9 +136,9 @@ def main(argv=None) -> dict:
                                        for w in (1, 2)]
     # the same grid without the band: what the band costs
     ref_rows = [_spawn({"cells": args.ray_size, "workers": 1, "backend": "local", "gp": False})]
-    # chunk_size 32768 instead of the default 65536 (temporaries stay below malloc's mmap
-    # threshold: 2.5x fewer CPU seconds per cell in the smoke run; perf_findings.md)
-    chunk_rows = [_spawn({"cells": args.ray_size, "workers": w, "backend": "local", "chunk": 32_768})
+    # the old default chunk_size 65536 beside today's 32768 (temporaries above malloc's mmap
+    # threshold cost 2.5x more CPU seconds per cell in the smoke run)
+    chunk_rows = [_spawn({"cells": args.ray_size, "workers": w, "backend": "local", "chunk": 65_536})
                   for w in (1, 2)]
     ok = [r for r in rows + ray_rows if "error" not in r]
 
@@ -166,7 +166,7 @@ def main(argv=None) -> dict:
         "what": "certify_discrete with a fitted GP band (β = 2, 300 transitions), cart-pole, 2 actions "
                 "±10 N, pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01), refine = 0, one child process per row",
         "load_avg_start": load0, "load_avg_end": os.getloadavg(), "rows": rows, "ray_rows": ray_rows,
-        "no_gp_reference_rows": ref_rows, "chunk_32768_rows": chunk_rows,
+        "no_gp_reference_rows": ref_rows, "chunk_65536_rows": chunk_rows,
         "speedup_2_over_1_worker": speedup, "peak_rss_MB_self_plus_largest_worker": rss,
         "best_cells_per_s_2_workers_cells_phase": best2,
         "target_P5": "1e6 points/s over 2 cores; memory flat in grid size; Ray >= 1.8x on 2 workers",

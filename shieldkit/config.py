@@ -152,7 +152,9 @@ class CertifyConfig(_Section):
     backend: Literal["local", "ray"] = "local"
     workers: int = Field(2, ge=1)
     ray_address: str | None = None
-    chunk_size: int = Field(65536, ge=256)
+    # 32768: the (chunk, samples, 4) float64 temporaries stay below malloc's mmap threshold
+    # (bench/results/certify.json: 2.7x more cells per CPU-second than 65536)
+    chunk_size: int = Field(32768, ge=256)
 
     @field_validator("plan_levels")
     @classmethod

@@ -75,7 +75,7 @@ class ExecutionOptions:
     backend: str = "local"
     n_workers: int = 2
     ray_address: str | None = None
-    chunk_size: int = 65_536
+    chunk_size: int = 32_768
     require_nonempty: bool = False
 
 
@@ -176,7 +176,7 @@ def certify_saturated_linear(P, K, u_max: float, grid: Grid, plant=None, param_b
 
 def certify_generic(
     P, grid: Grid, step_fn, forces, abar, noise=None, model_error=None, state_bounds=None, c_max=None,
-    refine: int = 1, chunk_size: int = 65_536, require_nonempty: bool = False, action_sets=None,
+    refine: int = 1, chunk_size: int = 32_768, require_nonempty: bool = False, action_sets=None,
     backend: str = "local", n_workers: int = 1,
 ) -> CertificateResult:
     """Same certificate for any discrete system x⁺ = step_fn(x, u) (batch (N, d), (N,) → (N, d)).
