@@ -238,15 +238,18 @@ def _estimate(data: ExperimentData) -> str:
                    if base else 50.0)
     if not wall or not steps:
         return "no timing to extrapolate from."
-    rate = (sum(cpu) / data.meta["workers"] if cpu and None not in cpu else wall) / steps
+    # CPU time only when the recorded sessions ran every finished run (killed ones record none)
+    covered = cpu and None not in cpu and sum(s.get("ran", 0) for s in sessions) >= len(runs)
+    basis = "CPU time on dedicated cores" if covered else "wall time of the run files, on this shared machine"
+    rate = (sum(cpu) / data.meta["workers"] if covered else _file_span(data)) / steps
     parts = []
     for name in ("paper", "full"):
         need = sum(s.episodes * (500 if s.shield else per_base_ep) for s in task_list(PROFILES[name]))
         parts.append(f"'{name}' ≈ {rate * need / 60:.0f} min on {data.meta['workers']} cores "
                      f"({need / 1e6:.1f} M env steps)")
     return (f"scaled by env steps from this run ({steps:,} steps; baselines averaged {per_base_ep:.0f} steps "
-            f"per episode) that is " + " and ".join(parts) + ", lower bounds (learned baselines run longer "
-            "episodes).")
+            f"per episode; basis: {basis}) that is " + " and ".join(parts) + ", lower bounds in steps "
+            "(learned baselines run longer episodes).")
 
 
 def write_report(experiment: str | Path, out: str | Path, artifact: str | Path | None = None,
