@@ -18,7 +18,7 @@ def train(
         None, "--artifact", "-a", help="Certificate directory; omit to train without a shield."),
     config: Path | None = typer.Option(
         None, "--config", "-c", help="TOML config; its \\[train] section is used "
-        "(default: configs/cartpole.toml if present, else built-ins)."),
+        "(default: the packaged shieldkit/configs/cartpole.toml)."),
     method: str | None = typer.Option(
         None, "--method", "-m", help="dqn, ddqn, dueling-ddqn, per, c51, qrdqn, ppo or "
         "hybrid-d3qn (default hybrid-d3qn)."),
@@ -53,8 +53,9 @@ def train(
         from shieldkit.agents.config import parse_train_config
         cfg = parse_train_config(prev["config"], f"{resume}/run.json")
     else:
-        if config is None and Path("configs/cartpole.toml").is_file():
-            config = Path("configs/cartpole.toml")
+        if config is None:  # the packaged default, whatever the working directory holds
+            from shieldkit.resources import default_config_path
+            config = default_config_path()
         cfg = load_config(config).train
     episodes = episodes if episodes is not None else prev.get("episodes")
     if episodes is None:
