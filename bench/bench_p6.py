@@ -31,10 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import RESULTS_DIR, write_result
+from bench.common import DEFAULT_ARTIFACT, RESULTS_DIR, ensure_artifact, write_result
 
 SEEDS = (42, 123, 456, 789, 999)
-DEFAULT_ARTIFACT = Path("/work/shared_art/cartpole/discrete")
 EVAL_SEED_OFFSET = 100_000
 
 
@@ -110,7 +109,7 @@ def part(name: str, args) -> dict:
     runs = []
     for seed in seeds:
         if name == "ours":
-            r = run_ours(seed, args.ours_episodes, args.artifact)
+            r = run_ours(seed, args.ours_episodes, ensure_artifact(args.artifact))
         elif name == "sb3_dqn":
             r = run_sb3("dqn", seed, args.dqn_steps, args.dqn_every)
         else:

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_ARTIFACT = Path("/work/shared_art/cartpole/discrete")
+from bench.common import DEFAULT_ARTIFACT
+
 LEARNING_STARTS = 500
 
 
@@ -279,13 +280,14 @@ def main(argv=None) -> dict:
     _warm_up()
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    from bench.common import write_result
+    from bench.common import ensure_artifact, write_result
 
     name = "train_quick" if args.quick else "train"
     payload = {"load_avg_start": load0}
 
     def partial(res):
         write_result(name, {**payload, "p1": res, "partial": "P1 repeats done so far; P1b not yet run"})
+    args.artifact = ensure_artifact(args.artifact)
     payload["p1"] = p1(args.steps, args.repeats, args.artifact, on_rep=partial)
     if not args.skip_p1b:
         payload["p1b"] = p1b(args.vec_steps, args.vec_repeats, args.artifact)

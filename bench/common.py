@@ -22,8 +22,25 @@ from pathlib import Path
 import numpy as np
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+#: the main job's discrete plan artifact (``shieldkit synthesize --out artifacts/cartpole``)
+DEFAULT_ARTIFACT = Path(__file__).resolve().parent.parent / "artifacts" / "cartpole" / "discrete"
 
-__all__ = ["RESULTS_DIR", "machine_info", "write_result"]
+__all__ = ["DEFAULT_ARTIFACT", "RESULTS_DIR", "ensure_artifact", "machine_info", "write_result"]
+
+
+def ensure_artifact(path: Path = DEFAULT_ARTIFACT) -> Path:
+    """``path`` if it holds an artifact; the default one is synthesized when missing (~1–4 min)."""
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        return path
+    if path != DEFAULT_ARTIFACT:
+        raise SystemExit(f"no artifact at {path} (run: shieldkit synthesize --out {path.parent})")
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "shieldkit.cli", "synthesize", "--out", str(path.parent)],
+                   check=True)
+    return path
 
 
 def machine_info() -> dict:

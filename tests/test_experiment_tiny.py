@@ -20,16 +20,14 @@ from shieldkit.agents.metrics import read_jsonl
 from shieldkit.verify.experiment_report import write_report
 from shieldkit.verify.experiment_tables import ExperimentData, table3, table4
 
-ART = Path(os.environ.get("SHIELDKIT_TEST_ARTIFACT", "/work/shared_art/cartpole/discrete"))
-pytestmark = pytest.mark.skipif(not (ART / "manifest.json").is_file(),
-                                reason=f"real plan artifact not built at {ART}")
+# ART: the session's real discrete plan artifact (tests/conftest.py builds it once)
 FIGURES = ("reward_curves", "success_curves", "loss", "action_sources", "schedules",
            "reward_sensitivity", "overestimation", "ablations", "intervention_rate", "lmi_tau",
            "certified_slices")
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def reference(tmp_path_factory, ART):
     root = tmp_path_factory.mktemp("exp") / "local"
     run_experiment("tiny", root, ART, workers=2, progress=False)
     return root, write_report(root, root / "report")
@@ -97,7 +95,7 @@ def test_numbers_are_those_of_the_run_files(reference):
     assert claims["termination angle"] == "not reproduced"
 
 
-def test_ray_equals_local(reference, tmp_path):
+def test_ray_equals_local(reference, tmp_path, ART):
     pytest.importorskip("ray")
     root, _ = reference
     run_experiment("tiny", tmp_path / "ray", ART, backend="ray", workers=2, progress=False)
@@ -105,7 +103,7 @@ def test_ray_equals_local(reference, tmp_path):
     assert _tables(tmp_path / "ray") == _tables(root)
 
 
-def test_sigkill_then_resume_equals_uninterrupted(reference, tmp_path):
+def test_sigkill_then_resume_equals_uninterrupted(reference, tmp_path, ART):
     root, _ = reference
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "shieldkit.cli", "experiment", "--profile", "tiny", "--out", str(out),
