@@ -21,7 +21,6 @@ Hash of an array ``a`` (what ``ArrayInfo.sha256`` holds)::
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -30,212 +29,39 @@ import tempfile
 import zipfile
 from collections.abc import Mapping
 from datetime import UTC, datetime
-from importlib.resources import files
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, JsonValue, ValidationError, field_validator
+from pydantic import ValidationError
 
+from shieldkit.safety.artifact_validate import _cell_set, validate_artifact  # noqa: F401
 from shieldkit.safety.bits import pack_admissible, unpack_admissible  # noqa: F401  (pack_admissible: re-exported)
 from shieldkit.safety.grid import Grid
+from shieldkit.safety.manifest import (  # noqa: F401  (re-exported: the artifact API)
+    _ALLOWED_KINDS,
+    ARRAYS_FILE,
+    MANIFEST_FILE,
+    SCHEMA_PATH,
+    SCHEMA_VERSION,
+    ActionSpaceSpec,
+    ArrayInfo,
+    BackupSpec,
+    ControllerSpec,
+    GridSpec,
+    Manifest,
+    PlantSpec,
+    SafeSetSpec,
+    SolverSpec,
+    _toolkit_version,
+    _validation_message,
+    array_sha256,
+    manifest_digest,
+    manifest_json_schema,
+    write_manifest_schema,
+)
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
-
-SCHEMA_VERSION = 1
-MANIFEST_FILE = "manifest.json"
-ARRAYS_FILE = "arrays.npz"
-#: the packaged manifest schema (importlib.resources: valid in a wheel as in the repository)
-SCHEMA_PATH = Path(str(files("shieldkit").joinpath("schema", "manifest.schema.json")))
-
-# dtype kinds allowed in arrays.npz: bool, signed/unsigned int, float.  Never objects.
-_ALLOWED_KINDS = frozenset("biuf")
-
-
-def _toolkit_version() -> str:
-    try:
-        from shieldkit import __version__
-
-        return str(__version__)
-    except Exception:  # pragma: no cover - namespace always importable in the repo
-        return "unknown"
-
-
-# --------------------------------------------------------------------------- manifest
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class ArrayInfo(_Strict):
-    """Integrity record of one array in ``arrays.npz``."""
-
-    sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 over dtype|shape|bytes")
-    shape: list[int] = Field(description="array shape")
-    dtype: str = Field(description="numpy dtype string, e.g. '<f8', '|i1'")
-
-
-class PlantSpec(_Strict):
-    name: str = Field(description="plant identifier, e.g. 'cartpole'")
-    parameters: dict[str, float] = Field(
-        description="nominal physical parameters (cart-pole: gravity, masscart, masspole, "
-        "length, force_mag, tau, x_threshold, theta_threshold)"
-    )
-    state_names: list[str] = Field(default_factory=lambda: ["x", "x_dot", "theta", "theta_dot"])
-
-
-class ControllerSpec(_Strict):
-    """IT2 controller u = Σ_j m_j(z) G_j x, memberships piecewise linear in one premise z.
-
-    m_j(z) ∝ ν·lower_j(z) + (1 − ν)·upper_j(z), normalized to sum 1, with lower/upper
-    linearly interpolated between the breakpoints (held constant outside them).
-    """
-
-    premise_index: int | None = Field(None, description="state index of the premise variable z")
-    gains: str | None = Field(None, description="array name of the gains G (c, m, n)")
-    breakpoints: str | None = Field(None, description="array name of the breakpoints (k,)")
-    lower: str | None = Field(None, description="array name of lower memberships (c, k)")
-    upper: str | None = Field(None, description="array name of upper memberships (c, k)")
-    lower_weight: float = Field(0.5, ge=0.0, le=1.0, description="ν of the blend")
-
-
-class BackupSpec(_Strict):
-    kind: Literal["it2-lmi", "lqr", "table", "plan-table"] = Field(
-        description="it2-lmi: blended IT2 gains; lqr: u = K x; table: per-cell action table "
-        "(cell_backup) with u = K x where a cell has none; plan-table: per-cell open-loop backup "
-        "plans (cell_plan, cell_plan_length), executed to their end once started"
-    )
-    gain: str = Field("K", description="array name of the linear gain K (m, n), u = K x")
-    table: str | None = Field(None, description="array name of the per-cell action table")
-    plan_horizon: int | None = Field(None, ge=1, le=10, description="plan-table: longest plan H (actions)")
-    action_map: dict[str, float] | None = Field(
-        None, description="discrete: force per action index, e.g. {'0': -10.0, '1': 10.0}"
-    )
-    design: dict[str, JsonValue] = Field(
-        default_factory=dict, description="how the backup and P were chosen (weights, search)"
-    )
-
-
-class SafeSetSpec(_Strict):
-    """The set the certificate keeps the true state in (absent: the ellipsoid V(x) ≤ c_n).
-
-    ``cells``: a fibered cell set (docs/artifact.md): cells of a grid over every state axis but
-    ``fiber_axis``, each carrying an exact interval of that axis (arrays ``cells_*``).
-    """
-
-    kind: Literal["ellipsoid", "cells"] = "ellipsoid"
-    fiber_axis: int = Field(0, ge=0, description="cells: the state axis kept exact (0 = cart position x)")
-    radius: list[int] = Field(default_factory=list, description="cells: measurement radius in cells per grid axis")
-    fiber_eps: float = Field(0.0, ge=0, description="cells: bound on |x̂ − x| along the fiber axis")
-    certificate: dict[str, JsonValue] = Field(default_factory=dict, description="cells: statistics")
-
-
-class ActionSpaceSpec(_Strict):
-    kind: Literal["discrete", "continuous"]
-    n: int | None = Field(None, ge=1, description="discrete: number of actions")
-    low: list[float] | None = Field(None, description="continuous: lower bounds (m,)")
-    high: list[float] | None = Field(None, description="continuous: upper bounds (m,)")
-
-
-class GridSpec(_Strict):
-    """Certification grid.  With ``transform`` the cells live in y = T x, T the array
-    ``grid_transform`` (n, n); lo/hi/spacing are then in y coordinates."""
-
-    lo: list[float]
-    hi: list[float]
-    shape: list[int]
-    spacing: list[float]
-    transform: bool = Field(False, description="cells are in y = T x, T = array 'grid_transform'")
-
-
-class SolverSpec(_Strict):
-    name: str = Field(description="e.g. 'clarabel', 'python-control care'")
-    status: str = Field(description="solver status as reported")
-    recheck_margins: dict[str, float] = Field(
-        default_factory=dict, description="independent numpy re-check margins (min eigenvalues…)"
-    )
-    details: dict[str, JsonValue] = Field(default_factory=dict)
-
-
-class Manifest(_Strict):
-    """manifest.json of an artifact, schema version 1."""
-
-    schema_version: Literal[1]
-    toolkit_version: str
-    created: str | None = Field(None, description="ISO timestamp; excluded from determinism")
-    plant: PlantSpec
-    uncertainty: dict[str, tuple[float, float]] = Field(
-        default_factory=dict, description="certified parameter intervals, e.g. masspole: [lo, hi]"
-    )
-    noise_bound: list[float] = Field(description="sensor-noise bound δ per state (abs)")
-    ts_model: dict[str, JsonValue] = Field(default_factory=dict, description="T-S model spec")
-    controller: ControllerSpec = Field(default_factory=ControllerSpec)
-    backup: BackupSpec
-    action_space: ActionSpaceSpec
-    P: str = Field("P", description="array name of the Lyapunov matrix, V = xᵀPx")
-    c_n: float = Field(description="certified level: the safe set is V(x) ≤ c_n")
-    c_0: float = Field(description="inner level: decrease holds on c_0 < V ≤ c_n")
-    decrease_margin: float | None = Field(
-        None, description="L_Δv·τ; continuous decrease mode requires V(x⁺) ≤ V(x) − this"
-    )
-    grid: GridSpec
-    safe_set: SafeSetSpec | None = Field(None, description="absent: the ellipsoid V(x) <= c_n")
-    lipschitz: dict[str, float] = Field(default_factory=dict)
-    beta: float | None = None
-    confidence: float | None = None
-    gp_hyperparameters: dict[str, JsonValue] = Field(default_factory=dict)
-    solver: SolverSpec
-    certificate: dict[str, JsonValue] = Field(
-        default_factory=dict, description="certification statistics (cells, failures, margins)"
-    )
-    arrays: dict[str, ArrayInfo]
-    integrity: str | None = Field(
-        None,
-        pattern=r"^[0-9a-f]{64}$",
-        description="SHA-256 of the canonical manifest JSON without `integrity` and `created` "
-        "(with the array hashes, this binds c_n, intervals and every other number to the arrays)",
-    )
-
-    @field_validator("noise_bound")
-    @classmethod
-    def _nonneg(cls, v):
-        if any(d < 0 for d in v):
-            raise ValueError("every entry must be >= 0")
-        return v
-
-    @field_validator("uncertainty")
-    @classmethod
-    def _intervals(cls, v):
-        for k, (lo, hi) in v.items():
-            if lo > hi:
-                raise ValueError(f"{k}: interval lower bound {lo} > upper bound {hi}")
-        return v
-
-
-def manifest_json_schema() -> dict:
-    """The JSON Schema of :class:`Manifest` (what ``shieldkit/schema`` commits)."""
-    return Manifest.model_json_schema()
-
-
-def write_manifest_schema(path: str | os.PathLike | None = None) -> Path:
-    """Write the manifest JSON Schema (default: the committed ``shieldkit/schema`` file)."""
-    p = Path(path) if path is not None else SCHEMA_PATH
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(manifest_json_schema(), indent=2, sort_keys=True) + "\n")
-    return p
-
-
-# --------------------------------------------------------------------------- hashing
-
-
-def array_sha256(a: np.ndarray) -> str:
-    """SHA-256 over the dtype string, the shape and the exact C-order bytes of ``a``."""
-    a = np.asarray(a)
-    h = hashlib.sha256()
-    h.update(f"{a.dtype.str}|{','.join(map(str, a.shape))}|".encode())
-    h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
 
 
 def _check_plain(name: str, a: np.ndarray) -> np.ndarray:
@@ -262,25 +88,6 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-def _validation_message(exc: ValidationError, root: str = "manifest") -> str:
-    parts = []
-    for err in exc.errors()[:5]:
-        loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"]
-        msg = msg[:1].lower() + msg[1:]
-        parts.append(f"{root}.{loc}: {msg}" if loc else f"{root}: {msg}")
-    more = len(exc.errors()) - 5
-    return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
-
-
-def manifest_digest(manifest: Manifest) -> str:
-    """SHA-256 of the canonical JSON of ``manifest`` without ``integrity`` and ``created``."""
-    skip = {"integrity", "created"} | ({"safe_set"} if manifest.safe_set is None else set())
-    body = manifest.model_dump(mode="json", exclude=skip)  # an absent safe_set: as before the field
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def build_manifest(arrays: Mapping[str, np.ndarray], **fields: Any) -> Manifest:
@@ -400,225 +207,6 @@ def _load_arrays(path: Path) -> dict[str, np.ndarray]:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise ArtifactError(f"{ARRAYS_FILE}: unreadable ({exc})") from None
-
-
-def _require(manifest: Manifest, arrays: Mapping[str, np.ndarray], name: str, why: str):
-    if name not in arrays:
-        raise ArtifactError(f"manifest.arrays: required array '{name}' is missing ({why})")
-    return arrays[name]
-
-
-def _expect_shape(name: str, a: np.ndarray, shape: tuple, kinds: str = "biuf") -> None:
-    if a.shape != tuple(shape):
-        raise ArtifactError(f"array '{name}': shape {a.shape}, expected {tuple(shape)}")
-    if a.dtype.kind not in kinds:
-        raise ArtifactError(f"array '{name}': dtype {a.dtype}, expected kind in '{kinds}'")
-
-
-def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> None:
-    """Integrity and sanity checks shared by the writer and the reader."""
-    listed, present = set(manifest.arrays), set(arrays)
-    for name in sorted(present - listed):
-        raise ArtifactError(f"array '{name}': present in {ARRAYS_FILE} but not listed in manifest.arrays")
-    for name in sorted(listed - present):
-        raise ArtifactError(f"array '{name}': listed in manifest.arrays but missing from {ARRAYS_FILE}")
-    for name, info in manifest.arrays.items():
-        a = arrays[name]
-        if a.dtype.kind not in _ALLOWED_KINDS or a.dtype.fields is not None:
-            raise ArtifactError(f"array '{name}': dtype {a.dtype} not allowed")
-        if list(a.shape) != info.shape:
-            raise ArtifactError(f"array '{name}': shape {list(a.shape)} != manifest {info.shape}")
-        if a.dtype.str != info.dtype:
-            raise ArtifactError(f"array '{name}': dtype {a.dtype.str} != manifest {info.dtype}")
-        if array_sha256(a) != info.sha256:
-            raise ArtifactError(f"array '{name}': SHA-256 mismatch (tampered or corrupted)")
-
-    # ---- grid
-    for k in ("lo", "hi", "shape"):
-        _require(manifest, arrays, f"grid_{k}", "the certification grid")
-    try:
-        grid = Grid.from_arrays(arrays)
-    except ConfigError as exc:
-        raise ArtifactError(f"arrays grid_*: {exc}") from None
-    n = grid.dim
-    if arrays["grid_shape"].dtype.kind not in "iu":
-        raise ArtifactError("array 'grid_shape': must be an integer array")
-    g = manifest.grid
-    if g.shape != grid.shape.tolist():
-        raise ArtifactError(f"manifest.grid.shape {g.shape} != array grid_shape {grid.shape.tolist()}")
-    for key, val in (("lo", grid.lo), ("hi", grid.hi), ("spacing", grid.spacing)):
-        mv = np.asarray(getattr(g, key), float)
-        if mv.shape != val.shape or not np.allclose(mv, val, rtol=1e-12, atol=0.0):
-            raise ArtifactError(f"manifest.grid.{key} {mv.tolist()} != grid arrays {val.tolist()}")
-    cells = grid.n_cells
-    has_t = "grid_transform" in arrays
-    if g.transform != has_t:
-        raise ArtifactError(
-            f"manifest.grid.transform is {g.transform} but array 'grid_transform' is "
-            f"{'present' if has_t else 'absent'}"
-        )
-    if has_t:
-        T = arrays["grid_transform"]
-        _expect_shape("grid_transform", T, (n, n), "f")
-        if not np.all(np.isfinite(T)) or abs(float(np.linalg.det(T))) < 1e-12:
-            raise ArtifactError("array 'grid_transform': must be a finite invertible matrix")
-    if len(manifest.plant.state_names) != n:
-        raise ArtifactError(
-            f"manifest.plant.state_names: {len(manifest.plant.state_names)} names for a {n}-d grid"
-        )
-
-    # ---- noise bound
-    nb = _require(manifest, arrays, "noise_bound", "the sensor-noise bound δ")
-    _expect_shape("noise_bound", nb, (n,), "f")
-    if len(manifest.noise_bound) != n or not np.array_equal(
-        np.asarray(manifest.noise_bound, float), nb.astype(float)
-    ):
-        raise ArtifactError(
-            f"manifest.noise_bound {manifest.noise_bound} != array noise_bound {nb.tolist()}"
-        )
-
-    # ---- Lyapunov function
-    P = _require(manifest, arrays, manifest.P, "the Lyapunov matrix (manifest.P)")
-    _expect_shape(manifest.P, P, (n, n), "f")
-    if not np.all(np.isfinite(P)):
-        raise ArtifactError(f"array '{manifest.P}': P has non-finite entries")
-    if not np.allclose(P, P.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(P).max()))):
-        raise ArtifactError(f"array '{manifest.P}': P is not symmetric")
-    if float(np.linalg.eigvalsh((P + P.T) / 2).min()) <= 0:
-        raise ArtifactError(f"array '{manifest.P}': P is not positive definite")
-    if not manifest.c_n >= 0:
-        raise ArtifactError(f"manifest.c_n: must be >= 0, got {manifest.c_n}")
-    if not 0 <= manifest.c_0 <= manifest.c_n:
-        raise ArtifactError(f"manifest.c_0: need 0 <= c_0 <= c_n, got c_0={manifest.c_0}, c_n={manifest.c_n}")
-
-    # ---- action space and backup
-    asp, bk = manifest.action_space, manifest.backup
-    if asp.kind == "discrete":
-        if asp.n is None:
-            raise ArtifactError("manifest.action_space.n: required for a discrete action space")
-        m = 1
-        k = asp.n
-        if bk.action_map is None:
-            raise ArtifactError("manifest.backup.action_map: required for a discrete action space")
-        if sorted(bk.action_map) != [str(i) for i in range(k)]:
-            raise ArtifactError(
-                f"manifest.backup.action_map: keys must be '0'..'{k - 1}', got {sorted(bk.action_map)}"
-            )
-        if k > 8:
-            raise ArtifactError(f"manifest.action_space.n: at most 8 actions (uint8 bit tables), got {k}")
-    else:
-        if asp.low is None or asp.high is None or len(asp.low) != len(asp.high) or not asp.low:
-            raise ArtifactError("manifest.action_space.low/high: required, same non-zero length")
-        if any(lo > hi for lo, hi in zip(asp.low, asp.high, strict=True)):
-            raise ArtifactError("manifest.action_space.low: exceeds high")
-        m = len(asp.low)
-        if bk.kind == "table":
-            raise ArtifactError("manifest.backup.kind: 'table' needs a discrete action space")
-    K = _require(manifest, arrays, bk.gain, "the linear backup gain (manifest.backup.gain)")
-    _expect_shape(bk.gain, K, (m, n), "f")
-    if not np.all(np.isfinite(K)):
-        raise ArtifactError(f"array '{bk.gain}': non-finite gain")
-
-    if asp.kind == "discrete":
-        table = bk.table or "cell_backup"
-        tb = _require(manifest, arrays, table, "the per-cell backup action table")
-        _expect_shape(table, tb, (cells,), "i")
-        if tb.size and (tb.min() < -1 or tb.max() >= k):
-            raise ArtifactError(f"array '{table}': actions must lie in -1..{k - 1}")
-        adm = _require(manifest, arrays, "cell_admissible", "the invariance admissibility bits")
-        for name in ("cell_admissible", "cell_admissible_decrease"):
-            if name in arrays:
-                a = arrays[name]
-                _expect_shape(name, a, (cells,), "u")
-                if a.size and int(a.max()) >= (1 << k):
-                    raise ArtifactError(f"array '{name}': bits beyond action {k - 1} are set")
-        cert = tb >= 0
-        if bk.kind == "plan-table":
-            _validate_plans(bk, arrays, tb, cells, k)
-        elif np.any(cert) and np.any(((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0):
-            bad = int(np.flatnonzero(cert)[np.flatnonzero(
-                ((adm[cert].astype(np.int64) >> tb[cert].astype(np.int64)) & 1) == 0)[0]])
-            raise ArtifactError(
-                f"array '{table}': cell {bad} has backup action {int(tb[bad])} whose bit is not set in "
-                "cell_admissible (the certified backup must be admissible)"
-            )
-        if "cell_upper_next_v" in arrays:
-            _expect_shape("cell_upper_next_v", arrays["cell_upper_next_v"], (cells, k), "f")
-    else:
-        rad = _require(manifest, arrays, "cell_radius", "the per-cell error radius")
-        _expect_shape("cell_radius", rad, (cells,), "f")
-        if np.any(rad < 0):
-            raise ArtifactError("array 'cell_radius': negative radius")
-        if manifest.plant.name != "cartpole":
-            raise ArtifactError(
-                f"manifest.plant.name: continuous projection supports 'cartpole', got "
-                f"'{manifest.plant.name}'"
-            )
-
-    if manifest.safe_set is not None and manifest.safe_set.kind == "cells":
-        _cell_set(manifest, arrays)
-
-    if bk.kind == "it2-lmi":
-        c = manifest.controller
-        for fld in ("gains", "breakpoints", "lower", "upper", "premise_index"):
-            if getattr(c, fld) is None:
-                raise ArtifactError(f"manifest.controller.{fld}: required for an it2-lmi backup")
-        G = _require(manifest, arrays, c.gains, "IT2 gains")
-        bp = _require(manifest, arrays, c.breakpoints, "controller breakpoints")
-        lw = _require(manifest, arrays, c.lower, "lower memberships")
-        up = _require(manifest, arrays, c.upper, "upper memberships")
-        if G.ndim != 3 or G.shape[1:] != (m, n):
-            raise ArtifactError(f"array '{c.gains}': shape {G.shape}, expected (c, {m}, {n})")
-        nc = G.shape[0]
-        if bp.ndim != 1 or bp.size < 1 or np.any(np.diff(bp) <= 0):
-            raise ArtifactError(f"array '{c.breakpoints}': must be 1-d and strictly increasing")
-        for nm, a in ((c.lower, lw), (c.upper, up)):
-            _expect_shape(nm, a, (nc, bp.size), "f")
-        if np.any(lw > up + 1e-12) or np.any(lw < 0):
-            raise ArtifactError(f"array '{c.lower}': need 0 <= lower <= upper")
-        if np.any(up.sum(axis=0) <= 0):
-            raise ArtifactError(f"array '{c.upper}': memberships vanish at some breakpoint")
-        if not 0 <= c.premise_index < n:
-            raise ArtifactError(f"manifest.controller.premise_index: must be in 0..{n - 1}")
-
-
-def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.ndarray, cells: int, k: int) -> None:
-    """plan-table: cell_plan (cells, H) int, −1 padded after cell_plan_length actions; the table
-    action is the plan's first action; a cell has a plan iff it has a table action."""
-    if bk.plan_horizon is None:
-        raise ArtifactError("manifest.backup.plan_horizon: required for a plan-table backup")
-    H = bk.plan_horizon
-    plan = _require(None, arrays, "cell_plan", "the per-cell backup plans")
-    length = _require(None, arrays, "cell_plan_length", "the per-cell plan lengths")
-    _expect_shape("cell_plan", plan, (cells, H), "i")
-    _expect_shape("cell_plan_length", length, (cells,), "i")
-    L = length.astype(np.int64)
-    if L.size and (L.min() < 0 or L.max() > H):
-        raise ArtifactError(f"array 'cell_plan_length': lengths must lie in 0..{H}")
-    inside = np.arange(H)[None, :] < L[:, None]
-    p = plan.astype(np.int64)
-    if np.any(inside & ((p < 0) | (p >= k))) or np.any(~inside & (p != -1)):
-        raise ArtifactError(
-            f"array 'cell_plan': actions must lie in 0..{k - 1} within the plan length and be -1 after it")
-    has = L > 0
-    if "cell_plan_margin" in arrays:
-        _expect_shape("cell_plan_margin", arrays["cell_plan_margin"], (cells,), "f")
-        if np.any(arrays["cell_plan_margin"][has] < 0):
-            raise ArtifactError("array 'cell_plan_margin': a certified plan has a negative margin")
-    if np.any(has != (tb >= 0)) or np.any(tb[has] != p[has, 0]):
-        raise ArtifactError("array 'cell_backup': must be the first plan action where a plan exists, -1 elsewhere")
-
-
-def _cell_set(manifest: Manifest, arrays: Mapping[str, np.ndarray]):
-    """Validate and build the fibered cell set of a ``safe_set.kind = "cells"`` artifact."""
-    from shieldkit.safety.cells_fibered import fiber_set_from_arrays
-
-    ss = manifest.safe_set
-    if manifest.action_space.kind != "discrete":
-        raise ArtifactError("manifest.safe_set.kind: 'cells' needs a discrete action space")
-    return fiber_set_from_arrays(
-        arrays, manifest.noise_bound, ss.fiber_axis, ss.radius, ss.fiber_eps, int(manifest.action_space.n),
-        float(manifest.plant.parameters.get("x_threshold", 2.4)), ArtifactError)
 
 
 def read_artifact(directory: str | os.PathLike) -> Artifact:
