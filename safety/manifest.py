@@ -157,6 +157,20 @@ class Manifest(_Strict):
     beta: float | None = None
     confidence: float | None = None
     gp_hyperparameters: dict[str, JsonValue] = Field(default_factory=dict)
+    # fields added after schema v1 shipped; at their defaults they are left out of the digest,
+    # so artifacts written before them keep verifying (see _OPTIONAL_DEFAULTS)
+    reset_box: float = Field(
+        0.0, ge=0, description="half width r of the env's reset box R = [-r, r]^n, certified as an extra "
+        "start set: a decision at an episode's first step may start from R (0: none)")
+    decrease_epsilon: float | None = Field(
+        None, description="k-step decrease: every plan from c_0 < V(x_0) <= c_n ends with "
+        "V(x_k) <= (1 - epsilon) V(x_0) (None: not certified)")
+    assumption: dict[str, JsonValue] = Field(
+        default_factory=dict, description="under which assumption the certificate holds: "
+        "{'kind': 'robust' | 'gp', 'statement': str, 'worst_case': [...], 'probabilistic': [...]}")
+    plant_variant: dict[str, JsonValue] = Field(
+        default_factory=dict, description="the true-plant variant the model-error data came from, "
+        "e.g. {'friction_cart': 0.05, 'friction_pole': 0.002}")
     solver: SolverSpec
     certificate: dict[str, JsonValue] = Field(
         default_factory=dict, description="certification statistics (cells, failures, margins)"
@@ -221,9 +235,15 @@ def _validation_message(exc: ValidationError, root: str = "manifest") -> str:
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
 
 
+#: fields added after v1 shipped, with the value at which they are left out of the digest
+_OPTIONAL_DEFAULTS: dict[str, object] = {"reset_box": 0.0, "decrease_epsilon": None, "assumption": {},
+                                         "plant_variant": {}}
+
+
 def manifest_digest(manifest: Manifest) -> str:
     """SHA-256 of the canonical JSON of ``manifest`` without ``integrity`` and ``created``."""
     skip = {"integrity", "created"} | ({"safe_set"} if manifest.safe_set is None else set())
+    skip |= {k for k, default in _OPTIONAL_DEFAULTS.items() if getattr(manifest, k) == default}
     body = manifest.model_dump(mode="json", exclude=skip)  # an absent safe_set: as before the field
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()
