@@ -64,12 +64,11 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from shieldkit.safety.backends import map_chunks
-from shieldkit.safety.certify.bounds import box_quad_sup as _box_quad_sup
 from shieldkit.safety.certify.geometry import (
     cartpole_state_bounds,
     certification_grid,
@@ -77,29 +76,28 @@ from shieldkit.safety.certify.geometry import (
     resolve_transform,
 )
 from shieldkit.safety.grid import Grid
-from shieldkit.safety.lipschitz import (
-    _eval_point_entries,
-    global_derivative_bound,
-    hessian_enclosure,
+from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
+
+# the kernels and the search live in their own modules; their names stay importable from here
+from shieldkit.safety.plan_bounds import (  # noqa: F401
+    F32_REL,
+    FP_FLOOR,
+    SLACK,
+    _box_vmax,
+    _node_checks,
+    _param_subboxes,
+    _PlanCtx,
+    _quad,
+    _start_generators,
+    _step_node,
 )
+from shieldkit.safety.plan_search import _needed_cells, _plan_chunk, _split_schedule, sequences
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plan_lyapunov import PLAN_P  # noqa: F401  (re-exported: the plan certificate's default P)
-from shieldkit.synthesis.plant import CartPoleParams, step
+from shieldkit.synthesis.plant import CartPoleParams
 from shieldkit.synthesis.validate import check_noise as _noise
 from shieldkit.synthesis.validate import check_P as _check_P
-from shieldkit.synthesis.validate import param_intervals as _param_intervals
 from shieldkit.synthesis.validate import params_of as _params_of
-
-#: relative slack of every final float comparison (V ≤ c, |x_i| ≤ limit): the computed
-#: quadratic forms and bounds carry a relative error below ~1e-13 (a few dozen flops on
-#: terms of size ≤ 10²·c), so 1e-9 is a stated, generous margin (docs/soundness.md)
-SLACK = 1e-9
-#: absolute + relative floor added to the error e_j each step for the float computation of
-#: z_j, J_j and M_j and for the env's own float64 step (≤ ~3e-13 for magnitudes ≤ 10²)
-FP_FLOOR = 1e-12
-#: float32 observations: |fl32(v) − v| ≤ 2⁻²⁴|v|, twice (env cast, then the noise wrapper's)
-F32_REL = 2.0**-23
-
 
 
 @dataclass(frozen=True)
@@ -190,289 +188,6 @@ class PlanCertificate:
                 "one_step_fraction": float(self.one_step[self.needed].any(axis=1).mean()) if self.n_needed else 0.0,
                 "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing,
                 "reset_box": self.reset_box, "reset_covered": self.reset_covered}
-
-
-@dataclass(frozen=True)
-class _PlanCtx:
-    P: np.ndarray
-    absP: np.ndarray
-    c: float
-    grid: Grid
-    Tinv: np.ndarray
-    G: np.ndarray  # (4, q) start-set generators per unit cell-offset (x coordinates)
-    forces: np.ndarray
-    params: CartPoleParams
-    S: np.ndarray  # (ns, 4) parameter sub-box centers (all 4 parameters)
-    pidx: np.ndarray  # (r,) indices of the uncertain parameters
-    rp: np.ndarray  # (r,) sub-box half widths of the uncertain parameters
-    H1: np.ndarray  # (2 + r, 2 + r) Hessian enclosure of row 1 in (θ, θ̇, p_unc)
-    H3: np.ndarray
-    bound: np.ndarray  # (4,) |x_i| limit of the true states (inf = none); includes the region
-    valid: np.ndarray  # (4,) |z_i| limit of the Taylor points (the derivative-bound region)
-    sb: np.ndarray  # (4,) half widths of the bounding box of the start region S ∪ R (outward)
-    horizon: int
-    reset: float = 0.0  # half width r of the extra start box R = [−r, r]⁴ (0: none)
-    reset_vmax: float = np.inf  # max(c, max over R of V)
-
-
-def _quad(P, x):
-    return np.einsum("...i,ij,...j->...", x, P, x)
-
-
-def _step_node(ctx, z, MG, e, a):
-    """Advance (z (n, s, 4), MG (n, s, 4, q + r), e (n, s, 4)) by action a at every parameter sub-box.
-
-    The last r columns of MG are the parameter directions: p = p_s + diag(rp) d_p.
-    """
-    n, ns = z.shape[:2]
-    S = ctx.S
-    u = float(ctx.forces[a])
-    V7 = np.column_stack([
-        z[..., 2].ravel(), z[..., 3].ravel(), np.full(n * ns, u),
-        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
-    ])
-    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 14)
-    tau = ctx.params.tau
-    J = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
-    J[..., 0, 1] = tau
-    J[..., 2, 3] = tau
-    J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
-    J[..., 3, 3] = 1.0 + ent[..., 3]
-    q = MG.shape[-1] - ctx.pidx.size
-    absMG1 = np.abs(MG).sum(-1)
-    delta = absMG1 + e  # |x_{j-1} - z_{j-1}| bound
-    # Lagrange remainder in (θ, θ̇, p_unc): the segment from (z, p_s) to (x, p) lies in the region
-    D = np.concatenate([delta[..., 2:4], np.broadcast_to(ctx.rp, (n, ns, ctx.rp.size))], axis=-1)
-    rho = np.zeros_like(e)
-    rho[..., 1] = 0.5 * _quad(ctx.H1, D)
-    rho[..., 3] = 0.5 * _quad(ctx.H3, D)
-    z1 = step(z, u * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-    absJ = np.abs(J)
-    fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
-    e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp
-    MG1 = np.matmul(J, MG)
-    # first-order parameter directions: ∂F/∂p (rows 1, 3) times the sub-box half widths
-    MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
-    MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
-    return z1, MG1, e1
-
-
-def _node_checks(ctx, xc, z, MG, e, vmax0):
-    """(box_ok, return_ok, return_ratio, decrease_ok), each (n,), worst over parameter samples."""
-    G = ctx.G
-    absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
-    zlo, zhi = z - absG1 - e, z + absG1 + e
-    # x_j = x_0 + (x_j - x_0) with x_0 in the start box ∩ S's bounding box
-    g1 = np.abs(G).sum(-1)
-    lo0 = np.maximum(xc - g1, -ctx.sb)[:, None, :]
-    hi0 = np.minimum(xc + g1, ctx.sb)[:, None, :]
-    dd = np.abs(MG - G).sum(-1) + e
-    dz = z - xc[:, None, :]
-    lo = np.maximum(zlo, lo0 + dz - dd)
-    hi = np.minimum(zhi, hi0 + dz + dd)
-    ub = np.maximum(np.abs(lo), np.abs(hi))
-    # true states in X and in the region; the Taylor points z_j in the derivative-bound region
-    box_ok = np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
-    P, aP = ctx.P, ctx.absP
-    Pz = z @ P
-    PMG = np.matmul(P, MG)
-    MGt = np.swapaxes(MG, -1, -2)
-    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - (xc @ P @ G)[:, None, :])
-    MPM = np.matmul(MGt, PMG)
-    Q = MPM - (G.T @ P @ G)[None, None]
-    Q = (Q + np.swapaxes(Q, -1, -2)) / 2
-    q = G.shape[1]
-    err = 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e)
-    base = _quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + err
-    cap = vmax0[:, None]  # V(x_0) ≤ cap for every start (min(c, V_max) for starts in S)
-    # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
-    # where it decides (both are sound; _box_quad_sup takes their minimum)
-    eye = np.eye(q, dtype=bool)
-    quad_b = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
-    undecided = (cap + base + quad_b > ctx.c) & (cap + base <= ctx.c)
-    if undecided.any():
-        quad_b[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
-    nxt_inc = cap + base + quad_b
-    nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
-    nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
-    # direct form: V(z + MG d + ε) with the exact linear term and the box sup of the quadratic
-    # (tighter than the increment form on cells inside S, where V(x_0) is well below c)
-    lin = 2 * np.abs(np.matmul(MGt, Pz[..., None])[..., 0]).sum(-1)
-    q_b = np.abs(MPM).sum(axis=(-1, -2))
-    nxt_q = _quad(P, z) + lin + q_b + err
-    undecided = (nxt_q > ctx.c) & (_quad(P, z) + lin + err <= ctx.c)
-    if undecided.any():
-        nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
-            (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
-    nxt = np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q).max(axis=1)
-    dec = np.all(base + quad_b < -SLACK * ctx.c, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
-    return box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec
-
-
-def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
-    """Every action sequence of length 1..horizon, shortest first (the node order of the tables)."""
-    return [seq for L in range(1, horizon + 1) for seq in itertools.product(range(k), repeat=L)]
-
-
-def _plan_chunk(ctx: _PlanCtx, job):
-    """Plans for the measured cells of ``job = (idx, split)``.
-
-    Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
-    sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
-    work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k),
-    one_step_decrease (n, k), upper_next_v (n, k) (one-step bound of V), ratio (n,),
-    vacuous (n,): no sub-start meets S, so no state of S is measured in the cell).
-    """
-    idx, split = job
-    n = idx.size
-    H, k = ctx.horizon, ctx.forces.size
-    ns = ctx.S.shape[0]
-    split = np.asarray(split, np.int64)
-    G = ctx.G / split
-    q = G.shape[1]
-    offs = np.array(list(itertools.product(*[np.arange(s) * 2 - (s - 1) for s in split])), float)  # (m, q)
-    xc_cell = ctx.grid.centers(idx) @ ctx.Tinv.T
-    X = (xc_cell[:, None, :] + (offs @ G.T)[None]).reshape(-1, 4)
-    owner = np.repeat(np.arange(n), offs.shape[0])
-    r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ ctx.P @ G) @ np.ones(q))
-    nz = np.sqrt(np.maximum(_quad(ctx.P, X), 0.0))
-    # keeping a sub-start that misses S is only conservative: slack towards "alive"
-    alive = np.maximum(nz - r0, 0.0) ** 2 <= ctx.c * (1 + SLACK)
-    # the start set must lie in the region of validity of the bounds (|x_0| <= S's box too),
-    # and its center (the first Taylor point) in the derivative-bound region
-    alive_in = (np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound * (1 - SLACK), axis=1)
-                & np.all(np.abs(X) <= ctx.valid, axis=1))
-    vmax = (nz + r0) ** 2 * (1 + SLACK)
-    cap0 = np.minimum(ctx.c, vmax)
-    if ctx.reset > 0:
-        # reset cells: the starts are (cell ⊕ δ) ∩ (S ∪ R); R-starts may lie outside S, so only
-        # V ≤ V_max is known for them
-        reset_cell = np.all(np.abs(xc_cell) - np.abs(ctx.G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
-        meets_r = reset_cell[owner] & np.all(np.abs(X) - np.abs(G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
-        alive |= meets_r
-        # V ≤ max(c, max_R V) on S ∪ R (V convex: its max on R is at a vertex); sub-starts that
-        # miss R hold states of S only
-        cap0 = np.where(meets_r, np.minimum(vmax, ctx.reset_vmax * (1 + SLACK)), cap0)
-    bad_cell = np.zeros(n, bool)
-    np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
-    X, owner, vmax0 = X[alive], owner[alive], cap0[alive]
-    # a cell whose every sub-start misses S holds no measurement of a state of S
-    vacuous = np.bincount(owner, minlength=n) == 0
-    plan = np.full((n, H), -1, np.int8)
-    length = np.zeros(n, np.int8)
-    one = np.zeros((n, k), bool)
-    one_dec = np.zeros((n, k), bool)
-    up1 = np.full((n, k), np.inf)
-    ratio = np.full(n, np.inf)
-    # the parameter directions join the generators (zero in x_0): x_j = z_j + M_j [G, 0] d + ε_j
-    ctx_sub = replace(ctx, G=np.concatenate([G, np.zeros((4, ctx.pidx.size))], axis=1))
-
-    def cell_all(flag, own):
-        bad = np.zeros(n, bool)
-        np.logical_or.at(bad, own[~flag], True)
-        return ~bad
-
-    def dfs(sel, z, MG, e, prefix):
-        # children are scored before either is expanded, so a plan ends at the first depth
-        # where one exists along this branch
-        kids = []
-        for a in range(k):
-            z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
-            box_ok, ret_ok, rr, dec_ok = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
-            own = owner[sel]
-            ret_c = cell_all(ret_ok, own)
-            rr_c = np.full(n, -np.inf)
-            np.maximum.at(rr_c, own, rr)
-            seq = prefix + (a,)
-            here = np.unique(own)
-            if len(seq) == 1:
-                one[here, a] = ret_c[here]
-                up1[here, a] = rr_c[here] * ctx.c
-                one_dec[here, a] = ret_c[here] & cell_all(dec_ok, own)[here]
-            hit = here[ret_c[here] & (length[here] == 0)]
-            length[hit] = len(seq)
-            plan[hit, : len(seq)] = seq
-            ratio[hit] = rr_c[hit]
-            miss = here[length[here] == 0]
-            ratio[miss] = np.minimum(ratio[miss], np.where(cell_all(box_ok, own)[miss], rr_c[miss], np.inf))
-            kids.append((seq, z1, MG1, e1, cell_all(box_ok, own)))
-        for seq, z1, MG1, e1, box_c in kids:
-            if len(seq) >= H:
-                continue
-            own = owner[sel]
-            keep = box_c[own] & (length[own] == 0)
-            if keep.any():
-                dfs(sel[keep], z1[keep], MG1[keep], e1[keep], seq)
-
-    todo = np.flatnonzero(~bad_cell[owner])
-    if todo.size:
-        z0 = np.broadcast_to(X[todo, None, :], (todo.size, ns, 4)).copy()
-        MG0 = np.broadcast_to(ctx_sub.G, (todo.size, ns) + ctx_sub.G.shape).copy()
-        dfs(todo, z0, MG0, np.zeros((todo.size, ns, 4)), ())
-    length[bad_cell] = 0
-    plan[bad_cell] = -1
-    one[bad_cell] = False
-    one_dec[bad_cell] = False
-    up1[bad_cell] = np.inf
-    return plan, length, one, one_dec, up1, ratio, vacuous
-
-
-def _split_schedule(P, G, levels):
-    """Generator-wise split counts, coarse to fine: the three generators with the largest P-norm
-    are split one round ahead of the others (level L: 1 + ⌊(L + 1)/2⌋ for them, 1 + ⌊L/2⌋ else)."""
-    size = np.sqrt(np.einsum("iq,ij,jq->q", G, P, G))
-    top = np.zeros(G.shape[1], np.int64)
-    top[np.argsort(-size)[:3]] = 1
-    return [1 + (lev + top) // 2 for lev in range(levels + 1)]
-
-
-def _box_vmax(P, r: float) -> float:
-    """max of xᵀPx over the box [−r, r]⁴ (a convex function: the largest vertex value)."""
-    corners = np.array(list(itertools.product((-r, r), repeat=P.shape[0])))
-    return float(_quad(P, corners).max())
-
-
-def _needed_cells(P, grid, Tinv, G, c, reset=0.0, chunk=262_144):
-    """Cells whose start set (cell ⊕ δ) may meet S, or the reset box R = [−reset, reset]⁴."""
-    out = np.zeros(grid.n_cells, bool)
-    q = G.shape[1]
-    r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ P @ G) @ np.ones(q))
-    g1 = np.abs(G).sum(-1)
-    for idx in grid.chunks(chunk):
-        xc = grid.centers(idx) @ Tinv.T
-        nz = np.sqrt(np.maximum(_quad(P, xc), 0.0))
-        out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c * (1 + SLACK)  # more cells needed: conservative
-        if reset > 0:
-            out[idx] |= np.all(np.abs(xc) - g1 <= reset * (1 + SLACK), axis=1)
-    return out
-
-
-def _param_subboxes(params, param_box, n_param: int):
-    """Sub-box centers S (ns, 4), uncertain indices (r,) and half widths (r,) covering the box."""
-    if not 1 <= int(n_param) <= 16:
-        raise ConfigError(f"n_param: sub-boxes per uncertain parameter must be in 1..16, got {n_param}")
-    pint = _param_intervals(params, param_box)
-    pidx = np.flatnonzero(pint[:, 1] > pint[:, 0])
-    half = (pint[pidx, 1] - pint[pidx, 0]) / (2 * n_param) * (1 + 1e-12)  # cover the box despite rounding
-    axes = [[(lo + hi) / 2] for lo, hi in pint]
-    for k, i in enumerate(pidx):
-        axes[i] = list(pint[i, 0] + (2 * np.arange(n_param) + 1) * (pint[i, 1] - pint[i, 0]) / (2 * n_param))
-        assert half[k] > 0
-    return np.array(list(itertools.product(*axes))), pidx, half
-
-
-def _start_generators(Tinv, T, hy, noise, rounding):
-    """Generators (4, q) of measured cell ⊕ noise box ⊕ float32 rounding box, in x coordinates.
-
-    Components with noise get one generator δ_i + r_i; the rounding r_i of noise-free components
-    is folded into the cell half widths (x = T⁻¹y + r ⇒ |Tx − y_c| ≤ h_y + |T| r), which adds no
-    generator to split.
-    """
-    has = noise > 0
-    fold = np.where(has, 0.0, rounding)
-    hy = hy + np.abs(T) @ fold
-    cols = [Tinv @ np.diag(hy)] + ([np.diag(noise + rounding)[:, has]] if has.any() else [])
-    return np.concatenate(cols, axis=1)
 
 
 def certify_backup_plans(
@@ -614,4 +329,4 @@ def certify_backup_plans(
                            **result)
 
 
-__all__ = ["PlanCertificate", "certify_backup_plans"]
+__all__ = ["PLAN_P", "PlanCertificate", "certify_backup_plans", "sequences"]
