@@ -15,6 +15,14 @@ mismatch).  The certificate evaluates the band at the commanded forces
 a force-gain error into the model error ``g``; with ``"applied"`` a pure
 force-gain mismatch gives ``g ≡ 0`` and the band is blind to it.  Both agree
 when ``force_gain = 1``.
+
+**Which model the targets are errors of.**  ``model_error_targets(..., per_transition=
+info["params"])`` subtracts the nominal step at *each transition's own* physical
+parameters (e.g. the pole mass ParameterMismatch drew for that episode).  The
+certificate covers the parameter box with interval arithmetic, so the GP then only
+carries what the parametric model lacks (e.g. friction, DESIGN §6 / issue 8 §3) and the
+two error sources are not counted twice.  :func:`collect_model_errors` is the whole
+recipe in one call.
 """
 
 from __future__ import annotations
@@ -29,8 +37,11 @@ from shieldkit.synthesis import plant
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
 
-__all__ = ["collect_transitions", "model_error_targets", "linear_backup",
+__all__ = ["collect_model_errors", "collect_transitions", "model_error_targets", "linear_backup",
            "sample_in_ellipsoid"]
+
+#: the recorded parameters that :func:`model_error_targets` may take per transition
+PER_TRANSITION_KEYS = ("masspole", "length", "masscart")
 
 
 def linear_backup(K, continuous: bool = False, max_force: float = 10.0) -> Callable:
@@ -199,9 +210,16 @@ def collect_transitions(
 
 
 def model_error_targets(
-    Z: np.ndarray, X_next: np.ndarray, nominal_params: CartPoleParams = NOMINAL
+    Z: np.ndarray, X_next: np.ndarray, nominal_params: CartPoleParams = NOMINAL,
+    per_transition: dict | None = None,
 ) -> np.ndarray:
-    """``G = x⁺ − h(x, u)`` with ``h = plant.step`` at the nominal parameters: (N, 4)."""
+    """``G = x⁺ − h(x, u)`` with ``h = plant.step``: (N, 4).
+
+    ``h`` is at ``nominal_params``, except for the keys of ``per_transition`` among
+    ``PER_TRANSITION_KEYS`` (``masspole``, ``length``, ``masscart``: (N,) arrays, e.g.
+    ``collect_transitions(..., return_info=True)[2]["params"]``), which are taken per row;
+    other keys (``force_mag``) are ignored (the force in ``Z`` already fixes the input).
+    """
     z = np.asarray(Z, dtype=float)
     xn = np.asarray(X_next, dtype=float)
     if z.ndim != 2 or z.shape[1] != 5:
@@ -210,4 +228,35 @@ def model_error_targets(
         raise ConfigError(
             f"model_error_targets: X_next must be ({z.shape[0]}, 4), got {xn.shape}"
         )
-    return xn - plant.step(z[:, :4], z[:, 4], nominal_params)
+    overrides = {}
+    for k in PER_TRANSITION_KEYS:
+        if per_transition is not None and k in per_transition:
+            v = np.asarray(per_transition[k], dtype=float)
+            if v.shape != (z.shape[0],) or not (np.all(np.isfinite(v)) and np.all(v > 0)):
+                raise ConfigError(f"model_error_targets: per_transition[{k!r}] must be ({z.shape[0]},) "
+                                  f"positive finite values, got shape {v.shape}")
+            overrides[k] = v
+    return xn - plant.step(z[:, :4], z[:, 4], nominal_params, **overrides)
+
+
+def collect_model_errors(variant: dict, K, n_steps: int, starts_in_ellipsoid: tuple,
+                         exploration: float = 0.1, seed: int = 0,
+                         nominal_params: CartPoleParams = NOMINAL, policy_input: str = "observation"):
+    """Safe data on a true-plant variant and its model errors, in one call.
+
+    ``variant``: a :func:`~shieldkit.safety.variants.make_true_plant` mapping (e.g.
+    ``{"friction_cart": 0.02, "friction_pole": 5e-4, "masspole": [0.08, 0.12],
+    "noise": [0, 0, 0.01, 0.01], "noise_seed": 0}``: pole mass drawn per episode, the
+    linear backup ``sign(K x)`` acting on the noisy observation).  Returns ``(Z (N, 5),
+    X_next (N, 4), G (N, 4), info)`` with ``G`` the errors against the nominal step at each
+    transition's own parameters (module doc) and ``info`` as ``collect_transitions``'s.
+    """
+    from shieldkit.safety.variants import make_true_plant
+
+    cfg = dict(variant)
+    Z, Xn, info = collect_transitions(
+        lambda: make_true_plant(cfg), linear_backup(K, continuous=bool(cfg.get("continuous", False))),
+        n_steps, starts_in_ellipsoid=starts_in_ellipsoid, exploration=exploration, seed=seed,
+        policy_input=policy_input, return_info=True)
+    G = model_error_targets(Z, Xn, nominal_params, per_transition=info["params"])
+    return Z, Xn, G, info

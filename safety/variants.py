@@ -1,7 +1,9 @@
 """The "true plant" variants of CartPole (DESIGN §3).
 
-All variants wrap or subclass Gymnasium's own ``CartPoleEnv``; none re-implements
-the physics.
+All variants wrap or subclass Gymnasium's own ``CartPoleEnv``.  The frictionless ones
+reuse its physics unchanged; the friction plant cannot (Gymnasium's step has no friction),
+so :class:`~shieldkit.safety.friction.CartPoleFriction` has its own step, tested
+bit-identical to Gymnasium's at zero friction.
 
 * :class:`ParameterMismatch` — sets the unwrapped env's physical attributes
   (optionally resampled per episode).
@@ -10,6 +12,10 @@ the physics.
 * :class:`CartPoleContinuousEnv` — a ``Box(-10, 10, (1,))`` force action, same
   dynamics / termination, registered as ``shieldkit/CartPoleContinuous-v0``
   (500-step time limit) when this module is imported.
+* :class:`~shieldkit.safety.friction.CartPoleFriction` — cart Coulomb and pole viscous
+  friction (Florian 2007), registered as ``shieldkit/CartPoleFriction-v0``; with the
+  continuous force action, :class:`CartPoleContinuousFrictionEnv` /
+  ``shieldkit/CartPoleContinuousFriction-v0``.  All registrations have a 500-step limit.
 * :func:`make_true_plant` — builds a variant from a config mapping.
 """
 
@@ -22,11 +28,16 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
+from shieldkit.safety.friction import DEFAULT_FRICTION, CartPoleFriction, check_friction
 from shieldkit.synthesis.errors import ConfigError
 
 __all__ = [
+    "CONTINUOUS_FRICTION_ID",
     "CONTINUOUS_ID",
+    "FRICTION_ID",
     "CartPoleContinuousEnv",
+    "CartPoleContinuousFrictionEnv",
+    "CartPoleFriction",
     "ParameterMismatch",
     "SensorNoise",
     "make_true_plant",
@@ -34,6 +45,8 @@ __all__ = [
 ]
 
 CONTINUOUS_ID = "shieldkit/CartPoleContinuous-v0"
+FRICTION_ID = "shieldkit/CartPoleFriction-v0"
+CONTINUOUS_FRICTION_ID = "shieldkit/CartPoleContinuousFriction-v0"
 PARAM_NAMES = ("masspole", "length", "masscart", "force_gain")
 PAPER_NOISE = (0.0, 0.0, 0.05, 0.02)  # δx, δẋ, δθ, δθ̇ (paper: δθ = 0.05 rad, δθ̇ = 0.02 rad/s)
 
@@ -83,15 +96,32 @@ class CartPoleContinuousEnv(CartPoleEnv):
             self.action_space, self.force_mag = box, mag
 
 
+class CartPoleContinuousFrictionEnv(CartPoleContinuousEnv, CartPoleFriction):
+    """The continuous force action on the friction plant: ``CartPoleContinuousEnv.step``
+    hands the signed force to ``CartPoleFriction.step`` (method resolution order)."""
+
+    def __init__(self, sutton_barto_reward: bool = False, render_mode: str | None = None,
+                 max_force: float = 10.0, friction_cart: float = DEFAULT_FRICTION[0],
+                 friction_pole: float = DEFAULT_FRICTION[1]):
+        super().__init__(sutton_barto_reward=sutton_barto_reward, render_mode=render_mode,
+                         max_force=max_force)
+        self.friction_cart = check_friction("friction_cart", friction_cart)
+        self.friction_pole = check_friction("friction_pole", friction_pole)
+
+
+_REGISTERED = {
+    CONTINUOUS_ID: "CartPoleContinuousEnv",
+    FRICTION_ID: "CartPoleFriction",
+    CONTINUOUS_FRICTION_ID: "CartPoleContinuousFrictionEnv",
+}
+
+
 def register_envs() -> None:
-    """Register ``shieldkit/CartPoleContinuous-v0`` (idempotent)."""
-    if CONTINUOUS_ID not in gym.registry:
-        gym.register(
-            id=CONTINUOUS_ID,
-            entry_point="shieldkit.safety.variants:CartPoleContinuousEnv",
-            max_episode_steps=500,
-            reward_threshold=475.0,
-        )
+    """Register the continuous-force and friction variants (idempotent, 500-step limit)."""
+    for env_id, cls in _REGISTERED.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=f"shieldkit.safety.variants:{cls}",
+                         max_episode_steps=500, reward_threshold=475.0)
 
 
 register_envs()
@@ -244,7 +274,8 @@ class SensorNoise(gym.ObservationWrapper):
 # --------------------------------------------------------------------------- builder
 
 _CFG_KEYS = {"continuous", "masspole", "length", "masscart", "force_gain", "noise", "noise_seed",
-             "render_mode", "env_id"}
+             "render_mode", "env_id", "friction_cart", "friction_pole"}
+_FRICTION_IDS = {False: FRICTION_ID, True: CONTINUOUS_FRICTION_ID}
 
 
 def make_true_plant(variant_cfg: Mapping | None = None) -> gym.Env:
@@ -253,17 +284,27 @@ def make_true_plant(variant_cfg: Mapping | None = None) -> gym.Env:
     ``variant_cfg`` keys (all optional): ``continuous`` (bool, default False →
     ``CartPole-v1``, True → ``shieldkit/CartPoleContinuous-v0``), or ``env_id``;
     ``masspole`` / ``length`` / ``masscart`` / ``force_gain`` (float or
-    ``[lo, hi]`` per-episode interval); ``noise`` (4 bounds or None);
-    ``noise_seed`` (int); ``render_mode``.  Order of wrapping:
-    ``SensorNoise(ParameterMismatch(gym.make(id)))``.  Unknown keys raise
+    ``[lo, hi]`` per-episode interval); ``friction_cart`` (μ_c) / ``friction_pole``
+    (μ_p, N·m·s): either one present (not None) selects the friction plant
+    (``shieldkit/CartPoleFriction-v0``, or the continuous one), a missing one is 0;
+    ``noise`` (4 bounds or None); ``noise_seed`` (int); ``render_mode``.  Order of
+    wrapping: ``SensorNoise(ParameterMismatch(gym.make(id)))``.  Unknown keys raise
     ``ConfigError`` naming them.
     """
     cfg = dict(variant_cfg or {})
     unknown = sorted(set(cfg) - _CFG_KEYS)
     if unknown:
         raise ConfigError(f"variant: unknown field(s) {unknown}; allowed {sorted(_CFG_KEYS)}")
-    env_id = cfg.get("env_id") or (CONTINUOUS_ID if cfg.get("continuous", False) else "CartPole-v1")
+    continuous = bool(cfg.get("continuous", False))
+    env_id = cfg.get("env_id") or (CONTINUOUS_ID if continuous else "CartPole-v1")
     kwargs = {"render_mode": cfg["render_mode"]} if cfg.get("render_mode") else {}
+    friction = {k: cfg[k] for k in ("friction_cart", "friction_pole") if cfg.get(k) is not None}
+    if friction:
+        if cfg.get("env_id") not in (None, _FRICTION_IDS[continuous]):
+            raise ConfigError(f"variant: friction_cart / friction_pole need the friction plant "
+                              f"{_FRICTION_IDS[continuous]!r}, not env_id={cfg['env_id']!r}")
+        env_id = _FRICTION_IDS[continuous]
+        kwargs.update({k: check_friction(k, friction.get(k, 0.0)) for k in ("friction_cart", "friction_pole")})
     env = gym.make(env_id, **kwargs)
     params = {k: cfg.get(k) for k in PARAM_NAMES}
     if any(v is not None for v in params.values()):
