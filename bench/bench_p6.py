@@ -181,6 +181,25 @@ def merge(quick: bool, ours_episodes: int | None = None) -> dict:
     return payload
 
 
+def plot_band(ax, runs: list[dict], label: str) -> None:
+    """One method's greedy success (%) against env steps on a log grid: the median over its
+    seeds and the min–max band; a seed's curve holds its last eval at or before each x."""
+    runs = [r for r in runs if r["evals"]]
+    if not runs:
+        return
+    end = max(r["evals"][-1]["env_steps"] for r in runs)
+    grid = np.geomspace(100, max(end, 200), 400)
+    curves = []
+    for r in runs:
+        x = np.array([e["env_steps"] for e in r["evals"]])
+        y = np.array([e["success_rate"] for e in r["evals"]])
+        idx = np.searchsorted(x, grid, side="right") - 1
+        curves.append(np.where(idx >= 0, y[np.maximum(idx, 0)], 0.0))
+    c = np.array(curves) * 100
+    line, = ax.plot(grid, np.median(c, 0), label=f"{label} ({len(curves)} seeds)")
+    ax.fill_between(grid, c.min(0), c.max(0), color=line.get_color(), alpha=0.2)
+
+
 def plot(parts: dict, path: Path) -> None:
     """Greedy success rate vs env steps: median over seeds and the min–max band."""
     import matplotlib
@@ -192,19 +211,8 @@ def plot(parts: dict, path: Path) -> None:
     labels = {"ours": "hybrid D3QN (ours, shielded training)", "sb3_dqn": "SB3 DQN (RL-Zoo)",
               "sb3_ppo": "SB3 PPO (RL-Zoo)"}
     for name, res in parts.items():
-        if not res:
-            continue
-        end = max(r["evals"][-1]["env_steps"] for r in res["runs"] if r["evals"])
-        grid = np.geomspace(100, max(end, 200), 400)  # log x: ours ends early
-        curves = []
-        for r in res["runs"]:
-            x = np.array([e["env_steps"] for e in r["evals"]])
-            y = np.array([e["success_rate"] for e in r["evals"]])
-            idx = np.searchsorted(x, grid, side="right") - 1  # last eval at or before the x
-            curves.append(np.where(idx >= 0, y[np.maximum(idx, 0)], 0.0))
-        c = np.array(curves) * 100
-        line, = ax.plot(grid, np.median(c, 0), label=f"{labels[name]} ({len(curves)} seeds)")
-        ax.fill_between(grid, c.min(0), c.max(0), color=line.get_color(), alpha=0.2)
+        if res:
+            plot_band(ax, res["runs"], labels[name])
     ax.set_xscale("log")
     ax.set_xlabel("training env steps (log)")
     ax.set_ylabel("greedy success, 20 episodes (%)")

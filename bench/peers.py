@@ -62,28 +62,60 @@ def _callback_base():
 
 
 class GreedyEvalCallback(_callback_base()):
-    """Every ``every`` env steps: greedy eval (our protocol) → ``self.evals`` rows
-    {"env_steps", "episodes", "success_rate", "mean_length"}; ``episodes`` counts finished
-    training episodes over all envs."""
+    """Greedy eval (our protocol) → ``self.evals`` rows {"env_steps", "episodes",
+    "success_rate", "mean_length"}; ``episodes`` counts finished training episodes over all envs.
 
-    def __init__(self, every: int, n_episodes: int = 20, eval_seed: int = 100_000):
+    ``every``: evaluate every that many env steps; ``None``: on ``agents.train``'s episode
+    schedule (DESIGN §10) — after each of the first ``every_until`` training episodes, then
+    after every ``every_episodes``-th (once per vector step in which a schedule point was
+    passed) — reusing the last result while the policy has not been updated
+    (``model._n_updates`` unchanged; the eval seeds are fixed, so the result would be the
+    same). ``eval_cpu_s`` / ``eval_wall_s`` sum the time spent evaluating, so a throughput
+    can leave it out.
+    """
+
+    def __init__(self, every: int | None, n_episodes: int = 20, eval_seed: int = 100_000,
+                 every_until: int = 100, every_episodes: int = 10):
         super().__init__(verbose=0)
-        self.every, self.n_episodes, self.eval_seed = int(every), int(n_episodes), int(eval_seed)
+        self.every = None if every is None else int(every)
+        self.every_until, self.every_episodes = int(every_until), int(every_episodes)
+        self.n_episodes, self.eval_seed = int(n_episodes), int(eval_seed)
         self.evals: list[dict] = []
         self.episodes = 0
+        self.eval_cpu_s = self.eval_wall_s = 0.0
         self._next = self.every
+        self._cache: tuple[int, object] | None = None
 
     def _act(self, obs: np.ndarray) -> np.ndarray:
         a, _ = self.model.predict(obs, deterministic=True)
         return np.asarray(a)
 
-    def _on_step(self) -> bool:
-        self.episodes += int(np.sum(self.locals.get("dones", 0)))
-        if self.num_timesteps >= self._next:
-            self._next += self.every
-            from shieldkit.agents.evaluation import evaluate_greedy
+    def _evaluate(self):
+        import time
 
-            r = evaluate_greedy(self._act, self.n_episodes, self.eval_seed)
+        from shieldkit.agents.evaluation import evaluate_greedy
+
+        n_up = int(getattr(self.model, "_n_updates", -1))
+        if self._cache is None or self._cache[0] != n_up or self.every is not None:
+            c0, w0 = time.process_time(), time.perf_counter()
+            self._cache = (n_up, evaluate_greedy(self._act, self.n_episodes, self.eval_seed))
+            self.eval_cpu_s += time.process_time() - c0
+            self.eval_wall_s += time.perf_counter() - w0
+        return self._cache[1]
+
+    def _on_step(self) -> bool:
+        ended = int(np.sum(self.locals.get("dones", 0)))
+        before, self.episodes = self.episodes, self.episodes + ended
+        if self.every is None:
+            # a schedule point in (before, episodes]: one of the first N, or a multiple of k
+            due = ended > 0 and (before < self.every_until
+                                 or self.episodes // self.every_episodes > before // self.every_episodes)
+        else:
+            due = self.num_timesteps >= self._next
+            if due:
+                self._next += self.every
+        if due:
+            r = self._evaluate()
             self.evals.append({"env_steps": int(self.num_timesteps), "episodes": self.episodes,
                                "success_rate": r.success_rate, "mean_length": r.mean_length})
         return True
