@@ -173,6 +173,8 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
 
     if manifest.safe_set is not None and manifest.safe_set.kind == "cells":
         _cell_set(manifest, arrays)
+    if manifest.reset_box > 0:
+        _validate_reset_box(manifest)
 
     if bk.kind == "it2-lmi":
         c = manifest.controller
@@ -223,6 +225,23 @@ def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.nda
             raise ArtifactError("array 'cell_plan_margin': a certified plan has a negative margin")
     if np.any(has != (tb >= 0)) or np.any(tb[has] != p[has, 0]):
         raise ArtifactError("array 'cell_backup': must be the first plan action where a plan exists, -1 elsewhere")
+
+
+def _validate_reset_box(manifest: Manifest) -> None:
+    """reset_box > 0: the shield treats a first-step measurement of R = [−r, r]^n as covered,
+    so the plan certificate must have certified exactly that start set (certificate.plans)."""
+    r = manifest.reset_box
+    if manifest.backup.kind != "plan-table":
+        raise ArtifactError(f"manifest.reset_box: {r} needs a plan-table backup that certifies the reset "
+                            f"box, got backup.kind '{manifest.backup.kind}'")
+    st = manifest.certificate.get("plans")
+    if not isinstance(st, dict) or st.get("certified") is not True or st.get("reset_covered") is not True:
+        raise ArtifactError(f"manifest.reset_box: {r}, but certificate.plans does not state a certified "
+                            "plan table with reset_covered = true")
+    cert_r = st.get("reset_box")
+    if not isinstance(cert_r, int | float) or isinstance(cert_r, bool) or not float(cert_r) >= r:
+        raise ArtifactError(f"manifest.reset_box: {r} exceeds the box the plans certify "
+                            f"(certificate.plans.reset_box = {cert_r})")
 
 
 def _cell_set(manifest: Manifest, arrays: Mapping[str, np.ndarray]):

@@ -10,16 +10,20 @@ class PlanState:
 
     ``queue[i]`` is row i's plan (−1 padded), ``pos[i]`` the index of its next action,
     ``length[i]`` its length (a row runs a plan while pos < length), ``margin[i]`` c_n − the
-    certified bound of V at the plan's end.
+    certified bound of V at the plan's end.  ``first[i]``: row i's next decision is its
+    episode's first (set by :meth:`clear`, i.e. at every reset, and at construction unless
+    ``first=False``; :meth:`take_first` consumes it) — the decision at which the true state may
+    lie anywhere in the certified reset box (``manifest.reset_box``, docs/shield.md).
     """
 
-    __slots__ = ("queue", "pos", "length", "margin")
+    __slots__ = ("queue", "pos", "length", "margin", "first")
 
-    def __init__(self, n: int, horizon: int):
+    def __init__(self, n: int, horizon: int, first: bool = True):
         self.queue = np.full((n, horizon), -1, np.int64)
         self.pos = np.zeros(n, np.int64)
         self.length = np.zeros(n, np.int64)
         self.margin = np.full(n, np.nan)
+        self.first = np.full(n, bool(first))
 
     @property
     def n(self) -> int:
@@ -58,9 +62,18 @@ class PlanState:
         self.pos[0] = 1
         self.margin[0] = margin
 
+    def take_first(self) -> np.ndarray:
+        """(n,) bool: the rows whose decision now is their episode's first; clears the flags
+        (every row decides at every call)."""
+        f = self.first.copy()
+        self.first[:] = False
+        return f
+
     def clear(self, rows=None) -> None:
-        """Forget the plans of ``rows`` (indices or mask; None = all)."""
+        """Forget the plans of ``rows`` (indices or mask; None = all); their next decision is
+        their episode's first."""
         sel = slice(None) if rows is None else rows
         self.pos[sel] = 0
         self.length[sel] = 0
         self.margin[sel] = np.nan
+        self.first[sel] = True

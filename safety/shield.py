@@ -184,6 +184,17 @@ class ShieldFilter:
             pm = art.arrays.get("cell_plan_margin")
             self._plan_margin_np = np.full(self._plan_len_np.size, np.nan) if pm is None else np.asarray(pm, float)
             self._plan1 = PlanState(1, self._plan_np.shape[1])
+        # the certified reset box R = [−r, r]^n (manifest.reset_box, validated against the plan
+        # certificate): at an episode's first decision a measurement within R ⊕ δ ⊕ float32
+        # rounding counts as covered — the plans and bits of every cell a state of R can be
+        # measured in hold for every true start in (cell ⊕ δ) ∩ (S ∪ R)
+        r = float(art.manifest.reset_box)
+        self._reset_meas = None
+        if r > 0 and self.plans:
+            d = np.asarray(art.noise_bound, float)
+            # |x̂ − x| ≤ δ + 2⁻²³(|x| + δ) (two float32 casts); 2⁻²² keeps a factor 2 of slack,
+            # which is harmless: a measurement of a true state of R never falls outside it
+            self._reset_meas = r + d + 2.0**-22 * (r + d) + 1e-30
         self._cells = None
         if art.cell_set is not None:  # a cell safe set decides membership and choices per x̂
             init_cells(self, art)
@@ -264,7 +275,7 @@ class ShieldFilter:
             ex = int(p.queue[0, p.pos[0]])
             p.pos[0] += 1
             return ex, _new_record(ShieldRecord, (a, ex, ex != a, True, float(p.margin[0]), "backup_plan"))
-        if self._fast4 and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
+        if self._fast4 and (p is None or not p.first[0]) and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
             x0, x1, x2, x3 = x.tolist()
             if isfinite(x0) and isfinite(x1) and isfinite(x2) and isfinite(x3):
                 return self._decide4(x0, x1, x2, x3, a)
@@ -440,6 +451,7 @@ class ShieldFilter:
 
     def _decide_discrete(self, X, a, plans: PlanState | None):
         """The discrete decision (docs/shield.md, steps 1–5, then the plan state machine)."""
+        first = None if plans is None else plans.take_first()  # every row decides now
         if self._cells is not None:  # safe_set.kind = "cells" (safety/cells_shield.py)
             return decide_cells(self, X, a, plans)
         art = self.artifact
@@ -447,6 +459,9 @@ class ShieldFilter:
         fin, Xs, cell, c0 = self._prepare(X)
         tab = np.where(cell >= 0, self._table_np[c0], -1)
         inside = self._inside(Xs, fin, cell, tab >= 0)
+        if first is not None and self._reset_meas is not None and first.any():
+            # an episode's first decision: a measurement consistent with a true start in R
+            inside |= first & fin & (tab >= 0) & np.all(np.abs(Xs) <= self._reset_meas, axis=1)
         mask = unpack_admissible(np.where(inside, self._bits_np[c0], 0), self.k)  # (N, k)
         rows = np.arange(N)
         keep = (a >= 0) & mask[rows, np.maximum(a, 0)]
