@@ -92,10 +92,26 @@ def project_qp(u_hat, a, B, P, rho, low, high, solver: str = "CLARABEL"):
     return out
 
 
+def affine_terms(x, x_dot, theta, theta_dot, params: dict, lib=np):
+    """``(a, b)`` as 4-tuples with ``plant.step(x, u) = a + b u`` at nominal ``params``.
+
+    The Euler step of :func:`shieldkit.synthesis.plant.step` with the accelerations of
+    :func:`~shieldkit.synthesis.plant.accelerations` (one formula) at u = 0 and u = 1; b is
+    step(1) − step(0), component by component.  The arguments are (N,) arrays (``lib=np``) or
+    Python floats (``lib=math``: the shield's one-state path, no numpy call).
+    """
+    kw = {k: params[k] for k in ("gravity", "masscart", "masspole", "length")}
+    tau = params["tau"]
+    xacc0, thacc0 = plant.accelerations(theta, theta_dot, 0.0, lib=lib, **kw)
+    xacc1, thacc1 = plant.accelerations(theta, theta_dot, 1.0, lib=lib, **kw)
+    a1, a3 = x_dot + tau * xacc0, theta_dot + tau * thacc0
+    a = (x + tau * x_dot, a1, theta + tau * theta_dot, a3)
+    zero = 0.0 * x
+    return a, (zero, (x_dot + tau * xacc1) - a1, zero, (theta_dot + tau * thacc1) - a3)
+
+
 def cartpole_affine(X, params: dict) -> tuple[np.ndarray, np.ndarray]:
     """Batch ``(a, b)`` with ``plant.step(X, u) = a + b u`` at nominal ``params``: (N,4), (N,4)."""
     X = np.atleast_2d(np.asarray(X, float))
-    prm = plant.CartPoleParams(**{k: params[k] for k in ("gravity", "masscart", "masspole", "length", "tau")})
-    a = plant.step(X, np.zeros(len(X)), prm)
-    b = plant.step(X, np.ones(len(X)), prm) - a
-    return a, b
+    a, b = affine_terms(X[:, 0], X[:, 1], X[:, 2], X[:, 3], params)
+    return np.stack(a, axis=-1), np.stack(b, axis=-1)

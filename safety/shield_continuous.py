@@ -1,20 +1,96 @@
-"""The continuous-force decision of the shield (vectorized; the reference for both filter paths).
+"""The continuous-force decision of the shield: one function, the reference for both filter paths.
 
 V(x⁺) ≤ (‖a + b u‖_P + r)² with x⁺_nom = a + b u (:func:`~shieldkit.safety.projection.cartpole_affine`)
 and the artifact's ``cell_radius`` r: the admissible forces are an interval, the projection a clip
 (or the QP of :func:`~shieldkit.safety.projection.project_qp` with ``solver="qp"``).
+
+**One decision, two number types.**  :func:`_decision` (level → ρ → interval → clip → reason →
+margin) is written once against a tiny operations table: :data:`_NP` runs it on (N,) arrays
+(``filter_batch``, the reference), :data:`_PY` on Python floats.  A single finite row (what
+``ShieldFilter.filter`` passes, or ``filter_batch`` with N = 1) gathers its inputs with plain
+Python arithmetic (:class:`_OneRow`: cell, radius, membership, V, the affine step through
+``plant.accelerations(lib=math)``, the backup law) and calls the same :func:`_decision` — numpy's
+per-call overhead (~1–3 µs a call, ~80 calls) was the whole cost of a one-state decision.  Rows
+that are not finite, the QP solver and a blended IT2 backup take the array path.  The two paths
+agree to rounding (tests/test_falsify_continuous_shield.py, row by row on random states).
 """
 
 from __future__ import annotations
 
+import math
+import weakref
+from types import SimpleNamespace
+
 import numpy as np
 
-from shieldkit.safety.projection import cartpole_affine, project_qp
+from shieldkit.safety.projection import affine_terms, cartpole_affine, project_qp
 from shieldkit.safety.reasons import ADM, ALT, BAK, NAN_OBS, OUT, QPF
+
+
+def _np_div(a, b, ok):
+    return np.divide(a, b, out=np.zeros(np.broadcast(a, b).shape), where=ok)
+
+
+# the operations _decision needs: numpy on arrays, math / builtins on floats
+_NP = SimpleNamespace(where=np.where, sqrt=np.sqrt, maximum=np.maximum, minimum=np.minimum,
+                      copysign=np.copysign, div=_np_div)
+_PY = SimpleNamespace(where=lambda c, a, b: a if c else b, sqrt=math.sqrt, maximum=max, minimum=min,
+                      copysign=math.copysign, div=lambda a, b, ok: a / b if ok else 0.0)
+
+
+def _level(sf, v, xp):
+    """The level V(x⁺) must stay below: c_n (invariance), or a decrease below V(x) (decrease)."""
+    if sf.mode == "invariance":
+        return sf.c_n
+    s = xp.maximum(0.0, xp.sqrt(v) - sf.noise_radius)
+    return xp.where(v <= sf.v_inner, sf.c_n, xp.minimum(sf.c_n, s * s - sf._dmargin))
+
+
+def _decision(sf, xp, fin, inside, v, r, aPa, aPb, bPb, uh, finp, ub):
+    """The closed-form decision on arrays (xp = _NP) or floats (xp = _PY) → (u, reason code, margin).
+
+    fin/inside: finite row / inside the certificate; v = V(x̂); r: the cell's radius; aPa, aPb, bPb:
+    the quadratic forms of x⁺_nom = a + b u; uh: the proposal (finp: finite); ub: the backup's force.
+    """
+    low, high = float(sf._low[0]), float(sf._high[0])
+    level = _level(sf, v, xp)
+    rho = xp.where(level >= 0, xp.sqrt(xp.maximum(level, 0.0)) - r, -1.0)
+    target = xp.where(finp, uh, ub)
+    fine = bPb > 1e-300
+    gamma = aPa - rho * rho
+    disc = aPb * aPb - bPb * gamma
+    sq = xp.sqrt(xp.maximum(disc, 0.0))
+    q = -(aPb + xp.copysign(sq, aPb))  # numerically stable roots q/α and γ/q
+    r1 = xp.div(q, bPb, (q != 0) & fine)
+    r2 = xp.div(gamma, q, q != 0)
+    lo = xp.maximum(xp.minimum(r1, r2), low)
+    hi = xp.minimum(xp.maximum(r1, r2), high)
+    ok = inside & (rho >= 0) & (disc >= 0) & (lo <= hi) & fine
+    u = xp.where(ok, xp.minimum(xp.maximum(target, lo), hi), ub)
+    code = _reason(xp, fin, inside, ok, finp, u == uh)
+    qv = xp.sqrt(xp.maximum(0.0, aPa + 2 * aPb * u + bPb * u * u))
+    margin = xp.where(ok, level - (qv + r) ** 2, math.nan)
+    return u, code, margin
+
+
+def _reason(xp, fin, inside, ok, finp, kept):
+    return xp.where(fin, xp.where(inside, xp.where(ok, xp.where(finp, xp.where(kept, ADM, ALT), BAK), QPF), OUT),
+                    NAN_OBS)
 
 
 def decide_continuous(sf, X, U):
     """The continuous decision of ``sf`` (a ShieldFilter) on (N, n) states and (N, 1) proposals (docs/shield.md)."""
+    if X.shape[0] == 1 and sf.solver == "closed-form":
+        one = _OneRow.of(sf)
+        if one is not None:
+            res = one.decide(sf, X, U)
+            if res is not None:
+                return res
+    return _decide_rows(sf, X, U)
+
+
+def _decide_rows(sf, X, U):
+    """The array path: any N, any row (NaN, off-grid), both solvers."""
     art = sf.artifact
     N = X.shape[0]
     fin, Xs, cell, c0 = sf._prepare(X)
@@ -22,35 +98,21 @@ def decide_continuous(sf, X, U):
     inside = sf._inside(Xs, fin, cell, np.isfinite(r))
     P = art.P
     v = np.einsum("ni,ij,nj->n", Xs, P, Xs)
-    if sf.mode == "invariance":
-        level = np.full(N, sf.c_n)
-    else:
-        s = np.maximum(0.0, np.sqrt(v) - sf.noise_radius)
-        level = np.where(v <= sf.v_inner, sf.c_n, np.minimum(sf.c_n, s * s - sf._dmargin))
-    with np.errstate(invalid="ignore"):
-        rho = np.where(level >= 0, np.sqrt(np.maximum(level, 0)) - r, -1.0)
     a, b = cartpole_affine(Xs, sf._params)
     aPa = np.einsum("ni,ij,nj->n", a, P, a)
     aPb = np.einsum("ni,ij,nj->n", a, P, b)
     bPb = np.einsum("ni,ij,nj->n", b, P, b)
-    low, high = float(sf._low[0]), float(sf._high[0])
     ub = art.backup_action(Xs).action[:, 0]
     uh = U[:, 0]
     finp = np.isfinite(uh)
-    target = np.where(finp, uh, ub)
     if sf.solver == "closed-form":
-        with np.errstate(invalid="ignore", divide="ignore"):
-            gamma = aPa - rho * rho
-            disc = aPb * aPb - bPb * gamma
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            q = -(aPb + np.copysign(sq, aPb))  # numerically stable roots q/α and γ/q
-            r1 = np.where(q != 0, q / bPb, 0.0)
-            r2 = np.where(q != 0, gamma / q, 0.0)
-            lo = np.maximum(np.minimum(r1, r2), low)
-            hi = np.minimum(np.maximum(r1, r2), high)
-        ok = inside & (rho >= 0) & (disc >= 0) & (lo <= hi) & (bPb > 1e-300)
-        u = np.where(ok, np.clip(target, lo, hi), ub)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            u, code, margin = _decision(sf, _NP, fin, inside, v, r, aPa, aPb, bPb, uh, finp, ub)
     else:
+        with np.errstate(invalid="ignore"):
+            level = _level(sf, v, _NP)
+            rho = np.where(level >= 0, np.sqrt(np.maximum(level, 0)) - r, -1.0)
+        target = np.where(finp, uh, ub)
         ok = np.zeros(N, bool)
         u = ub.copy()
         for i in np.flatnonzero(inside & (rho >= 0)):
@@ -59,9 +121,77 @@ def decide_continuous(sf, X, U):
                 ok[i] = True
                 # the solver's tolerance: a kept proposal is passed through unchanged
                 u[i] = uh[i] if finp[i] and abs(sol[0] - uh[i]) <= 1e-7 else sol[0]
-    code = np.where(~fin, NAN_OBS, np.where(~inside, OUT, np.where(~ok, QPF, np.where(
-        ~finp, BAK, np.where(u == uh, ADM, ALT)))))
-    qv = np.sqrt(np.maximum(0.0, aPa + 2 * aPb * u + bPb * u * u))
-    margin = np.where(ok, level - (qv + r) ** 2, np.nan)
+        code = _reason(_NP, fin, inside, ok, finp, u == uh)
+        qv = np.sqrt(np.maximum(0.0, aPa + 2 * aPb * u + bPb * u * u))
+        margin = np.where(ok, level - (qv + r) ** 2, np.nan)
     ex = u[:, None]
     return ex, sf._records(U, ex, code != ADM, (code != ADM) & (code != ALT), margin, code)
+
+
+def _dot4(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+
+
+class _OneRow:
+    """Plain-Python inputs of :func:`_decision` for one finite 4-d state (built once per shield)."""
+
+    _cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    @classmethod
+    def of(cls, sf) -> _OneRow | None:
+        try:
+            return cls._cache[sf]
+        except KeyError:
+            one = cls(sf) if sf.n == 4 and sf.artifact.manifest.backup.kind != "it2-lmi" else None
+            cls._cache[sf] = one
+            return one
+
+    def __init__(self, sf):
+        art = sf.artifact
+        g = art.grid
+        self.lo = tuple(float(v) for v in g.lo)
+        self.width = tuple(float(h - lo) for lo, h in zip(g.lo, g.hi, strict=True))
+        self.shape = tuple(int(s) for s in g.shape)
+        self.strides = tuple(int(s) for s in np.cumprod((1,) + self.shape[:0:-1])[::-1])
+        T = art.transform
+        self.T = None if T is None else tuple(tuple(float(v) for v in row) for row in T)
+        self.P = tuple(tuple(float(v) for v in row) for row in art.P)
+        self.K = tuple(float(v) for v in art.K[0])
+        self.radius = memoryview(np.ascontiguousarray(sf._radius_np, float).ravel())
+        self.inside_one = sf.membership.inside_one
+        self.params = sf._params
+        self.low, self.high = float(sf._low[0]), float(sf._high[0])
+
+    def cell(self, xs) -> int:
+        """Flat grid cell of ``xs`` (as Grid.cell_index on ``T x``), −1 off the grid."""
+        ys = xs if self.T is None else [_dot4(row, xs) for row in self.T]
+        flat = 0
+        for y, lo, w, n, s in zip(ys, self.lo, self.width, self.shape, self.strides, strict=True):
+            rel = (y - lo) / w
+            if not 0.0 <= rel <= 1.0:
+                return -1
+            j = int(rel * n)
+            flat += (j if j < n else n - 1) * s
+        return flat
+
+    def quad(self, p, q) -> float:
+        """pᵀ P q, unrolled (4-d)."""
+        r0, r1, r2, r3 = self.P
+        return p[0] * _dot4(r0, q) + p[1] * _dot4(r1, q) + p[2] * _dot4(r2, q) + p[3] * _dot4(r3, q)
+
+    def decide(self, sf, X, U):
+        """:func:`_decision` on one row, or None when the row needs the array path (not finite)."""
+        xs = X[0].tolist()
+        uh = float(U[0, 0])
+        if not all(math.isfinite(x) for x in xs):
+            return None
+        cell = self.cell(xs)
+        r = self.radius[cell] if cell >= 0 else math.nan
+        inside = cell >= 0 and math.isfinite(r) and bool(self.inside_one(xs, cell))
+        a, b = affine_terms(*xs, self.params, math)
+        ub = min(max(_dot4(self.K, xs), self.low), self.high)
+        finp = math.isfinite(uh)
+        u, code, margin = _decision(sf, _PY, True, inside, self.quad(xs, xs), r, self.quad(a, a), self.quad(a, b),
+                                    self.quad(b, b), uh, finp, ub)
+        ex = np.array([[u]])
+        return ex, sf._records(U, ex, [code != ADM], [code != ADM and code != ALT], [margin], [code])
