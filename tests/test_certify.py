@@ -49,7 +49,8 @@ def test_1d_tiny_grid_exact_level_and_cells():
     g = Grid([-2.75], [2.75], [11])
     r = certify_generic(np.eye(1), g, _lin1d(1.04, 0.1), (-1.0, 1.0), abar=[[0.04]], state_bounds={0: 2.75},
                         refine=0)
-    assert r.c_n == pytest.approx(2.25**2, rel=1e-12) and r.c_n < 2.25**2
+    # (the cell's V_min keeps the stated relative slack fp.SLACK = 1e-9 below it)
+    assert r.c_n == pytest.approx(2.25**2, rel=1e-8) and r.c_n < 2.25**2
     centers = g.centers(np.arange(11))[:, 0]
     needed = np.abs(centers) < 2.5
     np.testing.assert_array_equal(r.v_min <= r.c_n, needed)
@@ -332,48 +333,45 @@ def test_saturated_linear_runs_and_reports(lqr):
     assert r.c_n >= 0.0
 
 
-class _FakeBand:
-    """Duck-typed GP band: zero mean, constant std on the velocity rows."""
+def test_constant_model_error_adds_exactly_to_the_robust_prediction(lqr):
+    """A constant model-error callable gives the robust enclosure plus exactly that constant."""
+    const = np.array([1e-4, 2e-3, 3e-4, 4e-3])
+    noise = np.array([0, 0, 0.01, 0.01])
+    g = certification_grid(lqr.P, noise, cells=6)
+    seen = []
 
-    beta = 2.0
+    def me(lo, hi, force):
+        seen.append((lo.copy(), hi.copy(), np.asarray(force).copy()))
+        return np.broadcast_to(const, lo.shape).copy()
 
-    def __init__(self, sigma=0.002, feature_index=(2, 3, 4)):
-        self.sigma = sigma
-        self.feature_index = feature_index
-        self.calls = 0
-
-    def predict(self, Z):
-        self.calls += 1
-        Z = np.asarray(Z)
-        mu = np.zeros((Z.shape[0], 4))
-        sd = np.zeros((Z.shape[0], 4))
-        sd[:, 1] = sd[:, 3] = self.sigma * (1 + Z[:, 2] ** 2)
-        return mu, sd
-
-
-def test_gp_lookup_table_equals_direct_evaluation(lqr):
-    g = certification_grid(lqr.P, None, cells=5)
-    a = certify_discrete(lqr.P, g, param_box=MASS_BOX, gp=_FakeBand(), refine=1, n_workers=1)
-    b = certify_discrete(lqr.P, g, param_box=MASS_BOX, gp=_FakeBand(feature_index=(0, 1, 2, 3, 4)), refine=1,
-                         n_workers=1)
-    np.testing.assert_allclose(a.upper_next_v, b.upper_next_v, rtol=1e-12)
-    # a wider band never lowers the next-V bound
-    w = certify_discrete(lqr.P, g, param_box=MASS_BOX, gp=_FakeBand(sigma=0.02), refine=1, n_workers=1)
-    fin = np.isfinite(a.upper_next_v) & np.isfinite(w.upper_next_v)
-    assert np.all(w.upper_next_v[fin] >= a.upper_next_v[fin] - 1e-12)
+    ctx0, _, _ = cartpole_model(lqr.P, g, np.array([-10.0, 10.0]), None, MASS_BOX, None, noise, 2, 0)
+    ctx1, _, _ = cartpole_model(lqr.P, g, np.array([-10.0, 10.0]), None, MASS_BOX, me, noise, 2, 0)
+    flat = np.arange(0, g.n_cells, 5)
+    idx, z = g.unravel(flat), g.centers(flat)
+    f = np.full(flat.size, 10.0)
+    y0, e0, _ = ctx0.predict(z, g.half_widths, f, 1, idx[:, [2, 3]])
+    y1, e1, _ = ctx1.predict(z, g.half_widths, f, 1, idx[:, [2, 3]])
+    np.testing.assert_array_equal(y0, y1)
+    np.testing.assert_array_equal(e1, e0 + const)
+    lo, hi, fs = seen[-1]  # the callable sees the cell's state box and the commanded force
+    np.testing.assert_allclose(hi - lo, 2 * np.broadcast_to(g.half_widths, lo.shape))
+    np.testing.assert_array_equal(fs, f)
+    # propagated: never a lower next-V bound, and strictly higher somewhere
+    a = certify_discrete(lqr.P, g, param_box=MASS_BOX, noise=noise, refine=0, n_workers=1)
+    b = certify_discrete(lqr.P, g, param_box=MASS_BOX, noise=noise, refine=0, n_workers=1, model_error=me)
+    fin = np.isfinite(a.upper_next_v) & np.isfinite(b.upper_next_v)
+    assert np.all(b.upper_next_v[fin] >= a.upper_next_v[fin]) and np.any(b.upper_next_v[fin] > a.upper_next_v[fin])
+    assert b.info["model_error"] != a.info["model_error"] == "robust"
 
 
-def test_real_gp_band_runs_through_certification(lqr):
-    gp = pytest.importorskip("shieldkit.safety.gp")
-    rng = np.random.default_rng(0)
-    X = np.column_stack([rng.uniform(-1, 1, 150), rng.uniform(-1, 1, 150), rng.uniform(-0.2, 0.2, 150),
-                         rng.uniform(-1.5, 1.5, 150)])
-    u = rng.choice([-10.0, 10.0], 150)
-    Xn = step(X, u, NOMINAL, masspole=0.11)
-    band = gp.fit_gp_band(np.column_stack([X, u]), Xn - step(X, u, NOMINAL), beta=2.0, seed=0, n_restarts=0)
-    g = certification_grid(lqr.P, None, cells=5)
-    r = certify_discrete(lqr.P, g, param_box=MASS_BOX, gp=band, refine=0, n_workers=1)
-    assert np.all(np.isfinite(r.v_min)) and r.upper_next_v.shape == (g.n_cells, 2)
+def test_model_error_must_be_a_valid_bound(lqr):
+    g = certification_grid(lqr.P, None, cells=4)
+    with pytest.raises(ConfigError, match="model_error"):
+        certify_discrete(lqr.P, g, refine=0, n_workers=1, model_error=lambda lo, hi, f: -np.ones(lo.shape))
+    with pytest.raises(ConfigError, match="model_error"):
+        certify_discrete(lqr.P, g, refine=0, n_workers=1, model_error=lambda lo, hi, f: np.ones((1, 4)))
+    with pytest.raises(ConfigError, match="model_error and gp"):
+        certify_discrete(lqr.P, g, refine=0, n_workers=1, model_error=lambda lo, hi, f: lo * 0, gp=object())
 
 
 def test_lipschitz_constants_formulae():
@@ -463,10 +461,9 @@ def test_continuous_radius_is_sound_sampled():
                                        K=SAT_K, u_max=10.0, T=T)
     avar = abx.copy()
     avar[0, 1] = avar[2, 3] = 0.0
-    pm = (ctx.dpar.max(axis=(0, 1)) * (ctx.pspacing / 2)[None, :]).sum(-1)
-    e_const = (np.eye(4) + abx) @ SAT_NOISE + pm + 2 * avar @ (np.abs(Ti) @ g.half_widths)
+    e_const = (np.eye(4) + abx) @ SAT_NOISE + 2 * avar @ (np.abs(Ti) @ g.half_widths) + ctx.fp_env
     cells = rng.choice(g.n_cells, 200, replace=False)
-    r = radius_raw(g, cells, Ti, ctx.psamples, params, 10.0, e_const, np.abs(SAT_P))
+    r = radius_raw(g, cells, Ti, ctx.plo, ctx.phi, params, 10.0, e_const, np.abs(SAT_P))
     n_s = 300
     yh = g.centers(cells)[:, None, :] + rng.uniform(-1, 1, (cells.size, n_s, 4)) * g.half_widths
     xh = yh @ Ti.T

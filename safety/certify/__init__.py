@@ -4,8 +4,8 @@ Certificate (discrete actions, e.g. CartPole-v1 with forces ±10 N · gain, Eule
 dt = 0.02): V(x) = xᵀPx.  The **safety statement is invariance** of the level set
 V(c_n) = {x : V(x) ≤ c_n} under a per-cell constant-action backup table that is
 looked up at the *measured* state m = x + n, |n| ≤ δ componentwise, for every
-true parameter vector in the uncertainty box (and, with a GP band, every model
-error |g − μ| ≤ βσ).  Decrease of V outside an inner level V(c_0) is the
+true parameter vector in the uncertainty box (and, with an additive model-error bound such
+as the GP band, every model error |g| ≤ |μ| + βσ).  Decrease of V outside an inner level V(c_0) is the
 stability statement on top of it.
 
 Notation. A *true cell* C (center z, half widths h, from :class:`Grid`) holds the
@@ -22,14 +22,17 @@ instead of one big box of half width h + δ, which is much tighter.
 **Bounds on one true cell and one action** (all vectors componentwise, |P| the
 elementwise absolute value, ‖y‖_P = sqrt(yᵀPy)):
 
-1. Center prediction: f(z, a; p) ∈ [ŷ − ε, ŷ + ε] for every admissible truth.
-   * no GP (``gp=None``): robust worst case over the parameter box.  f is
-     evaluated at a regular sample grid of the box (corners included) at the cell
-     center; ŷ = mid-range, ε = half-range + Σ_j (s_j/2)·D̄_j where s_j is the
-     parameter sample spacing and D̄_j a sound bound of |∂f/∂p_j| over the block
-     (see :mod:`shieldkit.safety.lipschitz`): every parameter is within s_j/2 of
-     a sample, so the mean value theorem gives the margin;
-   * GP band: ŷ = h_nom(z, u_a) + μ(z, u_a), ε = β σ(z, u_a).
+1. Center prediction: f(z, a; p) + g ∈ [ŷ − ε, ŷ + ε] for every admissible truth.
+   * the parameter box: the parameters are interval variables.  The box is covered by
+     ``n_param`` sub-boxes per uncertain axis (union = the box exactly); on each, the
+     accelerations at the centre are enclosed by interval forward-mode AD with outward
+     rounding (:mod:`shieldkit.safety.intervals`); ŷ ± ε is the hull over the sub-boxes.  No
+     parameter sample and no margin;
+   * ⊕ the additive model error g (``model_error=None``: none, the robust certificate): a
+     callable ``model_error(lo, hi, force) -> (n, 4)`` bounding |g| over the cell's state box
+     (CONTRACTS I1: the GP band's |μ| + βσ, enclosed rigorously by G1's ``band_upper``);
+   * ⊕ the float terms of :mod:`.fp`: the env's float64 rounding (enclosed over the region by
+     running error analysis) and the floor of our own centre arithmetic.
 2. Variation inside the cell: f(x) = f(z) + (x − z) + η with
    |η| ≤ ē := Ā h, Ā a sound bound of |∂f/∂x − I| over the cell's
    (θ, θ̇) block, all forces and parameters (mean value theorem per component).
@@ -48,10 +51,10 @@ elementwise absolute value, ‖y‖_P = sqrt(yᵀPy)):
    remainder; then the linear part of V(f(x)) − V(x) is w·d with
    w = 2[P(f(z) − z) + GᵀP f(z)] (the exact gradient of ΔV at z), bounded by
    |w|ᵀh — this keeps the cancellation between the drift and Jacobian parts
-   that item 4 loses term by term.  w is taken at every parameter sample, with
-   f(z) ∈ ŷ ± ε, plus the parameter-sampling margin of G (from the sound
-   derivative bound of the Jacobian entries); |ρ_i| ≤ ½ hᵀH̄_i h with H̄ the
-   interval-enclosed Hessian bound of :mod:`shieldkit.safety.lipschitz` (no safety factor).
+   that item 4 loses term by term.  G's entries are the interval enclosures of each parameter
+   sub-box; w is linear in them, so its sup is |w(mid)| + 2·rad·|P f(z)|, with
+   f(z) ∈ ŷ ± ε; |ρ_i| ≤ ½ hᵀH̄_i h with H̄ the interval-enclosed Hessian bound of
+   :mod:`shieldkit.safety.lipschitz` over the region and the parameter box (no safety factor).
    The remaining quadratic terms are those of item 4.
 
 **Grid coordinates.**  ``transform=T`` (or ``"cholesky"``: T = Lᵀ, P = LLᵀ)
@@ -115,7 +118,9 @@ measurement noise enters only through the input, no neighbour search needed.
    and J_1 = I + G + bK (the closed-loop Jacobian) with the noise input bKn.  Per
    branch, exactly in d: ΔV(z) + 2(JᵀPF0 − Pz)·d + dᵀ(JᵀPJ − P)d + noise and remainder
    terms; the quadratic part is bounded by :func:`.bounds.box_quad_sup` (≤ 0 when the stable
-   closed loop makes JᵀPJ − P ⪯ 0), which the term-by-term bound of item 4 cannot see.
+   closed loop makes JᵀPJ − P ⪯ 0), which the term-by-term bound of item 4 cannot see.  G and
+   b are interval enclosures per parameter sub-box (their radii enter as |ΔJ|).  The additive
+   model error is called with the pair (u_lo, u_hi) of every input the law applies on the cell.
    Transform T ("cholesky") is supported (Jacobians mapped to y = T x).
    Refinement of this law first targets the cap level, then descending targets ct,
    dropping sub-cells outside V(ct) (no state of V(ct) lies there) and capping the
@@ -129,22 +134,28 @@ measurement noise enters only through the input, no neighbour search needed.
 
 **Modules** (one concept each): :mod:`.result` (the result and its arrays), :mod:`.bounds`
 (the bound kernels, items 3–5, 4', 4''), :mod:`.models` (the plant error models behind the
-``ErrorModel`` Protocol: generic step, cart-pole box, cart-pole GP band, saturated law),
-:mod:`.tables` (building the cart-pole models), :mod:`.geometry` (grid box, coordinates,
+``ErrorModel`` Protocol: generic step, cart-pole box ⊕ model error, saturated law),
+:mod:`.tables` (parameter sub-boxes, interval enclosures, building the cart-pole models),
+:mod:`.fp` (slack, float floor, float32 observations), :mod:`.geometry` (grid box, coordinates,
 conditions ii/iii), :mod:`.levels` (the level search), :mod:`.driver` (evaluate, refine,
 search, finish), :mod:`.radius` (the continuous shield's radius), :mod:`.api` (entry points).
 P design lives in :mod:`shieldkit.synthesis.sampled_lyapunov` and
 :mod:`shieldkit.synthesis.plan_lyapunov`.
 
+**Floating point** (:mod:`.fp`).  Observations are float32: their rounding joins δ (in the
+neighbour search for a noisy component, as a widening of every true cell for a noise-free one,
+so it adds no neighbours).  Every final comparison keeps the relative slack ``SLACK``: U_abs
+and V_max are raised, V_min lowered, D raised by SLACK·V_max, the level cap lowered.  The env's
+float64 step error is in ε.
+
 **Computation.**  Per-cell work is chunked (``chunk_size`` cells × actions at a
-time; the parameter-sample axis multiplies the temporary size) and mapped over
-:mod:`shieldkit.safety.backends`.  Outputs are per-cell arrays (a few float64 per
+time; the parameter sub-box axis multiplies the size of the (n, ns) temporaries) and mapped
+over :mod:`shieldkit.safety.backends`.  Outputs are per-cell arrays (a few float64 per
 cell and action); for very large grids they dominate memory — that is the
-output, not a temporary.  The GP is evaluated once per unique (θ, θ̇, u) when its
-features are a subset of (θ, θ̇, u) (the default), on the (θ, θ̇) axis grid ×
-actions, and broadcast; so are the parameter-robust accelerations and the
-Jacobian entries at the parameter samples (they depend on (θ, θ̇, u, p) only),
-at every refinement resolution.
+output, not a temporary.  For the discrete table the interval enclosures of the accelerations
+and the Jacobian entries (they depend on (θ, θ̇, u, p) only) are computed once per (θ, θ̇) axis
+centre × action × sub-box at every refinement resolution and looked up; the additive model
+error is called once per chunk and action on the cells' state boxes.
 """
 
 

@@ -1,18 +1,19 @@
 r"""The bound kernels of the grid certificate: items 3–5, 4' and 4'' of :mod:`shieldkit.safety.certify`.
 
 Pure functions of arrays (shapes in each docstring).  The two increment bounds take the plant
-error model (:mod:`.models`) for its matrices, parameter samples and derivative bounds
-(fields ``P``, ``absP``, ``T``, ``Tinv``, ``params``, ``psamples``, ``pspacing``, ``dE`` and,
-for the saturated law, ``K``, ``u_max``, ``noise``, ``noise_x``; the discrete one also reads
-``forces`` and ``acc_tables``).
+error model (:mod:`.models`) for its matrices and derivative enclosure (fields ``P``, ``absP``,
+``T``, ``Tinv``, ``params``, ``dE`` and, for the saturated law, ``K``, ``u_max``, ``noise``,
+``noise_x``) and the interval Jacobian entries of each parameter sub-box as arguments.
+:func:`cell_bounds` returns U_abs and V_max raised and V_min lowered by the relative slack
+``fp.SLACK``, so every comparison made with them downstream keeps it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from shieldkit.safety.lipschitz import _eval_jac_entries, hessian_bounds
-from shieldkit.synthesis.plant import step
+from shieldkit.safety.certify.fp import SLACK
+from shieldkit.safety.lipschitz import hessian_bounds
 
 
 def quad_form(P, x):
@@ -40,9 +41,9 @@ def cell_bounds(P, absP, z, h, yhat, eps, eta):
         + quad_form(absP, eta)
     )
     r = np.sqrt(quad_form(absP, h))
-    vmin = np.maximum(nz - r, 0.0) ** 2
-    vmax = (nz + r) ** 2
-    return U_abs, D, vmin, vmax
+    vmin = np.maximum(nz - r, 0.0) ** 2 * (1 - SLACK)
+    vmax = (nz + r) ** 2 * (1 + SLACK)
+    return U_abs * (1 + SLACK), D, vmin, vmax
 
 
 def requirement(U_abs, D, vmin, vmax):
@@ -53,74 +54,68 @@ def requirement(U_abs, D, vmin, vmax):
     return req, U, dec
 
 
-def increment_first_order(ctx, z, h, force, y, eps, eta, f=1, sub_idx=None):
+def increment_first_order(ctx, z, h, y, eps, eta, e4m, e4r):
     """Tighter increment bound with the exact gradient of ΔV at the center (module docstring, item 4').
 
     V(f(x)) − V(x) = ΔV(z) + w·d + 2 f(z)ᵀPρ + 2dᵀPη + ηᵀPη with w = 2[P(f(z) − z) + GᵀP f(z)],
     G = ∂f/∂x − I at the center (in grid coordinates), ρ the second-order remainder of f.
     The linear term is bounded exactly over the cell (|w|ᵀh) instead of term by term, which keeps
-    the cancellation between the drift and the Jacobian parts.  w is evaluated at every parameter
-    sample (plus the parameter-sampling margin of G) and with f(z) ∈ [ŷ − ε, ŷ + ε].
+    the cancellation between the drift and the Jacobian parts.  G's variable entries are the
+    intervals e4m ± e4r (n, ns, 4) of each parameter sub-box (interval AD, :mod:`.tables`); w is
+    linear in them, so sup |w| over a sub-box is |w(e4m)| + 2 e4r·|P f(z)|, with f(z) ∈ ŷ ± ε.
     """
     d = z.shape[1]
-    T = np.eye(d) if ctx.T is None else ctx.T
-    Ti = np.eye(d) if ctx.Tinv is None else ctx.Tinv
-    aT, aTi = np.abs(T), np.abs(Ti)
     P, aP = ctx.P, ctx.absP
     tau = ctx.params.tau
-    xc = z @ Ti.T
-    S = ctx.psamples
-    n, ns = z.shape[0], S.shape[0]
-    if ctx.acc_tables is not None and sub_idx is not None and f in ctx.acc_tables:
-        ai = np.argmax(force[:, None] == ctx.forces[None, :], axis=1)
-        e4 = ctx.acc_tables[f][2][sub_idx[:, 0], sub_idx[:, 1], ai]
-    else:
-        V7 = np.column_stack([
-            np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(force, ns),
-            np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
-        ])
-        e4 = _eval_jac_entries(tau, ctx.params.gravity, V7).reshape(n, ns, 4)
     Py = y @ P  # (n, d)
+    aPy = np.abs(Py)
     Pe = eps @ aP
+    a = 2 * ((y - z) @ P)
+    e4a = np.abs(e4m) + e4r  # bound of |entries| over each sub-box
     if ctx.T is None:
-        # G has the fixed sparsity of the cart-pole step: write Gᵀv out (hot path)
-        def gt(v, e):
-            out = np.zeros((n, ns, 4))
-            out[..., 1] = tau * v[:, None, 0]
-            out[..., 2] = e[..., 0] * v[:, None, 1] + e[..., 2] * v[:, None, 3]
-            out[..., 3] = e[..., 1] * v[:, None, 1] + tau * v[:, None, 2] + e[..., 3] * v[:, None, 3]
-            return out
-
-        w = 2 * ((y - z) @ P)[:, None, :] + 2 * gt(Py, e4)
-        wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * gt(Pe, np.abs(e4))
+        # G has the fixed sparsity of the cart-pole step: only w_2, w_3 depend on the sub-box,
+        # so the temporaries are (n, ns) columns (the hot path; no (n, ns, 4) arrays)
+        y1, y3, e1, e3 = Py[:, 1:2], Py[:, 3:4], Pe[:, 1:2], Pe[:, 3:4]
+        w2 = np.abs(a[:, 2:3] + 2 * (e4m[..., 0] * y1 + e4m[..., 2] * y3))
+        w2 += 2 * (e4a[..., 0] * e1 + e4a[..., 2] * e3) + 2 * (e4r[..., 0] * np.abs(y1) + e4r[..., 2] * np.abs(y3))
+        w3 = np.abs(a[:, 3:4] + 2 * (e4m[..., 1] * y1 + e4m[..., 3] * y3) + 2 * tau * Py[:, 2:3])
+        w3 += 2 * (e4a[..., 1] * e1 + e4a[..., 3] * e3) + 2 * (e4r[..., 1] * np.abs(y1) + e4r[..., 3] * np.abs(y3))
+        W = np.empty_like(a)
+        W[:, 0] = np.abs(a[:, 0])
+        W[:, 1] = np.abs(a[:, 1] + 2 * tau * Py[:, 0]) + 2 * tau * Pe[:, 0]
+        W[:, 2] = w2.max(axis=1)
+        W[:, 3] = w3.max(axis=1) + 2 * tau * Pe[:, 2]
+        W += 2 * Pe
     else:
-        Gx = np.zeros((n, ns, 4, 4))
-        Gx[..., 0, 1] = tau
-        Gx[..., 2, 3] = tau
-        Gx[..., 1, 2], Gx[..., 1, 3], Gx[..., 3, 2], Gx[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], e4[..., 3]
-        G = np.einsum("ij,nsjk,kl->nsil", T, Gx, Ti)  # grid coordinates
-        w = 2 * ((y - z) @ P)[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
-        wb = np.abs(w) + 2 * Pe[:, None, :] + 2 * np.einsum("nsji,nj->nsi", np.abs(G), Pe)
-    # parameter-sampling margin of G: |dG| <= |T| (sum_j s_j/2 |d entries / d p_j|) |T^-1|
-    dEp = (ctx.dE[:4, 3:7] * (ctx.pspacing / 2)).sum(axis=1)
-    dGx = np.zeros((4, 4))
-    dGx[1, 2], dGx[1, 3], dGx[3, 2], dGx[3, 3] = dEp
-    dG = aT @ dGx @ aTi
-    W = wb.max(axis=1) + 2 * (np.abs(Py) + Pe) @ dG  # (n, d)
+        T, Ti = ctx.T, ctx.Tinv
+        aT, aTi = np.abs(T), np.abs(Ti)
+        n, ns = e4m.shape[:2]
+        Gm = np.zeros((n, ns, 4, 4))
+        Gr = np.zeros((n, ns, 4, 4))
+        Gm[..., 0, 1] = Gm[..., 2, 3] = tau
+        for k, (i, j) in enumerate(((1, 2), (1, 3), (3, 2), (3, 3))):
+            Gm[..., i, j], Gr[..., i, j] = e4m[..., k], e4r[..., k]
+        G = np.einsum("ij,nsjk,kl->nsil", T, Gm, Ti)  # grid coordinates
+        Gr = np.einsum("ij,nsjk,kl->nsil", aT, Gr, aTi)  # |G − G(e4m)| bound
+        w = a[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
+        wb = (np.abs(w) + 2 * Pe[:, None, :] + 2 * np.einsum("nsji,nj->nsi", np.abs(G) + Gr, Pe)
+              + 2 * np.einsum("nsji,nj->nsi", Gr, aPy))
+        W = wb.max(axis=1)
     # second-order remainder of f: |rho_i| <= 1/2 sum_a |T_ia| hxᵀ H_a hx, hx = |T^-1| h
-    dE = ctx.dE
+    aT = np.eye(d) if ctx.T is None else np.abs(ctx.T)
+    aTi = np.eye(d) if ctx.T is None else np.abs(ctx.Tinv)
     hx = aTi @ h if h.ndim == 1 else h @ aTi.T
     hx = np.broadcast_to(hx, z.shape)
-    H1, H3 = hessian_bounds(dE)
+    H1, H3 = hessian_bounds(ctx.dE)
     r_x = np.zeros(z.shape)
     r_x[:, 1] = quad_form(H1, hx)
     r_x[:, 3] = quad_form(H3, hx)
     rho = 0.5 * r_x @ aT.T
     hb = np.broadcast_to(h, z.shape)
     D = (
-        quad_form(P, y) - quad_form(P, z) + 2 * np.sum(np.abs(Py) * eps, -1) + quad_form(aP, eps)
+        quad_form(P, y) - quad_form(P, z) + 2 * np.sum(aPy * eps, -1) + quad_form(aP, eps)
         + np.sum(W * hb, -1)
-        + 2 * np.sum((np.abs(Py) + Pe) * rho, -1)
+        + 2 * np.sum((aPy + Pe) * rho, -1)
         + 2 * np.sum((hb @ aP) * eta, -1) + quad_form(aP, eta)
     )
     return D
@@ -142,7 +137,7 @@ def box_quad_sup(M, h):
     return np.minimum(b1, b2)
 
 
-def increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta):
+def increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta, e4m, e4r, bm, br):
     """Exact closed-loop increment bound for u = clip(K m, ±u_max) (module docstring, item 4'').
 
     With d = x − z, s = K d + K n, u_c = clip(K z): u − u_c = θ s for some θ ∈ [0, 1] (clip is
@@ -157,52 +152,40 @@ def increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta):
         V(F0 + J d + βbKn + ρ) − V(z + d) = ΔV(z) + 2(JᵀPF0 − Pz)·d + dᵀ(JᵀPJ − P)d
                                              + [noise terms] + [ρ terms],
     the linear part bounded by |·|ᵀh and the quadratic part by :func:`box_quad_sup` — the
-    stable closed loop makes it ≤ 0, which the term-by-term bound (item 4) cannot see.  All at
-    every parameter sample, with F0 ∈ ŷ ± ε, plus the parameter-sampling margins of G and b.
+    stable closed loop makes it ≤ 0, which the term-by-term bound (item 4) cannot see.  G and b
+    are the interval enclosures e4m ± e4r, bm ± br (n, ns, ·) of each parameter sub-box at
+    (z, u_c); the branch is taken at their centres and the radii enter as |ΔJ| (dJ, per cell and
+    sub-box), with F0 ∈ ŷ ± ε.
     """
     P, aP = ctx.P, ctx.absP
-    p = ctx.params
-    tau = p.tau
+    tau = ctx.params.tau
     d = z.shape[1]
     T = np.eye(d) if ctx.T is None else ctx.T
-    Ti = np.eye(d) if ctx.Tinv is None else ctx.Tinv
+    Ti = np.eye(d) if ctx.T is None else ctx.Tinv
     aT, aTi = np.abs(T), np.abs(Ti)
     Kx = ctx.K
     K = Kx @ Ti  # grid coordinates: u = K y
     aK = np.abs(K)
     nx = ctx.noise if ctx.noise_x is None else ctx.noise_x
-    xc = z @ Ti.T  # centers in state coordinates
     hx = aTi @ h  # half widths of the cell's state-space bounding box
-    S = ctx.psamples
-    n, ns = z.shape[0], S.shape[0]
-    V7 = np.column_stack([
-        np.repeat(xc[:, 2], ns), np.repeat(xc[:, 3], ns), np.repeat(uc, ns),
-        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
-    ])
-    e4 = _eval_jac_entries(tau, p.gravity, V7).reshape(n, ns, 4)
-    zz = np.broadcast_to(xc[:, None, :], (n, ns, 4))
-    kw = dict(masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-    b = step(zz, np.broadcast_to(S[None, :, 3], (n, ns)), p, **kw) - step(zz, np.zeros((n, ns)), p, **kw)
-    b[..., 0] = 0.0
-    b[..., 2] = 0.0
-    J0 = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
-    J0[..., 0, 1] += tau
-    J0[..., 2, 3] += tau
-    J0[..., 1, 2], J0[..., 1, 3], J0[..., 3, 2], J0[..., 3, 3] = e4[..., 0], e4[..., 1], e4[..., 2], 1 + e4[..., 3]
-    J0[..., 1, 1] = 1.0
+    n, ns = e4m.shape[:2]
+    J0 = np.zeros((n, ns, 4, 4))
+    dGx = np.zeros((n, ns, 4, 4))
+    J0[..., 0, 1] = J0[..., 2, 3] = tau
+    for k, (i, j) in enumerate(((1, 2), (1, 3), (3, 2), (3, 3))):
+        J0[..., i, j], dGx[..., i, j] = e4m[..., k], e4r[..., k]
+    J0 += np.eye(4)
+    b = np.zeros((n, ns, 4))
+    dbx = np.zeros((n, ns, 4))
+    b[..., 1], b[..., 3], dbx[..., 1], dbx[..., 3] = bm[..., 0], bm[..., 1], br[..., 0], br[..., 1]
     if ctx.T is not None:
         J0 = np.einsum("ij,nsjk,kl->nsil", T, J0, Ti)
         b = b @ T.T
+        dG = np.einsum("ij,nsjk,kl->nsil", aT, dGx, aTi)
+        db = dbx @ aT.T
+    else:
+        dG, db = dGx, dbx
     J1 = J0 + b[..., :, None] * K[None, None, None, :]
-    # parameter-sampling margins: |ΔG| <= Σ_j s_j/2 |dE/dp_j|, |Δb| likewise (rows 1, 3)
-    half = ctx.pspacing / 2
-    dEp = (ctx.dE[:4, 3:7] * half).sum(axis=1)
-    dG = np.zeros((4, 4))
-    dG[1, 2], dG[1, 3], dG[3, 2], dG[3, 3] = dEp
-    db = np.zeros(4)
-    db[1], db[3] = (ctx.dE[12:14, 3:7] * half).sum(axis=1)
-    dG = aT @ dG @ aTi
-    db = aT @ db
     Py = y @ P
     Pe = eps @ aP
     aPy = np.abs(Py) + Pe  # bound of |P F0|
@@ -218,29 +201,31 @@ def increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta):
     Pz = z @ P
     outs = []
     for beta, J in ((0, J0), (1, J1)):
-        dJ = dG if beta == 0 else dG + np.outer(db, aK)
-        aJ = np.abs(J) + dJ  # bound of |J| over the parameter box
+        dJ = dG if beta == 0 else dG + db[..., :, None] * aK[None, None, None, :]
+        aJ = np.abs(J) + dJ  # bound of |J| over the sub-box
         # linear part 2(JᵀPF0 − Pz)·d
         g = 2 * (np.einsum("nsji,nj->nsi", J, Py) - Pz[:, None, :])
         lin = (np.einsum("nsi,i->ns", np.abs(g) + 2 * np.einsum("nsji,nj->nsi", aJ, Pe), h)
-               + (2 * (aPy @ dJ) @ h)[:, None])
-        # quadratic part dᵀ(JᵀPJ − P)d (+ parameter margin of J)
+               + 2 * np.einsum("nj,nsji,i->ns", aPy, dJ, h))
+        # quadratic part dᵀ(JᵀPJ − P)d (+ the sub-box radius of J)
         M = np.einsum("nsji,jk,nskl->nsil", J, P, J) - P
         quad = box_quad_sup(M, h)
-        Jh = np.abs(J) @ h + dJ @ h  # (n, s, 4) bound of |J d|
-        quad = quad + 2 * np.einsum("nsi,ij,j->ns", Jh, aP, dJ @ h) + quad_form(aP, dJ @ h)
+        dJh = dJ @ h
+        Jh = np.abs(J) @ h + dJh  # (n, s, 4) bound of |J d|
+        quad = quad + 2 * np.einsum("nsi,ij,nsj->ns", Jh, aP, dJh) + quad_form(aP, dJh)
         # ρ terms: 2(F0 + J d + βbKn)ᵀPρ + ρᵀPρ
         nb = beta * (np.abs(b) + db) * kd  # bound of |b K n|
         rr = 2 * np.einsum("nsi,ni->ns", aPy[:, None, :] + (Jh + nb) @ aP, rho) + quad_form(aP, rho)[:, None]
         tot = lin + quad + rr
         if beta == 1:
-            bv = np.abs(np.einsum("nsi,ni->ns", b, Py)) + np.einsum("nsi,ni->ns", np.abs(b), Pe) + (aPy @ db)[:, None]
+            bv = (np.abs(np.einsum("nsi,ni->ns", b, Py)) + np.einsum("nsi,ni->ns", np.abs(b) + db, Pe)
+                  + np.einsum("ni,nsi->ns", np.abs(Py), db))
             tot = tot + 2 * bv * kd + 2 * np.einsum("nsi,ij,nsj->ns", Jh, aP, nb) + quad_form(aP, nb)
         outs.append(tot.max(axis=1))
     wu = aK @ (h + ctx.noise)
     um = ctx.u_max
-    unsat = (np.abs(kz) + wu) <= um
-    fullsat = (kz - wu >= um) | (kz + wu <= -um)
+    # the branch classification is a final comparison: it keeps the slack (fp.SLACK)
+    unsat = np.abs(kz) + wu <= um * (1 - SLACK)
+    fullsat = (kz - wu >= um * (1 + SLACK)) | (kz + wu <= -um * (1 + SLACK))
     inc = np.where(unsat, outs[1], np.where(fullsat, outs[0], np.maximum(outs[0], outs[1])))
     return base + inc
-

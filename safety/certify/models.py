@@ -1,4 +1,4 @@
-r"""Plant error models of the grid certificate: one small Protocol, four models.
+r"""Plant error models of the grid certificate: one small Protocol, three models.
 
 A model answers one question for the driver (:mod:`.driver`): given cell centers ``z`` (N, d)
 in grid coordinates, half widths ``h`` and grid multi-indices, what are the per-action bounds
@@ -8,14 +8,20 @@ tightens D:
 
 * :class:`GenericStep` — any x⁺ = step_fn(x, u) with a user bound of |∂f/∂x − I| (exact
   small cases, other plants);
-* :class:`CartPoleBox` — the cart-pole over the parameter box (robust worst case at
-  parameter samples + the sound sampling margin), with the exact-gradient bound 4';
-* :class:`CartPoleGPBand` — the same with the GP band ŷ = h + μ, ε = βσ;
+* :class:`CartPoleBox` — the cart-pole over the parameter box (interval enclosures on
+  parameter sub-boxes, :mod:`.tables`), ⊕ an optional additive model error (the GP band's
+  rigorous bound over the cell's state box), with the exact-gradient bound 4';
 * :class:`SaturatedLaw` — the continuous law u = clip(K m, ±u_max): one action column,
-  the closed-loop bound 4'' (box or GP band centre prediction).
+  the closed-loop bound 4'', the same centre prediction.
 
-Models are frozen dataclasses (picklable: the backends ship them to worker processes).  Build
-the cart-pole ones with :func:`shieldkit.safety.certify.tables.cartpole_model`.
+Every bound gets the float terms of :mod:`.fp`: the env's float64 step error (``fp_env``,
+enclosed over the region), the floor of our own centre arithmetic, the float32 observation
+rounding (in ``noise`` / ``hpad``) and the comparison slack (D + SLACK·V_max; U, V_min,
+V_max in :func:`.bounds.cell_bounds`).
+
+Models are frozen dataclasses (picklable: the backends ship them to worker processes; a
+``model_error`` callable must be picklable for the process backends).  Build the cart-pole
+ones with :func:`shieldkit.safety.certify.tables.cartpole_model`.
 """
 
 from __future__ import annotations
@@ -31,8 +37,10 @@ from shieldkit.safety.certify.bounds import (
     increment_saturated,
     requirement,
 )
+from shieldkit.safety.certify.fp import FP_FLOOR, SLACK, interval_mid_rad
 from shieldkit.safety.grid import Grid
-from shieldkit.synthesis.plant import CartPoleParams, step
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import CartPoleParams
 
 
 class ErrorModel(Protocol):
@@ -55,6 +63,14 @@ class ErrorModel(Protocol):
         """(req, U, D, dec) (N, k) and (V_min, V_max) (N,); ``actions`` (N,) or None = every action."""
 
 
+def _checked_error(me, lo, hi, force) -> np.ndarray:
+    """The additive model-error bound (n, 4) of a callable, validated (finite, ≥ 0, right shape)."""
+    out = np.asarray(me(lo, hi, force), float)
+    if out.shape != lo.shape or not np.all(np.isfinite(out)) or np.any(out < 0):
+        raise ConfigError(f"model_error: must return finite values >= 0 of shape {lo.shape}, got shape {out.shape}")
+    return out
+
+
 @dataclass(frozen=True)
 class _Base:
     P: np.ndarray
@@ -65,6 +81,7 @@ class _Base:
     noise: np.ndarray
     abar: np.ndarray  # (nth, nthd, d, d) blocks of |∂f/∂x − I|, or (1, 1, d, d)
     forces: np.ndarray  # (k,) force of each discrete action (unused by the saturated law)
+    hpad: np.ndarray | None = None  # (d,) widening of every true cell (float32 rounding, cell geometry)
 
     continuous: ClassVar[bool] = False
 
@@ -82,11 +99,17 @@ class _Base:
     def sub_index(self, idx, offs=None, kf=1):
         return None
 
-    def increment(self, z, h, force, y, eps, eta, f, sub_idx):
+    def predict(self, z, h, force, f, sub_idx):
+        """(ŷ, ε, extra): next-centre enclosure in grid coordinates; ``extra`` feeds ``increment``."""
+        raise NotImplementedError
+
+    def increment(self, z, h, y, eps, eta, extra):
         """A tighter bound of D (or None): item 4' for the cart-pole."""
         return None
 
     def eval_cells(self, z, h, idx, actions, f=1, sub_idx=None):
+        if self.hpad is not None:
+            h = h + self.hpad
         blk = self.blocks_of(idx)
         abar = self.abar[blk[:, 0], blk[:, 1]]  # (N, d, d)
         eta = np.einsum("nij,j->ni", abar, h)
@@ -94,11 +117,12 @@ class _Base:
         outs = []
         for a in acts:
             force = self.forces[actions] if a is None else np.full(z.shape[0], self.forces[a])
-            y, eps = self.center_prediction(z, force, blk, f, sub_idx)
+            y, eps, extra = self.predict(z, h, force, f, sub_idx)
             U_abs, D, vmin, vmax = cell_bounds(self.P, self.absP, z, h, y, eps, eta)
-            D1 = self.increment(z, h, force, y, eps, eta, f, sub_idx)
+            D1 = self.increment(z, h, y, eps, eta, extra)
             if D1 is not None:
                 D = np.minimum(D, D1)
+            D = D + SLACK * vmax  # the increment's own float error (fp.SLACK)
             outs.append((*requirement(U_abs, D, vmin, vmax), D))
         req, U, dec, D = (np.stack([o[i] for o in outs], 1) for i in range(4))
         return req, U, D, dec, vmin, vmax
@@ -111,103 +135,87 @@ class GenericStep(_Base):
     step_fn: object = None
     model_error: object | None = None
 
-    def center_prediction(self, z, force, blk, f=1, sub_idx=None):
+    def predict(self, z, h, force, f, sub_idx):
         y = np.asarray(self.step_fn(z, force), float)
         eps = np.zeros_like(y) if self.model_error is None else np.asarray(self.model_error(z, force), float)
-        return y, eps
+        return y, eps, None
 
 
 @dataclass(frozen=True)
 class _CartPole(_Base):
     params: CartPoleParams = None
-    psamples: np.ndarray | None = None  # (Np, 4) over PARAM_NAMES
-    pspacing: np.ndarray | None = None  # (4,)
-    dpar: np.ndarray | None = None  # (nth, nthd, 4, 4) |∂f/∂p| blocks
-    dE: np.ndarray | None = None  # (14, 7) global derivative bound of the Jacobian entries (lipschitz)
+    plo: np.ndarray | None = None  # (ns, 4) parameter sub-boxes over PARAM_NAMES (lower corners)
+    phi: np.ndarray | None = None  # (ns, 4) upper corners
+    dE: np.ndarray | None = None  # (14, 7) enclosure of the Jacobian entries' derivatives over the region
     T: np.ndarray | None = None  # grid coordinates y = T x (None = identity)
     Tinv: np.ndarray | None = None
-    gp: object | None = None  # band with predict/beta/feature_index
-    gp_tables: dict | None = None  # refine factor -> (mu (nth*f, nthd*f, k, 4), sig, forces); "beta"
-    acc_tables: dict | None = None  # refine factor -> (mid (nth, nthd, k, 4), half, e4 (nth, nthd, k, ns, 4))
+    model_error: object | None = None  # additive per-step bound (lo, hi, force) -> (n, 4), state coordinates
+    fp_env: np.ndarray | None = None  # (4,) |fl64 step − step| over the region (the env's own rounding)
+    acc_tables: dict | None = None  # refine factor -> (mid, rad (nth, nthd, k, 4), e4 mid, e4 rad (…, ns, 4))
 
     def blocks_of(self, idx):
         if self.T is not None:
             return np.zeros((idx.shape[0], 2), np.int64)
         return idx[:, [2, 3]]
 
-    def center_prediction(self, z, force, blk, f=1, sub_idx=None):
-        """(ŷ, ε) at centers z (N, d) (grid coordinates) for per-row commanded forces ``force`` (N,)."""
-        if self.T is not None:
-            y, eps = self.center_prediction_x(z @ self.Tinv.T, force, blk, f, sub_idx)
-            return y @ self.T.T, eps @ np.abs(self.T).T
-        return self.center_prediction_x(z, force, blk, f, sub_idx)
+    def _to_x(self, z, h):
+        """Cell centres and the half widths of their state-space bounding boxes."""
+        if self.T is None:
+            return z, np.broadcast_to(h, z.shape)
+        return z @ self.Tinv.T, np.broadcast_to(np.abs(self.Tinv) @ h, z.shape)
 
-    def center_prediction_x(self, z, force, blk, f=1, sub_idx=None):
-        """Robust worst case over the parameter box (item 1, no GP), in state coordinates."""
-        p = self.params
-        if self.acc_tables is not None and sub_idx is not None and f in self.acc_tables:
-            mid, half, _ = self.acc_tables[f]
-            ai = np.argmax(force[:, None] == self.forces[None, :], axis=1)
-            tau = p.tau
-            y = z.copy()
-            y[:, 0] += tau * z[:, 1]
-            y[:, 2] += tau * z[:, 3]
-            y += mid[sub_idx[:, 0], sub_idx[:, 1], ai]
-            return y, half[sub_idx[:, 0], sub_idx[:, 1], ai]
-        S = self.psamples  # (Np, 4)
-        zz = z[:, None, :]
-        ff = force[:, None] * S[None, :, 3]
-        ys = step(np.broadcast_to(zz, (z.shape[0], S.shape[0], z.shape[1])), ff, p,
-                  masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-        ymin, ymax = ys.min(axis=1), ys.max(axis=1)
-        dpar = self.dpar[blk[:, 0], blk[:, 1]]  # (N, 4, 4)
-        eps = (ymax - ymin) / 2 + (dpar * (self.pspacing / 2)[None, None, :]).sum(-1)
-        return (ymax + ymin) / 2, eps
+    def _finish(self, yx, epsx, zx, hx, me_force):
+        """Add the env rounding, our float floor and the additive model error; map to grid coordinates."""
+        eps = epsx + self.fp_env + FP_FLOOR * (1 + np.abs(yx))
+        if self.model_error is not None:
+            eps = eps + _checked_error(self.model_error, zx - hx, zx + hx, me_force)
+        if self.T is None:
+            return yx, eps
+        y = yx @ self.T.T
+        return y, eps @ np.abs(self.T).T + FP_FLOOR * (1 + np.abs(y))
+
+    def _jets_x(self, zx, force):
+        """Interval AD at the centres (state coordinates) over every parameter sub-box."""
+        from shieldkit.safety.certify.tables import hull_increment, point_jets
+
+        jets = point_jets(zx[:, 2], zx[:, 3], force, self.params, self.plo, self.phi)
+        inc_m, inc_r = hull_increment(jets["tacc"])
+        return jets, inc_m, inc_r
+
+    def _positions(self, zx, inc_m):
+        tau = self.params.tau
+        y = zx.copy()
+        y[:, 0] += tau * zx[:, 1]
+        y[:, 2] += tau * zx[:, 3]
+        return y + inc_m
 
 
 @dataclass(frozen=True)
 class CartPoleBox(_CartPole):
-    """Discrete forces on the cart-pole, parameter-box worst case (item 1), bound 4' on D."""
+    """Discrete forces on the cart-pole: parameter-box enclosure (item 1) ⊕ model error, bound 4' on D."""
 
     def sub_index(self, idx, offs=None, kf=1):
         if offs is None:
             return idx[:, [2, 3]]
         return (idx[:, None, [2, 3]] * kf + offs[None][:, :, [2, 3]]).reshape(-1, 2)
 
-    def increment(self, z, h, force, y, eps, eta, f, sub_idx):
+    def predict(self, z, h, force, f, sub_idx):
+        zx, hx = self._to_x(z, h)
+        if self.acc_tables is not None and sub_idx is not None and f in self.acc_tables and self.T is None:
+            mid, rad, em, er = self.acc_tables[f]
+            ai = np.argmax(force[:, None] == self.forces[None, :], axis=1)
+            i, j = sub_idx[:, 0], sub_idx[:, 1]
+            inc_m, inc_r, e4m, e4r = mid[i, j, ai], rad[i, j, ai], em[i, j, ai], er[i, j, ai]
+        else:
+            jets, inc_m, inc_r = self._jets_x(zx, force)
+            e4m, e4r = interval_mid_rad(*jets["e4"])
+        y, eps = self._finish(self._positions(zx, inc_m), inc_r, zx, hx, force)
+        return y, eps, (e4m, e4r)
+
+    def increment(self, z, h, y, eps, eta, extra):
         if self.dE is None:
             return None
-        return increment_first_order(self, z, h, force, y, eps, eta, f, sub_idx)
-
-
-@dataclass(frozen=True)
-class CartPoleGPBand(CartPoleBox):
-    """Discrete forces, GP band: ŷ = h_nom(z, u) + μ(z, u), ε = β σ(z, u) (item 1, GP)."""
-
-    def center_prediction_x(self, z, force, blk, f=1, sub_idx=None):
-        y = step(z, force, self.params)
-        mu = np.empty_like(y)
-        sig = np.empty_like(y)
-        for fv in np.unique(force):
-            sel = force == fv
-            mu[sel], sig[sel] = self._lookup(z[sel], fv, f, sub_idx[sel] if sub_idx is not None else None)
-        beta = float(self.gp.beta if self.gp is not None else self.gp_tables["beta"])
-        return y + mu, beta * np.asarray(sig)
-
-    def _lookup(self, z, a_force, f, sub_idx):
-        """GP mean/std at centers z for one action force; ``sub_idx`` (N, 2) (θ, θ̇) indices at factor f."""
-        if self.gp_tables is not None and f in self.gp_tables:
-            mu_t, sig_t, forces = self.gp_tables[f]
-            ai = int(np.flatnonzero(np.isclose(forces, a_force))[0])
-            return mu_t[sub_idx[:, 0], sub_idx[:, 1], ai], sig_t[sub_idx[:, 0], sub_idx[:, 1], ai]
-        Z = np.column_stack([z, np.broadcast_to(a_force, z.shape[:1])])
-        feats = list(getattr(self.gp, "feature_index", range(Z.shape[1])))
-        uniq, inv = np.unique(Z[:, feats], axis=0, return_inverse=True)
-        Zu = np.zeros((uniq.shape[0], Z.shape[1]))
-        Zu[:, feats] = uniq
-        mu, sig = self.gp.predict(Zu)
-        inv = np.asarray(inv).ravel()
-        return np.asarray(mu)[inv], np.asarray(sig)[inv]
+        return increment_first_order(self, z, h, y, eps, eta, *extra)
 
 
 @dataclass(frozen=True)
@@ -217,7 +225,7 @@ class SaturatedLaw(_CartPole):
     K: np.ndarray | None = None  # (4,) state coordinates
     u_max: float = 0.0
     dinp: np.ndarray | None = None  # (nth, nthd, 4) |∂f/∂u| blocks
-    noise_x: np.ndarray | None = None  # δ in state coordinates (the input noise is K n)
+    noise_x: np.ndarray | None = None  # |measured − true| in state coordinates (the input noise is K n)
 
     continuous: ClassVar[bool] = True
 
@@ -225,14 +233,9 @@ class SaturatedLaw(_CartPole):
     def n_actions(self) -> int:
         return 1
 
-    def center_prediction_x(self, z, force, blk, f=1, sub_idx=None):
-        if self.gp is None:
-            return super().center_prediction_x(z, force, blk, f, sub_idx)
-        y = step(z, force, self.params)
-        mu, sig = self.gp.predict(np.column_stack([z, force]))
-        return y + mu, float(self.gp.beta) * np.asarray(sig)
-
     def eval_cells(self, z, h, idx, actions, f=1, sub_idx=None):
+        if self.hpad is not None:
+            h = h + self.hpad
         blk = self.blocks_of(idx)
         eta_x = np.einsum("nij,j->ni", self.abar[blk[:, 0], blk[:, 1]], h)
         K = self.K  # state coordinates
@@ -240,13 +243,20 @@ class SaturatedLaw(_CartPole):
         nx = self.noise if self.noise_x is None else self.noise_x
         kz = z @ Ky
         w = np.abs(Ky) @ h + np.abs(K) @ nx
+        w = w * (1 + SLACK) + SLACK * np.abs(kz)  # |K(m − z)| bound, float error of kz and w
         um = self.u_max
         uc = np.clip(kz, -um, um)
-        du = np.maximum(uc - np.clip(kz - w, -um, um), np.clip(kz + w, -um, um) - uc)
+        ulo, uhi = np.clip(kz - w, -um, um), np.clip(kz + w, -um, um)
+        du = np.maximum(uc - ulo, uhi - uc)
         eta = eta_x + self.dinp[blk[:, 0], blk[:, 1]] * du[:, None]
-        y, eps = self.center_prediction(z, uc, blk, f, sub_idx)
+        zx, hx = self._to_x(z, h)
+        jets, inc_m, inc_r = self._jets_x(zx, uc)
+        y, eps = self._finish(self._positions(zx, inc_m), inc_r, zx, hx, (ulo, uhi))
         U_abs, D, vmin, vmax = cell_bounds(self.P, self.absP, z, h, y, eps, eta)
         if self.dE is not None:
-            D = np.minimum(D, increment_saturated(self, z, h, kz, uc, du, y, eps, eta))
+            e4 = interval_mid_rad(*jets["e4"])
+            b = interval_mid_rad(*jets["b"])
+            D = np.minimum(D, increment_saturated(self, z, h, kz, uc, du, y, eps, eta, *e4, *b))
+        D = D + SLACK * vmax
         req, U, dec = requirement(U_abs, D, vmin, vmax)
         return req[:, None], U[:, None], D[:, None], dec[:, None], vmin, vmax

@@ -7,35 +7,40 @@ import itertools
 import numpy as np
 
 from shieldkit.safety.certify.driver import true_chunk
-from shieldkit.safety.certify.tables import cartpole_model
-from shieldkit.synthesis.plant import step
+from shieldkit.safety.certify.fp import SLACK, up
+from shieldkit.safety.certify.tables import _sub_params, cartpole_model
+from shieldkit.safety.intervals import cartpole_step_enclosure, param_dict
 
 
-def radius_raw(grid, flat, Ti, S, params, u_max, e_const, aPx):
-    """r = √(eᵀ|P|e) per cell, e = e_const + max over samples, u = ±u_max of |f(x_c, u; p) − f_nom(x_c, u)|."""
+def radius_raw(grid, flat, Ti, plo, phi, params, u_max, e_const, aPx):
+    """r = √(eᵀ|P|e) per cell, e = e_const + max over the parameter sub-boxes and u = ±u_max of the
+    interval enclosure of |f(x_c, u; p) − f_nom(x_c, u)| (outward rounding; no parameter sample)."""
     xc = grid.centers(flat) @ Ti.T
-    n, ns = xc.shape[0], S.shape[0]
-    xx = np.broadcast_to(xc[:, None, :], (n, ns, 4))
-    kw = dict(masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    n, ns = xc.shape[0], plo.shape[0]
+    xx = np.repeat(xc, ns, axis=0)
+    sub = _sub_params(params, plo, phi, n)
     err = np.zeros((n, 4))
     for u in (-u_max, u_max):
-        ft = step(xx, u * np.broadcast_to(S[None, :, 3], (n, ns)), params, **kw)
-        fn = step(xc, np.full(n, u), params)
-        err = np.maximum(err, np.abs(ft - fn[:, None, :]).max(axis=1))
+        tlo, thi = cartpole_step_enclosure(xx, xx, u, sub)
+        nlo, nhi = cartpole_step_enclosure(xc, xc, u, param_dict(params))
+        nlo, nhi = np.repeat(nlo, ns, axis=0), np.repeat(nhi, ns, axis=0)
+        d = up(np.maximum(np.abs(thi - nlo), np.abs(nhi - tlo))).reshape(n, ns, 4)
+        err = np.maximum(err, d.max(axis=1))
     e = e_const + err
-    return np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e))
+    return up(np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e)) * (1 + SLACK))
 
 
-def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_size):
+def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_param, chunk_size):
     """Per-cell error radius of the continuous shield (docs/artifact.md) and the backup check.
 
     For a measured x̂ in the cell (state-space bounding box: center x_c, half widths h_x), the
     true state x = x̂ − n (|n| ≤ δ), any parameter p in the box and any u ∈ [−u_max, u_max]:
         f(x, u; p) − f_nom(x̂, u) = [f(x, u; p) − f(x̂, u; p)] + [f(x̂, u; p) − f_nom(x̂, u)],
-    the first bounded by (I + Ā) δ (Ā: |∂f/∂x − I| over all blocks, forces, parameters), the second
-    by its value at the cell center (parameter samples, u = ±u_max — it is affine in u), the
-    parameter-sampling margin Σ_j s_j/2 |∂f/∂p_j| and its variation over the cell, ≤ 2 Ā_var h_x
-    (the constant entries of the Jacobian cancel).  e = sum of the three, r = √(eᵀ|P|e).
+    the first bounded by (I + Ā) δ (Ā: |∂f/∂x − I| over all blocks, forces, parameters; δ with
+    the float32 rounding), the second by its interval enclosure at the cell center over every
+    parameter sub-box (u = ±u_max — it is affine in u, so |·| is largest at an end) and its
+    variation over the cell, ≤ 2 Ā_var h_x (the constant entries of the Jacobian cancel), plus
+    the env's float64 rounding.  e = sum of them, r = √(eᵀ|P|e).
 
     The radius is kept finite only on cells where the certified backup u_b = clip(K x̂) is
     provably admissible for the shield, (‖f_nom(x̂, u_b)‖_P + r)² ≤ c_n for every x̂ of the cell
@@ -47,8 +52,8 @@ def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_
     n_cells = grid.n_cells
     info = {}
     rad = np.full(n_cells, np.inf)
-    if gp is not None:
-        info["cell_radius_note"] = "not computed with a GP band (the band is not affine in u); all inf"
+    if model_error is not None:
+        info["cell_radius_note"] = "not computed with a model-error band (it is not affine in u); all inf"
         return rad, info
     if not res.c_n > 0:
         return rad, info
@@ -60,10 +65,7 @@ def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_
     abx = np.asarray(res.lipschitz["J_bar"], float) - np.eye(4)  # global |∂f/∂x − I| bound (state coords)
     avar = abx.copy()
     avar[0, 1] = avar[2, 3] = 0.0
-    dpar = ctx.dpar.max(axis=(0, 1))  # (4, 4) |∂f/∂p| bound over all blocks
-    pmargin = (dpar * (ctx.pspacing / 2)[None, :]).sum(-1)
     hx = np.abs(Ti) @ grid.half_widths
-    S = ctx.psamples
     e_noise = (np.eye(4) + abx) @ delta
     e_var = 2 * avar @ hx
     nr = float(np.sqrt(max(0.0, max((np.array(sg) * delta) @ P @ (np.array(sg) * delta)
@@ -75,13 +77,13 @@ def continuous_radius(res, ctx, params, param_box, gp, K, u_max, n_param, chunk_
     n_adm = 0
     n_rel = 0
     for flat in grid.chunks(max(1, chunk_size // 4)):
-        r = radius_raw(grid, flat, Ti, S, params, u_max, e_noise + pmargin + e_var, aPx)
+        r = radius_raw(grid, flat, Ti, ctx.plo, ctx.phi, params, u_max, e_noise + e_var + ctx.fp_env, aPx)
         # backup admissibility on cell ∩ {V <= v_out}
         req, U, D, dec, vmin, vmax = true_chunk(nctx, flat)
         U_abs = U[:, 0]  # min(U_abs, V_max + D)
         unom = np.minimum(U_abs, np.minimum(vmax, v_out) + D[:, 0])
         rel = vmin <= v_out
-        ok = rel & (np.sqrt(np.maximum(unom, 0.0)) + r <= np.sqrt(res.c_n))
+        ok = rel & ((np.sqrt(np.maximum(unom, 0.0)) + r) * (1 + SLACK) <= np.sqrt(res.c_n))
         rad[flat] = np.where(ok, r, np.inf)
         n_adm += int(ok.sum())
         n_rel += int(rel.sum())
