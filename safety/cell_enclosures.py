@@ -66,6 +66,48 @@ def axis_index(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray):
     return il, ih, inside
 
 
+def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_range) -> dict:
+    """The loop of :func:`pole_plan_tables` on m arbitrary (θ, θ̇) start boxes [tl, th] × [wl, wh].
+
+    Returns arrays over (m, P): ``pole_lo``/``pole_hi`` (…, 2), ``theta_ok``, ``dv_lo/hi`` and
+    ``dx_lo/hi`` (…, K + 1) (see :func:`pole_plan_tables`).
+    """
+    from shieldkit.safety.intervals import cartpole_step_centered
+
+    plans = np.atleast_2d(np.asarray(plans, np.int64))
+    P, K = plans.shape
+    length = (plans >= 0).sum(axis=1)
+    m = np.size(tl)
+    out = {k: np.empty((m, P) + s) for k, s in (("pole_lo", (2,)), ("pole_hi", (2,)),
+                                                   ("dv_lo", (K + 1,)), ("dv_hi", (K + 1,)),
+                                                   ("dx_lo", (K + 1,)), ("dx_hi", (K + 1,)))}
+    out["theta_ok"] = np.ones((m, P), bool)
+    zeros = np.zeros(m)
+    for p in range(P):
+        lo = np.stack([zeros, zeros, tl, wl], -1)
+        hi = np.stack([zeros, zeros, th, wh], -1)
+        dv = [np.zeros(m), np.zeros(m)]
+        dx = [np.zeros(m), np.zeros(m)]
+        out["dv_lo"][:, p, 0] = out["dv_hi"][:, p, 0] = 0.0
+        out["dx_lo"][:, p, 0] = out["dx_hi"][:, p, 0] = 0.0
+        ok = np.ones(m, bool)
+        for j in range(K):
+            if j < length[p]:
+                # x_{j+1} − x_j − τẋ_0 = τ D_v(j);  D_v(j+1) = D_v(j) + τẍ_j
+                dx = [_down(dx[0] + _down(tau * dv[0])), _up(dx[1] + _up(tau * dv[1]))]
+                nlo, nhi = cartpole_step_centered(lo, hi, forces[plans[p, j]] * np.ones(m), pd)
+                dv = [_down(dv[0] + nlo[:, 1]), _up(dv[1] + nhi[:, 1])]  # ẋ-box was [0, 0]
+                lo = np.stack([zeros, zeros, nlo[:, 2], nlo[:, 3]], -1)
+                hi = np.stack([zeros, zeros, nhi[:, 2], nhi[:, 3]], -1)
+                ok &= (nlo[:, 2] >= theta_range[0]) & (nhi[:, 2] <= theta_range[1]) & np.isfinite(nlo).all(1) & np.isfinite(nhi).all(1)
+            out["dv_lo"][:, p, j + 1], out["dv_hi"][:, p, j + 1] = dv
+            out["dx_lo"][:, p, j + 1], out["dx_hi"][:, p, j + 1] = dx
+        out["pole_lo"][:, p, :] = lo[:, 2:]
+        out["pole_hi"][:, p, :] = hi[:, 2:]
+        out["theta_ok"][:, p] = ok
+    return out
+
+
 def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL,
                      inflate=None, theta_offset: int | None = None):
     """Pole boxes and cart increments of open-loop plans from every (θ, θ̇) cell.
@@ -91,7 +133,7 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
         ``theta_ok`` (every intermediate θ within the grid's θ range), ``dv_lo/hi``, and
         ``dx_lo/hi`` (…, K + 1) increments after j steps, ``length`` (P,).
     """
-    from shieldkit.safety.intervals import cartpole_step_centered, param_dict
+    from shieldkit.safety.intervals import param_dict
 
     pd = param_dict(params, param_box)
     plans = np.atleast_2d(np.asarray(plans, np.int64))
@@ -111,40 +153,43 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
         tl, th = np.where(void, tl, lo_o), np.where(void, th, hi_o)
     TL, WL = np.meshgrid(tl, wl, indexing="ij")
     TH, WH = np.meshgrid(th, wh, indexing="ij")
-    m = nt * nw
-    out = {k: np.empty((nt, nw, P) + s) for k, s in (("pole_lo", (2,)), ("pole_hi", (2,)),
-                                                        ("dv_lo", (K + 1,)), ("dv_hi", (K + 1,)),
-                                                        ("dx_lo", (K + 1,)), ("dx_hi", (K + 1,)))}
-    out["theta_ok"] = np.ones((nt, nw, P), bool)
-    zeros = np.zeros(m)
-    for p in range(P):
-        lo = np.stack([zeros, zeros, TL.ravel(), WL.ravel()], -1)
-        hi = np.stack([zeros, zeros, TH.ravel(), WH.ravel()], -1)
-        dv = [np.zeros(m), np.zeros(m)]
-        dx = [np.zeros(m), np.zeros(m)]
-        out["dv_lo"][..., p, 0] = out["dv_hi"][..., p, 0] = 0.0
-        out["dx_lo"][..., p, 0] = out["dx_hi"][..., p, 0] = 0.0
-        ok = np.ones(m, bool)
-        for j in range(K):
-            if j < length[p]:
-                # x_{j+1} − x_j − τẋ_0 = τ D_v(j);  D_v(j+1) = D_v(j) + τẍ_j
-                dx = [_down(dx[0] + _down(tau * dv[0])), _up(dx[1] + _up(tau * dv[1]))]
-                nlo, nhi = cartpole_step_centered(lo, hi, forces[plans[p, j]] * np.ones(m), pd)
-                dv = [_down(dv[0] + nlo[:, 1]), _up(dv[1] + nhi[:, 1])]  # ẋ-box was [0, 0]
-                lo = np.stack([zeros, zeros, nlo[:, 2], nlo[:, 3]], -1)
-                hi = np.stack([zeros, zeros, nhi[:, 2], nhi[:, 3]], -1)
-                ok &= (nlo[:, 2] >= grid.lo[2]) & (nhi[:, 2] <= grid.hi[2]) & np.isfinite(nlo).all(1) & np.isfinite(nhi).all(1)
-            out["dv_lo"][..., p, j + 1] = dv[0].reshape(nt, nw)
-            out["dv_hi"][..., p, j + 1] = dv[1].reshape(nt, nw)
-            out["dx_lo"][..., p, j + 1] = dx[0].reshape(nt, nw)
-            out["dx_hi"][..., p, j + 1] = dx[1].reshape(nt, nw)
-        out["pole_lo"][..., p, :] = lo[:, 2:].reshape(nt, nw, 2)
-        out["pole_hi"][..., p, :] = hi[:, 2:].reshape(nt, nw, 2)
-        out["theta_ok"][..., p] = ok.reshape(nt, nw)
+    flat = pole_plan_boxes(TL.ravel(), TH.ravel(), WL.ravel(), WH.ravel(), plans, forces, pd, tau,
+                           (grid.lo[2], grid.hi[2]))
+    out = {k: v.reshape((nt, nw) + v.shape[1:]) for k, v in flat.items()}
     if theta_offset is not None:
         out["theta_ok"] &= ~void[:, None, None]
     out["length"] = length
     return out
+
+
+def plan_end_box(grid: Grid, t: dict, p: int, x0, v0, tau: float) -> dict:
+    """The 4-d end box of plan ``p`` from every cell of a 4-d grid (tables ``t`` of
+    :func:`pole_plan_tables`, start intervals ``x0 = (xl, xh)`` (nx,) and ``v0 = (vl, vh)`` (nv,)).
+
+    Returns ``box``: per coordinate the (lo, hi) float arrays, broadcastable to the grid's shape
+    (x (nx, nv, nt, nw), ẋ (nv, nt, nw), θ and θ̇ (nt, nw)); ``index``: per coordinate the
+    inclusive cell-index bounds (same shapes); ``valid`` (grid shape): every intermediate x in
+    the grid's x range, θ in its θ range (``t["theta_ok"]``) and the end box in the grid;
+    ``path_ok``: the same without the end box in the grid (the end may lie in any target).
+    """
+    (xl, xh), (vl, vh) = x0, v0
+    Lp = int(t["length"][p])
+    ok = np.broadcast_to(t["theta_ok"][None, None, :, :, p], tuple(int(s) for s in grid.shape)).copy()
+    for j in range(1, Lp + 1):  # x_j − x_0 − jτẋ_0 = D_x(j): every x_j within the limits
+        xa = _down(_down(xl[:, None] + _down(j * tau * vl)[None, :])[:, :, None, None]
+                   + t["dx_lo"][None, None, :, :, p, j])
+        xb = _up(_up(xh[:, None] + _up(j * tau * vh)[None, :])[:, :, None, None]
+                 + t["dx_hi"][None, None, :, :, p, j])
+        ok &= (xa >= grid.lo[0]) & (xb <= grid.hi[0])
+    box = [(xa, xb),
+           (_down(vl[:, None, None] + t["dv_lo"][None, :, :, p, Lp]), _up(vh[:, None, None] + t["dv_hi"][None, :, :, p, Lp])),
+           (t["pole_lo"][..., p, 0], t["pole_hi"][..., p, 0]), (t["pole_lo"][..., p, 1], t["pole_hi"][..., p, 1])]
+    index, inside = [], ok.copy()
+    for k, (a, b) in enumerate(box):
+        i0, i1, iok = axis_index(grid, k, a, b)
+        index.append((i0, i1))
+        inside &= iok
+    return {"box": box, "index": index, "valid": inside, "path_ok": ok}
 
 
 def cartpole_plan_successors(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL):
@@ -166,26 +211,10 @@ def cartpole_plan_successors(grid: Grid, plans, forces, param_box: dict, params:
     hi = np.empty(n + (P, 4), np.int16)
     valid = np.broadcast_to(t["theta_ok"][None, None], n + (P,)).copy()
     for p in range(P):
-        Lp = int(L[p])
-        # intermediate x within the constraints (j = 1 … L − 1; j = L is the grid check below)
-        for j in range(1, Lp):
-            xa = _down(_down(xl[:, None] + _down(j * tau * vl)[None, :])[:, :, None, None]
-                       + t["dx_lo"][None, None, :, :, p, j])
-            xb = _up(_up(xh[:, None] + _up(j * tau * vh)[None, :])[:, :, None, None]
-                     + t["dx_hi"][None, None, :, :, p, j])
-            valid[..., p] &= (xa >= grid.lo[0]) & (xb <= grid.hi[0])
-        xa = _down(_down(xl[:, None] + _down(Lp * tau * vl)[None, :])[:, :, None, None] + t["dx_lo"][None, None, :, :, p, Lp])
-        xb = _up(_up(xh[:, None] + _up(Lp * tau * vh)[None, :])[:, :, None, None] + t["dx_hi"][None, None, :, :, p, Lp])
-        i0, i1, iok = axis_index(grid, 0, xa, xb)
-        j0, j1, jok = axis_index(grid, 1, _down(vl[:, None, None] + t["dv_lo"][None, :, :, p, Lp]),
-                                 _up(vh[:, None, None] + t["dv_hi"][None, :, :, p, Lp]))
-        k0, k1, kok = axis_index(grid, 2, t["pole_lo"][..., p, 0], t["pole_hi"][..., p, 0])
-        l0, l1, lok = axis_index(grid, 3, t["pole_lo"][..., p, 1], t["pole_hi"][..., p, 1])
-        lo[..., p, 0], hi[..., p, 0] = i0, i1
-        lo[..., p, 1], hi[..., p, 1] = j0[None], j1[None]
-        lo[..., p, 2], hi[..., p, 2] = k0[None, None], k1[None, None]
-        lo[..., p, 3], hi[..., p, 3] = l0[None, None], l1[None, None]
-        valid[..., p] &= iok & jok[None] & (kok & lok)[None, None]
+        b = plan_end_box(grid, t, p, (xl, xh), (vl, vh), tau)
+        for k, (a0, a1) in enumerate(b["index"]):
+            lo[..., p, k], hi[..., p, k] = a0, a1
+        valid[..., p] &= b["valid"]
     cells = int(np.prod(n))
     return lo.reshape(cells, P, 4), hi.reshape(cells, P, 4), valid.reshape(cells, P)
 

@@ -1,0 +1,305 @@
+r"""A core-seeded attractor with plan memory: a cell safe set that the noise enters once per plan.
+
+Why.  The greatest fixed point of :mod:`shieldkit.safety.cells` is empty with δθ = δθ̇ = 0.01
+on every grid tried: a memoryless shield re-measures at every step, so the noise (one θ cell
+wide) enters at every decision and the abstraction's adversary walks out.  Here the shield
+measures once per *plan* and the set is built as layers around a core that is already
+certified.
+
+**Setting.**  The core K = V(c_n) of the plan certificate (:mod:`shieldkit.safety.plans`) is
+invariant under its own shield given the true state is in it.  A regular 4-d grid over a box
+inside the constraints X; a measured cell m's start set is m ⊕ δ (δ with the float32
+rounding, :func:`~shieldkit.safety.cell_enclosures.observation_noise`), clipped to the grid.
+For every measured cell m and open-loop plan p (≤ H constant actions, the sequences of the
+plan certificate) a sound box enclosure E(m, p) of the true end state, with every
+intermediate state in X (:func:`~shieldkit.safety.cell_enclosures.plan_end_box`; the pole part
+is enclosed on ``split``² sub-boxes of (m ⊕ δ)'s (θ, θ̇) box and hulled, which cuts the wrapping
+of the unstable pole dynamics).
+
+**Layers.**  A_0 = ∅.  m is *good* at layer k if some plan keeps every intermediate state in X
+and E(m, p) ⊆ K (all 16 vertices: V is convex) or E(m, p) ⊆ ∪A_{k−1} (prefix-sum count = box
+volume).  A true cell C joins A_k when every measured cell a state of C can be measured in
+(``radius`` cells around C) is good.  E(m, p) does not depend on the target, so it is computed
+once; the layers are containment checks only.  The iteration stops when A_k = A_{k−1}.
+
+**The shield (1 bit of memory: ``in_core``).**  True after a reset (the plan certificate
+covers the reset box) and after a layer plan whose end box is inside K.  With ``in_core`` the
+plan-table shield decides as today.  Without it, the shield runs the measured cell's layer
+plan to its end and decides again.
+
+**Claim.**  With ``in_core`` the true state is in K at every decision (the plan certificate).
+Without it the true state is in a cell C of rank k ≥ 1 (C ∈ A_k \ A_{k−1}); its measured cell
+m became good at a layer j ≤ k, so m's plan keeps X and ends in K (then ``in_core`` is set) or
+in ∪A_{j−1}: rank ≤ j − 1 < k.  Ranks strictly decrease, so within at most K_max plans the
+state is in the core.  The certified safe set is S = K ∪ A, and zero terminations follow.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage
+
+from shieldkit.safety.cell_enclosures import observation_noise
+from shieldkit.safety.cells import box_counts, index_boxes, noise_radius_cells, prefix_sums
+from shieldkit.safety.grid import Grid
+from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
+from shieldkit.safety.plan_bounds import (
+    F32_REL,
+    SLACK,
+    _node_checks,
+    _param_subboxes,
+    _PlanCtx,
+    _start_generators,
+    _step_node,
+)
+from shieldkit.safety.plan_search import sequences
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
+
+#: relative slack of the core test V ≤ c (the end box is rounded outward already)
+CORE_SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class Attractor:
+    """Outcome of :func:`core_attractor`.
+
+    Attributes:
+        grid: the 4-d cell grid (state coordinates).
+        rank: (cells,) int16 true-cell rank: k ≥ 1 for A_k \\ A_{k−1}, 0 outside A.
+        plan: (cells,) int16 measured cell → index into ``plans`` of its layer plan, −1: not good.
+        layer: (cells,) int16 measured cell → the layer at which it became good (1: into K).
+        to_core: (cells,) bool, the layer plan's end box lies in K (the shield sets in_core).
+        plans: (P, H) int8 the plan table (−1 padded).
+        radius: (4,) measurement radius in cells; noise: (4,) δ incl. float32 rounding.
+        history: cells of A after each layer.
+    """
+
+    grid: Grid
+    rank: np.ndarray
+    plan: np.ndarray
+    layer: np.ndarray
+    to_core: np.ndarray
+    plans: np.ndarray
+    radius: np.ndarray
+    noise: np.ndarray
+    history: tuple
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def safe(self) -> np.ndarray:
+        return self.rank > 0
+
+    def contains(self, X, P=None, c=None) -> np.ndarray:
+        """(N,) bool: true states in A (and, given the core's P and c, in K ∪ A)."""
+        X = np.atleast_2d(np.asarray(X, float))
+        idx = self.grid.cell_index(X)
+        out = (idx >= 0) & self.safe[np.maximum(idx, 0)]
+        if P is not None:
+            out |= np.einsum("ni,ij,nj->n", X, P, X) <= c
+        return out
+
+
+def plan_context(grid: Grid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
+                 horizon: int = 6, theta_margin: float = 0.03, theta_dot_factor: float = 1.5) -> _PlanCtx:
+    """The plan certificate's bound context (:mod:`shieldkit.safety.plans`) for start sets
+    m ⊕ δ of the 4-d state grid ``grid`` (no transform), target V(c).
+
+    The derivative bounds hold for |θ| ≤ θ_max + ``theta_margin`` and |θ̇| ≤
+    ``theta_dot_factor`` × the grid's θ̇ half range + δ; plans whose true states or Taylor points
+    leave that region fail (the checks of :func:`plans._node_checks`).  The true start lies in
+    (m ⊕ δ) ∩ the grid box (``sb``: the grid's half widths, the grid being centred).
+    """
+    P = np.asarray(P, float)
+    noise = np.asarray(noise, float)
+    forces = np.asarray(forces, float)
+    if not np.allclose(grid.lo, -grid.hi):
+        raise ConfigError("cells grid: the attractor grid must be centred at 0 (lo = -hi)")
+    rounding = F32_REL * (np.maximum(np.abs(grid.lo), np.abs(grid.hi)) + noise)
+    th_max = params.theta_threshold
+    th_valid = th_max + float(theta_margin)
+    thd_max = float(theta_dot_factor) * float(grid.hi[3]) + noise[3] + rounding[3]
+    S, pidx, rp = _param_subboxes(params, param_box, 1)
+    deriv = global_derivative_bound((-th_valid, th_valid), (-thd_max, thd_max), forces, params, param_box)
+    H1, H3 = hessian_enclosure(deriv.dE, pidx)
+    bound = np.array([params.x_threshold, np.inf, th_max, thd_max])
+    valid = np.array([np.inf, np.inf, th_valid, thd_max])
+    G = _start_generators(np.eye(4), np.eye(4), grid.half_widths, noise, rounding)
+    return _PlanCtx(P=P, absP=np.abs(P), c=float(c), grid=grid, Tinv=np.eye(4), G=G, forces=forces, params=params,
+                    S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid,
+                    sb=np.asarray(grid.hi, float) * (1 + SLACK), horizon=int(horizon))
+
+
+def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np.ndarray]:
+    """End boxes of every plan from the measured cells ``idx`` (first-order zonotope with the
+    Lagrange remainder of the plan certificate, its interval hull per coordinate).
+
+    Returns ({plan: (cells (n_p,), lo (n_p, 4) int16, hi (n_p, 4) int16)} for the (cell, plan)
+    pairs whose every intermediate true state lies in X and whose end box lies in the grid,
+    core (n, P) bool: the end set lies in V(c) (and every state on the way in X)).
+    """
+    n = idx.size
+    k = ctx.forces.size
+    order = {sq: i for i, sq in enumerate(seqs)}
+    core = np.zeros((n, len(seqs)), bool)
+    boxes = {}
+    xc = ctx.grid.centers(idx)
+    G0 = np.concatenate([ctx.G, np.zeros((4, ctx.pidx.size))], axis=1)
+    ctx0 = replace(ctx, G=G0)
+    q = ctx.G.shape[1]
+    r0 = np.sqrt(np.ones(q) @ np.abs(ctx.G.T @ ctx.P @ ctx.G) @ np.ones(q))
+    vmax0 = (np.sqrt(np.maximum(np.einsum("ni,ij,nj->n", xc, ctx.P, xc), 0.0)) + r0) ** 2 * (1 + SLACK)
+    # the start set must lie in the region of validity (as plans._plan_chunk requires)
+    ok0 = (np.all(np.minimum(np.abs(xc) + np.abs(ctx.G).sum(-1), ctx.sb) <= ctx.bound * (1 - SLACK), axis=1)
+           & np.all(np.abs(xc) <= ctx.valid, axis=1))
+    ns = ctx.S.shape[0]
+
+    def visit(sel, z, MG, e, prefix):
+        for a in range(k):
+            seq = prefix + (a,)
+            z1, MG1, e1 = _step_node(ctx0, z, MG, e, a)
+            verdict = _node_checks(ctx0, xc[sel], z1, MG1, e1, vmax0[sel])
+            box_ok, ret_ok = verdict.box_ok, verdict.return_ok
+            j = order[seq]
+            core[sel, j] = ret_ok
+            rad = np.abs(MG1).sum(-1) + e1
+            lo, hi = (z1 - rad).min(axis=1), (z1 + rad).max(axis=1)
+            il, ih, inside = index_boxes(ctx.grid, lo, hi)
+            keep = box_ok & inside & ~ret_ok
+            if keep.any():
+                boxes[seq] = (idx[sel[keep]].astype(np.int32), il[keep].astype(np.int16), ih[keep].astype(np.int16))
+            if len(seq) < ctx.horizon and box_ok.any():
+                visit(sel[box_ok], z1[box_ok], MG1[box_ok], e1[box_ok], seq)
+
+    todo = np.flatnonzero(ok0)
+    if todo.size:
+        z0 = np.broadcast_to(xc[todo, None, :], (todo.size, ns, 4)).copy()
+        MG0 = np.broadcast_to(G0, (todo.size, ns) + G0.shape).copy()
+        visit(todo, z0, MG0, np.zeros((todo.size, ns, 4)), ())
+    return boxes, core
+
+
+def attractor_layers(shape, into_core: np.ndarray, pending: list, radius, max_layers: int = 10_000,
+                     progress=None):
+    r"""The layer iteration of the module docstring, on flat C-order cells of a grid of ``shape``.
+
+    Args:
+        into_core: (cells,) int, per measured cell the plan whose end set lies in the core
+            (−1: none) — layer 1.
+        pending: [(plan, cells (n_p,), lo (n_p, d), hi (n_p, d))]: the valid (measured cell,
+            plan) pairs with the inclusive index box of the plan's end set (every intermediate
+            state in the constraints); a plan is taken when its box lies in ∪A_{k−1}.
+        radius: (d,) measurement radius in cells.
+
+    Returns:
+        rank (cells,) int16 (k ≥ 1 for the true cells of A_k \ A_{k−1}, 0 outside A),
+        plan (cells,) int16 per measured cell (−1: not good), layer (cells,) int16 (the layer
+        at which the measured cell became good), history (cells of A per layer).
+    """
+    shape = tuple(int(s) for s in shape)
+    plan_of = np.asarray(into_core).astype(np.int16).copy()
+    layer = np.where(plan_of >= 0, 1, 0).astype(np.int16)
+    footprint = tuple(2 * int(r) + 1 for r in radius)
+    pending = sorted(pending, key=lambda t: t[0])  # lowest plan index (shortest) first
+
+    def erode(good):  # true cells whose every measured cell is good (off the grid is not)
+        return ndimage.minimum_filter(good.reshape(shape).astype(np.uint8), size=footprint, mode="constant",
+                                      cval=0).ravel().astype(bool)
+
+    A = erode(plan_of >= 0)
+    rank = np.where(A, 1, 0).astype(np.int16)
+    history = [int(A.sum())]
+    k = 1
+    while k < max_layers:
+        k += 1
+        S = prefix_sums(A.reshape(shape))
+        for i, (p, cand, lo, hi) in enumerate(pending):
+            open_ = plan_of[cand] < 0
+            if not open_.any():
+                continue
+            cc, ll, hh = cand[open_], lo[open_], hi[open_]
+            vol = np.prod(hh.astype(np.int64) - ll + 1, axis=-1)
+            hit = box_counts(S, ll, hh) == vol
+            plan_of[cc[hit]], layer[cc[hit]] = p, k
+            keep = plan_of[cand] < 0  # a good measured cell never needs another plan
+            pending[i] = (p, cand[keep], lo[keep], hi[keep])
+        A_new = A | erode(plan_of >= 0)
+        grown = A_new & ~A
+        if progress is not None:
+            progress({"layer": k, "cells": int(A_new.sum()), "new": int(grown.sum())})
+        if not grown.any():
+            break
+        rank[grown] = k
+        A = A_new
+        history.append(int(A.sum()))
+    return rank, plan_of, layer, tuple(history)
+
+
+def core_attractor(grid: Grid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
+                   horizon: int = 5, chunk: int = 8192, max_layers: int = 10_000, progress=None) -> Attractor:
+    """The layers of the module docstring on ``grid`` (4-d, centred, inside the constraints).
+
+    Args:
+        P, c: the core V(c) = {x : xᵀPx ≤ c} (the plan certificate's S).
+        forces: (A,) N per action.  param_box: intervals (keys of ``PARAM_NAMES``).
+        noise: (4,) δ (the float32 rounding of the observation is added here).
+        horizon: longest plan H (every sequence of 1 … H actions).
+    """
+    t0 = time.perf_counter()
+    if grid.dim != 4:
+        raise ConfigError(f"cells grid: the cart-pole attractor needs a 4-d grid, got {grid.dim}")
+    ctx = plan_context(grid, P, c, forces, param_box, noise, params, horizon)
+    seqs = sequences(np.asarray(forces).size, int(horizon))
+    nobs = observation_noise(noise, grid)
+    radius = noise_radius_cells(grid, nobs)
+    shape = tuple(int(s) for s in grid.shape)
+    n = grid.n_cells
+    # target-independent part, once: per measured cell the shortest plan into K, and the
+    # valid (cell, plan) pairs with their end boxes for the containment checks
+    plan_of = np.full(n, -1, np.int16)
+    to_core = np.zeros(n, bool)
+    parts: dict = {}
+    for s0 in range(0, n, chunk):
+        idx = np.arange(s0, min(n, s0 + chunk))
+        boxes, core = plan_end_boxes(ctx, idx, seqs)
+        first = np.where(core.any(axis=1), np.argmax(core, axis=1), -1)  # shortest plan into K
+        plan_of[idx] = first
+        to_core[idx] = first >= 0
+        for sq, v in boxes.items():
+            parts.setdefault(sq, []).append(v)
+        if progress is not None:
+            progress({"boxes": int(min(n, s0 + chunk)), "of": int(n)})
+    pending = [(seqs.index(sq), *(np.concatenate([v[i] for v in vs]) for i in range(3))) for sq, vs in parts.items()]
+    del parts
+    t_boxes = time.perf_counter() - t0
+    rank, plan_of, layer, history = attractor_layers(shape, plan_of, pending, radius, max_layers, progress)
+    A = rank > 0
+    plans = np.full((len(seqs), int(horizon)), -1, np.int8)
+    for i, sq in enumerate(seqs):
+        plans[i, : len(sq)] = sq
+    stats = {"layers": len(history), "cells_in_A": int(A.sum()), "n_cells": int(n), "horizon": int(horizon),
+             "n_plans": len(seqs), "good_measured": int((plan_of >= 0).sum()), "to_core": int(to_core.sum()),
+             "seconds": time.perf_counter() - t0, "boxes_s": t_boxes}
+    to_core &= layer == 1
+    return Attractor(grid, rank, plan_of, layer, to_core, plans, radius, nobs, history, stats)
+
+
+def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: int = 0, seed: int = 0) -> dict:
+    """Volume of A ∩ box / volume of box (exact over cells); with ``n_samples`` > 0 also a
+    Monte-Carlo estimate of (K ∪ A) ∩ box (the core's part is not cell-aligned)."""
+    g = att.grid
+    w = np.ones(tuple(g.shape))
+    for k in range(4):
+        e = g.lo[k] + np.arange(g.shape[k] + 1) * g.spacing[k]
+        frac = (np.clip(e[1:], box_lo[k], box_hi[k]) - np.clip(e[:-1], box_lo[k], box_hi[k])) / g.spacing[k]
+        w = w * frac.reshape([-1 if j == k else 1 for j in range(4)])
+    vol = float(np.prod(np.asarray(box_hi, float) - np.asarray(box_lo, float)))
+    out = {"A": float((w.ravel() * att.safe).sum() * np.prod(g.spacing) / vol)}
+    if n_samples:
+        X = np.random.default_rng(seed).uniform(box_lo, box_hi, (int(n_samples), 4))
+        out["K_or_A_mc"] = float(att.contains(X, P, c).mean())
+        out["K_mc"] = float((np.einsum("ni,ij,nj->n", X, P, X) <= c).mean())
+    return out

@@ -1,0 +1,159 @@
+"""The core-seeded attractor (safety/cells_attractor.py): exact small cases, brute force equals the
+prefix-sum layers, and the cart-pole end boxes contain Gymnasium's own rollouts."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+from shieldkit.safety.cells_attractor import attractor_layers, plan_context, plan_end_boxes
+from shieldkit.safety.grid import Grid
+from shieldkit.safety.plan_search import sequences
+from shieldkit.safety.plans import PLAN_P
+
+
+def _shift_case(n, shifts, core_cells):
+    """1-d cells 0..n−1, plan p moves the state exactly by shifts[p] cells; layer 1 = into the core."""
+    into = np.full(n, -1)
+    pending = []
+    for p, s in enumerate(shifts):
+        cells = np.array([m for m in range(n) if 0 <= m + s < n])
+        hit = np.isin(cells + s, core_cells)
+        new = cells[hit]
+        into[new[into[new] < 0]] = p
+        c = cells[~hit]
+        pending.append((p, c, (c + s)[:, None], (c + s)[:, None]))
+    return into, pending
+
+
+def test_one_dimensional_ranks_by_hand():
+    into, pending = _shift_case(11, [-1, 1], [5])
+    rank, plan, layer, hist = attractor_layers((11,), into, pending, [0])
+    # without noise: the rank is the distance to the core cell (the core cell itself: rank 2,
+    # it reaches A_1 = {4, 6} in one step)
+    assert rank.tolist() == [5, 4, 3, 2, 1, 2, 1, 2, 3, 4, 5]
+    assert hist == (2, 5, 7, 9, 11)
+    assert plan[:5].tolist() == [1, 1, 1, 1, 1] and plan[6:].tolist() == [0] * 5  # always towards 5
+    assert layer.tolist() == [5, 4, 3, 2, 1, 2, 1, 2, 3, 4, 5]
+
+
+def test_one_dimensional_noise_erodes_by_hand():
+    # a measured cell is good when its shift lands in the core {4, 5, 6}; with radius 1 a true
+    # cell needs its two neighbours good too: A = {4, 5, 6} and nothing grows from it
+    into, pending = _shift_case(11, [-1, 1], [4, 5, 6])
+    rank, plan, _, hist = attractor_layers((11,), into, pending, [1])
+    assert np.flatnonzero(rank).tolist() == [4, 5, 6] and hist == (3,)
+    assert np.flatnonzero(plan >= 0).tolist() == [3, 4, 5, 6, 7]
+    # shifts of two: the good cells reach further out, and so does A
+    into, pending = _shift_case(11, [-2, -1, 1, 2], [4, 5, 6])
+    rank, _, _, _ = attractor_layers((11,), into, pending, [1])
+    assert np.flatnonzero(rank).tolist() == list(range(1, 10))  # cells 0 and 10 have a neighbour off the grid
+
+
+def _brute(shape, into, pending, radius):
+    """Layers by definition with Python loops (no prefix sums, no filters)."""
+    n = int(np.prod(shape))
+    idx = [np.unravel_index(i, shape) for i in range(n)]
+    good = {i: (0, int(into[i])) for i in range(n) if into[i] >= 0}
+    pairs = sorted((p, int(c), tuple(lo), tuple(hi)) for p, cs, los, his in pending for c, lo, hi in zip(cs, los, his, strict=True))
+
+    def near(i):
+        return [j for j in range(n) if all(abs(a - b) <= r for a, b, r in zip(idx[i], idx[j], radius, strict=True))]
+
+    def member(good_set):
+        out = set()
+        for i in range(n):
+            nb = near(i)
+            full = all(0 <= idx[i][k] - radius[k] and idx[i][k] + radius[k] < shape[k] for k in range(len(shape)))
+            if full and all(j in good_set for j in nb):
+                out.add(i)
+        return out
+
+    A = member(set(good))
+    ranks = {i: 1 for i in A}
+    k = 1
+    while True:
+        k += 1
+        for p, c, lo, hi in pairs:
+            if c in good:
+                continue
+            box = itertools.product(*[range(a, b + 1) for a, b in zip(lo, hi, strict=True)])
+            if all(int(np.ravel_multi_index(b, shape)) in A for b in box):
+                good[c] = (k, p)
+        A2 = A | member(set(good))
+        if A2 == A:
+            break
+        for i in A2 - A:
+            ranks[i] = k
+        A = A2
+    rank = np.zeros(n, int)
+    for i, r in ranks.items():
+        rank[i] = r
+    return rank
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_brute_force_equals_prefix_sums(seed):
+    rng = np.random.default_rng(seed)
+    shape, n = (6, 5), 30
+    into = np.where(rng.random(n) < 0.3, rng.integers(0, 3, n), -1)
+    pending = []
+    for p in range(3):
+        cells = np.flatnonzero(rng.random(n) < 0.7)
+        lo = np.stack([rng.integers(0, s, cells.size) for s in shape], -1)
+        hi = np.minimum(lo + rng.integers(0, 2, lo.shape), np.array(shape) - 1)
+        pending.append((p, cells, lo, hi))
+    for radius in ([0, 0], [1, 0]):
+        rank, _, _, _ = attractor_layers(shape, into, [tuple(np.copy(a) if isinstance(a, np.ndarray) else a
+                                                             for a in t) for t in pending], radius)
+        assert rank.tolist() == _brute(shape, into, pending, radius).tolist()
+
+
+def _gym_rollout(env, state, masspole, actions):
+    env.masspole = masspole
+    env.total_mass = masspole + env.masscart
+    env.polemass_length = masspole * env.length
+    env.state = np.array(state, dtype=np.float64)
+    path = []
+    for a in actions:
+        env.steps_beyond_terminated = None
+        env.step(int(a))
+        path.append(np.array(env.state, float))
+    return np.array(path)
+
+
+def test_end_boxes_contain_gymnasium_rollouts_from_the_noisy_start_set():
+    grid = Grid([-0.6, -1.2, -0.2094, -1.6], [0.6, 1.2, 0.2094, 1.6], [4, 4, 6, 4])
+    noise = np.array([0.0, 0.0, 0.01, 0.01])
+    c = 0.2850953712008506
+    ctx = plan_context(grid, PLAN_P, c, [-10.0, 10.0], {"masspole": (0.08, 0.12)}, noise, horizon=3)
+    seqs = sequences(2, 3)
+    idx = np.arange(grid.n_cells)
+    boxes, core = plan_end_boxes(ctx, idx, seqs)
+    assert boxes, "some (cell, plan) pairs must keep the constraints"
+    env = CartPoleEnv()
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for sq, (cells, lo, hi) in list(boxes.items())[:: max(1, len(boxes) // 12)]:
+        for m, il, ih in list(zip(cells, lo, hi, strict=True))[:: max(1, len(cells) // 6)]:
+            a, b = grid.centers(np.array([m]))[0] - grid.half_widths, grid.centers(np.array([m]))[0] + grid.half_widths
+            for _ in range(8):
+                x0 = np.clip(rng.uniform(a - noise, b + noise), grid.lo, grid.hi)  # (m ⊕ δ) ∩ the grid
+                for mp in (0.08, 0.12):
+                    path = _gym_rollout(env, x0, mp, sq)
+                    assert np.all(np.abs(path[:, 0]) <= 2.4) and np.all(np.abs(path[:, 2]) <= env.theta_threshold_radians)
+                    cell = grid.unravel(grid.cell_index(path[-1:]))[0]
+                    assert np.all(il <= cell) and np.all(cell <= ih)
+                    checked += 1
+    assert checked > 100
+    # the core flag: every sampled end state of a (cell, plan) marked "into K" has V ≤ c
+    for m, j in zip(*np.nonzero(core), strict=True):
+        ctr = grid.centers(np.array([m]))[0]
+        for _ in range(4):
+            x0 = np.clip(rng.uniform(ctr - grid.half_widths - noise, ctr + grid.half_widths + noise), grid.lo, grid.hi)
+            x = _gym_rollout(env, x0, 0.12, seqs[j])[-1]
+            assert x @ PLAN_P @ x <= c
