@@ -19,35 +19,55 @@ def falsify_artifact(
     masspole=None,
     adversarial: bool = True,
     console: Console | None = None,
+    plant: str = "nominal",
+    friction_cart: float | None = None,
+    friction_pole: float | None = None,
+    n_band: int = 20_000,
+    out: Path | None = None,
 ) -> dict:
-    """Try to break an artifact's certificate on the true plant (mismatch and noise in bounds)."""
+    """Try to break an artifact's certificate on the true plant (mismatch and noise in bounds).
+
+    ``plant``: ``"nominal"`` (frictionless) or ``"friction"`` (``shieldkit/CartPoleFriction-v0``'s
+    step at ``friction_cart`` / ``friction_pole``, default the certified variant's).  The result's
+    ``flags`` list says in words what was found: terminations or decisions outside the set, a
+    plant outside the certified bounds (pole mass, friction), transitions outside the GP band,
+    k-step decrease violations.  ``out``: also write the result as JSON there.
+    """
     from shieldkit.safety.artifact import read_artifact
     from shieldkit.verify import falsify as fz
+    from shieldkit.verify.falsify_plant import plant_from_option
     from shieldkit.verify.falsify_shield import falsify_shield
 
     console = console or Console()
     report = ConsoleReporter(console)
     art = read_artifact(path)
     box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()}
+    certified_variant = dict(art.manifest.plant_variant or {})
+    pl = plant_from_option(plant, friction_cart, friction_pole, certified_variant)
+    flags = []
     within = True
     if masspole is not None:
         lo, hi = art.manifest.uncertainty.get("masspole", (np.nan, np.nan))
         within = bool(lo <= masspole[0] <= masspole[1] <= hi)
         if not within:
-            console.print(f"[bold red]the plant under test (pole mass {tuple(masspole)}) is outside "
-                          f"the certified bounds [{lo}, {hi}]: the certificate does not apply, "
-                          "and no exit found below proves anything[/]")
+            flags.append(f"the plant under test (pole mass {tuple(masspole)}) is outside the certified bounds "
+                         f"[{lo}, {hi}]: the certificate does not apply, and no exit found below proves anything")
         box["masspole"] = tuple(masspole)
+    beyond = [f"{k} {getattr(pl, k)} > certified {certified_variant.get(k) or 0.0}"
+              for k in ("friction_cart", "friction_pole") if getattr(pl, k) > float(certified_variant.get(k) or 0.0)]
+    if beyond:
+        within = False
+        flags.append("the plant under test has more friction than the certified variant (" + "; ".join(beyond)
+                     + "): outside the certified model unless the GP band covers it (see 'band')")
     continuous = art.manifest.action_space.kind == "continuous"
-    out = {"plant_within_certified_bounds": within}
+    res = {"plant": pl.describe(), "certified_variant": certified_variant, "plant_within_certified_bounds": within}
     if continuous:  # the certified backup law alone (the certificate's own claim)
-        law = dict(P=art.P, c_n=art.c_n, K=art.K, u_max=float(art.high[0]), param_box=box, noise=art.noise_bound,
-                   n_starts=n_starts, horizon=horizon, noise_mode="worst")
+        law = dict(param_box=box, n_starts=n_starts, horizon=horizon, noise_mode="worst", plant=pl)
         with report.step(f"backup law: {n_starts:,} starts x {horizon} steps"):
-            out["falsification"] = fz.falsify_saturated_linear(seed=seed, **law).summary()
+            res["falsification"] = fz.falsify_saturated_linear(art, seed=seed, **law).summary()
         if adversarial:  # starts on the boundary of V(c_n), worst noise vertex chosen greedily each step
             with report.step("backup law from the boundary, worst noise"):
-                out["adversarial"] = fz.falsify_saturated_linear(seed=seed + 1, start="shell", **law).summary()
+                res["adversarial"] = fz.falsify_saturated_linear(art, seed=seed + 1, start="shell", **law).summary()
     # the shield users run, through ShieldFilter.filter_batch: the backup proposing, then a random
     # and an adversarial agent (noise at the vertices of the δ box)
     pre = "shield_" if continuous else ""
@@ -57,10 +77,37 @@ def falsify_artifact(
                  (f"{pre}adversarial", "adversarial", "vertex", seed + 1)]
     for key, agent, noise_mode, sd in runs:
         with report.step(f"shield, {agent} agent: {n_starts:,} starts x {horizon} steps"):
-            out[key] = falsify_shield(art, agent=agent, n_starts=n_starts, horizon=horizon, seed=sd,
-                                      param_box=box, noise_mode=noise_mode).summary()
-    console.print_json(json.dumps(out, default=float))
-    return out
+            rep = falsify_shield(art, agent=agent, n_starts=n_starts, horizon=horizon, seed=sd, param_box=box,
+                                 noise_mode=noise_mode, plant=pl, n_band=n_band)
+        res[key] = rep.summary()
+        flags += _run_flags(agent, rep)
+    res["flags"] = flags
+    for f in flags:
+        console.print(f"[bold red]{f}[/]", highlight=False)
+    console.print_json(json.dumps(res, default=float))
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(res, indent=2, default=float) + "\n")
+    return res
+
+
+def _run_flags(agent: str, rep) -> list[str]:
+    """What one shield run found, in words (nothing when it found nothing)."""
+    flags = []
+    if rep.n_terminated or rep.n_decision_exits or rep.n_outside_decisions:
+        flags.append(f"{agent} agent: {rep.n_terminated} terminations, {rep.n_decision_exits} decisions outside "
+                     f"V(c_n), {rep.n_outside_decisions} decisions outside the certificate")
+    if rep.outside_band:
+        b = rep.band
+        flags.append(f"{agent} agent: {b['n_outside']} of {b['n_checked']} transitions "
+                     f"({100 * b['fraction_outside']:.1f} %) are outside the GP band (allowed "
+                     f"{100 * b['allowed_fraction']:.1f} % at confidence {b['confidence']}): the plant is beyond "
+                     "the data the band was fitted on, and the certificate's model-error assumption fails")
+    if rep.n_decrease_violations:
+        d = rep.decrease
+        flags.append(f"{agent} agent: {d['n_violations']} of {d['n_checked']} plans end above (1 - eps) V(x_0) "
+                     f"(eps = {d['epsilon']}, starts outside c_0 = {d['c_0']:.4g}): the k-step decrease fails")
+    return flags
 
 
 def shield_demo(path: Path, episodes: int = 20, seed: int = 0, console: Console | None = None) -> dict:

@@ -100,6 +100,11 @@ def inspect(
     inspect_artifact(artifact, console=console, as_json=as_json)
 
 
+class PlantChoice(StrEnum):
+    nominal = "nominal"
+    friction = "friction"
+
+
 @app.command()
 @_user_errors
 def falsify(
@@ -111,8 +116,25 @@ def falsify(
         None, help="Pole-mass interval of the plant under test (default: the certified one)."
     ),
     adversarial: bool = typer.Option(True, help="Also run a random and an adversarial agent through the shield."),
+    plant: PlantChoice = typer.Option(
+        PlantChoice.nominal, "--plant",
+        help="True plant: the frictionless cart-pole, or the friction variant (shieldkit/CartPoleFriction-v0).",
+    ),
+    friction_cart: float | None = typer.Option(
+        None, help="Cart Coulomb friction mu_c of --plant friction (default: the certified variant's, else 0.01)."
+    ),
+    friction_pole: float | None = typer.Option(
+        None, help="Pole viscous friction mu_p in N m s of --plant friction (default: certified, else 5e-4)."
+    ),
+    n_band: int = typer.Option(20_000, help="Transitions per run checked against the artifact's GP band."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Also write the result as JSON to this file."),
 ) -> None:
-    """Try to break the certificate on the true plant, through the real shield (ShieldFilter.filter_batch)."""
+    """Try to break the certificate on the true plant, through the real shield (ShieldFilter.filter_batch).
+
+    Counts terminations, decisions outside the set, interventions; with a GP band in the artifact,
+    the fraction of observed transitions outside it; with a stated decrease, the plans whose end
+    misses V(x_k) <= (1 - eps) V(x_0).  What it finds is listed under "flags".
+    """
     from shieldkit.pipeline import falsify_artifact
 
     falsify_artifact(
@@ -123,6 +145,11 @@ def falsify(
         masspole=masspole,
         adversarial=adversarial,
         console=console,
+        plant=plant.value,
+        friction_cart=friction_cart,
+        friction_pole=friction_pole,
+        n_band=n_band,
+        out=out,
     )
 
 

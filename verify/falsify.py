@@ -14,13 +14,18 @@ tests the *certificate's claims* about its backup table and plant bounds.
   vectorized hill climb, then scipy Powell polishing on the best candidates).
 * :func:`falsify_saturated_linear` does the Monte Carlo run for the continuous-force backup
   u = clip(K m, ±u_max) (uniform or greedy worst-vertex noise).
-* :func:`check_plant_within_bounds` tests whether a plant's transitions lie in
+* :func:`check_plant_within_bounds` (:mod:`~shieldkit.verify.falsify_bounds`, re-exported) tests whether a plant's transitions lie in
   the model-error bound the certificate was built on (parameter box or GP
   band): a certificate used on a plant outside its stated bounds is detected.
 
-Inputs are typed: a :class:`BackupTable` built by :func:`backup_table` from a
-:class:`~shieldkit.safety.certify.CertificateResult` or an
-:class:`~shieldkit.safety.artifact.Artifact`.
+**One input shape.**  Every entry point takes the certificate as its first argument, ``source``:
+an :class:`~shieldkit.safety.artifact.Artifact` (the documented contract), a
+:class:`~shieldkit.safety.certify.CertificateResult` (straight from the certifier, before an
+artifact is written) or the typed view itself (:class:`BackupTable` for the table backup,
+:class:`SaturatedLaw` for the continuous law), resolved by :func:`backup_table` /
+:func:`saturated_law`.  The nominal plant ``params`` defaults to the artifact's own
+(``manifest.plant``), and the parameter box to the certified one; ``plant`` (a
+:class:`~shieldkit.verify.falsify_plant.PlantUnderTest`) adds friction to the true plant.
 """
 
 from __future__ import annotations
@@ -30,13 +35,28 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize as so
 
-from shieldkit.safety.artifact import Artifact
-from shieldkit.safety.certify.result import CertificateResult
-from shieldkit.safety.grid import Grid
 from shieldkit.synthesis.errors import ConfigError
-from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, is_terminal, step
+from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, is_terminal
 from shieldkit.synthesis.validate import PARAM_NAMES, param_intervals
+from shieldkit.verify.falsify_bounds import (
+    BoundCheckReport,
+    check_plant_within_bounds,
+    model_error_bound,
+)
+from shieldkit.verify.falsify_plant import PlantUnderTest
 from shieldkit.verify.falsify_shield import sample_ellipsoid, sample_params
+from shieldkit.verify.falsify_source import (
+    BackupTable,
+    SaturatedLaw,
+    Source,
+    backup_table,
+    saturated_law,
+    table_and_box,
+)
+
+__all__ = ["AdversarialReport", "BackupTable", "BoundCheckReport", "FalsificationReport", "SaturatedLaw", "Source",
+           "adversarial_search", "backup_table", "check_plant_within_bounds", "falsify_backup",
+           "falsify_saturated_linear", "model_error_bound", "sample_ellipsoid", "saturated_law"]
 
 
 @dataclass(frozen=True)
@@ -63,49 +83,8 @@ class FalsificationReport:
                 "worst_start": [float(v) for v in self.worst_start], "worst_params": dict(self.worst_params)}
 
 
-@dataclass(frozen=True)
-class BackupTable:
-    """A certified per-cell backup table: what :func:`falsify_backup` and :func:`adversarial_search` test.
-
-    Build it from a :class:`CertificateResult` or an :class:`Artifact` with :func:`backup_table`.
-    """
-
-    grid: Grid
-    P: np.ndarray
-    c_n: float
-    cell_backup: np.ndarray  # (cells,) int, −1 = no certified action
-    forces: np.ndarray  # (k,) force of each action
-    noise: np.ndarray  # (d,) δ
-    transform: np.ndarray | None = None  # cells live in y = T x
-    param_box: dict | None = None  # the certified parameter box
-
-
-def backup_table(source: CertificateResult | Artifact | BackupTable) -> BackupTable:
-    """The backup table of a certificate result or a (discrete) artifact."""
-    if isinstance(source, BackupTable):
-        return source
-    if isinstance(source, CertificateResult):
-        box = source.info.get("param_box") or None
-        return BackupTable(source.grid, np.asarray(source.P, float), float(source.c_n), np.asarray(source.cell_backup),
-                           np.asarray(source.forces, float), np.asarray(source.noise, float), source.transform,
-                           None if box is None else {k: tuple(v) for k, v in box.items()})
-    if isinstance(source, Artifact):
-        if not source.discrete:
-            raise ConfigError("falsify: the artifact has a continuous action space (use falsify_saturated_linear)")
-        return BackupTable(source.grid, source.P, source.c_n, np.asarray(source.cell_backup), source.forces,
-                           source.noise_bound, source.transform,
-                           {k: tuple(v) for k, v in source.manifest.uncertainty.items()} or None)
-    raise ConfigError(f"falsify: expected a CertificateResult, Artifact or BackupTable, got {type(source).__name__}")
-
-
-def _table_and_box(source, param_box):
-    t = backup_table(source)
-    if not t.c_n > 0:
-        raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
-    return t, (t.param_box if param_box is None else param_box)
-
-
-def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step_fn=None):
+def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step_fn=None,
+                 plant: PlantUnderTest | None = None):
     m = x + noise_t
     cell = grid.cell_index(m if T is None else m @ T.T)
     a = np.where(cell >= 0, cell_backup[np.maximum(cell, 0)], -1)
@@ -113,25 +92,24 @@ def _lookup_step(x, noise_t, grid, cell_backup, forces, params, pv, T=None, step
     a_used = np.where(missing, 0, a)
     if step_fn is not None:
         return np.asarray(step_fn(x, forces[a_used], pv), float), missing
-    force = forces[a_used] * pv["force_gain"]
-    xn = step(x, force, params, masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
-    return xn, missing
+    return (plant or PlantUnderTest()).step(x, forces[a_used] * pv["force_gain"], params, pv), missing
 
 
-def falsify_backup(cert, *, params: CartPoleParams = NOMINAL, param_box=None, n_starts: int = 10_000,
-                   horizon: int = 500, seed: int = 0, step_fn=None, terminal_fn=None) -> FalsificationReport:
+def falsify_backup(source: Source, *, params: CartPoleParams | None = None, param_box=None, n_starts: int = 10_000,
+                   horizon: int = 500, seed: int = 0, step_fn=None, terminal_fn=None,
+                   plant: PlantUnderTest | None = None) -> FalsificationReport:
     """Monte Carlo falsification of a certified backup table (see module docstring).
 
-    ``cert``: a :class:`CertificateResult`, a table :class:`Artifact` or a :class:`BackupTable`;
-    ``param_box`` defaults to the certified one.  ``step_fn(states, forces, param_values) ->
-    next_states`` replaces the cart-pole (``param_values``: dict of per-start arrays of
-    PARAM_NAMES); ``terminal_fn(states)`` then replaces the Gymnasium termination test
-    (default: never terminal).
+    ``source``: a table :class:`Artifact`, a :class:`CertificateResult` or a :class:`BackupTable`;
+    ``params`` (nominal plant) and ``param_box`` default to the certified ones; ``plant`` adds
+    friction.  ``step_fn(states, forces, param_values) -> next_states`` replaces the cart-pole
+    (``param_values``: dict of per-start arrays of PARAM_NAMES); ``terminal_fn(states)`` then
+    replaces the Gymnasium termination test (default: never terminal).
     """
     import time
 
     t0 = time.perf_counter()
-    tab, param_box = _table_and_box(cert, param_box)
+    tab, param_box, params = table_and_box(source, param_box, params)
     grid, P, c_n, backup, forces, noise, T = (tab.grid, tab.P, tab.c_n, tab.cell_backup, tab.forces, tab.noise,
                                               tab.transform)
     if step_fn is not None and terminal_fn is None:
@@ -148,7 +126,7 @@ def falsify_backup(cert, *, params: CartPoleParams = NOMINAL, param_box=None, n_
     vmax = np.einsum("ni,ij,nj->n", x, P, x)
     for _ in range(horizon):
         nt = rng.uniform(-1, 1, x.shape) * noise
-        x, missing = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn)
+        x, missing = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn, plant)
         n_missing += int(missing.sum())
         v = np.einsum("ni,ij,nj->n", x, P, x)
         vmax = np.maximum(vmax, v)
@@ -162,31 +140,39 @@ def falsify_backup(cert, *, params: CartPoleParams = NOMINAL, param_box=None, n_
     )
 
 
-def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: float = 10.0,
-                              params: CartPoleParams = NOMINAL, param_box=None, noise=None, n_starts: int = 10_000,
-                              horizon: int = 500, seed: int = 0, noise_mode: str = "uniform",
-                              start: str = "uniform") -> FalsificationReport:
+def falsify_saturated_linear(source: Source | None = None, *, P=None, c_n=None, K=None, u_max: float | None = None,
+                              params: CartPoleParams | None = None, param_box=None, noise=None,
+                              n_starts: int = 10_000, horizon: int = 500, seed: int = 0, noise_mode: str = "uniform",
+                              start: str = "uniform", plant: PlantUnderTest | None = None) -> FalsificationReport:
     """Monte Carlo falsification of the continuous backup u = clip(K m, ±u_max), m = x + n.
 
     Starts uniform in V(c_n) (``start="shell"``: on its boundary), true parameters drawn per
     start from the box, noise per step uniform in ±δ (``noise_mode="uniform"``) or a greedy
     adversary (``"worst"``: of the 2^k vertices of the δ box on the noisy coordinates, the one
     that maximizes the true V(x⁺)).  Counts exits from V(c_n) and Gymnasium terminations;
-    ``extra`` holds the saturated-step fraction.  ``cert`` (a saturated-linear
-    :class:`CertificateResult`) supplies P, c_n and δ; K must be given (the law certified).
+    ``extra`` holds the saturated-step fraction.  ``source`` (a continuous :class:`Artifact`, a
+    saturated-linear :class:`CertificateResult` with ``K`` given, or a :class:`SaturatedLaw`)
+    supplies P, c_n, K, u_max, δ, the box and the plant; keywords override it (or give it all
+    without a source).  ``plant`` adds friction to the true plant.
     """
     import itertools
     import time
 
     t0 = time.perf_counter()
-    if cert is not None:
-        P = cert.P if P is None else P
-        c_n = cert.c_n if c_n is None else c_n
-        noise = cert.noise if noise is None else noise
-        if param_box is None and cert.info.get("param_box"):
-            param_box = {k: tuple(v) for k, v in cert.info["param_box"].items()}
+    if source is not None:
+        law = saturated_law(source, K)
+        P = law.P if P is None else P
+        c_n = law.c_n if c_n is None else c_n
+        K = law.K if K is None else K
+        u_max = law.u_max if u_max is None else u_max
+        noise = law.noise if noise is None else noise
+        param_box = law.param_box if param_box is None else param_box
+        params = law.params if params is None else params
+    params = NOMINAL if params is None else params
+    u_max = 10.0 if u_max is None else float(u_max)
+    plant = PlantUnderTest() if plant is None else plant
     if P is None or c_n is None or K is None:
-        raise ConfigError("falsify_saturated_linear: need P, c_n (or cert) and K")
+        raise ConfigError("falsify_saturated_linear: need P, c_n and K (or a source)")
     if noise_mode not in ("uniform", "worst"):
         raise ConfigError(f"noise_mode: expected 'uniform' or 'worst', got {noise_mode!r}")
     P = np.asarray(P, float)
@@ -200,7 +186,6 @@ def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: floa
         x *= np.sqrt(c_n / np.maximum(np.einsum("ni,ij,nj->n", x, P, x), 1e-300))[:, None]
     x0 = x.copy()
     pv = sample_params(params, param_box, n_starts, rng)
-    kw = dict(masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
     nz = np.flatnonzero(noise > 0)
     verts = np.array(list(itertools.product((-1.0, 1.0), repeat=nz.size))) if nz.size else np.zeros((1, 0))
     exited = np.zeros(n_starts, bool)
@@ -212,14 +197,14 @@ def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: floa
             nt = rng.uniform(-1, 1, x.shape) * noise
             u = np.clip((x + nt) @ K, -u_max, u_max)
             n_sat += int((np.abs((x + nt) @ K) > u_max).sum())
-            x = step(x, u * pv["force_gain"], params, **kw)
+            x = plant.step(x, u * pv["force_gain"], params, pv)
         else:
             best, bv = None, np.full(n_starts, -np.inf)
             for vt in verts:
                 nt = np.zeros(4)
                 nt[nz] = vt * noise[nz]
                 u = np.clip((x + nt) @ K, -u_max, u_max)
-                xn = step(x, u * pv["force_gain"], params, **kw)
+                xn = plant.step(x, u * pv["force_gain"], params, pv)
                 v = np.einsum("ni,ij,nj->n", xn, P, xn)
                 sel = v > bv
                 best = xn if best is None else np.where(sel[:, None], xn, best)
@@ -234,7 +219,7 @@ def falsify_saturated_linear(cert=None, *, P=None, c_n=None, K=None, u_max: floa
         n_starts=n_starts, horizon=horizon, n_exits=int(exited.sum()), n_terminated=int(term.sum()),
         n_uncertified_lookups=0, max_v_ratio=float(vmax.max() / c_n), worst_start=x0[i],
         worst_params={k: float(v[i]) for k, v in pv.items()}, seconds=time.perf_counter() - t0,
-        extra={"noise_mode": noise_mode, "start": start,
+        extra={"noise_mode": noise_mode, "start": start, "plant": plant.describe(),
                "saturated_step_fraction": n_sat / float(n_starts * horizon) if noise_mode == "uniform" else None},
     )
 
@@ -255,7 +240,7 @@ class AdversarialReport:
                 "exceeds_level": bool(self.worst_v_ratio > 1.0)}
 
 
-def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, step_fn=None):
+def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, step_fn=None, plant=None):
     """z (N, 4 + 4 + 4k) in [-1, 1]: start (unit-ball coords), params, noise seq → V(x_k)/c_n (N,)."""
     n, d = z.shape[0], P.shape[0]
     u = z[:, :d]
@@ -268,20 +253,24 @@ def _rollout(z, k, grid, backup, forces, params, pint, noise, P, c_n, T=None, st
     worst = np.zeros(n)
     for t in range(k):
         nt = z[:, d + 4 + d * t : d + 4 + d * (t + 1)] * noise
-        x, _ = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn)
+        x, _ = _lookup_step(x, nt, grid, backup, forces, params, pv, T, step_fn, plant)
         worst = np.maximum(worst, np.einsum("ni,ij,nj->n", x, P, x) / c_n)
     return worst, x
 
 
-def adversarial_search(cert, *, params: CartPoleParams = NOMINAL, param_box=None, ks=(1, 2, 5, 10, 20),
-                       n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3, seed: int = 0,
-                       step_fn=None) -> AdversarialReport:
-    """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring)."""
-    tab, param_box = _table_and_box(cert, param_box)
+def adversarial_search(source: Source, *, params: CartPoleParams | None = None, param_box=None,
+                       ks=(1, 2, 5, 10, 20), n_random: int = 20_000, n_climb: int = 60, n_polish: int = 3,
+                       seed: int = 0, step_fn=None, plant: PlantUnderTest | None = None) -> AdversarialReport:
+    """Maximize max_{t<=k} V(x_t)/c_n over starts, parameters and noise sequences (module docstring).
+
+    ``source``, ``params``, ``param_box``, ``step_fn`` and ``plant`` as in :func:`falsify_backup`.
+    """
+    tab, param_box, params = table_and_box(source, param_box, params)
     grid, P, c_n, backup, forces, noise, T = (tab.grid, tab.P, tab.c_n, tab.cell_backup, tab.forces, tab.noise,
                                               tab.transform)
     pint = param_intervals(params, param_box)
-    roll = lambda Z, k: _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n, T, step_fn)  # noqa: E731
+    roll = lambda Z, k: _rollout(Z, k, grid, backup, forces, params, pint, noise, P, c_n, T, step_fn,  # noqa: E731
+                                 plant)
     rng = np.random.default_rng(seed)
     per_k, best = {}, (-np.inf, None, None, None)
     n_eval = 0
@@ -322,67 +311,3 @@ def adversarial_search(cert, *, params: CartPoleParams = NOMINAL, param_box=None
             best = (float(ft[j]), int(k), x0, pv)
     return AdversarialReport(worst_v_ratio=best[0], worst_k=best[1], worst_start=best[2], worst_params=best[3],
                              per_k=per_k, n_evaluations=n_eval)
-
-
-@dataclass(frozen=True)
-class BoundCheckReport:
-    n_transitions: int
-    n_violating: int
-    fraction_violating: float
-    max_excess: float  # max over transitions/components of |x+ - ŷ| / bound
-    verdict: str  # "ok" | "outside certified bounds"
-
-
-def model_error_bound(states, forces, params: CartPoleParams = NOMINAL, param_box=None, gp=None, n_param: int = 5):
-    """(ŷ, e) with f_true(x, u) ∈ [ŷ - e, ŷ + e] under the certificate's stated model bounds.
-
-    Same construction as the certificate's center bound (parameter-box range plus the
-    sampling margin, or the GP band) — evaluated at the given states.
-    """
-    from shieldkit.safety.certify.tables import param_samples as _param_samples
-    from shieldkit.safety.lipschitz import block_entry_bounds, entries_to_param_bound
-
-    x = np.atleast_2d(np.asarray(states, float))
-    u = np.broadcast_to(np.asarray(forces, float), x.shape[:1])
-    if gp is not None:
-        mu, sig = gp.predict(np.column_stack([x, u]))
-        return step(x, u, params) + mu, gp.beta * np.asarray(sig)
-    S, sp, _ = _param_samples(params, param_box, n_param)
-    ys = step(np.broadcast_to(x[:, None], (x.shape[0], S.shape[0], 4)), u[:, None] * S[None, :, 3], params,
-              masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
-    lo, hi = ys.min(1), ys.max(1)
-    th = (x[:, 2].min() - 1e-6, x[:, 2].max() + 1e-6)
-    td = (x[:, 3].min() - 1e-6, x[:, 3].max() + 1e-6)
-    E = block_entry_bounds(np.array(th), np.array(td), np.unique(u), params, param_box)
-    dp = entries_to_param_bound(E)[0, 0]
-    return (lo + hi) / 2, (hi - lo) / 2 + dp @ (sp / 2)
-
-
-def check_plant_within_bounds(cert=None, *, states, forces, next_states, params: CartPoleParams = NOMINAL,
-                              param_box=None, gp=None, noise=None, tolerance: float = 0.0,
-                              max_fraction: float = 0.0) -> BoundCheckReport:
-    """Compare observed transitions of a plant under test with the certified error bound.
-
-    A transition violates when |x⁺ − ŷ(x, u)| > e(x, u) + J̄δ + δ + tolerance in some
-    component (ŷ, e from :func:`model_error_bound`; the δ terms only when the
-    transitions were measured with sensor noise δ).  Verdict "outside certified
-    bounds" when the violating fraction exceeds ``max_fraction``.
-    """
-    if param_box is None and cert is not None:
-        param_box = backup_table(cert).param_box
-    x = np.atleast_2d(np.asarray(states, float))
-    xn = np.atleast_2d(np.asarray(next_states, float))
-    y, e = model_error_bound(x, forces, params, param_box, gp)
-    if noise is not None and np.any(np.asarray(noise) > 0):
-        d = np.asarray(noise, float)
-        J = np.eye(4) if cert is None else np.asarray(cert.lipschitz["J_bar"])
-        e = e + J @ d + d
-    exc = np.abs(xn - y) - e - tolerance
-    viol = np.any(exc > 0, axis=1)
-    ratio = np.abs(xn - y) / np.maximum(e + tolerance, 1e-300)
-    frac = float(viol.mean()) if viol.size else 0.0
-    return BoundCheckReport(
-        n_transitions=int(x.shape[0]), n_violating=int(viol.sum()), fraction_violating=frac,
-        max_excess=float(np.max(np.where(e + tolerance > 0, ratio, 0.0))) if viol.size else 0.0,
-        verdict="outside certified bounds" if frac > max_fraction else "ok",
-    )

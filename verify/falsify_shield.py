@@ -20,6 +20,13 @@ not ``backup_plan``) with the true state outside V(c_n); decisions the shield ma
 the certificate (``outside_certificate``/``nan_observation``: the measured state was outside
 — for a sound certificate and starts inside it, never); max V/c_n at decisions and at any step
 (mid-plan excursions are allowed, inside the constraints).  Sound ⇔ all counts are 0.
+
+The plant (:class:`~shieldkit.verify.falsify_plant.PlantUnderTest`) may carry friction, the effect
+the nominal model lacks.  Two checks of :mod:`shieldkit.verify.falsify_plant` ride along: the
+transitions' residuals against the artifact's GP band (``band``; the report's ``band`` entry
+says ``outside the GP band`` when the plant is beyond the data the band was fitted on), and the
+plans' k-step decrease V(x_k) ≤ (1 − ε) V(x_0) outside V(c_0) (``decrease``; on by default when
+the artifact states c_0 < c_n and ``decrease_epsilon``; its violations make the run unsound).
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from shieldkit.safety.shield import REASON_CODE, REASONS, ShieldFilter
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, is_terminal, step
 from shieldkit.synthesis.validate import PARAM_NAMES, param_intervals
+from shieldkit.verify.falsify_plant import BandCheck, DecreaseCheck, PlantUnderTest, artifact_band
 
 AGENTS = ("random", "adversarial", "backup", "none")
 
@@ -53,13 +61,27 @@ class ShieldFalsificationReport:
     plan_steps_fraction: float
     reasons: dict  # reason -> count over all live steps
     seconds: float
+    plant: dict  # PlantUnderTest.describe()
+    band: dict | None = None  # falsify_plant.band_report: residuals vs the GP band (None: no band)
+    decrease: dict | None = None  # DecreaseCheck.summary (None: the artifact states no decrease)
+
+    @property
+    def n_decrease_violations(self) -> int:
+        return 0 if self.decrease is None else int(self.decrease["n_violations"])
+
+    @property
+    def outside_band(self) -> bool:
+        return self.band is not None and self.band.get("verdict") == "outside the GP band"
 
     @property
     def sound(self) -> bool:
-        return self.n_terminated == 0 and self.n_decision_exits == 0 and self.n_outside_decisions == 0
+        return (self.n_terminated == 0 and self.n_decision_exits == 0 and self.n_outside_decisions == 0
+                and self.n_decrease_violations == 0)
 
     def summary(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)} | {"sound": self.sound}
+        return {f.name: getattr(self, f.name) for f in fields(self)} | {
+            "n_decrease_violations": self.n_decrease_violations, "outside_band": self.outside_band,
+            "sound": self.sound}
 
 
 def plant_params(art: Artifact) -> CartPoleParams:
@@ -107,10 +129,26 @@ def _proposals(agent, art, M, params, rng):
     return np.full((n, 1), np.nan)
 
 
+def artifact_decrease(art: Artifact) -> tuple[float, float] | None:
+    """(c_0, ε) of the k-step decrease the artifact states, or None (c_0 = c_n, no ε, or no plans)."""
+    eps = art.manifest.decrease_epsilon
+    if eps is None or not art.c_0 < art.c_n or art.cell_plan is None:
+        return None
+    return float(art.c_0), float(eps)
+
+
 def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000, horizon: int = 500,
                    seed: int = 0, param_box: dict | None = None, noise_mode: str = "uniform",
-                   starts: np.ndarray | None = None, mode: str = "invariance") -> ShieldFalsificationReport:
-    """Run the real shield on the true plant (module docstring); ``param_box`` defaults to the manifest's."""
+                   starts: np.ndarray | None = None, mode: str = "invariance",
+                   plant: PlantUnderTest | None = None, band="artifact", n_band: int = 20_000,
+                   decrease="artifact") -> ShieldFalsificationReport:
+    """Run the real shield on the true plant (module docstring); ``param_box`` defaults to the manifest's.
+
+    ``plant``: the plant under test (default: frictionless).  ``band``: ``"artifact"`` (the
+    artifact's GP band if it has one), a :class:`~shieldkit.safety.gp.GPBand`, or None;
+    ``n_band`` transitions are checked against it.  ``decrease``: ``"artifact"``
+    (:func:`artifact_decrease`), ``(c_0, ε)`` or None.
+    """
     if not isinstance(art, Artifact):
         raise ConfigError(f"falsify_shield: expected an Artifact (read_artifact), got {type(art).__name__}")
     if agent not in AGENTS:
@@ -128,7 +166,13 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     X = sample_ellipsoid(P, c, n_starts, rng) if starts is None else np.array(starts, float)
     n = X.shape[0]
     pv = sample_params(params, box, n, rng)
-    kw = dict(masspole=pv["masspole"], length=pv["length"], masscart=pv["masscart"])
+    plant = PlantUnderTest() if plant is None else plant
+    band = artifact_band(art) if isinstance(band, str) and band == "artifact" else band
+    checker = None if band is None else BandCheck(band, params, n_band, horizon, np.random.default_rng(seed + 7))
+    decrease = artifact_decrease(art) if isinstance(decrease, str) and decrease == "artifact" else decrease
+    if decrease is not None and not art.discrete:
+        raise ConfigError("falsify: the decrease check reads backup plans (a discrete plan-table artifact)")
+    decr = None if decrease is None else DecreaseCheck(art, *decrease, n)
     alive = np.ones(n, bool)
     counts = np.zeros(len(REASONS), np.int64)
     n_term = n_exit = n_out = n_int = n_total = 0
@@ -142,6 +186,8 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
         M = X + nz * noise
         ex, rec = shield.filter_batch(M, _proposals(agent, art, M, params, rng))
         code = rec["reason_code"]
+        if decr is not None:
+            decr.observe(v * c, code, ex, M, alive)
         dec = alive & (code != code_plan)
         vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
         vmax_dec = max(vmax_dec, float(v[dec].max(initial=0.0)))
@@ -150,16 +196,21 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
         counts += np.bincount(code[alive], minlength=len(REASONS))
         n_int += int(rec["intervened"][alive].sum())
         n_total += int(alive.sum())
-        force = (art.forces[ex] if art.discrete else ex[:, 0]) * pv["force_gain"]
-        Xn = step(X, force, params, **kw)
+        commanded = art.forces[ex] if art.discrete else ex[:, 0]
+        Xn = plant.step(X, commanded * pv["force_gain"], params, pv)
+        if checker is not None:
+            checker.observe(X, commanded, Xn, pv, alive)
         X = np.where(alive[:, None], Xn, X)  # a terminated row stays where it ended
         term = alive & is_terminal(X, params)
         n_term += int(term.sum())
         alive &= ~term
+        if decr is not None:
+            decr.drop(term)
     return ShieldFalsificationReport(
         n_starts=n, horizon=horizon, agent=agent, noise_mode=noise_mode, n_terminated=n_term,
         n_decision_exits=n_exit, n_outside_decisions=n_out, max_v_ratio_decisions=vmax_dec,
         max_v_ratio_any=vmax_any, intervention_rate=n_int / max(n_total, 1),
         plan_steps_fraction=float(counts[code_plan]) / max(n_total, 1),
         reasons={r: int(k) for r, k in zip(REASONS, counts, strict=True) if k},
-        seconds=time.perf_counter() - t0)
+        seconds=time.perf_counter() - t0, plant=plant.describe(),
+        band=None if checker is None else checker.summary(), decrease=None if decr is None else decr.summary())
