@@ -3,7 +3,11 @@ presets of its flags (:data:`shieldkit.agents.config.PRESETS`). SB3-shaped API:
 ``learn``, ``predict``, ``save``, ``load``.
 
 Hot path: ``greedy`` writes the observation into a preallocated (1, obs_dim) tensor and runs
-one forward pass; ``update`` samples a Batch, makes one AdamW step and a Polyak update.
+one forward pass; ``update`` samples a Batch, makes one AdamW step and a Polyak update. For
+the "q" and "dueling" networks without the Lyapunov/Lipschitz terms the gradient is computed
+without autograd (:mod:`shieldkit.agents.mlp_grad`, bit-identical), and the clip and the
+fused AdamW kernel are called directly (the same kernels as ``clip_grad_norm_`` and
+``AdamW.step``, without their per-call Python bookkeeping).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from shieldkit.agents import distributional as dist
 from shieldkit.agents.buffers import SOURCE_CODE, ReplayBuffer
@@ -29,6 +34,7 @@ from shieldkit.agents.losses import (
     spectral_penalty,
     teacher_margin_loss,
 )
+from shieldkit.agents.mlp_grad import MLPGrad
 from shieldkit.agents.networks import build_network, default_spec
 
 __all__ = ["ValueAgent"]
@@ -64,6 +70,9 @@ class ValueAgent:
                                            weight_decay=cfg.weight_decay, fused=True)
         self._online_params = list(self.online.parameters())
         self._target_params = list(self.target.parameters())
+        fast = MLPGrad.supports(self.online)
+        self._grad_online = MLPGrad(self.online) if fast else None
+        self._grad_target = MLPGrad(self.target) if fast else None
         if cfg.per:
             from shieldkit.agents.per import PrioritizedReplay
             self.buffer = PrioritizedReplay(cfg.buffer_size, obs_dim, alpha=cfg.per_alpha,
@@ -146,18 +155,82 @@ class ValueAgent:
             loss = loss + lc.lipschitz * spectral_penalty(self.online)
         return loss, q, prio
 
+    def _manual_ok(self) -> bool:
+        """The autograd-free step covers the plain losses (TD Huber + teacher margin)."""
+        lc = self.losses
+        return (self._grad_online is not None and lc.lipschitz == 0
+                and not (lc.lyapunov > 0 and self.admissible_fn is not None))
+
+    @torch.no_grad()
+    def _manual_grads(self, b):
+        """Loss, Q (B, A) and |TD| (B,) of batch ``b``; writes the online ``.grad`` directly.
+
+        Same numbers as ``_loss`` + ``backward`` (module doc of mlp_grad): the Huber term's
+        gradient is clamp(q_a − y, ±1) · w/B at the taken action, the margin term's is
+        +c at argmax_a(Q + l) and −c at the teacher action, c = λ·mask/Σmask.
+        """
+        cfg, lc = self.cfg, self.losses
+        saved = {}
+        q = self._grad_online.q(b.obs, saved)
+        nt = self._grad_target.q(b.next_obs)
+        y = (double_dqn_target(b.rewards, b.dones, self._grad_online.q(b.next_obs), nt, cfg.gamma)
+             if cfg.double else dqn_target(b.rewards, b.dones, nt, cfg.gamma))
+        ai = b.actions.unsqueeze(1)
+        qa = q.gather(1, ai).squeeze(1)
+        loss = (b.weights * F.smooth_l1_loss(qa, y, reduction="none")).mean()
+        x = qa - y
+        # autograd: mean → 1/B, times the weights, smooth_l1_backward → x·g inside ±1, ±g outside
+        g_a = x.clamp(-1.0, 1.0) * (b.weights * (1.0 / qa.shape[0]))
+        gq = torch.zeros_like(q).scatter_(1, ai, g_a.unsqueeze(1))
+        if lc.teacher_margin > 0:
+            src = torch.from_numpy(self.buffer.sources[b.indices.numpy()])
+            mask = (src == _TEACHER).to(q.dtype)
+            l = torch.full_like(q, lc.margin).scatter_(1, ai, 0.0)
+            mv, mi = (q + l).max(dim=1)
+            den = mask.sum().clamp(min=1.0)
+            loss = loss + lc.teacher_margin * (((mv - qa) * mask).sum() / den)
+            c = (torch.full((), lc.teacher_margin) / den) * mask
+            # autograd adds the gather's and the max's gradients first, the Huber term's last
+            g_t = torch.zeros_like(q).scatter_add_(1, ai, (-c).unsqueeze(1))
+            gq = (g_t + torch.zeros_like(q).scatter_(1, mi.unsqueeze(1), c.unsqueeze(1))) + gq
+        self._grad_online.backward_(gq, saved)
+        return loss, q, x.abs()
+
+    @torch.no_grad()
+    def _clip_and_step(self) -> None:
+        """``clip_grad_norm_(foreach)`` and one fused AdamW step, as the library computes them."""
+        params = self._online_params
+        grads = [p.grad for p in params]
+        if self.cfg.max_grad_norm is not None:
+            total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
+            torch._foreach_mul_(grads, torch.clamp(self.cfg.max_grad_norm / (total + 1e-6), max=1.0))
+        opt = self.optimizer
+        if len(opt.state) < len(params):  # first step (or a reset state): let AdamW build it
+            opt.step()
+            return
+        g = opt.param_groups[0]
+        states = [opt.state[p] for p in params]
+        steps = [s["step"] for s in states]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adamw_(params, grads, [s["exp_avg"] for s in states],
+                            [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False,
+                            lr=g["lr"], beta1=g["betas"][0], beta2=g["betas"][1],
+                            weight_decay=g["weight_decay"], eps=g["eps"], maximize=False,
+                            grad_scale=None, found_inf=None)
+
     def update(self) -> tuple[torch.Tensor, torch.Tensor]:
         """One gradient step on a sampled batch and a soft target update.
 
         Returns (loss, mean Q of the batch) as 0-d tensors (no sync to Python here).
         """
         b = self.buffer.sample(self.cfg.batch_size, self.generator)
-        loss, q, prio = self._loss(b)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.cfg.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self._online_params, self.cfg.max_grad_norm)
-        self.optimizer.step()
+        if self._manual_ok():
+            loss, q, prio = self._manual_grads(b)
+        else:
+            loss, q, prio = self._loss(b)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        self._clip_and_step()
         soft_update_(self._target_params, self._online_params, self.cfg.tau)
         if self.cfg.per:
             self.buffer.update_priorities(b.indices, prio.numpy())

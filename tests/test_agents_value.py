@@ -89,3 +89,74 @@ def test_learn_is_the_training_loop(tmp_path):
     assert res.summary["env_steps"] > 0 and a.n_updates > 0
     run = (tmp_path / "run" / "run.json").read_text()
     assert '"teacher": "none"' in run and '"shield": false' in run
+
+
+# ---------------------------------------------------------------- the autograd-free step
+def _seeded(method, kw, losses, n_fill=100):
+    """The agent of the recorded trajectories: seed 7, ``n_fill`` N(0, 1) transitions."""
+    cfg = resolve(method, TrainConfig(agent=AgentConfig(**kw))).agent
+    a = ValueAgent(cfg, 4, 2, 7, losses)
+    rng = np.random.default_rng(7)
+    for i in range(n_fill):
+        a.buffer.add(rng.normal(size=4), i % 2, float(rng.normal()), rng.normal(size=4), i % 17 == 0, i % 3)
+    return a
+
+
+# recorded with the autograd-only update (before agents/mlp_grad.py), torch 2.13 CPU
+RECORDED = {
+    ("dqn", "small"): [0.430733323097229, 0.4224323630332947, 0.36637064814567566,
+                       0.5134614706039429, 0.6472536325454712],
+    ("per", "small"): [0.402215838432312, 0.1964263617992401, 0.15811292827129364,
+                       0.15836507081985474, 0.17424547672271729],
+    ("dueling-ddqn", "small"): [0.3813386857509613, 0.3971273899078369, 0.2875210642814636,
+                                0.4834628999233246, 0.6508503556251526],
+    ("hybrid-d3qn", "full"): [1.249480962753296, 1.1907165050506592, 1.2507717609405518,
+                              1.2260541915893555, 1.2051702737808228],
+}
+
+
+@pytest.mark.parametrize("method,size", list(RECORDED))
+def test_fixed_seed_reproduces_the_recorded_loss_trajectory(method, size):
+    if size == "small":
+        a = _seeded(method, SMALL, LossConfig(teacher_margin=0.0))
+    else:  # 256-256, batch 128, teacher margin on: the P1 hybrid's step
+        a = _seeded(method, dict(batch_size=128, buffer_size=5000), LossConfig(), n_fill=1000)
+    losses = [a.update()[0].item() for _ in range(5)]
+    # exact on the machine that recorded them; the tolerance only admits another CPU's
+    # matmul rounding (a changed loss or gradient moves these by far more)
+    assert losses == pytest.approx(RECORDED[method, size], rel=1e-6, abs=1e-7)
+
+
+@pytest.mark.parametrize("method,losses", [
+    ("dqn", LossConfig(teacher_margin=0.0)), ("ddqn", LossConfig(teacher_margin=0.0)),
+    ("per", LossConfig(teacher_margin=0.0)), ("dueling-ddqn", LossConfig(teacher_margin=0.0)),
+    ("hybrid-d3qn", LossConfig(teacher_margin=2.0, margin=0.8))])
+def test_manual_gradients_equal_autograd_bit_for_bit(method, losses):
+    a, b = _agent(method, losses=losses), _agent(method, losses=losses)
+    assert a._manual_ok()
+    b._grad_online = None  # b takes the autograd path
+    assert not b._manual_ok()
+    # each from its own buffer: a PER sample advances that buffer's beta schedule
+    loss_m, q_m, prio_m = a._manual_grads(a.buffer.sample(32, torch.Generator().manual_seed(3)))
+    loss_a, q_a, prio_a = b._loss(b.buffer.sample(32, torch.Generator().manual_seed(3)))
+    loss_a.backward()
+    assert loss_m.item() == loss_a.item() and torch.equal(q_m, q_a.detach())
+    assert torch.equal(prio_m, prio_a)
+    for (name, p), r in zip(a.online.named_parameters(), b.online.parameters(), strict=True):
+        assert torch.equal(p.grad, r.grad), name
+    for _ in range(5):  # whole updates (clip + direct fused AdamW + Polyak) stay identical
+        assert a.update()[0].item() == b.update()[0].item()
+    for p, r in zip([*a.online.parameters(), *a.target.parameters()],
+                    [*b.online.parameters(), *b.target.parameters()], strict=True):
+        assert torch.equal(p, r)
+    assert all(torch.equal(a.optimizer.state[p]["exp_avg_sq"], b.optimizer.state[r]["exp_avg_sq"])
+               for p, r in zip(a.online.parameters(), b.online.parameters(), strict=True))
+
+
+def test_manual_step_resumes_after_load_state_dict(tmp_path):
+    a = _agent("hybrid-d3qn", losses=LossConfig())
+    for _ in range(3):
+        a.update()
+    b = ValueAgent.load(a.save(tmp_path / "a.pt", include_buffer=True), losses=LossConfig())
+    assert b._manual_ok()  # its optimizer state tensors are the loaded ones, not a's
+    assert [a.update()[0].item() for _ in range(3)] == [b.update()[0].item() for _ in range(3)]
