@@ -80,7 +80,7 @@ def falsify_artifact(
             rep = falsify_shield(art, agent=agent, n_starts=n_starts, horizon=horizon, seed=sd, param_box=box,
                                  noise_mode=noise_mode, plant=pl, n_band=n_band)
         res[key] = rep.summary()
-        flags += _run_flags(agent, rep)
+        flags += falsify_flags(agent, rep)
     res["flags"] = flags
     for f in flags:
         console.print(f"[bold red]{f}[/]", highlight=False)
@@ -91,7 +91,7 @@ def falsify_artifact(
     return res
 
 
-def _run_flags(agent: str, rep) -> list[str]:
+def falsify_flags(agent: str, rep) -> list[str]:
     """What one shield run found, in words (nothing when it found nothing)."""
     flags = []
     if rep.n_terminated or rep.n_decision_exits or rep.n_outside_decisions:

@@ -111,3 +111,51 @@ def test_falsify_saturated_linear_counts_exits_and_passes_a_stable_loop():
     assert bad.n_exits > 0 and not bad.sound
     with pytest.raises(ConfigError):
         falsify_saturated_linear(P=P, c_n=1.0, K=K, noise_mode="nope")
+
+
+# --------------------------------------------------------------------------- one input shape
+
+
+def test_every_entry_point_takes_the_artifact_itself(ART, CONT):  # noqa: N803
+    from shieldkit.safety.artifact import read_artifact
+    from shieldkit.verify.falsify import falsify_saturated_linear
+    from shieldkit.verify.falsify_plant import PlantUnderTest
+    from shieldkit.verify.falsify_source import backup_table, saturated_law
+
+    disc, cont = read_artifact(ART), read_artifact(CONT)
+    tab = backup_table(disc)  # the certified box and plant come along: nothing to pass twice
+    assert tab.param_box == {k: tuple(v) for k, v in disc.manifest.uncertainty.items()}
+    assert tab.params.masspole == disc.manifest.plant.parameters["masspole"] and tab.c_n == disc.c_n
+    rep = falsify_backup(disc, n_starts=400, horizon=20, seed=0)
+    assert rep.n_starts == 400 and rep.n_terminated == 0
+    assert falsify_backup(tab, n_starts=400, horizon=20, seed=0).max_v_ratio == rep.max_v_ratio  # same view
+    adv = adversarial_search(disc, ks=(1,), n_random=500, n_climb=2, n_polish=0, seed=0)
+    assert np.isfinite(adv.worst_v_ratio) and adv.worst_k == 1
+    law = saturated_law(cont)
+    assert law.u_max == float(cont.high[0]) and np.array_equal(law.K, cont.K.ravel())
+    kw = dict(n_starts=300, horizon=40, seed=0)
+    a = falsify_saturated_linear(cont, **kw)
+    b = falsify_saturated_linear(P=cont.P, c_n=cont.c_n, K=cont.K, u_max=float(cont.high[0]), noise=cont.noise_bound,
+                                 param_box=law.param_box, params=law.params, **kw)
+    assert a.summary() | {"seconds": 0} == b.summary() | {"seconds": 0}  # the artifact = its fields given by hand
+    fr = falsify_saturated_linear(cont, plant=PlantUnderTest(0.01, 5e-4), **kw)
+    assert fr.extra["plant"]["variant"] == "friction"
+    assert fr.extra["saturated_step_fraction"] != a.extra["saturated_step_fraction"]  # another plant ran
+    with pytest.raises(ConfigError, match="continuous action space"):
+        backup_table(cont)
+    with pytest.raises(ConfigError, match="discrete action space"):
+        saturated_law(disc)
+    with pytest.raises(ConfigError, match="got dict"):
+        falsify_backup({"c_n": 1.0})
+
+
+def test_certificate_result_and_its_view_agree(cert):
+    from shieldkit.verify.falsify_source import backup_table, saturated_law
+
+    tab = backup_table(cert)
+    assert tab.params is None and tab.lipschitz == dict(cert.lipschitz)
+    a = falsify_backup(cert, param_box=BOX, n_starts=500, horizon=30, seed=4, step_fn=_true_step)
+    b = falsify_backup(tab, param_box=BOX, n_starts=500, horizon=30, seed=4, step_fn=_true_step)
+    assert a.max_v_ratio == b.max_v_ratio and a.n_exits == b.n_exits
+    with pytest.raises(ConfigError, match="needs the certified gain K"):
+        saturated_law(cert)
