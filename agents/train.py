@@ -6,6 +6,11 @@ CONTRACTS §B. A step: the gate picks the proposer (teacher with probability α_
 **executed** action, replay stores it with its action source. Checkpoints every
 ``checkpoint_every`` episodes hold the agent, the buffer, every RNG and the counters, so a
 killed run resumed with ``resume=True`` ends identical to an uninterrupted one.
+
+Optional, off by default: ``recertify=RecertifyConfig(...)`` re-certifies the shield every K
+episodes on the run's own executed transitions (:mod:`shieldkit.agents.recertify`) and swaps
+the shield to the new artifact (``OUT/recert/ep<E>``) only when it is certified and reads back;
+``OUT/recert.jsonl`` logs every attempt.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from shieldkit.agents.checkpoints import (
 from shieldkit.agents.config import METHODS, TrainConfig, resolve
 from shieldkit.agents.evaluation import convergence_episode, evaluate_greedy
 from shieldkit.agents.metrics import MetricsLogger, read_jsonl
+from shieldkit.agents.recertify import RecertifyConfig, TransitionLog
 from shieldkit.agents.shaping import shape
 from shieldkit.agents.value import ValueAgent
 from shieldkit.synthesis.errors import ConfigError
@@ -101,12 +107,15 @@ def _run_json(method, seed, episodes, cfg, art, shielded) -> dict:
 
 def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = None,
           episodes: int = 100, seed: int = 42, out: str | Path = "runs/run", resume: bool = True,
-          progress: bool = True, agent: ValueAgent | None = None) -> TrainResult:
+          progress: bool = True, agent: ValueAgent | None = None,
+          recertify: RecertifyConfig | None = None) -> TrainResult:
     """Train ``method`` for ``episodes`` episodes into run directory ``out`` (CONTRACTS §D).
 
     ``artifact``: directory (or Artifact) of the certificate; ``None`` trains unshielded.
     ``resume``: continue from ``out/checkpoints/last.pt`` when it exists (same method, seed
-    and config required). Raises ConfigError, ArtifactError or CheckpointError on bad input.
+    and config required). ``recertify``: the optional re-certification hook (module doc;
+    needs the shield and a plan-table artifact). Raises ConfigError, ArtifactError or
+    CheckpointError on bad input.
     """
     if method == "ppo":
         try:
@@ -143,6 +152,16 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
     out = Path(out)
     ckpt_path = out / "checkpoints" / "last.pt"
     run_info = _run_json(method, seed, episodes, cfg, art, art is not None)
+    tlog = forces = None
+    run_info["recertify"] = None
+    if recertify is not None:
+        if art is None or res is not None or art.manifest.backup.kind != "plan-table":
+            raise ConfigError("recertify needs the shield (an artifact, train.shield = true) with a discrete "
+                              "plan-table backup, and no residual mode")
+        amap = art.manifest.backup.action_map
+        forces = np.array([float(amap[str(i)]) for i in range(n_actions)])
+        tlog = TransitionLog()
+        run_info["recertify"] = recertify.model_dump(mode="json")
 
     np_rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -157,10 +176,14 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
                    "max_shaped": -np.inf, "shaped": []}
     if resume and ckpt_path.exists():
         st = load_checkpoint(ckpt_path)
-        check_same_run(ckpt_path, st, run_info, ("method", "seed", "config"))
+        check_same_run(ckpt_path, st, run_info, ("method", "seed", "config", "recertify"))
         agent.load_state_dict(st["agent"])
         set_rng_states(st["rng"], np_rng)
         start, c = int(st["episode"]), json.loads(st["counters"])
+        if tlog is not None:
+            tlog.load_state_dict(st["transitions"])
+            if c.get("artifact_dir"):
+                env, art = _swap_shield(env, c["artifact_dir"], cfg, agent, n_actions)
         if "buffer" not in st["agent"]:
             raise CheckpointError(f"checkpoint {ckpt_path} has no replay buffer; exact resume needs it")
     out.mkdir(parents=True, exist_ok=True)
@@ -183,6 +206,8 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         loss_sum, q_sum, n_up = torch.zeros(()), torch.zeros(()), 0
         t = 0
         while True:
+            if tlog is not None:
+                x_true = np.array(env.unwrapped.state, dtype=float)
             if teacher is not None and (cfg.teacher_only or np_rng.random() < alpha):
                 prop, src = (teacher.act(obs) if res is None else res.zero), _T
             elif np_rng.random() < eps:
@@ -203,6 +228,8 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
             ret_raw += r
             ret_shaped += rs
             agent.buffer.add(obs, executed, rs, next_obs, term, src)
+            if tlog is not None:
+                tlog.add(x_true, forces[executed], np.asarray(env.unwrapped.state, dtype=float))
             c["env_steps"] += 1
             if c["env_steps"] >= ac.learning_starts and c["env_steps"] % ac.train_freq == 0:
                 for _ in range(ac.gradient_steps):
@@ -237,17 +264,47 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         log.log_episode(row)
         bar.update(row)
         last = ep == episodes or (cfg.max_env_steps is not None and c["env_steps"] >= cfg.max_env_steps)
+        if tlog is not None and ep % recertify.every == 0 and not last:
+            env, art = _recertify_step(env, art, tlog, recertify, cfg, agent, n_actions, out, ep, seed, c)
+            shield = env.shield
         if ep % cfg.checkpoint_every == 0 or last:
             save_checkpoint(ckpt_path, {
                 "run": json.dumps(run_info), "episode": ep, "counters": json.dumps(c),
                 "agent": agent.state_dict(include_buffer=cfg.checkpoint_buffer),
-                "rng": rng_states(np_rng)})
+                "rng": rng_states(np_rng), **({"transitions": tlog.state_dict()} if tlog is not None else {})})
         if last:
             break
     bar.close()
     env.close()
     return TrainResult(out, _finish(out, agent, method, cfg, seed, c, evals, act_fn,
                                     None if res is None else res.spec()))
+
+
+def _swap_shield(env, artifact_dir, cfg: TrainConfig, agent: ValueAgent, n_actions: int):
+    """The same env under the shield of the artifact in ``artifact_dir`` (read and verified)."""
+    from shieldkit.safety.artifact import read_artifact
+    from shieldkit.safety.wrapper import ShieldWrapper
+
+    art = read_artifact(artifact_dir)
+    if agent.admissible_fn is not None:  # the Lyapunov hinge reads the new tables too
+        agent.admissible_fn = _admissible_fn(art, n_actions)
+    return ShieldWrapper(env.env, art, mode=cfg.shield_mode), art
+
+
+def _recertify_step(env, art, tlog: TransitionLog, rc: RecertifyConfig, cfg: TrainConfig, agent: ValueAgent,
+                    n_actions: int, out: Path, ep: int, seed: int, c: dict):
+    """One re-certification after episode ``ep``; logs it in ``c`` and ``OUT/recert.jsonl``."""
+    from shieldkit.agents.recertify import recertify
+
+    t = time.perf_counter()
+    r = recertify(art, *tlog.arrays(), rc, out / "recert" / f"ep{ep:04d}", seed=seed)
+    c["recert_s"] = c.get("recert_s", 0.0) + time.perf_counter() - t
+    c.setdefault("recert", []).append(r.row(ep))
+    (out / "recert.jsonl").write_text("".join(json.dumps(row) + "\n" for row in c["recert"]), encoding="utf-8")
+    if r.accepted:
+        c["artifact_dir"] = str(r.artifact_dir)
+        env, art = _swap_shield(env, r.artifact_dir, cfg, agent, n_actions)
+    return env, art
 
 
 def _finish(out: Path, agent: ValueAgent, method: str, cfg: TrainConfig, seed: int, c: dict,
@@ -275,6 +332,9 @@ def _finish(out: Path, agent: ValueAgent, method: str, cfg: TrainConfig, seed: i
                "env_steps": steps, "steps_per_s": steps / c["wall_s"] if c["wall_s"] else None,
                "wall_s": c["wall_s"], "max_episode_return_shaped": c["max_shaped"],
                "mean_last50_return_shaped": float(np.mean(c["shaped"])) if c["shaped"] else None}
+    if "recert" in c:
+        summary.update(recertifications=len(c["recert"]), recert_accepted=sum(r["accepted"] for r in c["recert"]),
+                       recert_s=c["recert_s"], final_artifact=c.get("artifact_dir"))
     (out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     return summary
 

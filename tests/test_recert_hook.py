@@ -1,0 +1,101 @@
+"""Re-certification hook (agents/recertify.py and train(recertify=...)) on a tiny real plan artifact.
+
+The artifact: the default plan P on a 10⁴ grid, horizon 5, no noise, no parameter box,
+certified at 0.5 × the constraint level (≈ 2 s). On this grid the same certificate holds
+at 0.6 and 0.7 but not at 0.8 (20 of ~6 000 cells without a plan), which gives an exact
+accept case (0.8 → 0.6) and an exact reject case (0.8 alone).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from shieldkit.agents.config import TrainConfig
+from shieldkit.agents.recertify import RecertifyConfig, TransitionLog, recertify
+from shieldkit.agents.train import train
+from shieldkit.safety.artifact import read_artifact, write_artifact
+from shieldkit.safety.certify.geometry import cartpole_state_bounds, constraint_level
+from shieldkit.safety.plans import PLAN_P, certify_backup_plans
+from shieldkit.synthesis.plant import NOMINAL
+
+TINY = dict(cells=10, horizon=5, noise=np.zeros(4), max_split=2, reset_box=0.0, n_workers=1)
+C_BOX = constraint_level(np.array(PLAN_P), cartpole_state_bounds(NOMINAL))
+
+
+def _write(res, path):
+    fields = dict(
+        plant={"name": "cartpole", "parameters": NOMINAL.as_dict()}, uncertainty={},
+        backup={"kind": "plan-table", "gain": "K", "table": "cell_backup", "plan_horizon": 5,
+                "action_map": {"0": -10.0, "1": 10.0}},
+        action_space={"kind": "discrete", "n": 2}, c_n=res.c, c_0=res.c,
+        solver={"name": "none", "status": "test"}, certificate={"plans": {"reset_box": 0.0}})
+    return write_artifact(path, {**res.to_arrays(), "K": np.array([[1.0, 1.5, 30.0, 5.0]])}, created=None, **fields)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    res = certify_backup_plans(PLAN_P, level_fractions=(0.5,), **TINY)
+    assert res.certified
+    return read_artifact(_write(res, tmp_path_factory.mktemp("tiny") / "art"))
+
+
+def _transitions(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    log = TransitionLog(capacity=16)  # forces the doubling
+    for _ in range(n):
+        x = rng.uniform(-0.05, 0.05, 4)
+        log.add(x, 10.0 * rng.choice([-1, 1]), x + 0.01)
+    return log
+
+
+def test_transition_log_grows_and_round_trips():
+    log = _transitions(40)
+    z, xn = log.arrays()
+    assert z.shape == (40, 5) and xn.shape == (40, 4)
+    assert np.array_equal(xn, z[:, :4] + 0.01) and set(np.abs(z[:, 4])) == {10.0}
+    back = TransitionLog()
+    back.load_state_dict(log.state_dict())
+    assert back.n == 40 and np.array_equal(back.arrays()[0], z) and np.array_equal(back.arrays()[1], xn)
+
+
+def test_robust_recert_grows_the_level_and_writes_a_verified_artifact(tiny, tmp_path):
+    z, xn = _transitions().arrays()
+    r = recertify(tiny, z, xn, RecertifyConfig(levels=(0.8, 0.6), max_split=2), tmp_path / "new")
+    assert r.accepted, r.reason
+    assert r.c_old == pytest.approx(0.5 * C_BOX) and r.c_new == pytest.approx(0.6 * C_BOX)
+    new = read_artifact(r.artifact_dir)  # hashes and consistency checks pass
+    assert new.manifest.c_n == pytest.approx(0.6 * C_BOX)
+    assert new.manifest.certificate["recertified"]["from_c_n"] == pytest.approx(0.5 * C_BOX)
+    assert new.manifest.certificate["recertified"]["n_transitions"] == 300
+    assert r.row(3)["volume_ratio"] == pytest.approx(1.44)  # (0.6 / 0.5)² in 4-D
+    # the safe set grew: every state of the old V(c) is inside the new one, same P
+    x = np.random.default_rng(1).normal(size=(2000, 4))
+    assert np.all(new.in_safe_set(x)[tiny.in_safe_set(x)])
+
+
+def test_recert_rejects_an_uncertified_level_and_too_little_data(tiny, tmp_path):
+    z, xn = _transitions().arrays()
+    r = recertify(tiny, z, xn, RecertifyConfig(levels=(0.8,), max_split=2), tmp_path / "no")
+    assert not r.accepted and r.artifact_dir is None and "not certified" in r.reason
+    assert not (tmp_path / "no").exists()
+    r = recertify(tiny, z[:50], xn[:50], RecertifyConfig(min_transitions=100), tmp_path / "few")
+    assert not r.accepted and "only 50 transitions" in r.reason and r.certify_s == 0.0
+
+
+def test_train_swaps_the_shield_to_the_recertified_artifact(tiny, tmp_path):
+    cfg = TrainConfig.model_validate({
+        "max_steps": 80, "checkpoint_every": 1,
+        "agent": {"hidden": [16], "stream_hidden": 8, "learning_starts": 32, "batch_size": 16},
+        "eval": {"n_episodes": 2, "every_until": 3, "final_episodes": 2}})
+    rc = RecertifyConfig(every=1, levels=(0.6,), min_transitions=50, max_split=2)
+    res = train("hybrid-d3qn", tiny, cfg, episodes=3, seed=0, out=tmp_path / "run", progress=False, recertify=rc)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "recert.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [1, 2]  # every episode but the last
+    steps = [json.loads(line)["env_steps"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["accepted"] for r in rows)
+    assert [r["n_transitions"] for r in rows] == steps[:2]  # every executed step, no more
+    assert rows[0]["c_old"] == pytest.approx(0.5 * C_BOX) and rows[1]["c_old"] == pytest.approx(0.6 * C_BOX)
+    s = res.summary
+    assert s["recert_accepted"] == 2 and s["final_artifact"].endswith("ep0002")
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["recertify"]["every"] == 1
