@@ -26,10 +26,21 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench.run_all
 
-# >= 10^5 starts from the certified set of the main job's continuous artifact
+# >= 10^5 starts from the certified set of the main job's artifacts, on the frictionless plant and on
+# the friction plant (the certified variant's friction; the effect the nominal model lacks); then a plant
+# with 10x that friction, which the report must flag (transitions outside the GP band / the certified variant)
+FALSIFY_OUT ?= runs/falsify
 falsify: $(STAMP)
-	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 100000 --horizon 500
-	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 100000 --horizon 500 \
+		--out $(FALSIFY_OUT)/discrete.json
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500 \
+		--out $(FALSIFY_OUT)/continuous.json
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 100000 --horizon 500 \
+		--plant friction --out $(FALSIFY_OUT)/discrete_friction.json
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500 \
+		--plant friction --out $(FALSIFY_OUT)/continuous_friction.json
+	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 10000 --horizon 500 \
+		--plant friction --friction-cart 0.1 --friction-pole 0.005 --out $(FALSIFY_OUT)/discrete_friction_10x.json
 
 # The paper's experiment (all methods x seeds, ablations, reward sensitivity) and its report.
 # PROFILE: tiny | quick (<= 15 min on 2 cores) | paper (<= 90 min) | full (the paper's budgets)
