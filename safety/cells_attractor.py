@@ -43,7 +43,7 @@ import numpy as np
 from scipy import ndimage
 
 from shieldkit.safety.cell_enclosures import observation_noise
-from shieldkit.safety.cells import box_counts, index_boxes, noise_radius_cells, prefix_sums
+from shieldkit.safety.cells import INDEX_SLACK, box_counts, prefix_sums
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
@@ -63,12 +63,96 @@ from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
 CORE_SLACK = 1e-9
 
 
+class GradedGrid:
+    """A tensor grid with its own cell edges per axis (fine near the core, coarse far out).
+
+    ``edges``: d increasing arrays; cell (i_1, …, i_d) is the closed box of
+    [e_k[i_k], e_k[i_k + 1]]; flat indices are C-order, as :class:`~shieldkit.safety.grid.Grid`.
+    """
+
+    def __init__(self, edges):
+        self.edges = tuple(np.asarray(e, float) for e in edges)
+        for k, e in enumerate(self.edges):
+            if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
+                raise ConfigError(f"cells grid: edges of axis {k} must increase strictly (>= 2 of them)")
+        self.dim = len(self.edges)
+        self.shape = np.array([e.size - 1 for e in self.edges])
+        self.n_cells = int(np.prod(self.shape))
+        self.lo = np.array([e[0] for e in self.edges])
+        self.hi = np.array([e[-1] for e in self.edges])
+
+    @classmethod
+    def uniform(cls, lo, hi, shape) -> GradedGrid:
+        return cls([np.linspace(a, b, int(n) + 1) for a, b, n in zip(lo, hi, shape, strict=True)])
+
+    @classmethod
+    def graded(cls, fine_half, fine_width, half, coarse_width) -> GradedGrid:
+        """Symmetric axes: cells of ``fine_width`` on [−fine_half, fine_half], then cells of at
+        most ``coarse_width`` out to ±half (each per axis)."""
+        edges = []
+        for a, wf, b, wc in zip(fine_half, fine_width, half, coarse_width, strict=True):
+            nf = max(1, int(round(a / wf)))
+            inner = np.linspace(0.0, a, nf + 1)
+            nc = int(np.ceil((b - a) / wc - 1e-9)) if b > a else 0
+            outer = np.linspace(a, b, nc + 1)[1:] if nc else np.empty(0)
+            pos = np.r_[inner, outer]
+            edges.append(np.r_[-pos[:0:-1], pos])
+        return cls(edges)
+
+    def unravel(self, idx) -> np.ndarray:
+        return np.stack(np.unravel_index(np.asarray(idx), tuple(self.shape)), -1)
+
+    def centers(self, idx) -> np.ndarray:
+        u = self.unravel(idx)
+        return np.stack([(e[u[:, k]] + e[u[:, k] + 1]) / 2 for k, e in enumerate(self.edges)], -1)
+
+    def half_widths(self, idx) -> np.ndarray:
+        u = self.unravel(idx)
+        return np.stack([(e[u[:, k] + 1] - e[u[:, k]]) / 2 for k, e in enumerate(self.edges)], -1)
+
+    def width_class(self) -> np.ndarray:
+        """(cells,) int: cells with equal widths along every axis share a class (their start
+        generators are equal)."""
+        per = []
+        for e in self.edges:
+            w = np.round(np.diff(e), 12)
+            per.append(np.unique(w, return_inverse=True)[1])
+        grids = np.meshgrid(*per, indexing="ij")
+        key = np.stack([g.ravel() for g in grids], -1)
+        return np.unique(key, axis=0, return_inverse=True)[1].ravel()
+
+    def cell_index(self, X) -> np.ndarray:
+        """(N,) flat cell of each point (N, d), −1 off the grid or non-finite (a point on a face
+        goes to the upper cell, the last face to the last cell)."""
+        X = np.atleast_2d(np.asarray(X, float))
+        ok = np.all(np.isfinite(X), axis=1)
+        idx = np.zeros(X.shape[0], np.int64)
+        for k, e in enumerate(self.edges):
+            v = np.where(ok, X[:, k], e[0])
+            ok &= (v >= e[0]) & (v <= e[-1])
+            i = np.clip(np.searchsorted(e, v, side="right") - 1, 0, e.size - 2)
+            idx = idx * (e.size - 1) + i
+        return np.where(ok, idx, -1)
+
+    def index_boxes(self, lo, hi):
+        """Cells met by closed boxes [lo, hi] (N, d) → (il, ih, inside), as
+        :func:`shieldkit.safety.cells.index_boxes` (a point on a face counts in both cells)."""
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        inside = np.all((lo >= self.lo) & (hi <= self.hi), axis=-1) & np.all(np.isfinite(lo) & np.isfinite(hi), axis=-1)
+        il = np.empty(lo.shape, np.int64)
+        ih = np.empty(hi.shape, np.int64)
+        for k, e in enumerate(self.edges):
+            il[..., k] = np.clip(np.searchsorted(e, np.nan_to_num(lo[..., k]), side="left") - 1, 0, e.size - 2)
+            ih[..., k] = np.clip(np.searchsorted(e, np.nan_to_num(hi[..., k]), side="right") - 1, 0, e.size - 2)
+        return il, ih, inside & np.all(ih >= il, axis=-1)
+
+
 @dataclass(frozen=True)
 class Attractor:
     """Outcome of :func:`core_attractor`.
 
     Attributes:
-        grid: the 4-d cell grid (state coordinates).
+        grid: the 4-d cell grid (:class:`GradedGrid`, state coordinates).
         rank: (cells,) int16 true-cell rank: k ≥ 1 for A_k \\ A_{k−1}, 0 outside A.
         plan: (cells,) int16 measured cell → index into ``plans`` of its layer plan, −1: not good.
         layer: (cells,) int16 measured cell → the layer at which it became good (1: into K).
@@ -78,7 +162,7 @@ class Attractor:
         history: cells of A after each layer.
     """
 
-    grid: Grid
+    grid: GradedGrid
     rank: np.ndarray
     plan: np.ndarray
     layer: np.ndarray
@@ -103,7 +187,7 @@ class Attractor:
         return out
 
 
-def plan_context(grid: Grid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
+def plan_context(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
                  horizon: int = 6, theta_margin: float = 0.03, theta_dot_factor: float = 1.5) -> _PlanCtx:
     """The plan certificate's bound context (:mod:`shieldkit.safety.plans`) for start sets
     m ⊕ δ of the 4-d state grid ``grid`` (no transform), target V(c).
@@ -127,14 +211,22 @@ def plan_context(grid: Grid, P, c: float, forces, param_box: dict, noise, params
     H1, H3 = hessian_enclosure(deriv.dE, pidx)
     bound = np.array([params.x_threshold, np.inf, th_max, thd_max])
     valid = np.array([np.inf, np.inf, th_valid, thd_max])
-    G = _start_generators(np.eye(4), np.eye(4), grid.half_widths, noise, rounding)
+    # the generators of one width class (plan_end_boxes replaces them per class)
+    G = _start_generators(np.eye(4), np.eye(4), grid.half_widths(np.zeros(1, np.int64))[0], noise, rounding)
     return _PlanCtx(P=P, absP=np.abs(P), c=float(c), grid=grid, Tinv=np.eye(4), G=G, forces=forces, params=params,
                     S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid,
-                    sb=np.asarray(grid.hi, float) * (1 + SLACK), horizon=int(horizon))
+                    sb=np.asarray(grid.hi, float) * (1 + SLACK), horizon=int(horizon)), rounding
+
+
+def start_generators(grid: GradedGrid, idx: np.ndarray, noise, rounding) -> np.ndarray:
+    """(4, q) generators of the start set m ⊕ δ ⊕ float32 rounding of cells ``idx`` (one width class)."""
+    h = grid.half_widths(idx[:1])[0]
+    return _start_generators(np.eye(4), np.eye(4), h, np.asarray(noise, float), rounding)
 
 
 def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np.ndarray]:
-    """End boxes of every plan from the measured cells ``idx`` (first-order zonotope with the
+    """End boxes of every plan from the measured cells ``idx`` of one width class (``ctx.G``
+    their start generators, :func:`start_generators`) (first-order zonotope with the
     Lagrange remainder of the plan certificate, its interval hull per coordinate).
 
     Returns ({plan: (cells (n_p,), lo (n_p, 4) int16, hi (n_p, 4) int16)} for the (cell, plan)
@@ -167,7 +259,7 @@ def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np
             core[sel, j] = ret_ok
             rad = np.abs(MG1).sum(-1) + e1
             lo, hi = (z1 - rad).min(axis=1), (z1 + rad).max(axis=1)
-            il, ih, inside = index_boxes(ctx.grid, lo, hi)
+            il, ih, inside = ctx.grid.index_boxes(lo, hi)
             keep = box_ok & inside & ~ret_ok
             if keep.any():
                 boxes[seq] = (idx[sel[keep]].astype(np.int32), il[keep].astype(np.int16), ih[keep].astype(np.int16))
@@ -238,7 +330,7 @@ def attractor_layers(shape, into_core: np.ndarray, pending: list, radius, max_la
     return rank, plan_of, layer, tuple(history)
 
 
-def core_attractor(grid: Grid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
+def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
                    horizon: int = 5, chunk: int = 8192, max_layers: int = 10_000, progress=None) -> Attractor:
     """The layers of the module docstring on ``grid`` (4-d, centred, inside the constraints).
 
@@ -251,10 +343,14 @@ def core_attractor(grid: Grid, P, c: float, forces, param_box: dict, noise, para
     t0 = time.perf_counter()
     if grid.dim != 4:
         raise ConfigError(f"cells grid: the cart-pole attractor needs a 4-d grid, got {grid.dim}")
-    ctx = plan_context(grid, P, c, forces, param_box, noise, params, horizon)
+    if isinstance(grid, Grid):
+        grid = GradedGrid.uniform(grid.lo, grid.hi, grid.shape)
+    ctx, rounding = plan_context(grid, P, c, forces, param_box, noise, params, horizon)
     seqs = sequences(np.asarray(forces).size, int(horizon))
     nobs = observation_noise(noise, grid)
-    radius = noise_radius_cells(grid, nobs)
+    # a measurement moves at most ⌈δ/w_min⌉ cells along each axis
+    wmin = np.array([np.diff(e).min() for e in grid.edges])
+    radius = np.ceil(nobs / wmin - INDEX_SLACK).clip(0).astype(np.int64)
     shape = tuple(int(s) for s in grid.shape)
     n = grid.n_cells
     # target-independent part, once: per measured cell the shortest plan into K, and the
@@ -262,16 +358,20 @@ def core_attractor(grid: Grid, P, c: float, forces, param_box: dict, noise, para
     plan_of = np.full(n, -1, np.int16)
     to_core = np.zeros(n, bool)
     parts: dict = {}
-    for s0 in range(0, n, chunk):
-        idx = np.arange(s0, min(n, s0 + chunk))
-        boxes, core = plan_end_boxes(ctx, idx, seqs)
+    cls = grid.width_class()
+    jobs = [ix[s0:s0 + chunk] for c_ in np.unique(cls) for ix in [np.flatnonzero(cls == c_)]
+            for s0 in range(0, ix.size, chunk)]
+    done = 0
+    for idx in jobs:
+        boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rounding)), idx, seqs)
         first = np.where(core.any(axis=1), np.argmax(core, axis=1), -1)  # shortest plan into K
         plan_of[idx] = first
         to_core[idx] = first >= 0
         for sq, v in boxes.items():
             parts.setdefault(sq, []).append(v)
+        done += idx.size
         if progress is not None:
-            progress({"boxes": int(min(n, s0 + chunk)), "of": int(n)})
+            progress({"boxes": done, "of": int(n)})
     pending = [(seqs.index(sq), *(np.concatenate([v[i] for v in vs]) for i in range(3))) for sq, vs in parts.items()]
     del parts
     t_boxes = time.perf_counter() - t0
@@ -292,12 +392,11 @@ def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: i
     Monte-Carlo estimate of (K ∪ A) ∩ box (the core's part is not cell-aligned)."""
     g = att.grid
     w = np.ones(tuple(g.shape))
-    for k in range(4):
-        e = g.lo[k] + np.arange(g.shape[k] + 1) * g.spacing[k]
-        frac = (np.clip(e[1:], box_lo[k], box_hi[k]) - np.clip(e[:-1], box_lo[k], box_hi[k])) / g.spacing[k]
+    for k, e in enumerate(g.edges):  # the length of each cell's overlap with the box, per axis
+        frac = np.clip(e[1:], box_lo[k], box_hi[k]) - np.clip(e[:-1], box_lo[k], box_hi[k])
         w = w * frac.reshape([-1 if j == k else 1 for j in range(4)])
     vol = float(np.prod(np.asarray(box_hi, float) - np.asarray(box_lo, float)))
-    out = {"A": float((w.ravel() * att.safe).sum() * np.prod(g.spacing) / vol)}
+    out = {"A": float((w.ravel() * att.safe).sum() / vol)}
     if n_samples:
         X = np.random.default_rng(seed).uniform(box_lo, box_hi, (int(n_samples), 4))
         out["K_or_A_mc"] = float(att.contains(X, P, c).mean())

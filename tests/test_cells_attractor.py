@@ -4,13 +4,19 @@ prefix-sum layers, and the cart-pole end boxes contain Gymnasium's own rollouts.
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from shieldkit.safety.cells_attractor import attractor_layers, plan_context, plan_end_boxes
-from shieldkit.safety.grid import Grid
+from shieldkit.safety.cells_attractor import (
+    GradedGrid,
+    attractor_layers,
+    plan_context,
+    plan_end_boxes,
+    start_generators,
+)
 from shieldkit.safety.plan_search import sequences
 from shieldkit.safety.plans import PLAN_P
 
@@ -126,13 +132,18 @@ def _gym_rollout(env, state, masspole, actions):
 
 
 def test_end_boxes_contain_gymnasium_rollouts_from_the_noisy_start_set():
-    grid = Grid([-0.6, -1.2, -0.2094, -1.6], [0.6, 1.2, 0.2094, 1.6], [4, 4, 6, 4])
+    # a graded grid: cells of two widths per axis, one width class checked (its own generators)
+    grid = GradedGrid.graded([0.3, 0.6, 0.1, 0.8], [0.15, 0.3, 0.05, 0.4], [0.6, 1.2, 0.2094, 1.6],
+                             [0.3, 0.6, 0.1094, 0.8])
+    assert grid.shape.tolist() == [6, 6, 6, 6]
     noise = np.array([0.0, 0.0, 0.01, 0.01])
     c = 0.2850953712008506
-    ctx = plan_context(grid, PLAN_P, c, [-10.0, 10.0], {"masspole": (0.08, 0.12)}, noise, horizon=3)
+    ctx, rnd = plan_context(grid, PLAN_P, c, [-10.0, 10.0], {"masspole": (0.08, 0.12)}, noise, horizon=3)
     seqs = sequences(2, 3)
-    idx = np.arange(grid.n_cells)
-    boxes, core = plan_end_boxes(ctx, idx, seqs)
+    cls = grid.width_class()
+    assert np.unique(cls).size == 16
+    idx = np.flatnonzero(cls == cls[grid.cell_index(np.zeros((1, 4)))[0]])  # the fine cells at the centre
+    boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rnd)), idx, seqs)
     assert boxes, "some (cell, plan) pairs must keep the constraints"
     env = CartPoleEnv()
     env.reset(seed=0)
@@ -140,20 +151,32 @@ def test_end_boxes_contain_gymnasium_rollouts_from_the_noisy_start_set():
     checked = 0
     for sq, (cells, lo, hi) in list(boxes.items())[:: max(1, len(boxes) // 12)]:
         for m, il, ih in list(zip(cells, lo, hi, strict=True))[:: max(1, len(cells) // 6)]:
-            a, b = grid.centers(np.array([m]))[0] - grid.half_widths, grid.centers(np.array([m]))[0] + grid.half_widths
+            ctr, h = grid.centers(np.array([m]))[0], grid.half_widths(np.array([m]))[0]
+            a, b = ctr - h, ctr + h
             for _ in range(8):
                 x0 = np.clip(rng.uniform(a - noise, b + noise), grid.lo, grid.hi)  # (m ⊕ δ) ∩ the grid
                 for mp in (0.08, 0.12):
                     path = _gym_rollout(env, x0, mp, sq)
                     assert np.all(np.abs(path[:, 0]) <= 2.4) and np.all(np.abs(path[:, 2]) <= env.theta_threshold_radians)
-                    cell = grid.unravel(grid.cell_index(path[-1:]))[0]
+                    cell = grid.unravel(grid.cell_index(path[-1:]))[0]  # (on a face: either cell is in the box)
                     assert np.all(il <= cell) and np.all(cell <= ih)
                     checked += 1
     assert checked > 100
     # the core flag: every sampled end state of a (cell, plan) marked "into K" has V ≤ c
-    for m, j in zip(*np.nonzero(core), strict=True):
-        ctr = grid.centers(np.array([m]))[0]
+    for i, j in zip(*np.nonzero(core), strict=True):
+        ctr, h = grid.centers(idx[i:i + 1])[0], grid.half_widths(idx[i:i + 1])[0]
         for _ in range(4):
-            x0 = np.clip(rng.uniform(ctr - grid.half_widths - noise, ctr + grid.half_widths + noise), grid.lo, grid.hi)
+            x0 = np.clip(rng.uniform(ctr - h - noise, ctr + h + noise), grid.lo, grid.hi)
             x = _gym_rollout(env, x0, 0.12, seqs[j])[-1]
             assert x @ PLAN_P @ x <= c
+
+
+def test_graded_grid_index_and_boxes():
+    g = GradedGrid([[-1.0, -0.5, 0.0, 0.25, 1.0], [0.0, 1.0, 3.0]])
+    assert g.shape.tolist() == [4, 2] and g.n_cells == 8
+    X = np.array([[-1.0, 0.0], [0.0, 1.0], [0.1, 2.9], [1.0, 3.0], [1.01, 0.5], [np.nan, 0.5]])
+    assert g.cell_index(X).tolist() == [0, 5, 5, 7, -1, -1]  # faces go up, the last face to the last cell
+    il, ih, ok = g.index_boxes(np.array([[-0.6, 0.5], [0.0, 0.0]]), np.array([[0.0, 1.0], [0.3, 3.5]]))
+    assert il.tolist() == [[0, 0], [1, 0]] and ih.tolist() == [[2, 1], [3, 1]]  # faces count in both cells
+    assert ok.tolist() == [True, False]
+    assert np.allclose(g.half_widths(np.array([0, 7])), [[0.25, 0.5], [0.375, 1.0]])
