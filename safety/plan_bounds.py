@@ -2,16 +2,19 @@ r"""Sound per-node bounds of the plan certificate (the kernels of :mod:`shieldki
 
 One *node* is a start zonotope pushed through a prefix of an action sequence, per parameter
 sub-box: center trajectory z_j, generator matrix M_j G (cell, noise and parameter directions)
-and the componentwise error bound e_j (Lagrange remainder, float floor).  :func:`_step_node`
-advances a node by one constant action; :func:`_node_checks` turns a node into the box,
-return and decrease verdicts.  The argument is in :mod:`shieldkit.safety.plans` and
+and the componentwise error bound e_j (Lagrange remainder, float floor, and the additive
+model-error set w_j when one is given).  :func:`_step_node` advances a node by one constant
+action; :func:`_node_checks` turns a node into the box, return and one-step decrease verdicts
+and the bounds the k-step decrease needs (:func:`decrease_requirement`).  The argument is in :mod:`shieldkit.safety.plans` and
 docs/soundness.md; every bound here is an enclosure, every final comparison keeps ``SLACK``.
 """
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,8 +34,14 @@ SLACK = 1e-9
 FP_FLOOR = 1e-12
 #: float32 observations: |fl32(v) − v| ≤ 2⁻²⁴|v|, twice (env cast, then the noise wrapper's)
 F32_REL = 2.0**-23
+#: ε of the k-step decrease trade-off reported with every certificate (c_0 for each, on the
+#: plans the search chose)
+EPS_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
 
-
+#: the additive one-step model error: ``w(lo (n, 4), hi (n, 4), force) -> (n, 4)``, an upper
+#: bound of |x⁺ − F(x, u; p)| componentwise for every x in [lo, hi] (force: the commanded
+#: action force, N); e.g. the GP band |μ| + βσ enclosed over the box (docs/soundness.md)
+ModelError = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -56,10 +65,29 @@ class _PlanCtx:
     horizon: int
     reset: float = 0.0  # half width r of the extra start box R = [−r, r]⁴ (0: none)
     reset_vmax: float = np.inf  # max(c, max over R of V)
+    model_error: ModelError | None = None  # additive per-step error set (None: the parameter box only)
+    decrease_eps: float = 0.0  # ε of the k-step decrease the search prefers
+    decrease_target: float = np.inf  # the search looks further for cells whose c_0 need exceeds this
 
 
 def _quad(P, x):
     return np.einsum("...i,ij,...j->...", x, P, x)
+
+
+def _model_error(ctx, lo, hi, u: float) -> np.ndarray:
+    """w(enclosure of x_{j−1}) (n, s, 4), the box clipped to |x_i| ≤ bound_i: the true states
+    of every node that is advanced satisfy it (the start region check for x_0, the parent's
+    box check for later states)."""
+    b = ctx.bound
+    lo = np.clip(lo, -b, b)
+    hi = np.clip(hi, -b, b)
+    n, ns = lo.shape[:2]
+    w = np.asarray(ctx.model_error(lo.reshape(-1, 4), hi.reshape(-1, 4), u), float)
+    if w.shape != (n * ns, 4):
+        raise ConfigError(f"model_error: must return ({n * ns}, 4) for {n * ns} boxes, got {w.shape}")
+    if not np.all(np.isfinite(w) & (w >= 0)):
+        raise ConfigError("model_error: must return finite bounds >= 0")
+    return w.reshape(n, ns, 4)
 
 
 def _step_node(ctx, z, MG, e, a):
@@ -93,6 +121,10 @@ def _step_node(ctx, z, MG, e, a):
     absJ = np.abs(J)
     fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
     e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp
+    if ctx.model_error is not None:
+        # x_j = F(x_{j−1}, u; p) + g with |g| ≤ w(enclosure of x_{j−1}): w joins e_j, so it
+        # propagates through |J| and into the next step's Lagrange remainder (Δ = |MG|1 + e)
+        e1 = e1 + _model_error(ctx, z - delta, z + delta, u)
     MG1 = np.matmul(J, MG)
     # first-order parameter directions: ∂F/∂p (rows 1, 3) times the sub-box half widths
     MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
@@ -100,8 +132,26 @@ def _step_node(ctx, z, MG, e, a):
     return z1, MG1, e1
 
 
-def _node_checks(ctx, xc, z, MG, e, vmax0):
-    """(box_ok, return_ok, return_ratio, decrease_ok), each (n,), worst over parameter samples."""
+class NodeVerdict(NamedTuple):
+    """What one node certifies, per start (sub-)zonotope, worst case over the parameter sub-boxes.
+
+    box_ok: true states in X and in the region at this step, Taylor points in the region;
+    return_ok: box_ok and V(x_j) ≤ c; ratio: the bound of V(x_j) / c; decrease_ok: box_ok
+    and V(x_j) < V(x_0) for every start; increment: bound of sup V(x_j) − V(x_0); next_v:
+    bound of V(x_j).  All (n,).
+    """
+
+    box_ok: np.ndarray
+    return_ok: np.ndarray
+    ratio: np.ndarray
+    decrease_ok: np.ndarray
+    increment: np.ndarray
+    next_v: np.ndarray
+
+
+def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
+    """The verdicts of the node (z, MG, e) (n, s, ·) whose starts have centers xc (n, 4) and
+    V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`)."""
     G = ctx.G
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
     zlo, zhi = z - absG1 - e, z + absG1 + e
@@ -133,6 +183,11 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
     eye = np.eye(q, dtype=bool)
     quad_b = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
     undecided = (cap + base + quad_b > ctx.c) & (cap + base <= ctx.c)
+    if np.isfinite(ctx.decrease_target):
+        # the k-step decrease test inc + ε·V_max ≤ 0 (decrease_requirement) decides here too
+        vm = np.minimum(cap, ctx.c)
+        dec_need = -SLACK * ctx.c - ctx.decrease_eps * vm
+        undecided |= (base + quad_b > dec_need) & (base <= dec_need) & (vm > ctx.decrease_target)
     if undecided.any():
         quad_b[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
     nxt_inc = cap + base + quad_b
@@ -148,8 +203,27 @@ def _node_checks(ctx, xc, z, MG, e, vmax0):
         nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
             (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
     nxt = np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q).max(axis=1)
-    dec = np.all(base + quad_b < -SLACK * ctx.c, axis=1)  # V(x_j) < V(x_0) for every start (stability, mode decrease)
-    return box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec
+    inc = (base + quad_b).max(axis=1)
+    dec = inc < -SLACK * ctx.c  # V(x_j) < V(x_0) for every start (stability, mode decrease)
+    return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt)
+
+
+def decrease_requirement(inc, next_v, vmax, vmin, eps: float, c: float) -> np.ndarray:
+    """Smallest c_0 such that V(x_k) ≤ (1 − ε) V(x_0) for every start of the node with
+    c_0 < V(x_0) ≤ c (n,); inc, next_v from :class:`NodeVerdict`, vmax / vmin (n,) bounds of V
+    over the start (sub-)zonotope (vmax ≥ V ≥ vmin).  0 when the decrease holds for every start.
+
+    Sound, each case: (a) inc + ε·min(vmax, c) ≤ 0 ⇒ V(x_k) ≤ V(x_0) − ε V(x_0) for every start
+    with V(x_0) ≤ c; (b) next_v ≤ (1 − ε) vmin ⇒ V(x_k) ≤ (1 − ε) V(x_0); (c) else with
+    c_0 ≥ next_v / (1 − ε), V(x_0) > c_0 gives (1 − ε) V(x_0) > next_v ≥ V(x_k), and with
+    c_0 ≥ min(vmax, c) no start of the node has c_0 < V(x_0) ≤ c.  Comparisons keep SLACK.
+    """
+    if not 0.0 <= eps < 1.0:
+        raise ConfigError(f"decrease_epsilon: must be in [0, 1), got {eps}")
+    vm = np.minimum(vmax, c)
+    keep = (1.0 - eps) * (1.0 - SLACK)
+    ok = (inc + eps * vm <= -SLACK * c) | (next_v <= keep * vmin) | (vmin > c * (1 + SLACK))
+    return np.where(ok, 0.0, np.minimum(vm, next_v / keep))
 
 
 

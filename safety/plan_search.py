@@ -6,10 +6,19 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 
-from shieldkit.safety.plan_bounds import SLACK, _node_checks, _PlanCtx, _quad, _step_node
+from shieldkit.safety.plan_bounds import (
+    EPS_GRID,
+    SLACK,
+    _node_checks,
+    _PlanCtx,
+    _quad,
+    _step_node,
+    decrease_requirement,
+)
 
 
 def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
@@ -17,14 +26,36 @@ def sequences(k: int, horizon: int) -> list[tuple[int, ...]]:
     return [seq for L in range(1, horizon + 1) for seq in itertools.product(range(k), repeat=L)]
 
 
-def _plan_chunk(ctx: _PlanCtx, job):
+class ChunkPlans(NamedTuple):
+    """Per cell of one chunk (n,): the chosen plan, the one-step table, and the decrease figures.
+
+    plan (n, H) −1 padded, length (n,) (0: none); one_step, one_step_decrease, upper_next_v
+    (n, k); ratio: bound of V at the plan's end / c (for a cell without a plan: the best bound
+    seen, a diagnostic); vacuous: no sub-start meets S ∪ R; c0_need: the smallest c_0 of the
+    k-step decrease at ε = ctx.decrease_eps for the chosen plan (inf: no plan); c0_grid (n, e):
+    the same at every ε of ``EPS_GRID``.
+    """
+
+    plan: np.ndarray
+    length: np.ndarray
+    one_step: np.ndarray
+    one_step_decrease: np.ndarray
+    upper_next_v: np.ndarray
+    ratio: np.ndarray
+    vacuous: np.ndarray
+    c0_need: np.ndarray
+    c0_grid: np.ndarray
+
+
+def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     """Plans for the measured cells of ``job = (idx, split)``.
 
     Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
     sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
-    work for all the others.  Returns (plan (n, H), length (n,), one_step (n, k),
-    one_step_decrease (n, k), upper_next_v (n, k) (one-step bound of V), ratio (n,),
-    vacuous (n,): no sub-start meets S, so no state of S is measured in the cell).
+    work for all the others.  The search is depth first, children scored before either is
+    expanded: a cell takes the first plan that returns, and keeps looking below it (up to H)
+    while that plan's c_0 need exceeds ``ctx.decrease_target``, taking any later returning plan
+    whose need is smaller (``decrease_target = inf``: the first returning plan, no preference).
     """
     idx, split = job
     n = idx.size
@@ -46,6 +77,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
     alive_in = (np.all(np.minimum(np.abs(X) + np.abs(G).sum(-1), ctx.sb) <= ctx.bound * (1 - SLACK), axis=1)
                 & np.all(np.abs(X) <= ctx.valid, axis=1))
     vmax = (nz + r0) ** 2 * (1 + SLACK)
+    vmin = np.maximum(nz - r0, 0.0) ** 2 * (1 - SLACK)
     cap0 = np.minimum(ctx.c, vmax)
     if ctx.reset > 0:
         # reset cells: the starts are (cell ⊕ δ) ∩ (S ∪ R); R-starts may lie outside S, so only
@@ -58,7 +90,7 @@ def _plan_chunk(ctx: _PlanCtx, job):
         cap0 = np.where(meets_r, np.minimum(vmax, ctx.reset_vmax * (1 + SLACK)), cap0)
     bad_cell = np.zeros(n, bool)
     np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
-    X, owner, vmax0 = X[alive], owner[alive], cap0[alive]
+    X, owner, vmax0, vmin0 = X[alive], owner[alive], cap0[alive], vmin[alive]
     # a cell whose every sub-start misses S holds no measurement of a state of S
     vacuous = np.bincount(owner, minlength=n) == 0
     plan = np.full((n, H), -1, np.int8)
@@ -67,6 +99,8 @@ def _plan_chunk(ctx: _PlanCtx, job):
     one_dec = np.zeros((n, k), bool)
     up1 = np.full((n, k), np.inf)
     ratio = np.full(n, np.inf)
+    need = np.full(n, np.inf)
+    need_grid = np.full((n, len(EPS_GRID)), np.inf)
     # the parameter directions join the generators (zero in x_0): x_j = z_j + M_j [G, 0] d + ε_j
     ctx_sub = replace(ctx, G=np.concatenate([G, np.zeros((4, ctx.pidx.size))], axis=1))
 
@@ -75,35 +109,49 @@ def _plan_chunk(ctx: _PlanCtx, job):
         np.logical_or.at(bad, own[~flag], True)
         return ~bad
 
+    def cell_max(val, own, shape=(n,)):
+        out = np.full(shape, -np.inf)
+        np.maximum.at(out, own, val)
+        return out
+
     def dfs(sel, z, MG, e, prefix):
-        # children are scored before either is expanded, so a plan ends at the first depth
-        # where one exists along this branch
         kids = []
+        own = owner[sel]
+        here = np.unique(own)
         for a in range(k):
             z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
-            box_ok, ret_ok, rr, dec_ok = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
-            own = owner[sel]
-            ret_c = cell_all(ret_ok, own)
-            rr_c = np.full(n, -np.inf)
-            np.maximum.at(rr_c, own, rr)
+            v = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
+            ret_c = cell_all(v.return_ok, own)
+            rr_c = cell_max(v.ratio, own)
             seq = prefix + (a,)
-            here = np.unique(own)
             if len(seq) == 1:
                 one[here, a] = ret_c[here]
                 up1[here, a] = rr_c[here] * ctx.c
-                one_dec[here, a] = ret_c[here] & cell_all(dec_ok, own)[here]
-            hit = here[ret_c[here] & (length[here] == 0)]
-            length[hit] = len(seq)
-            plan[hit, : len(seq)] = seq
-            ratio[hit] = rr_c[hit]
+                one_dec[here, a] = ret_c[here] & cell_all(v.decrease_ok, own)[here]
+            ret = here[ret_c[here]]
+            if ret.size:
+                req = decrease_requirement(v.increment, v.next_v, vmax0[sel], vmin0[sel], ctx.decrease_eps, ctx.c)
+                req_c = cell_max(req, own)
+                better = (length[ret] == 0) | ((need[ret] > ctx.decrease_target) & (req_c[ret] < need[ret]))
+                hit = ret[better]
+                if hit.size:
+                    grid_c = cell_max(np.column_stack([
+                        decrease_requirement(v.increment, v.next_v, vmax0[sel], vmin0[sel], eps, ctx.c)
+                        for eps in EPS_GRID]), own, (n, len(EPS_GRID)))
+                    length[hit] = len(seq)
+                    plan[hit] = -1
+                    plan[hit, : len(seq)] = seq
+                    ratio[hit] = rr_c[hit]
+                    need[hit] = req_c[hit]
+                    need_grid[hit] = grid_c[hit]
             miss = here[length[here] == 0]
-            ratio[miss] = np.minimum(ratio[miss], np.where(cell_all(box_ok, own)[miss], rr_c[miss], np.inf))
-            kids.append((seq, z1, MG1, e1, cell_all(box_ok, own)))
+            ratio[miss] = np.minimum(ratio[miss], np.where(cell_all(v.box_ok, own)[miss], rr_c[miss], np.inf))
+            kids.append((seq, z1, MG1, e1, cell_all(v.box_ok, own)))
         for seq, z1, MG1, e1, box_c in kids:
             if len(seq) >= H:
                 continue
-            own = owner[sel]
-            keep = box_c[own] & (length[own] == 0)
+            done = (length > 0) & (need <= ctx.decrease_target)
+            keep = box_c[own] & ~done[own]
             if keep.any():
                 dfs(sel[keep], z1[keep], MG1[keep], e1[keep], seq)
 
@@ -117,7 +165,9 @@ def _plan_chunk(ctx: _PlanCtx, job):
     one[bad_cell] = False
     one_dec[bad_cell] = False
     up1[bad_cell] = np.inf
-    return plan, length, one, one_dec, up1, ratio, vacuous
+    need[length == 0] = np.inf
+    need_grid[length == 0] = np.inf
+    return ChunkPlans(plan, length, one, one_dec, up1, ratio, vacuous, need, need_grid)
 
 
 def _split_schedule(P, G, levels):

@@ -80,9 +80,11 @@ from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosur
 
 # the kernels and the search live in their own modules; their names stay importable from here
 from shieldkit.safety.plan_bounds import (  # noqa: F401
+    EPS_GRID,
     F32_REL,
     FP_FLOOR,
     SLACK,
+    ModelError,
     _box_vmax,
     _node_checks,
     _param_subboxes,
@@ -117,6 +119,11 @@ class PlanCertificate:
         reset_box: r of the extra start box R = [−r, r]⁴; in the cells a state of R can be
             measured in, plans and one-step bits hold for every start in S ∪ R.
             reset_covered: certified, and every measurement of R lies in the grid.
+        c_0, decrease_epsilon: the k-step decrease: every cell's plan ends with
+            V(x_k) ≤ (1 − ε) V(x_0) for every true start with c_0 < V(x_0) ≤ c (c_0 = c: none).
+        c0_need: (cells,) the smallest c_0 each cell's plan allows at ε (inf: no plan).
+        decrease_tradeoff: {ε: c_0} on the chosen plans, for every ε of ``EPS_GRID``.
+        model_error: whether an additive model-error set (e.g. the GP band) entered e_j.
     """
 
     P: np.ndarray
@@ -145,6 +152,16 @@ class PlanCertificate:
     param_box: dict = field(default_factory=dict)
     reset_box: float = 0.0
     reset_covered: bool = False
+    c_0: float = 0.0
+    decrease_epsilon: float = 0.0
+    c0_need: np.ndarray | None = None
+    decrease_tradeoff: dict = field(default_factory=dict)
+    model_error: bool = False
+
+    @property
+    def decrease_certified(self) -> bool:
+        """A decrease statement on top of invariance: c_0 < c (c_0 = c says nothing)."""
+        return self.certified and self.c_0 < self.c
 
     @property
     def empty(self) -> bool:
@@ -187,7 +204,45 @@ class PlanCertificate:
                 "worst_return_ratio": self.worst_return_ratio, "plan_lengths": self.length_histogram(),
                 "one_step_fraction": float(self.one_step[self.needed].any(axis=1).mean()) if self.n_needed else 0.0,
                 "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing,
-                "reset_box": self.reset_box, "reset_covered": self.reset_covered}
+                "reset_box": self.reset_box, "reset_covered": self.reset_covered,
+                "c_0": self.c_0, "decrease_epsilon": self.decrease_epsilon,
+                "decrease_certified": self.decrease_certified, "decrease_tradeoff": self.decrease_tradeoff,
+                "model_error": self.model_error}
+
+
+def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_workers, ray_address, progress):
+    """Plans for every needed cell of one level: rounds of finer start-set splits for the cells
+    without a plan, or whose c_0 need exceeds ``ctx.decrease_target``.  Returns the arrays."""
+    n, k, H = ctx.grid.n_cells, ctx.forces.size, ctx.horizon
+    out = {"plan": np.full((n, H), -1, np.int8), "length": np.zeros(n, np.int8),
+           "one": np.zeros((n, k), bool), "one_dec": np.zeros((n, k), bool), "upper": np.full((n, k), np.inf),
+           "ratio": np.full(n, np.nan), "need": np.full(n, np.inf), "need_grid": np.full((n, len(EPS_GRID)), np.inf)}
+    plan, length, ratio, need = out["plan"], out["length"], out["ratio"], out["need"]
+    todo = np.flatnonzero(needed)
+    for split in _split_schedule(ctx.P, ctx.G, max_split):
+        if todo.size == 0:
+            break
+        per = max(1, chunk_size // int(np.prod(split)))
+        chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
+        parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
+        for ch, r in zip(chunks, parts, strict=True):
+            out["upper"][ch] = np.minimum(out["upper"][ch], r.upper_next_v)
+            needed[ch[r.vacuous]] = False
+            # a finer split is a tighter (still sound) bound: take its plan where there was none,
+            # or where it allows a smaller c_0
+            got = (r.length > 0) & ((length[ch] == 0) | (r.c0_need < need[ch]))
+            g = ch[got]
+            plan[g], length[g], ratio[g] = r.plan[got], r.length[got], r.ratio[got]
+            need[g], out["need_grid"][g] = r.c0_need[got], r.c0_grid[got]
+            out["one"][ch] |= r.one_step
+            out["one_dec"][ch] |= r.one_step_decrease
+            none = length[ch] == 0
+            ratio[ch[none]] = r.ratio[none]
+        todo = todo[needed[todo] & ((length[todo] == 0) | (need[todo] > ctx.decrease_target))]
+        if progress is not None:
+            progress({"c": ctx.c, "split": [int(v) for v in split], "n_needed": int(needed.sum()),
+                      "n_left": int(todo.size)})
+    return out
 
 
 def certify_backup_plans(
@@ -197,6 +252,7 @@ def certify_backup_plans(
     ray_address: str | None = None, chunk_size: int = 4096, theta_dot_margin: float = 1.5,
     theta_margin: float = 0.03, float32_obs: bool = True, reset_box: float = 0.05,
     require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
+    model_error: ModelError | None = None, decrease_epsilon: float = 0.05, decrease_c0: float | None = None,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
 
@@ -218,6 +274,15 @@ def certify_backup_plans(
             extra start set: cells that a reset state can be measured in get plans and
             one-step bits valid for every start in (cell ⊕ δ) ∩ (S ∪ R), so every episode
             starts covered even where R leaves S.  0 disables it.
+        model_error: the additive per-step model-error set ``w(lo (n, 4), hi (n, 4), force)
+            -> (n, 4)`` ≥ |x⁺ − F(x, u; p)| on the box (e.g. the GP band, shieldkit.safety.
+            gp_enclosure.band_upper); evaluated each step on the enclosure of x_{j−1} and added
+            to e_j.  None: the parameter box is the whole model error (the robust certificate).
+        decrease_epsilon: ε of the k-step decrease V(x_k) ≤ (1 − ε) V(x_0); the certificate
+            reports the smallest c_0 the chosen plans allow (and the trade-off over EPS_GRID).
+        decrease_c0: None: each cell takes its first returning plan (no preference).  A
+            fraction f of c: the search looks deeper (and splits finer) for cells whose plan
+            needs c_0 > f·c, taking a returning plan that needs less.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
@@ -233,6 +298,13 @@ def certify_backup_plans(
         raise ConfigError(f"reset_box: half width must be in [0, 0.5], got {reset_box}")
     if not 0.0 <= float(theta_margin) <= 0.5:
         raise ConfigError(f"theta_margin: must be in [0, 0.5] rad, got {theta_margin}")
+    eps = float(decrease_epsilon)
+    if not 0.0 <= eps < 1.0:
+        raise ConfigError(f"decrease_epsilon: must be in [0, 1), got {decrease_epsilon}")
+    if decrease_c0 is not None and not 0.0 <= float(decrease_c0) <= 1.0:
+        raise ConfigError(f"decrease_c0: a fraction of c in [0, 1], got {decrease_c0}")
+    if model_error is not None and not callable(model_error):
+        raise ConfigError(f"model_error: must be a callable (lo, hi, force) -> (n, 4) or None, got {model_error!r}")
     T = resolve_transform(transform, P)
     Tm = np.eye(4) if T is None else T
     Tinv = np.linalg.inv(Tm)
@@ -270,52 +342,38 @@ def certify_backup_plans(
         sb = np.maximum(np.sqrt(lev * np.diag(Pinv)), reset) * (1 + SLACK)
         ctx = _PlanCtx(P=P, absP=np.abs(P), c=float(lev), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
                        S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid, sb=sb, horizon=int(horizon),
-                       reset=reset, reset_vmax=max(float(lev), _box_vmax(P, reset)))
+                       reset=reset, reset_vmax=max(float(lev), _box_vmax(P, reset)), model_error=model_error,
+                       decrease_eps=eps, decrease_target=np.inf if decrease_c0 is None else float(decrease_c0) * lev)
         # every measurement of a reset state must fall in the grid
         corners = np.array(list(itertools.product((-1.0, 1.0), repeat=4)))
         reset_meas = (corners * reset)[:, None, :] + (corners * (noise + rounding))[None]
         reset_in_grid = bool(np.all(grid.cell_index(reset_meas.reshape(-1, 4) @ Tm.T) >= 0)) if reset > 0 else True
         needed = _needed_cells(P, grid, Tinv, G, lev, reset)
-        plan = np.full((grid.n_cells, horizon), -1, np.int8)
-        length = np.zeros(grid.n_cells, np.int8)
-        one = np.zeros((grid.n_cells, forces.size), bool)
-        one_dec = np.zeros((grid.n_cells, forces.size), bool)
-        upper = np.full((grid.n_cells, forces.size), np.inf)
-        ratio = np.full(grid.n_cells, np.nan)
-        todo = np.flatnonzero(needed)
-        for split in _split_schedule(P, G, max_split):
-            if todo.size == 0:
-                break
-            per = max(1, chunk_size // int(np.prod(split)))
-            chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
-            parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
-            for ch, (p_, l_, o_, od_, u_, r_, v_) in zip(chunks, parts, strict=True):
-                upper[ch] = np.minimum(upper[ch], u_)
-                needed[ch[v_]] = False
-                got = l_ > 0
-                plan[ch[got]], length[ch[got]], ratio[ch[got]] = p_[got], l_[got], r_[got]
-                one[ch] |= o_  # a finer split is a tighter (still sound) bound
-                one_dec[ch] |= od_
-                ratio[ch[~got]] = r_[~got]
-            todo = todo[(length[todo] == 0) & needed[todo]]
-            if progress is not None:
-                progress({"c": float(lev), "split": [int(v) for v in split], "n_needed": int(needed.sum()), "n_left": int(todo.size)})
+        r = _certify_level(ctx, needed, max_split, chunk_size, backend, n_workers, ray_address, progress)
+        plan, length, ratio = r["plan"], r["length"], r["ratio"]
         failed = needed & (length == 0)
         ok = not failed.any()
         fi = np.flatnonzero(failed)
         order = fi[np.argsort(-np.nan_to_num(ratio[fi], posinf=1e9))[:n_fail_report]]
         failures = [((grid.centers(np.array([i]))[0] @ Tinv.T).tolist(), float(ratio[i])) for i in order]
         worst = float(np.nanmax(np.where(length > 0, ratio, np.nan))) if (length > 0).any() else float("nan")
-        entry = {"c": float(lev), "n_needed": int(needed.sum()), "n_failed": int(failed.sum()),
+        # the decrease claim covers the starts in S measured in needed cells: c_0 is the largest
+        # need over those cells' plans (cells needed for R alone have need 0 for R \ S starts)
+        has = needed & (length > 0)
+        c_0 = float(min(lev, r["need"][has].max())) if ok and has.any() else float(lev)
+        trade = {str(e): float(min(lev, r["need_grid"][has, i].max())) if ok and has.any() else float(lev)
+                 for i, e in enumerate(EPS_GRID)}
+        entry = {"c": float(lev), "n_needed": int(needed.sum()), "n_failed": int(failed.sum()), "c_0": c_0,
                  "seconds": time.perf_counter() - t1}
         tried.append(entry)
         if progress is not None:
             progress(entry)
         result = dict(c=float(lev) if ok else 0.0, c_tried=float(lev), grid=grid, plan=plan, plan_length=length,
-                      one_step=one & needed[:, None], one_step_decrease=one_dec & needed[:, None], needed=needed,
-                      upper_next_v=upper, plan_ratio=np.where(length > 0, ratio, np.inf), certified=ok, worst_return_ratio=worst,
-                      n_needed=int(needed.sum()), n_failed=int(failed.sum()), failures=failures,
-                      reset_box=reset, reset_covered=bool(ok and reset > 0 and reset_in_grid))
+                      one_step=r["one"] & needed[:, None], one_step_decrease=r["one_dec"] & needed[:, None],
+                      needed=needed, upper_next_v=r["upper"], plan_ratio=np.where(length > 0, ratio, np.inf),
+                      certified=ok, worst_return_ratio=worst, n_needed=int(needed.sum()), n_failed=int(failed.sum()),
+                      failures=failures, reset_box=reset, reset_covered=bool(ok and reset > 0 and reset_in_grid),
+                      c_0=c_0 if ok else 0.0, c0_need=np.where(has, r["need"], np.inf), decrease_tradeoff=trade)
         if ok:
             break
     timing["total_s"] = time.perf_counter() - t0
@@ -326,7 +384,7 @@ def certify_backup_plans(
             "increase the horizon or the grid, or reduce the noise/uncertainty")
     return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(horizon), region=region,
                            levels_tried=tried, timing=timing, param_box={k: list(v) for k, v in (param_box or {}).items()},
-                           **result)
+                           decrease_epsilon=eps, model_error=model_error is not None, **result)
 
 
 __all__ = ["PLAN_P", "PlanCertificate", "certify_backup_plans", "sequences"]

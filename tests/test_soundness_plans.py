@@ -219,6 +219,5 @@ def test_comparisons_keep_the_stated_slack():
         sub = replace(ctx, G=G)
         MG = np.zeros((1, ctx.S.shape[0], 4, 5))
         e = np.zeros((1, ctx.S.shape[0], 4))
-        _, ret, _, _ = _node_checks(sub, xc[None], z[None, None].repeat(ctx.S.shape[0], 1), MG, e,
-                                    np.array([ctx.c]))
-        assert bool(ret[0]) is ok
+        v = _node_checks(sub, xc[None], z[None, None].repeat(ctx.S.shape[0], 1), MG, e, np.array([ctx.c]))
+        assert bool(v.return_ok[0]) is ok

@@ -1,0 +1,141 @@
+"""The plan certificate's additive model-error set (safety/plan_bounds.py, issue 8 §3): w_j is
+evaluated on the enclosure of x_{j−1}, joins e_j exactly, and propagates through |J| and the
+Lagrange remainder; None is the robust certificate, bit for bit."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_soundness_plans import BOX, FORCES, GAIN_BOX, THV, _aug, _ctx
+
+from shieldkit.safety.plan_bounds import _step_node
+from shieldkit.safety.plans import PLAN_P, certify_backup_plans
+from shieldkit.synthesis.errors import ConfigError
+from shieldkit.synthesis.plant import NOMINAL, step
+
+W = np.array([1e-4, 2e-4, 3e-5, 4e-4])
+
+
+def _const(w):
+    return lambda lo, hi, force: np.broadcast_to(w, lo.shape).copy()
+
+
+def _node0(ctx, xc=(0.05, -0.1, 0.02, 0.1)):
+    ns = ctx.S.shape[0]
+    G = _aug(ctx)
+    z = np.broadcast_to(np.array(xc), (1, ns, 4)).copy()
+    return replace(ctx, G=G), z, np.broadcast_to(G, (1, ns) + G.shape).copy(), np.zeros((1, ns, 4))
+
+
+def test_a_constant_model_error_adds_exactly_and_propagates_through_J_and_the_remainder():
+    sub, z0, MG0, e0 = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    with_w = replace(sub, model_error=_const(W))
+    z1, M1, e1 = _step_node(sub, z0, MG0, e0, 1)
+    z1w, M1w, e1w = _step_node(with_w, z0, MG0, e0, 1)
+    assert np.array_equal(z1, z1w) and np.array_equal(M1, M1w)  # the center and generators do not move
+    assert np.array_equal(e1w, e1 + W)
+    # step 2 is the robust recursion started from e_1 + w, plus w: through |J|, Δ and the float floor
+    z2, M2, e2 = _step_node(sub, z1, M1, e1 + W, 0)
+    z2w, M2w, e2w = _step_node(with_w, z1w, M1w, e1w, 0)
+    assert np.array_equal(e2w, e2 + W) and np.array_equal(z2, z2w) and np.array_equal(M2, M2w)
+    # and w_1 really is propagated, not only added once per step
+    _, _, e2r = _step_node(sub, z1, M1, e1, 0)
+    assert np.all(e2w - e2r > 1.5 * W)
+
+
+def test_a_zero_model_error_is_bit_identical_to_none():
+    sub, z, MG, e = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    zero = replace(sub, model_error=_const(np.zeros(4)))
+    for a in (1, 0, 0, 1):
+        r0, r1 = _step_node(sub, z, MG, e, a), _step_node(zero, z, MG, e, a)
+        for u, v in zip(r0, r1, strict=True):
+            assert u.tobytes() == v.tobytes()
+        z, MG, e = r0
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.tuples(st.floats(-0.3, 0.3), st.floats(-1.0, 1.0), st.floats(-0.15, 0.15), st.floats(-1.0, 1.0)),
+       st.floats(1e-4, 0.01), st.lists(st.integers(0, 1), min_size=1, max_size=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([BOX, GAIN_BOX]))
+def test_disturbed_true_trajectories_stay_inside_the_propagated_zonotope(xc, h, seq, seed, box):
+    """True plant = parametric step + a state-dependent disturbance |g(x)| ≤ a|x| + b, and the
+    model error is that bound taken over the box it is given: |x_j − z_j − M_j[d; d_p]| ≤ e_j,
+    and every box handed to the model error contains the true x_{j−1}."""
+    rng = np.random.default_rng(seed)
+    G = np.diag([h, 2 * h, h / 2, 2 * h]) @ rng.uniform(0.5, 1.0, (4, 4))
+    ctx = _ctx(G, box=box)
+    a_rel, b_abs = np.array([1e-3, 2e-3, 1e-3, 3e-3]), np.array([1e-5, 5e-5, 1e-5, 1e-4])
+    boxes = []
+
+    def model_error(lo, hi, force):
+        boxes.append((lo.copy(), hi.copy()))
+        return a_rel * np.maximum(np.abs(lo), np.abs(hi)) + b_abs
+
+    sub = replace(ctx, G=_aug(ctx), model_error=model_error)
+    s = rng.integers(ctx.S.shape[0])
+    sub = replace(sub, S=ctx.S[s : s + 1])
+    n = 48
+    d = rng.uniform(-1, 1, (n, G.shape[1]))
+    d[:12] = np.sign(d[:12])
+    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
+    dp[::4] = 1.0
+    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
+    p[:, ctx.pidx] += dp * ctx.rp
+    x = np.array(xc)[None] + d @ G.T
+    z, MG, e = np.array(xc)[None, None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
+    daug = np.column_stack([d, dp])
+    for a in seq:
+        if np.any(np.abs(z[0, 0]) > ctx.valid) or np.any(np.abs(x) > ctx.bound) or np.abs(x[:, 2]).max() > THV:
+            break  # outside the region: the certificate refuses such nodes
+        z, MG, e = _step_node(sub, z, MG, e, a)
+        lo, hi = boxes[-1]
+        assert np.all((lo[0] <= x) & (x <= hi[0])), "the model error was asked about a box that misses x_{j-1}"
+        g = rng.choice([-1.0, 1.0], x.shape) * (a_rel * np.abs(x) + b_abs)  # worst-case sign, full size
+        x = step(x, FORCES[a] * p[:, 3], NOMINAL, masspole=p[:, 0]) + g
+        pred = z[0, 0] + daug @ MG[0, 0].T
+        assert np.all(np.abs(x - pred) <= e[0, 0]), (np.abs(x - pred).max(0), e[0, 0])
+
+
+def test_without_the_model_error_the_disturbed_trajectories_escape():
+    """The test above can fail: the same disturbance, certified without w, leaves e_j."""
+    G = np.diag([1e-3, 2e-3, 5e-4, 2e-3])
+    ctx = _ctx(G)
+    sub = replace(ctx, G=_aug(ctx), S=ctx.S[:1])
+    x = np.array([[0.05, -0.1, 0.02, 0.1]])
+    z, MG, e = x[None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
+    for a in (1, 0, 1):
+        z, MG, e = _step_node(sub, z, MG, e, a)
+        x = step(x, FORCES[a], NOMINAL, masspole=ctx.S[0, 0]) + W
+    assert np.any(np.abs(x - z[0]) > e[0, 0])
+
+
+@pytest.mark.parametrize("bad,match", [
+    (lambda lo, hi, f: np.zeros((1, 4)), "must return"),
+    (lambda lo, hi, f: -np.ones(lo.shape), ">= 0"),
+    (lambda lo, hi, f: np.full(lo.shape, np.nan), ">= 0"),
+])
+def test_a_bad_model_error_is_refused_naming_it(bad, match):
+    sub, z, MG, e = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    with pytest.raises(ConfigError, match=f"model_error.*{match}"):
+        _step_node(replace(sub, model_error=bad), np.repeat(z, 3, 0), np.repeat(MG, 3, 0), np.repeat(e, 3, 0), 0)
+    with pytest.raises(ConfigError, match="model_error"):
+        certify_backup_plans(PLAN_P, cells=4, model_error=np.zeros(4))
+
+
+TINY = dict(cells=6, horizon=2, param_box=BOX, noise=np.array([0.0, 0.0, 0.01, 0.01]), level_fractions=(0.5,),
+            n_workers=1, max_split=0)
+
+
+def test_certificate_with_zero_band_is_the_robust_one_and_a_band_only_loosens_it():
+    robust = certify_backup_plans(PLAN_P, **TINY)
+    zero = certify_backup_plans(PLAN_P, model_error=_const(np.zeros(4)), **TINY)
+    banded = certify_backup_plans(PLAN_P, model_error=_const(10 * W), **TINY)
+    for name in ("plan", "plan_length", "one_step", "upper_next_v", "plan_ratio", "needed", "c0_need"):
+        assert getattr(robust, name).tobytes() == getattr(zero, name).tobytes(), name
+    assert not robust.model_error and banded.model_error
+    both = robust.needed & banded.needed
+    assert np.all(banded.upper_next_v[both] >= robust.upper_next_v[both])
+    assert np.any(banded.upper_next_v[both] > robust.upper_next_v[both])
+    assert banded.one_step[both].sum() <= robust.one_step[both].sum()
