@@ -7,31 +7,34 @@ measures once per *plan* and the set is built as layers around a core that is al
 certified.
 
 **Setting.**  The core K = V(c_n) of the plan certificate (:mod:`shieldkit.safety.plans`) is
-invariant under its own shield given the true state is in it.  A regular 4-d grid over a box
-inside the constraints X; a measured cell m's start set is m ⊕ δ (δ with the float32
-rounding, :func:`~shieldkit.safety.cell_enclosures.observation_noise`), clipped to the grid.
-For every measured cell m and open-loop plan p (≤ H constant actions, the sequences of the
-plan certificate) a sound box enclosure E(m, p) of the true end state, with every
-intermediate state in X (:func:`~shieldkit.safety.cell_enclosures.plan_end_box`; the pole part
-is enclosed on ``split``² sub-boxes of (m ⊕ δ)'s (θ, θ̇) box and hulled, which cuts the wrapping
-of the unstable pole dynamics).
+invariant under its own shield given the true state is in it.  A tensor grid over a box inside
+the constraints X (:class:`GradedGrid`: fine cells near K, where the targets are thin, coarse
+far out); a measured cell m's start set is m ⊕ δ (δ with the float32 rounding of the
+observation, :func:`~shieldkit.safety.cell_enclosures.observation_noise`), ∩ the grid box.
+For every measured cell m and open-loop plan p (every sequence of ≤ H actions, as the plan
+certificate) a sound enclosure E(m, p) of the true end state, with every intermediate true
+state in X — the plan certificate's own bounds (first-order zonotope + interval Lagrange
+remainder over the parameter box, :mod:`shieldkit.safety.plan_bounds`), so E ⊆ K is its
+return check and elsewhere E is the zonotope's interval hull.
 
-**Layers.**  A_0 = ∅.  m is *good* at layer k if some plan keeps every intermediate state in X
-and E(m, p) ⊆ K (all 16 vertices: V is convex) or E(m, p) ⊆ ∪A_{k−1} (prefix-sum count = box
-volume).  A true cell C joins A_k when every measured cell a state of C can be measured in
-(``radius`` cells around C) is good.  E(m, p) does not depend on the target, so it is computed
-once; the layers are containment checks only.  The iteration stops when A_k = A_{k−1}.
+**Layers (measured cells).**  good_1 = {m : some plan has E(m, p) ⊆ K}.  good_k adds the m with
+a plan whose end box *inflated by δ* (every measurement of every end state) lies in ∪good_{k−1}
+(an O(1) prefix-sum count).  E does not depend on the target, so it is computed once; the
+layers are containment checks only; they stop when nothing is added.  The set is
+
+    T = {x : every x̂ with |x̂ − x| ≤ δ lies in a good measured cell},   S = K ∪ T.
 
 **The shield (1 bit of memory: ``in_core``).**  True after a reset (the plan certificate
-covers the reset box) and after a layer plan whose end box is inside K.  With ``in_core`` the
-plan-table shield decides as today.  Without it, the shield runs the measured cell's layer
-plan to its end and decides again.
+covers the reset box) and after a layer-1 plan (E ⊆ K).  With ``in_core`` the plan-table
+shield decides as today.  Without it, the shield runs the measured cell's layer plan to its
+end and decides again.
 
 **Claim.**  With ``in_core`` the true state is in K at every decision (the plan certificate).
-Without it the true state is in a cell C of rank k ≥ 1 (C ∈ A_k \ A_{k−1}); its measured cell
-m became good at a layer j ≤ k, so m's plan keeps X and ends in K (then ``in_core`` is set) or
-in ∪A_{j−1}: rank ≤ j − 1 < k.  Ranks strictly decrease, so within at most K_max plans the
-state is in the core.  The certified safe set is S = K ∪ A, and zero terminations follow.
+Without it the true state x is in T; its measured cell m is good, at some layer j.  j = 1: the
+plan keeps X and ends in K (``in_core`` is set).  j > 1: it keeps X and ends at x' with
+x' ⊕ δ ⊆ ∪good_{j−1}, so x' ∈ T and every measurement of x' lies in a cell of layer ≤ j − 1.
+The layer of the measured cell strictly decreases from plan to plan, so within j plans the
+state is in K; no true state of S ever leaves X: zero terminations.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ import numpy as np
 from scipy import ndimage
 
 from shieldkit.safety.cell_enclosures import observation_noise
-from shieldkit.safety.cells import INDEX_SLACK, box_counts, prefix_sums
+from shieldkit.safety.cells import box_counts, prefix_sums
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
@@ -151,40 +154,50 @@ class GradedGrid:
 class Attractor:
     """Outcome of :func:`core_attractor`.
 
+    The certified set is S = K ∪ T with T = {x : every x̂ with |x̂ − x| ≤ δ lies in a good
+    measured cell} (:meth:`contains`).
+
     Attributes:
         grid: the 4-d cell grid (:class:`GradedGrid`, state coordinates).
-        rank: (cells,) int16 true-cell rank: k ≥ 1 for A_k \\ A_{k−1}, 0 outside A.
         plan: (cells,) int16 measured cell → index into ``plans`` of its layer plan, −1: not good.
         layer: (cells,) int16 measured cell → the layer at which it became good (1: into K).
-        to_core: (cells,) bool, the layer plan's end box lies in K (the shield sets in_core).
+        to_core: (cells,) bool, the layer plan's end set lies in K (the shield sets in_core).
         plans: (P, H) int8 the plan table (−1 padded).
-        radius: (4,) measurement radius in cells; noise: (4,) δ incl. float32 rounding.
-        history: cells of A after each layer.
+        noise: (4,) δ incl. float32 rounding.
+        history: good measured cells after each layer.
     """
 
     grid: GradedGrid
-    rank: np.ndarray
     plan: np.ndarray
     layer: np.ndarray
     to_core: np.ndarray
     plans: np.ndarray
-    radius: np.ndarray
     noise: np.ndarray
     history: tuple
     stats: dict = field(default_factory=dict)
 
     @property
-    def safe(self) -> np.ndarray:
-        return self.rank > 0
+    def good(self) -> np.ndarray:
+        return self.plan >= 0
 
     def contains(self, X, P=None, c=None) -> np.ndarray:
-        """(N,) bool: true states in A (and, given the core's P and c, in K ∪ A)."""
+        """(N,) bool: true states in T (and, given the core's P and c, in K ∪ T)."""
         X = np.atleast_2d(np.asarray(X, float))
-        idx = self.grid.cell_index(X)
-        out = (idx >= 0) & self.safe[np.maximum(idx, 0)]
+        il, ih, inside = self.grid.index_boxes(X - self.noise, X + self.noise)
+        S = prefix_sums(self.good.reshape(tuple(self.grid.shape)))
+        vol = np.prod(ih - il + 1, axis=-1)
+        out = inside & (box_counts(S, il, ih) == vol)
         if P is not None:
             out |= np.einsum("ni,ij,nj->n", X, P, X) <= c
         return out
+
+    def inner_cells(self) -> np.ndarray:
+        """(cells,) bool: cells wholly in T (every cell within one cell along an axis with
+        noise, and the cell itself, is good): a cell-aligned inner bound of T."""
+        shape = tuple(self.grid.shape)
+        fp = tuple(3 if d > 0 else 1 for d in self.noise)
+        return ndimage.minimum_filter(self.good.reshape(shape).astype(np.uint8), size=fp, mode="constant",
+                                      cval=0).ravel().astype(bool)
 
 
 def plan_context(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
@@ -224,13 +237,14 @@ def start_generators(grid: GradedGrid, idx: np.ndarray, noise, rounding) -> np.n
     return _start_generators(np.eye(4), np.eye(4), h, np.asarray(noise, float), rounding)
 
 
-def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np.ndarray]:
+def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list, inflate=0.0) -> tuple[dict, np.ndarray]:
     """End boxes of every plan from the measured cells ``idx`` of one width class (``ctx.G``
     their start generators, :func:`start_generators`) (first-order zonotope with the
     Lagrange remainder of the plan certificate, its interval hull per coordinate).
 
-    Returns ({plan: (cells (n_p,), lo (n_p, 4) int16, hi (n_p, 4) int16)} for the (cell, plan)
-    pairs whose every intermediate true state lies in X and whose end box lies in the grid,
+    Returns ({plan: (cells (n_p,), lo (n_p, 4) int16, hi (n_p, 4) int16)}, the cells met by the
+    end box ⊕ ``inflate`` (every measurement of every end state) for the (cell, plan) pairs
+    whose every intermediate true state lies in X and whose inflated end box lies in the grid,
     core (n, P) bool: the end set lies in V(c) (and every state on the way in X)).
     """
     n = idx.size
@@ -259,7 +273,7 @@ def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np
             core[sel, j] = ret_ok
             rad = np.abs(MG1).sum(-1) + e1
             lo, hi = (z1 - rad).min(axis=1), (z1 + rad).max(axis=1)
-            il, ih, inside = ctx.grid.index_boxes(lo, hi)
+            il, ih, inside = ctx.grid.index_boxes(lo - inflate, hi + inflate)
             keep = box_ok & inside & ~ret_ok
             if keep.any():
                 boxes[seq] = (idx[sel[keep]].astype(np.int32), il[keep].astype(np.int16), ih[keep].astype(np.int16))
@@ -274,40 +288,30 @@ def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list) -> tuple[dict, np
     return boxes, core
 
 
-def attractor_layers(shape, into_core: np.ndarray, pending: list, radius, max_layers: int = 10_000,
-                     progress=None):
-    r"""The layer iteration of the module docstring, on flat C-order cells of a grid of ``shape``.
+def attractor_layers(shape, into_core: np.ndarray, pending: list, max_layers: int = 10_000, progress=None):
+    """The layer iteration of the module docstring, on flat C-order cells of a grid of ``shape``.
 
     Args:
         into_core: (cells,) int, per measured cell the plan whose end set lies in the core
             (−1: none) — layer 1.
         pending: [(plan, cells (n_p,), lo (n_p, d), hi (n_p, d))]: the valid (measured cell,
-            plan) pairs with the inclusive index box of the plan's end set (every intermediate
-            state in the constraints); a plan is taken when its box lies in ∪A_{k−1}.
-        radius: (d,) measurement radius in cells.
+            plan) pairs with the inclusive index box of the cells every measurement of every
+            end state can fall in (the end box ⊕ δ); the plan is taken when all are good.
 
     Returns:
-        rank (cells,) int16 (k ≥ 1 for the true cells of A_k \ A_{k−1}, 0 outside A),
         plan (cells,) int16 per measured cell (−1: not good), layer (cells,) int16 (the layer
-        at which the measured cell became good), history (cells of A per layer).
+        at which the measured cell became good), history (good cells per layer).
     """
     shape = tuple(int(s) for s in shape)
     plan_of = np.asarray(into_core).astype(np.int16).copy()
     layer = np.where(plan_of >= 0, 1, 0).astype(np.int16)
-    footprint = tuple(2 * int(r) + 1 for r in radius)
     pending = sorted(pending, key=lambda t: t[0])  # lowest plan index (shortest) first
-
-    def erode(good):  # true cells whose every measured cell is good (off the grid is not)
-        return ndimage.minimum_filter(good.reshape(shape).astype(np.uint8), size=footprint, mode="constant",
-                                      cval=0).ravel().astype(bool)
-
-    A = erode(plan_of >= 0)
-    rank = np.where(A, 1, 0).astype(np.int16)
-    history = [int(A.sum())]
+    history = [int((plan_of >= 0).sum())]
     k = 1
     while k < max_layers:
         k += 1
-        S = prefix_sums(A.reshape(shape))
+        S = prefix_sums((plan_of >= 0).reshape(shape))
+        new = 0
         for i, (p, cand, lo, hi) in enumerate(pending):
             open_ = plan_of[cand] < 0
             if not open_.any():
@@ -316,18 +320,15 @@ def attractor_layers(shape, into_core: np.ndarray, pending: list, radius, max_la
             vol = np.prod(hh.astype(np.int64) - ll + 1, axis=-1)
             hit = box_counts(S, ll, hh) == vol
             plan_of[cc[hit]], layer[cc[hit]] = p, k
+            new += int(hit.sum())
             keep = plan_of[cand] < 0  # a good measured cell never needs another plan
             pending[i] = (p, cand[keep], lo[keep], hi[keep])
-        A_new = A | erode(plan_of >= 0)
-        grown = A_new & ~A
         if progress is not None:
-            progress({"layer": k, "cells": int(A_new.sum()), "new": int(grown.sum())})
-        if not grown.any():
+            progress({"layer": k, "good": int((plan_of >= 0).sum()), "new": new})
+        if not new:
             break
-        rank[grown] = k
-        A = A_new
-        history.append(int(A.sum()))
-    return rank, plan_of, layer, tuple(history)
+        history.append(int((plan_of >= 0).sum()))
+    return plan_of, layer, tuple(history)
 
 
 def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
@@ -348,9 +349,6 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
     ctx, rounding = plan_context(grid, P, c, forces, param_box, noise, params, horizon)
     seqs = sequences(np.asarray(forces).size, int(horizon))
     nobs = observation_noise(noise, grid)
-    # a measurement moves at most ⌈δ/w_min⌉ cells along each axis
-    wmin = np.array([np.diff(e).min() for e in grid.edges])
-    radius = np.ceil(nobs / wmin - INDEX_SLACK).clip(0).astype(np.int64)
     shape = tuple(int(s) for s in grid.shape)
     n = grid.n_cells
     # target-independent part, once: per measured cell the shortest plan into K, and the
@@ -363,7 +361,7 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
             for s0 in range(0, ix.size, chunk)]
     done = 0
     for idx in jobs:
-        boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rounding)), idx, seqs)
+        boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rounding)), idx, seqs, nobs)
         first = np.where(core.any(axis=1), np.argmax(core, axis=1), -1)  # shortest plan into K
         plan_of[idx] = first
         to_core[idx] = first >= 0
@@ -375,30 +373,31 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
     pending = [(seqs.index(sq), *(np.concatenate([v[i] for v in vs]) for i in range(3))) for sq, vs in parts.items()]
     del parts
     t_boxes = time.perf_counter() - t0
-    rank, plan_of, layer, history = attractor_layers(shape, plan_of, pending, radius, max_layers, progress)
-    A = rank > 0
+    plan_of, layer, history = attractor_layers(shape, plan_of, pending, max_layers, progress)
     plans = np.full((len(seqs), int(horizon)), -1, np.int8)
     for i, sq in enumerate(seqs):
         plans[i, : len(sq)] = sq
-    stats = {"layers": len(history), "cells_in_A": int(A.sum()), "n_cells": int(n), "horizon": int(horizon),
+    stats = {"layers": len(history), "n_cells": int(n), "horizon": int(horizon),
              "n_plans": len(seqs), "good_measured": int((plan_of >= 0).sum()), "to_core": int(to_core.sum()),
              "seconds": time.perf_counter() - t0, "boxes_s": t_boxes}
     to_core &= layer == 1
-    return Attractor(grid, rank, plan_of, layer, to_core, plans, radius, nobs, history, stats)
+    return Attractor(grid, plan_of, layer, to_core, plans, nobs, history, stats)
 
 
 def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: int = 0, seed: int = 0) -> dict:
-    """Volume of A ∩ box / volume of box (exact over cells); with ``n_samples`` > 0 also a
-    Monte-Carlo estimate of (K ∪ A) ∩ box (the core's part is not cell-aligned)."""
+    """Volume fractions of the box (4,): ``inner`` = cells wholly in T (exact over cells);
+    with ``n_samples`` > 0 Monte-Carlo estimates of T, of K ∪ T and of K (uniform samples)."""
     g = att.grid
     w = np.ones(tuple(g.shape))
     for k, e in enumerate(g.edges):  # the length of each cell's overlap with the box, per axis
         frac = np.clip(e[1:], box_lo[k], box_hi[k]) - np.clip(e[:-1], box_lo[k], box_hi[k])
         w = w * frac.reshape([-1 if j == k else 1 for j in range(4)])
     vol = float(np.prod(np.asarray(box_hi, float) - np.asarray(box_lo, float)))
-    out = {"A": float((w.ravel() * att.safe).sum() / vol)}
+    out = {"inner": float((w.ravel() * att.inner_cells()).sum() / vol)}
     if n_samples:
         X = np.random.default_rng(seed).uniform(box_lo, box_hi, (int(n_samples), 4))
-        out["K_or_A_mc"] = float(att.contains(X, P, c).mean())
-        out["K_mc"] = float((np.einsum("ni,ij,nj->n", X, P, X) <= c).mean())
+        out["T_mc"] = float(att.contains(X).mean())
+        if P is not None:
+            out["K_or_T_mc"] = float(att.contains(X, P, c).mean())
+            out["K_mc"] = float((np.einsum("ni,ij,nj->n", X, P, X) <= c).mean())
     return out

@@ -21,8 +21,10 @@ from shieldkit.safety.plan_search import sequences
 from shieldkit.safety.plans import PLAN_P
 
 
-def _shift_case(n, shifts, core_cells):
-    """1-d cells 0..n−1, plan p moves the state exactly by shifts[p] cells; layer 1 = into the core."""
+def _shift_case(n, shifts, core_cells, noise_cells=0):
+    """1-d cells 0..n−1, plan p moves the state exactly by shifts[p] cells; layer 1: the end cell
+    is in the core; later layers: every cell within ``noise_cells`` of the end cell (the cells
+    its measurement can fall in) must be good."""
     into = np.full(n, -1)
     pending = []
     for p, s in enumerate(shifts):
@@ -31,74 +33,59 @@ def _shift_case(n, shifts, core_cells):
         new = cells[hit]
         into[new[into[new] < 0]] = p
         c = cells[~hit]
-        pending.append((p, c, (c + s)[:, None], (c + s)[:, None]))
+        lo, hi = c + s - noise_cells, c + s + noise_cells
+        ok = (lo >= 0) & (hi < n)  # the measurement must stay on the grid
+        pending.append((p, c[ok], lo[ok, None], hi[ok, None]))
     return into, pending
 
 
-def test_one_dimensional_ranks_by_hand():
+def test_one_dimensional_layers_by_hand():
     into, pending = _shift_case(11, [-1, 1], [5])
-    rank, plan, layer, hist = attractor_layers((11,), into, pending, [0])
-    # without noise: the rank is the distance to the core cell (the core cell itself: rank 2,
-    # it reaches A_1 = {4, 6} in one step)
-    assert rank.tolist() == [5, 4, 3, 2, 1, 2, 1, 2, 3, 4, 5]
-    assert hist == (2, 5, 7, 9, 11)
-    assert plan[:5].tolist() == [1, 1, 1, 1, 1] and plan[6:].tolist() == [0] * 5  # always towards 5
+    plan, layer, hist = attractor_layers((11,), into, pending)
+    # without noise: the layer is the distance to the cells next to the core cell
     assert layer.tolist() == [5, 4, 3, 2, 1, 2, 1, 2, 3, 4, 5]
+    assert hist == (2, 5, 7, 9, 11)
+    assert plan[:5].tolist() == [1] * 5 and plan[5:].tolist() == [0] * 6  # always towards 5 (−1 first)
 
 
-def test_one_dimensional_noise_erodes_by_hand():
-    # a measured cell is good when its shift lands in the core {4, 5, 6}; with radius 1 a true
-    # cell needs its two neighbours good too: A = {4, 5, 6} and nothing grows from it
-    into, pending = _shift_case(11, [-1, 1], [4, 5, 6])
-    rank, plan, _, hist = attractor_layers((11,), into, pending, [1])
-    assert np.flatnonzero(rank).tolist() == [4, 5, 6] and hist == (3,)
-    assert np.flatnonzero(plan >= 0).tolist() == [3, 4, 5, 6, 7]
-    # shifts of two: the good cells reach further out, and so does A
-    into, pending = _shift_case(11, [-2, -1, 1, 2], [4, 5, 6])
-    rank, _, _, _ = attractor_layers((11,), into, pending, [1])
-    assert np.flatnonzero(rank).tolist() == list(range(1, 10))  # cells 0 and 10 have a neighbour off the grid
+def test_one_dimensional_noise_by_hand():
+    # the end's measurement spans the neighbouring cells: one-cell moves never find a target that
+    # wide, so only the cells that move into the core {4, 5, 6} are good
+    into, pending = _shift_case(11, [-1, 1], [4, 5, 6], noise_cells=1)
+    plan, layer, hist = attractor_layers((11,), into, pending)
+    assert np.flatnonzero(plan >= 0).tolist() == [3, 4, 5, 6, 7] and hist == (5,)
+    # two-cell moves: 1 and 9 land two cells in (their end's neighbourhood 2..4 is good), then 0, 10
+    into, pending = _shift_case(11, [-2, -1, 1, 2], [4, 5, 6], noise_cells=1)
+    plan, layer, hist = attractor_layers((11,), into, pending)
+    assert hist == (7, 9, 11) and layer.tolist() == [3, 2, 1, 1, 1, 1, 1, 1, 1, 2, 3]
 
 
-def _brute(shape, into, pending, radius):
-    """Layers by definition with Python loops (no prefix sums, no filters)."""
+def _brute(shape, into, pending):
+    """Layers by definition with Python loops (no prefix sums)."""
     n = int(np.prod(shape))
-    idx = [np.unravel_index(i, shape) for i in range(n)]
-    good = {i: (0, int(into[i])) for i in range(n) if into[i] >= 0}
-    pairs = sorted((p, int(c), tuple(lo), tuple(hi)) for p, cs, los, his in pending for c, lo, hi in zip(cs, los, his, strict=True))
-
-    def near(i):
-        return [j for j in range(n) if all(abs(a - b) <= r for a, b, r in zip(idx[i], idx[j], radius, strict=True))]
-
-    def member(good_set):
-        out = set()
-        for i in range(n):
-            nb = near(i)
-            full = all(0 <= idx[i][k] - radius[k] and idx[i][k] + radius[k] < shape[k] for k in range(len(shape)))
-            if full and all(j in good_set for j in nb):
-                out.add(i)
-        return out
-
-    A = member(set(good))
-    ranks = {i: 1 for i in A}
+    good = {i for i in range(n) if into[i] >= 0}
+    layer = {i: 1 for i in good}
+    pairs = sorted((p, int(c), tuple(lo), tuple(hi)) for p, cs, los, his in pending
+                   for c, lo, hi in zip(cs, los, his, strict=True))
     k = 1
     while True:
         k += 1
-        for p, c, lo, hi in pairs:
-            if c in good:
+        new = set()
+        for _, c, lo, hi in pairs:
+            if c in good or c in new:
                 continue
             box = itertools.product(*[range(a, b + 1) for a, b in zip(lo, hi, strict=True)])
-            if all(int(np.ravel_multi_index(b, shape)) in A for b in box):
-                good[c] = (k, p)
-        A2 = A | member(set(good))
-        if A2 == A:
+            if all(int(np.ravel_multi_index(b, shape)) in good for b in box):
+                new.add(c)
+        if not new:
             break
-        for i in A2 - A:
-            ranks[i] = k
-        A = A2
-    rank = np.zeros(n, int)
-    for i, r in ranks.items():
-        rank[i] = r
-    return rank
+        for c in new:
+            layer[c] = k
+        good |= new
+    out = np.zeros(n, int)
+    for i, v in layer.items():
+        out[i] = v
+    return out
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -112,10 +99,9 @@ def test_brute_force_equals_prefix_sums(seed):
         lo = np.stack([rng.integers(0, s, cells.size) for s in shape], -1)
         hi = np.minimum(lo + rng.integers(0, 2, lo.shape), np.array(shape) - 1)
         pending.append((p, cells, lo, hi))
-    for radius in ([0, 0], [1, 0]):
-        rank, _, _, _ = attractor_layers(shape, into, [tuple(np.copy(a) if isinstance(a, np.ndarray) else a
-                                                             for a in t) for t in pending], radius)
-        assert rank.tolist() == _brute(shape, into, pending, radius).tolist()
+    _, layer, hist = attractor_layers(shape, into, [(t[0],) + tuple(np.copy(a) for a in t[1:]) for t in pending])
+    assert len(hist) > 1, "the case must grow"
+    assert layer.tolist() == _brute(shape, into, pending).tolist()
 
 
 def _gym_rollout(env, state, masspole, actions):
