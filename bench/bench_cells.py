@@ -4,9 +4,12 @@ several grid sizes, with and without sensor noise; slices beside the ellipsoid V
     .venv/bin/python -m bench.bench_cells                      # default sizes, δ = (0, 0, 0.01, 0.01) and δ = 0
     .venv/bin/python -m bench.bench_cells --sizes 60,40,40 --noise 0.01
     .venv/bin/python -m bench.bench_cells --plot-only          # redraw from bench/results/cells_*.npz
+    .venv/bin/python -m bench.bench_cells --attractor coarse,fine --artifact DIR   # the core-seeded attractor
 
 Writes bench/results/cells.json (one row per run), bench/results/cells_<grid>_<noise>.npz (the
-fibers) and bench/results/cells_slices.png.
+fibers) and bench/results/cells_slices.png.  ``--attractor`` (safety/cells_attractor.py, seeded
+with the ``--artifact``'s V(c_n)) writes bench/results/cells_attractor.json and
+cells_attractor_slices.png instead.
 """
 
 from __future__ import annotations
@@ -88,6 +91,59 @@ def plot(fs: FiberSet, out: Path, title: str, artifact: str | None = None) -> Pa
     return out
 
 
+#: graded grids of the attractor bench (GradedGrid.graded arguments; R's box, fine near V(c_n))
+ATTRACTOR_GRIDS = {
+    "coarse": dict(fine_half=[0.36, 0.72, 0.2094395102, 0.96], fine_width=[0.12, 0.24, 0.02, 0.24],
+                   half=[2.4, 2.0, 0.2094395102, 2.0], coarse_width=[0.4, 0.5, 0.02, 0.5]),
+    "medium": dict(fine_half=[0.36, 0.72, 0.2094395102, 0.96], fine_width=[0.09, 0.18, 0.014, 0.16],
+                   half=[2.4, 2.0, 0.2094395102, 2.0], coarse_width=[0.3, 0.35, 0.014, 0.35]),
+    "fine": dict(fine_half=[0.36, 0.72, 0.2094395102, 0.96], fine_width=[0.06, 0.12, 0.01, 0.12],
+                 half=[2.4, 2.0, 0.2094395102, 2.0], coarse_width=[0.2, 0.25, 0.01, 0.25]),
+}
+
+
+class _CoreOrT:
+    """K ∪ T of an attractor, with the ``contains`` the slice plot reads."""
+
+    def __init__(self, att, P, c):
+        self.att, self.P, self.c = att, P, c
+
+    def contains(self, X):
+        return self.att.contains(X, self.P, self.c)
+
+
+def attractor_bench(names, artifact: str, horizon: int, noise) -> list[dict]:
+    """Run :func:`core_attractor` on the named grids; rows of volume, extents, cells, layers,
+    time and peak memory; the slice figure of the largest set."""
+    import resource
+
+    from shieldkit.safety.cells_attractor import GradedGrid, core_attractor, volume_fraction
+
+    art = read_artifact(artifact)
+    box = {k: list(v) for k, v in art.manifest.uncertainty.items()}
+    rows, best = [], None
+    for name in names:
+        g = GradedGrid.graded(**ATTRACTOR_GRIDS[name])
+        att = core_attractor(g, art.P, art.c_n, art.forces, box, noise, horizon=horizon)
+        vf = volume_fraction(att, -REFERENCE_BOX, REFERENCE_BOX, art.P, art.c_n, n_samples=200_000)
+        X = np.random.default_rng(1).uniform(-REFERENCE_BOX, REFERENCE_BOX, (200_000, 4))
+        inS = att.contains(X, art.P, art.c_n)
+        ext = [(float(X[inS, k].min()), float(X[inS, k].max())) if inS.any() else (0.0, 0.0) for k in range(4)]
+        row = {"grid": name, "shape": g.shape.tolist(), "cells": g.n_cells, "noise": list(map(float, noise)),
+               **att.stats, "history": list(att.history), **vf, "extents_mc": ext,
+               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+        rows.append(row)
+        print(json.dumps({k: row[k] for k in ("grid", "shape", "good_measured", "layers", "K_or_T_mc", "seconds",
+                                              "peak_rss_mb")}), flush=True)
+        if best is None or vf["K_or_T_mc"] > best[0]:
+            best = (vf["K_or_T_mc"], name, att)
+    (RESULTS / "cells_attractor.json").write_text(json.dumps(rows, indent=2) + "\n")
+    if best is not None:
+        plot(_CoreOrT(best[2], art.P, art.c_n), RESULTS / "cells_attractor_slices.png",
+             f"attractor '{best[1]}': K ∪ T ≈ {100 * best[0]:.2f} % of R (Monte Carlo)", artifact)
+    return rows
+
+
 def _save(fs: FiberSet, path: Path) -> None:
     np.savez(path, lo=fs.zgrid.lo, hi=fs.zgrid.hi, shape=fs.zgrid.shape, a=fs.a, b=fs.b,
              adm_lo=fs.adm_lo, adm_hi=fs.adm_hi, radius=fs.radius, x_eps=fs.x_eps)
@@ -107,8 +163,16 @@ def main(argv=None) -> None:
     ap.add_argument("--falsify", type=int, default=10_000, help="starts per agent where S is not empty")
     ap.add_argument("--artifact", default=None, help="base discrete artifact: its V(c_n) is drawn beside S, and the cell set is written onto it for the shield cost and the falsification")
     ap.add_argument("--plot-only", action="store_true")
+    ap.add_argument("--attractor", default=None, help=f"comma-separated attractor grids ({', '.join(ATTRACTOR_GRIDS)}); needs --artifact")
+    ap.add_argument("--horizon", type=int, default=5, help="attractor: longest plan H")
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
+    if args.attractor:
+        if not args.artifact:
+            ap.error("--attractor needs --artifact (its V(c_n) is the core)")
+        d = args.noise[0]
+        attractor_bench(args.attractor.split(","), args.artifact, args.horizon, (0.0, 0.0, d, d))
+        return
     rows = []
     best = None
     for size in ([] if args.plot_only else args.sizes):
