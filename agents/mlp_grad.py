@@ -64,12 +64,15 @@ def _grad(p: Tensor) -> Tensor:
 def backward_(layers: list[Layer], inputs: list[Tensor], g: Tensor, input_grad: bool = False):
     """Write each parameter's ``.grad`` (overwriting) from ``g`` = ∂loss/∂output (B, out).
 
-    ``inputs`` from :func:`forward`. Returns ∂loss/∂input (B, in) — before the ReLU mask of
-    whatever produced the input — when ``input_grad``, else None.
+    ``inputs`` from :func:`forward`, on B or more rows: the first B rows are the ones the
+    loss saw (a forward on [obs; next_obs] serves the double-DQN argmax in the same pass).
+    Returns ∂loss/∂input (B, in) — before the ReLU mask of whatever produced the input —
+    when ``input_grad``, else None.
     """
+    n = g.shape[0]
     for i in range(len(layers) - 1, -1, -1):
         w, b, _ = layers[i]
-        h = inputs[i]
+        h = inputs[i][:n]
         torch.mm(g.t(), h, out=_grad(w))
         torch.sum(g, 0, out=_grad(b))
         if i > 0:
@@ -126,4 +129,5 @@ class MLPGrad:
         g_a = gq + (-gq).sum(1, keepdim=True).expand_as(gq) / n_actions
         g_z = (backward_(self.value, saved["value"], g_v, input_grad=True)
                + backward_(self.advantage, saved["advantage"], g_a, input_grad=True))
-        backward_(self.trunk, saved["trunk"], _threshold_backward(g_z, saved["z"], 0))
+        z = saved["z"][: gq.shape[0]]
+        backward_(self.trunk, saved["trunk"], _threshold_backward(g_z, z, 0))

@@ -171,30 +171,35 @@ class ValueAgent:
         """
         cfg, lc = self.cfg, self.losses
         saved = {}
-        q = self._grad_online.q(b.obs, saved)
-        nt = self._grad_target.q(b.next_obs)
-        y = (double_dqn_target(b.rewards, b.dones, self._grad_online.q(b.next_obs), nt, cfg.gamma)
-             if cfg.double else dqn_target(b.rewards, b.dones, nt, cfg.gamma))
+        n = b.obs.shape[0]
+        if cfg.double:  # one online pass on [obs; next_obs]: row blocks do not mix in a matmul
+            q_both = self._grad_online.q(torch.cat((b.obs, b.next_obs)), saved)
+            q = q_both[:n]
+            y = double_dqn_target(b.rewards, b.dones, q_both[n:], self._grad_target.q(b.next_obs),
+                                  cfg.gamma)
+        else:
+            q = self._grad_online.q(b.obs, saved)
+            y = dqn_target(b.rewards, b.dones, self._grad_target.q(b.next_obs), cfg.gamma)
         ai = b.actions.unsqueeze(1)
         qa = q.gather(1, ai).squeeze(1)
         loss = (b.weights * F.smooth_l1_loss(qa, y, reduction="none")).mean()
         x = qa - y
         # autograd: mean → 1/B, times the weights, smooth_l1_backward → x·g inside ±1, ±g outside
-        g_a = x.clamp(-1.0, 1.0) * (b.weights * (1.0 / qa.shape[0]))
-        gq = torch.zeros_like(q).scatter_(1, ai, g_a.unsqueeze(1))
+        g_a = x.clamp(-1.0, 1.0).mul_(b.weights * (1.0 / n)).unsqueeze(1)
+        gq = torch.zeros_like(q)
         if lc.teacher_margin > 0:
             src = torch.from_numpy(self.buffer.sources[b.indices.numpy()])
             mask = (src == _TEACHER).to(q.dtype)
             l = torch.full_like(q, lc.margin).scatter_(1, ai, 0.0)
-            mv, mi = (q + l).max(dim=1)
+            mv, mi = (q + l).max(dim=1, keepdim=True)
             den = mask.sum().clamp(min=1.0)
-            loss = loss + lc.teacher_margin * (((mv - qa) * mask).sum() / den)
-            c = (torch.full((), lc.teacher_margin) / den) * mask
-            # autograd adds the gather's and the max's gradients first, the Huber term's last
-            g_t = torch.zeros_like(q).scatter_add_(1, ai, (-c).unsqueeze(1))
-            gq = (g_t + torch.zeros_like(q).scatter_(1, mi.unsqueeze(1), c.unsqueeze(1))) + gq
+            loss = loss + lc.teacher_margin * (((mv.squeeze(1) - qa) * mask).sum() / den)
+            c = ((torch.full((), lc.teacher_margin) / den) * mask).unsqueeze(1)
+            # autograd sums the gather's (−c), the max's (+c) and the Huber term's, in this order
+            gq.scatter_add_(1, ai, -c).scatter_add_(1, mi, c)
+        gq.scatter_add_(1, ai, g_a)
         self._grad_online.backward_(gq, saved)
-        return loss, q, x.abs()
+        return loss, q, (x.abs() if cfg.per else None)
 
     @torch.no_grad()
     def _clip_and_step(self) -> None:

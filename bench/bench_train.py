@@ -1,7 +1,7 @@
 """P1 / P1b: training env steps/s against Stable-Baselines3 DQN, side by side in one run.
 
 Run: ``.venv/bin/python -m bench.bench_train [--steps 20000] [--repeats 3] [--quick]``.
-Writes ``bench/results/train.json``.
+Writes ``bench/results/p1.json`` (``--name`` to change).
 
 P1 — one env, 256-256 MLP, batch 128, one gradient step per env step, learning_starts 500,
 torch on 1 thread for every side, evaluation and checkpoints off (SB3's ``learn`` has
@@ -172,6 +172,57 @@ def vector_trial(n_envs: int, steps: int, seed: int, art) -> tuple[float, float]
     return n / clk.wall, n / clk.cpu
 
 
+# ------------------------------------------------------------------ one gradient step
+def _filled_agent(method: str, seed: int = 0):
+    """Our agent on P1's settings with 5000 N(0, 1) transitions (a third of them teacher's)."""
+    from shieldkit.agents.config import AgentConfig, LossConfig, TrainConfig, resolve
+    from shieldkit.agents.value import ValueAgent
+
+    cfg = resolve(method, TrainConfig(agent=AgentConfig(batch_size=128, hidden=(256, 256)))).agent
+    agent = ValueAgent(cfg, 4, 2, seed, LossConfig() if method == "hybrid-d3qn" else LossConfig(teacher_margin=0.0))
+    rng = np.random.default_rng(seed)
+    for i in range(5000):
+        agent.buffer.add(rng.normal(size=4), i % 2, 1.0, rng.normal(size=4), i % 17 == 0, i % 3)
+    return agent
+
+
+def _cpu_ms(fn, n: int, blocks: int = 5) -> float:
+    """Median CPU ms per call of ``fn`` over ``blocks`` blocks of ``n`` calls (after a warm-up)."""
+    for _ in range(max(n // 5, 10)):
+        fn()
+    out = []
+    for _ in range(blocks):
+        c = time.process_time()
+        for _ in range(n):
+            fn()
+        out.append((time.process_time() - c) / n * 1e3)
+    return statistics.median(out)
+
+
+def gradient_step_ms(n: int = 200, repeats: int = 3) -> dict:
+    """CPU ms of one gradient step (batch 128, 256-256), the sides interleaved: our
+    ``ValueAgent.update`` (dqn, hybrid-d3qn with the teacher margin) and SB3's
+    ``DQN.train(gradient_steps=1)`` on the same network, batch and replay contents' shape."""
+    import warnings
+
+    from bench.peers import sb3_dqn_matched
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        sb3 = sb3_dqn_matched(0, learning_starts=100)
+        sb3.learn(total_timesteps=1000)
+    dqn, hybrid = _filled_agent("dqn"), _filled_agent("hybrid-d3qn")
+    runs = {"sb3_dqn": [], "dqn": [], "hybrid_d3qn": []}
+    for _ in range(repeats):
+        runs["sb3_dqn"].append(_cpu_ms(lambda: sb3.train(gradient_steps=1, batch_size=128), n))
+        runs["dqn"].append(_cpu_ms(dqn.update, n))
+        runs["hybrid_d3qn"].append(_cpu_ms(hybrid.update, n))
+    med = {k: _med(v) for k, v in runs.items()}
+    return {"cpu_ms_median": med, "cpu_ms_all": runs, "calls_per_block": n,
+            "ratio_sb3_over_ours": {k: med["sb3_dqn"] / med[k] for k in ("dqn", "hybrid_d3qn")},
+            "load_avg": os.getloadavg()}
+
+
 # ------------------------------------------------------------------ main
 def _warm_up() -> None:
     """Import-time costs out of the first timed trial (fused AdamW pulls in torch._dynamo)."""
@@ -236,6 +287,8 @@ def _p1_result(runs, gflops, extra, steps, repeats, artifact) -> dict:
         "hybrid_last_trial": extra,
         "targets": {"a_dqn_over_sb3": 2.0, "b_hybrid_over_sb3": 1.5},
         "met_wall": {"a": ratio["wall"]["dqn_over_sb3"] >= 2.0, "b": ratio["wall"]["hybrid_over_sb3"] >= 1.5},
+        "met_cpu": {"a": ratio["cpu"]["dqn_over_sb3"] >= 2.0, "b": ratio["cpu"]["hybrid_over_sb3"] >= 1.5},
+        "cpu_ms_per_env_step": {k: 1e3 / v for k, v in med["cpu"].items()},
     }
 
 
@@ -271,6 +324,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--artifact", type=Path, default=DEFAULT_ARTIFACT)
     ap.add_argument("--quick", action="store_true", help="smoke run: 1500 steps, 1 repeat")
     ap.add_argument("--skip-p1b", action="store_true")
+    ap.add_argument("--name", default="p1", help="result file stem under bench/results/")
     args = ap.parse_args(argv)
     if args.quick:
         args.steps, args.repeats, args.vec_steps, args.vec_repeats = 1500, 1, 1000, 1
@@ -282,8 +336,11 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     from bench.common import ensure_artifact, write_result
 
-    name = "train_quick" if args.quick else "train"
+    name = f"{args.name}_quick" if args.quick else args.name
     payload = {"load_avg_start": load0}
+    payload["gradient_step"] = gradient_step_ms(60 if args.quick else 200, 1 if args.quick else 3)
+    print("  gradient step CPU ms: " + ", ".join(
+        f"{k} {v:.2f}" for k, v in payload["gradient_step"]["cpu_ms_median"].items()), flush=True)
 
     def partial(res):
         write_result(name, {**payload, "p1": res, "partial": "P1 repeats done so far; P1b not yet run"})
@@ -296,6 +353,8 @@ def main(argv=None) -> dict:
     r = payload["p1"]
     for c in ("wall", "cpu"):
         m = r["steps_per_s_median"][c]
+        if c == "cpu":
+            print("P1 [cpu ms per env step]: " + ", ".join(f"{k} {1e3 / v:.2f}" for k, v in m.items()))
         print(f"P1 [{c}]: sb3 {m['sb3_dqn']:.0f}, dqn {m['dqn']:.0f} ({r['ratios'][c]['dqn_over_sb3']:.2f}x), "
               f"hybrid {m['hybrid_d3qn']:.0f} ({r['ratios'][c]['hybrid_over_sb3']:.2f}x) steps/s; "
               "compute-limit fractions " + ", ".join(f"{k} {v:.1%}" for k, v in r["fraction_of_compute_limit"][c].items()))

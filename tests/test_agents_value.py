@@ -141,7 +141,7 @@ def test_manual_gradients_equal_autograd_bit_for_bit(method, losses):
     loss_a, q_a, prio_a = b._loss(b.buffer.sample(32, torch.Generator().manual_seed(3)))
     loss_a.backward()
     assert loss_m.item() == loss_a.item() and torch.equal(q_m, q_a.detach())
-    assert torch.equal(prio_m, prio_a)
+    assert torch.equal(prio_m, prio_a) if a.cfg.per else prio_m is None  # |TD| only for PER
     for (name, p), r in zip(a.online.named_parameters(), b.online.parameters(), strict=True):
         assert torch.equal(p.grad, r.grad), name
     for _ in range(5):  # whole updates (clip + direct fused AdamW + Polyak) stay identical
