@@ -26,6 +26,7 @@ verifier or the pipeline.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,7 +132,7 @@ def _gp_model_error(z, xn, params, cfg: RecertifyConfig, seed: int):
 
     band = fit_gp_band(z, model_error_targets(z, xn, params), confidence=cfg.confidence, seed=seed,
                        max_points=cfg.max_points)
-    return band, (lambda lo, hi, force: band_upper(band, lo, hi, force))
+    return band, functools.partial(band_upper, band)  # picklable: the certificate's workers get it
 
 
 def recertify(art, z: np.ndarray, xn: np.ndarray, cfg: RecertifyConfig, out_dir: str | Path,
