@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from test_cells_cartpole import _gym_rollout  # Gymnasium's own step from a set state and pole mass
 
 from shieldkit.safety.cells_attractor import (
     GradedGrid,
@@ -102,19 +103,6 @@ def test_brute_force_equals_prefix_sums(seed):
     _, layer, hist = attractor_layers(shape, into, [(t[0],) + tuple(np.copy(a) for a in t[1:]) for t in pending])
     assert len(hist) > 1, "the case must grow"
     assert layer.tolist() == _brute(shape, into, pending).tolist()
-
-
-def _gym_rollout(env, state, masspole, actions):
-    env.masspole = masspole
-    env.total_mass = masspole + env.masscart
-    env.polemass_length = masspole * env.length
-    env.state = np.array(state, dtype=np.float64)
-    path = []
-    for a in actions:
-        env.steps_beyond_terminated = None
-        env.step(int(a))
-        path.append(np.array(env.state, float))
-    return np.array(path)
 
 
 def test_end_boxes_contain_gymnasium_rollouts_from_the_noisy_start_set():
