@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
-from shieldkit.safety.cell_enclosures import observation_noise
+from shieldkit.safety.cell_enclosures import F32_ABS
 from shieldkit.safety.cells import box_counts, prefix_sums
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
@@ -163,7 +163,7 @@ class Attractor:
         layer: (cells,) int16 measured cell → the layer at which it became good (1: into K).
         to_core: (cells,) bool, the layer plan's end set lies in K (the shield sets in_core).
         plans: (P, H) int8 the plan table (−1 padded).
-        noise: (4,) δ incl. float32 rounding.
+        noise: (4,) δ incl. float32 rounding (state coordinates).
         history: good measured cells after each layer.
     """
 
@@ -175,6 +175,7 @@ class Attractor:
     noise: np.ndarray
     history: tuple
     stats: dict = field(default_factory=dict)
+    transform: np.ndarray | None = None  # T: cells in y = T x (None: y = x)
 
     @property
     def good(self) -> np.ndarray:
@@ -183,7 +184,9 @@ class Attractor:
     def contains(self, X, P=None, c=None) -> np.ndarray:
         """(N,) bool: true states in T (and, given the core's P and c, in K ∪ T)."""
         X = np.atleast_2d(np.asarray(X, float))
-        il, ih, inside = self.grid.index_boxes(X - self.noise, X + self.noise)
+        T = np.eye(4) if self.transform is None else self.transform
+        Y, r = X @ T.T, np.abs(T) @ self.noise  # the box of y over every measurement (a superset)
+        il, ih, inside = self.grid.index_boxes(Y - r, Y + r)
         S = prefix_sums(self.good.reshape(tuple(self.grid.shape)))
         vol = np.prod(ih - il + 1, axis=-1)
         out = inside & (box_counts(S, il, ih) == vol)
@@ -201,40 +204,50 @@ class Attractor:
 
 
 def plan_context(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
-                 horizon: int = 6, theta_margin: float = 0.03, theta_dot_factor: float = 1.5) -> _PlanCtx:
-    """The plan certificate's bound context (:mod:`shieldkit.safety.plans`) for start sets
-    m ⊕ δ of the 4-d state grid ``grid`` (no transform), target V(c).
+                 horizon: int = 6, transform=None, state_half=None, theta_margin: float = 0.03,
+                 theta_dot_max: float | None = None):
+    """The plan certificate's bound context (:mod:`shieldkit.safety.plan_bounds`) for start sets
+    m ⊕ δ of the cells of ``grid`` (in coordinates y = T x, ``transform`` T; None: y = x),
+    target V(c).  Returns (ctx, rounding (4,)).
 
-    The derivative bounds hold for |θ| ≤ θ_max + ``theta_margin`` and |θ̇| ≤
-    ``theta_dot_factor`` × the grid's θ̇ half range + δ; plans whose true states or Taylor points
-    leave that region fail (the checks of :func:`plans._node_checks`).  The true start lies in
-    (m ⊕ δ) ∩ the grid box (``sb``: the grid's half widths, the grid being centred).
+    ``state_half`` (4,): every true state considered lies in [−state_half, state_half] (default:
+    the grid's box, which needs T = None); the start set is clipped to it and its float32
+    rounding bounded on it.  The derivative bounds hold for |θ| ≤ θ_max + ``theta_margin`` and
+    |θ̇| ≤ ``theta_dot_max`` (default 1.5 × state_half's θ̇); plans whose true states or Taylor
+    points leave that region fail (the checks of ``plan_bounds._node_checks``).
     """
     P = np.asarray(P, float)
     noise = np.asarray(noise, float)
     forces = np.asarray(forces, float)
-    if not np.allclose(grid.lo, -grid.hi):
-        raise ConfigError("cells grid: the attractor grid must be centred at 0 (lo = -hi)")
-    rounding = F32_REL * (np.maximum(np.abs(grid.lo), np.abs(grid.hi)) + noise)
+    T = np.eye(4) if transform is None else np.asarray(transform, float)
+    if state_half is None:
+        if transform is not None or not np.allclose(grid.lo, -grid.hi):
+            raise ConfigError("cells grid: state_half is needed unless the grid is in state coordinates and centred")
+        state_half = grid.hi
+    state_half = np.asarray(state_half, float)
+    rounding = F32_REL * (state_half + noise)
     th_max = params.theta_threshold
     th_valid = th_max + float(theta_margin)
-    thd_max = float(theta_dot_factor) * float(grid.hi[3]) + noise[3] + rounding[3]
+    thd_max = (1.5 * float(state_half[3]) if theta_dot_max is None else float(theta_dot_max)) + noise[3] + rounding[3]
     S, pidx, rp = _param_subboxes(params, param_box, 1)
     deriv = global_derivative_bound((-th_valid, th_valid), (-thd_max, thd_max), forces, params, param_box)
     H1, H3 = hessian_enclosure(deriv.dE, pidx)
     bound = np.array([params.x_threshold, np.inf, th_max, thd_max])
     valid = np.array([np.inf, np.inf, th_valid, thd_max])
+    Tinv = np.linalg.inv(T)
     # the generators of one width class (plan_end_boxes replaces them per class)
-    G = _start_generators(np.eye(4), np.eye(4), grid.half_widths(np.zeros(1, np.int64))[0], noise, rounding)
-    return _PlanCtx(P=P, absP=np.abs(P), c=float(c), grid=grid, Tinv=np.eye(4), G=G, forces=forces, params=params,
+    G = _start_generators(Tinv, T, grid.half_widths(np.zeros(1, np.int64))[0], noise, rounding)
+    return _PlanCtx(P=P, absP=np.abs(P), c=float(c), grid=grid, Tinv=Tinv, G=G, forces=forces, params=params,
                     S=S, pidx=pidx, rp=rp, H1=H1, H3=H3, bound=bound, valid=valid,
-                    sb=np.asarray(grid.hi, float) * (1 + SLACK), horizon=int(horizon)), rounding
+                    sb=state_half * (1 + SLACK), horizon=int(horizon)), rounding
 
 
-def start_generators(grid: GradedGrid, idx: np.ndarray, noise, rounding) -> np.ndarray:
-    """(4, q) generators of the start set m ⊕ δ ⊕ float32 rounding of cells ``idx`` (one width class)."""
-    h = grid.half_widths(idx[:1])[0]
-    return _start_generators(np.eye(4), np.eye(4), h, np.asarray(noise, float), rounding)
+def start_generators(ctx: _PlanCtx, idx: np.ndarray, noise, rounding) -> np.ndarray:
+    """(4, q) generators (x coordinates) of the start set m ⊕ δ ⊕ float32 rounding of cells
+    ``idx`` (one width class)."""
+    h = ctx.grid.half_widths(idx[:1])[0]
+    T = np.linalg.inv(ctx.Tinv)
+    return _start_generators(ctx.Tinv, T, h, np.asarray(noise, float), rounding)
 
 
 def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list, inflate=0.0) -> tuple[dict, np.ndarray]:
@@ -252,7 +265,8 @@ def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list, inflate=0.0) -> t
     order = {sq: i for i, sq in enumerate(seqs)}
     core = np.zeros((n, len(seqs)), bool)
     boxes = {}
-    xc = ctx.grid.centers(idx)
+    xc = ctx.grid.centers(idx) @ ctx.Tinv.T
+    T = np.linalg.inv(ctx.Tinv)
     G0 = np.concatenate([ctx.G, np.zeros((4, ctx.pidx.size))], axis=1)
     ctx0 = replace(ctx, G=G0)
     q = ctx.G.shape[1]
@@ -271,8 +285,10 @@ def plan_end_boxes(ctx: _PlanCtx, idx: np.ndarray, seqs: list, inflate=0.0) -> t
             box_ok, ret_ok = verdict.box_ok, verdict.return_ok
             j = order[seq]
             core[sel, j] = ret_ok
-            rad = np.abs(MG1).sum(-1) + e1
-            lo, hi = (z1 - rad).min(axis=1), (z1 + rad).max(axis=1)
+            # the hull in grid coordinates y = T x of z + MG d + ε
+            zy = z1 @ T.T
+            rad = np.abs(np.matmul(T, MG1)).sum(-1) + e1 @ np.abs(T).T
+            lo, hi = (zy - rad).min(axis=1), (zy + rad).max(axis=1)
             il, ih, inside = ctx.grid.index_boxes(lo - inflate, hi + inflate)
             keep = box_ok & inside & ~ret_ok
             if keep.any():
@@ -332,10 +348,14 @@ def attractor_layers(shape, into_core: np.ndarray, pending: list, max_layers: in
 
 
 def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, params: CartPoleParams = NOMINAL,
-                   horizon: int = 5, chunk: int = 8192, max_layers: int = 10_000, progress=None) -> Attractor:
-    """The layers of the module docstring on ``grid`` (4-d, centred, inside the constraints).
+                   horizon: int = 5, transform=None, state_half=None, chunk: int = 8192,
+                   max_layers: int = 10_000, progress=None) -> Attractor:
+    """The layers of the module docstring on ``grid`` (4-d cells in y = T x).
 
     Args:
+        transform: T (4, 4) of the grid coordinates (None: the state itself; the Cholesky factor
+            of P makes the core a ball, so that cells near it are equally thin in V).
+        state_half: the box of the true states considered (:func:`plan_context`).
         P, c: the core V(c) = {x : xᵀPx ≤ c} (the plan certificate's S).
         forces: (A,) N per action.  param_box: intervals (keys of ``PARAM_NAMES``).
         noise: (4,) δ (the float32 rounding of the observation is added here).
@@ -346,9 +366,12 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
         raise ConfigError(f"cells grid: the cart-pole attractor needs a 4-d grid, got {grid.dim}")
     if isinstance(grid, Grid):
         grid = GradedGrid.uniform(grid.lo, grid.hi, grid.shape)
-    ctx, rounding = plan_context(grid, P, c, forces, param_box, noise, params, horizon)
+    ctx, rounding = plan_context(grid, P, c, forces, param_box, noise, params, horizon, transform, state_half)
     seqs = sequences(np.asarray(forces).size, int(horizon))
-    nobs = observation_noise(noise, grid)
+    T = np.linalg.inv(ctx.Tinv)
+    # every measurement of a true state: |x̂ − x| ≤ δ + float32 rounding; in y: |T| times that
+    nobs = np.asarray(noise, float) + rounding + F32_ABS
+    nobs_y = np.abs(T) @ nobs
     shape = tuple(int(s) for s in grid.shape)
     n = grid.n_cells
     # target-independent part, once: per measured cell the shortest plan into K, and the
@@ -361,7 +384,7 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
             for s0 in range(0, ix.size, chunk)]
     done = 0
     for idx in jobs:
-        boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rounding)), idx, seqs, nobs)
+        boxes, core = plan_end_boxes(replace(ctx, G=start_generators(ctx, idx, noise, rounding)), idx, seqs, nobs_y)
         first = np.where(core.any(axis=1), np.argmax(core, axis=1), -1)  # shortest plan into K
         plan_of[idx] = first
         to_core[idx] = first >= 0
@@ -381,7 +404,8 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
              "n_plans": len(seqs), "good_measured": int((plan_of >= 0).sum()), "to_core": int(to_core.sum()),
              "seconds": time.perf_counter() - t0, "boxes_s": t_boxes}
     to_core &= layer == 1
-    return Attractor(grid, plan_of, layer, to_core, plans, nobs, history, stats)
+    return Attractor(grid, plan_of, layer, to_core, plans, nobs, history, stats,
+                     None if transform is None else T)
 
 
 def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: int = 0, seed: int = 0) -> dict:
@@ -393,7 +417,7 @@ def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: i
         frac = np.clip(e[1:], box_lo[k], box_hi[k]) - np.clip(e[:-1], box_lo[k], box_hi[k])
         w = w * frac.reshape([-1 if j == k else 1 for j in range(4)])
     vol = float(np.prod(np.asarray(box_hi, float) - np.asarray(box_lo, float)))
-    out = {"inner": float((w.ravel() * att.inner_cells()).sum() / vol)}
+    out = {"inner": float((w.ravel() * att.inner_cells()).sum() / vol) if att.transform is None else float("nan")}
     if n_samples:
         X = np.random.default_rng(seed).uniform(box_lo, box_hi, (int(n_samples), 4))
         out["T_mc"] = float(att.contains(X).mean())

@@ -117,7 +117,7 @@ def test_end_boxes_contain_gymnasium_rollouts_from_the_noisy_start_set():
     cls = grid.width_class()
     assert np.unique(cls).size == 16
     idx = np.flatnonzero(cls == cls[grid.cell_index(np.zeros((1, 4)))[0]])  # the fine cells at the centre
-    boxes, core = plan_end_boxes(replace(ctx, G=start_generators(grid, idx, noise, rnd)), idx, seqs)
+    boxes, core = plan_end_boxes(replace(ctx, G=start_generators(ctx, idx, noise, rnd)), idx, seqs)
     assert boxes, "some (cell, plan) pairs must keep the constraints"
     env = CartPoleEnv()
     env.reset(seed=0)
