@@ -176,13 +176,14 @@ class Attractor:
     history: tuple
     stats: dict = field(default_factory=dict)
     transform: np.ndarray | None = None  # T: cells in y = T x (None: y = x)
+    state_box: np.ndarray | None = None  # (4,) T holds within |x_i| <= state_box_i (the plans' bound)
 
     @property
     def good(self) -> np.ndarray:
         return self.plan >= 0
 
     def contains(self, X, P=None, c=None) -> np.ndarray:
-        """(N,) bool: true states in T (and, given the core's P and c, in K ∪ T)."""
+        """(N,) bool: true states in T ∩ the state box (and, given the core's P and c, in K ∪ T)."""
         X = np.atleast_2d(np.asarray(X, float))
         T = np.eye(4) if self.transform is None else self.transform
         Y, r = X @ T.T, np.abs(T) @ self.noise  # the box of y over every measurement (a superset)
@@ -190,6 +191,8 @@ class Attractor:
         S = prefix_sums(self.good.reshape(tuple(self.grid.shape)))
         vol = np.prod(ih - il + 1, axis=-1)
         out = inside & (box_counts(S, il, ih) == vol)
+        if self.state_box is not None:
+            out &= np.all(np.abs(X) <= self.state_box, axis=1)
         if P is not None:
             out |= np.einsum("ni,ij,nj->n", X, P, X) <= c
         return out
@@ -232,7 +235,9 @@ def plan_context(grid: GradedGrid, P, c: float, forces, param_box: dict, noise, 
     S, pidx, rp = _param_subboxes(params, param_box, 1)
     deriv = global_derivative_bound((-th_valid, th_valid), (-thd_max, thd_max), forces, params, param_box)
     H1, H3 = hessian_enclosure(deriv.dE, pidx)
-    bound = np.array([params.x_threshold, np.inf, th_max, thd_max])
+    # every true state on the way stays in X and in the box of the states considered (the next
+    # plan's start is clipped to that box)
+    bound = np.minimum(np.array([params.x_threshold, np.inf, th_max, thd_max]), state_half)
     valid = np.array([np.inf, np.inf, th_valid, thd_max])
     Tinv = np.linalg.inv(T)
     # the generators of one width class (plan_end_boxes replaces them per class)
@@ -405,7 +410,7 @@ def core_attractor(grid: GradedGrid, P, c: float, forces, param_box: dict, noise
              "seconds": time.perf_counter() - t0, "boxes_s": t_boxes}
     to_core &= layer == 1
     return Attractor(grid, plan_of, layer, to_core, plans, nobs, history, stats,
-                     None if transform is None else T)
+                     None if transform is None else T, ctx.bound.copy())
 
 
 def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: int = 0, seed: int = 0) -> dict:
