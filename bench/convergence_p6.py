@@ -2,6 +2,8 @@
 
 Run: ``.venv/bin/python -m bench.convergence_p6 [--episodes 30] [--seeds 42 123 456 789 999]
 [--artifact DIR] [--sb3-zoo]``. Writes ``bench/results/convergence.json``.
+``--study terms|recert|residual`` runs one of issue 10's leftover measurements instead
+(:func:`study`; ``bench/results/baselines_issue10_<study>.json``).
 
 Per seed: ``shieldkit.agents.train.train("hybrid-d3qn", artifact, TrainConfig())`` with the
 default config (256-256 dueling, Double DQN, IT2 teacher gate, DQfD margin, shield, Eq. 14),
@@ -60,8 +62,90 @@ def sb3_zoo(seed: int, steps: int = 50_000, every: int = 1000) -> dict:
             "evals": evals}
 
 
+#: issue 10's optional loss terms, each against the default hybrid ("off") in the same run
+TERMS = {"off": {}, "lipschitz": {"losses": {"lipschitz": 1e-3}}, "lyapunov": {"losses": {"lyapunov": 1.0}}}
+SUMMARY_KEYS = ("convergence_episode", "convergence_env_steps", "first_100_episode", "final_greedy_success",
+                "train_terminations", "intervention_rate", "env_steps", "steps_per_s", "wall_s")
+
+
+def _run(seed: int, episodes: int, artifact: str, overrides: dict, out: Path, **kw) -> dict:
+    """One hybrid run with TrainConfig overrides; the summary's keys, CPU seconds and the recert log."""
+    import time
+
+    from shieldkit.agents.train import TrainConfig, train
+    c0 = time.process_time()
+    s = train("hybrid-d3qn", artifact, TrainConfig.model_validate(overrides), episodes, seed, out,
+              resume=False, progress=False, **kw).summary
+    row = {k: s.get(k) for k in SUMMARY_KEYS} | {"cpu_s": time.process_time() - c0}
+    for k in ("recertifications", "recert_accepted", "recert_s", "final_artifact"):
+        if k in s:
+            row[k] = s[k]
+    if (out / "recert.jsonl").exists():
+        from shieldkit.agents.metrics import read_jsonl
+        row["recert"] = read_jsonl(out / "recert.jsonl")
+    return row
+
+
+def study(name: str, args, out: Path) -> dict:
+    """Issue 10 leftovers, 25 episodes by default: ``terms`` (Lipschitz / Lyapunov on and off),
+    ``recert`` (re-certification every K episodes against training time), ``residual``
+    (residual mode on the continuous-force env). Writes ``bench/results/baselines_issue10_<name>.json``."""
+    import os
+
+    from bench.common import write_result
+    from shieldkit.agents.recertify import RecertifyConfig
+
+    payload: dict = {"study": name, "episodes": args.episodes, "seeds": args.seeds, "runs": {},
+                     "load_avg_start": os.getloadavg()}
+    for seed in args.seeds:
+        if name == "terms":
+            for term, ov in TERMS.items():
+                payload["runs"][f"{term}/{seed}"] = r = _run(seed, args.episodes, args.artifact, ov, out / f"{term}{seed}")
+                print(name, term, seed, r, flush=True)
+                write_result(f"baselines_issue10_{name}", payload | {"terms": TERMS})
+        elif name == "recert":
+            rc = RecertifyConfig(every=args.recert_every, model=args.recert_model, levels=tuple(args.recert_levels))
+            payload["recertify"] = rc.model_dump(mode="json")
+            payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.artifact, {}, out / f"recert{seed}",
+                                                  recertify=rc)
+            print(name, seed, {k: v for k, v in r.items() if k != "recert"}, r.get("recert"), flush=True)
+            write_result(f"baselines_issue10_{name}", payload)
+        else:
+            ov = {"env_id": "shieldkit/CartPoleContinuous-v0", "residual": True}
+            payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.continuous_artifact, ov,
+                                                  out / f"residual{seed}")
+            import json
+
+            from shieldkit.agents.metrics import read_jsonl
+            r["evals"] = [{k: e[k] for k in ("episode", "success_rate", "mean_length")}
+                          for e in read_jsonl(out / f"residual{seed}" / "evals.jsonl")]
+            r["action_sources"] = json.loads(json.dumps(_sources(out / f"residual{seed}")))
+            print(name, seed, r, flush=True)
+            write_result(f"baselines_issue10_{name}", payload)
+    payload["load_avg_end"] = os.getloadavg()
+    write_result(f"baselines_issue10_{name}", payload | ({"terms": TERMS} if name == "terms" else {}))
+    return payload
+
+
+def _sources(run: Path) -> dict:
+    """Total steps per action source over the run (metrics.jsonl's src_* columns)."""
+    from shieldkit.agents.metrics import read_jsonl
+    tot: dict = {}
+    for row in read_jsonl(run / "metrics.jsonl"):
+        for k, v in row.items():
+            if k.startswith("src_"):
+                tot[k[4:]] = tot.get(k[4:], 0) + int(v)
+    return tot
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--study", choices=("terms", "recert", "residual"), default=None,
+                    help="issue 10 leftovers instead of the 5-seed convergence run (see study())")
+    ap.add_argument("--recert-every", type=int, default=10)
+    ap.add_argument("--recert-model", choices=("robust", "gp"), default="robust")
+    ap.add_argument("--recert-levels", type=float, nargs="+", default=[0.8])
+    ap.add_argument("--continuous-artifact", default="artifacts/cartpole/continuous")
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--seeds", type=int, nargs="+", default=[42, 123, 456, 789, 999])
     ap.add_argument("--artifact", default="artifacts/cartpole/discrete")
@@ -73,6 +157,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     tmp = None if args.out else tempfile.TemporaryDirectory()
     out = args.out or Path(tmp.name)
+    if args.study:
+        return study(args.study, args, out)
     payload: dict = {"episodes": args.episodes, "seeds": args.seeds, "hybrid": {}, "sb3_zoo": {}}
     for seed in args.seeds:
         if not args.skip_hybrid:
