@@ -103,8 +103,8 @@ class _Base:
         """(ŷ, ε, extra): next-centre enclosure in grid coordinates; ``extra`` feeds ``increment``."""
         raise NotImplementedError
 
-    def increment(self, z, h, y, eps, eta, extra):
-        """A tighter bound of D (or None): item 4' for the cart-pole."""
+    def increment(self, z, h, y, eps, eta, extra, parts=None):
+        """A tighter bound of D (or None): item 4' for the cart-pole (``parts``: from cell_bounds)."""
         return None
 
     def eval_cells(self, z, h, idx, actions, f=1, sub_idx=None):
@@ -118,8 +118,9 @@ class _Base:
         for a in acts:
             force = self.forces[actions] if a is None else np.full(z.shape[0], self.forces[a])
             y, eps, extra = self.predict(z, h, force, f, sub_idx)
-            U_abs, D, vmin, vmax = cell_bounds(self.P, self.absP, z, h, y, eps, eta)
-            D1 = self.increment(z, h, y, eps, eta, extra)
+            parts = {}
+            U_abs, D, vmin, vmax = cell_bounds(self.P, self.absP, z, h, y, eps, eta, parts)
+            D1 = self.increment(z, h, y, eps, eta, extra, parts)
             if D1 is not None:
                 D = np.minimum(D, D1)
             D = D + SLACK * vmax  # the increment's own float error (fp.SLACK)
@@ -178,7 +179,7 @@ class _CartPole(_Base):
         """Interval AD at the centres (state coordinates) over every parameter sub-box."""
         from shieldkit.safety.certify.tables import hull_increment, point_jets
 
-        jets = point_jets(zx[:, 2], zx[:, 3], force, self.params, self.plo, self.phi)
+        jets = point_jets(zx[:, 2], zx[:, 3], force, self.params, self.plo, self.phi, self.dE)
         inc_m, inc_r = hull_increment(jets["tacc"])
         return jets, inc_m, inc_r
 
@@ -212,10 +213,10 @@ class CartPoleBox(_CartPole):
         y, eps = self._finish(self._positions(zx, inc_m), inc_r, zx, hx, force)
         return y, eps, (e4m, e4r)
 
-    def increment(self, z, h, y, eps, eta, extra):
+    def increment(self, z, h, y, eps, eta, extra, parts=None):
         if self.dE is None:
             return None
-        return increment_first_order(self, z, h, y, eps, eta, *extra)
+        return increment_first_order(self, z, h, y, eps, eta, *extra, parts=parts)
 
 
 @dataclass(frozen=True)

@@ -89,31 +89,65 @@ def _sub_params(params, plo, phi, n):
     return pd
 
 
-def point_jets(th, thd, force, params, plo, phi):
+def _jets(th, thd, force, params, plo, phi, wrt):
+    """Interval AD of (ẍ, θ̈) at the points (n,) over every sub-box (ns): Jets over n·ns rows, θ-major."""
+    n, ns = th.size, plo.shape[0]
+    X = np.zeros((n * ns, 4))
+    X[:, 2], X[:, 3] = np.repeat(th, ns), np.repeat(thd, ns)
+    f = np.repeat(np.broadcast_to(np.asarray(force, float), (n,)), ns)
+    return cartpole_derivative_enclosure(X, X, f, _sub_params(params, plo, phi, n), order=1, wrt=wrt)
+
+
+def point_jets(th, thd, force, params, plo, phi, dE=None):
     """Enclosures at the points (θ, θ̇, force) (n,) over every parameter sub-box (ns).
 
     Returns (lo, hi) pairs: ``tacc`` (n, ns, 2) of τ·(ẍ, θ̈) (the velocity increments),
     ``e4`` (n, ns, 4) of the variable Jacobian entries τ ∂(ẍ, ẍ, θ̈, θ̈)/∂(θ, θ̇, θ, θ̇) and
     ``b`` (n, ns, 2) of τ ∂(ẍ, θ̈)/∂force (the input direction, force gain included).  Each
-    holds for every parameter in its sub-box (interval AD, outward rounding).
+    holds for every parameter in its sub-box.  Two interval enclosures are intersected (both
+    sound): the natural one (interval AD over the sub-box) and the mean-value form in the
+    parameters around the sub-box centre p_c, v(p_c) + ∂v/∂p(sub-box)·(p − p_c) for the
+    accelerations (their parameter gradient from the same AD) and, given ``dE`` (the region's
+    (14, 7) derivative enclosure, :mod:`shieldkit.safety.lipschitz`), e(p_c) ± Σ_j dE_j r_j for
+    the Jacobian entries and b.  The mean-value form is second-order tight in the sub-box width.
     """
     th, thd = np.asarray(th, float).ravel(), np.asarray(thd, float).ravel()
     n, ns = th.size, plo.shape[0]
-    X = np.zeros((n * ns, 4))
-    X[:, 2], X[:, 3] = np.repeat(th, ns), np.repeat(thd, ns)
-    f = np.repeat(np.broadcast_to(np.asarray(force, float), (n,)), ns)
-    xa, ta = cartpole_derivative_enclosure(X, X, f, _sub_params(params, plo, phi, n), order=1,
-                                           wrt=("theta", "theta_dot", "force"))
+    unc = [k for k in range(4) if np.any(phi[:, k] > plo[:, k])]
+    base = ("theta", "theta_dot", "force")
+    wrt = base + tuple(PARAM_KEYS[k] for k in unc)
+    pc, pr = interval_mid_rad(plo, phi)  # sub-box centres and (outward) radii
+    nat = _jets(th, thd, force, params, plo, phi, wrt)
+    cen = _jets(th, thd, force, params, pc, pc, base) if unc else nat
     tau = params.tau
-
-    def pair(parts, shape):
-        q = [p * tau for p in parts]
-        return (np.stack([p.lo for p in q], -1).reshape(shape + (len(q),)),
-                np.stack([p.hi for p in q], -1).reshape(shape + (len(q),)))
-
     sh = (n, ns)
-    return {"tacc": pair([xa.v, ta.v], sh), "e4": pair([xa.g[:, 0], xa.g[:, 1], ta.g[:, 0], ta.g[:, 1]], sh),
-            "b": pair([xa.g[:, 2], ta.g[:, 2]], sh)}
+    prr = np.tile(pr, (n, 1))  # (n·ns, 4)
+
+    def value(k):  # τ·acc_k: natural ∩ mean-value form in the parameters
+        v = nat[k].v * tau
+        if not unc:
+            return v
+        dp = Interval(-prr[:, unc], prr[:, unc])
+        mv = cen[k].v * tau + (nat[k].g[:, 3:] * tau * dp).sum(axis=-1)
+        return Interval._raw(np.maximum(v.lo, mv.lo), np.minimum(v.hi, mv.hi))
+
+    def entry(k, i, row):  # τ·∂acc_k/∂(θ, θ̇, force)[i]: natural ∩ centre ± dE·r
+        e = nat[k].g[:, i] * tau
+        if not unc or dE is None:
+            return e
+        m = cen[k].g[:, i] * tau
+        r = (prr * dE[row, 3:7]).sum(axis=-1) * (1 + 2.0**-50)
+        lo, hi = np.nextafter(m.lo - r, -np.inf), np.nextafter(m.hi + r, np.inf)  # outward
+        return Interval._raw(np.maximum(e.lo, lo), np.minimum(e.hi, hi))
+
+    def pair(parts):
+        return (np.stack([p.lo for p in parts], -1).reshape(sh + (len(parts),)),
+                np.stack([p.hi for p in parts], -1).reshape(sh + (len(parts),)))
+
+    # rows of dE (lipschitz._ENTRY_VARS): 0..3 the Jacobian entries, 12, 13 ∂acc/∂force
+    return {"tacc": pair([value(0), value(1)]),
+            "e4": pair([entry(0, 0, 0), entry(0, 1, 1), entry(1, 0, 2), entry(1, 1, 3)]),
+            "b": pair([entry(0, 2, 12), entry(1, 2, 13)])}
 
 
 def hull_increment(tacc):
@@ -139,7 +173,7 @@ def step_rounding_bound(lo, hi, force_lo, force_hi, params, param_box) -> np.nda
     return np.stack([q.E.mag() for q in out], -1)[0]
 
 
-def acc_tables(grid, forces, params, plo, phi, factors):
+def acc_tables(grid, forces, params, plo, phi, factors, dE=None):
     """Per (θ, θ̇) sub-axis centre × action: the interval velocity increment and Jacobian entries.
 
     The cart-pole step is x⁺ = x + τ(ẋ, ẍ, θ̇, θ̈) with the accelerations depending on
@@ -154,7 +188,7 @@ def acc_tables(grid, forces, params, plo, phi, factors):
         TH, TD = np.meshgrid(th, td, indexing="ij")
         mids, rads, em, er = [], [], [], []
         for fv in forces:
-            jets = point_jets(TH.ravel(), TD.ravel(), fv, params, plo, phi)
+            jets = point_jets(TH.ravel(), TD.ravel(), fv, params, plo, phi, dE)
             m, r = hull_increment(jets["tacc"])
             mids.append(m)
             rads.append(r)
@@ -263,5 +297,5 @@ def cartpole_model(P, grid, forces, plant, param_box, model_error, noise, n_para
     if cont:
         return SaturatedLaw(**common, K=Kv, u_max=float(u_max), dinp=dinp, noise_x=noise), params, abar
     factors = [2**lv for lv in range(refine + 1)]
-    acc = acc_tables(grid, forces, params, plo, phi, factors)
+    acc = acc_tables(grid, forces, params, plo, phi, factors, dE)
     return CartPoleBox(**common, acc_tables=acc), params, abar
