@@ -201,6 +201,56 @@ def plot(runs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def reused_ppo() -> dict | None:
+    """The earlier PPO side by side (``bench/results/ppo.json``, ``bench.bench_ppo --sb3``), for a
+    run whose budget left the PPO pair out. Its protocol differs in one point: SB3 PPO was
+    evaluated every 1024 env steps there, not on the episode schedule."""
+    import json
+
+    path = RESULTS_DIR / "ppo.json"
+    if not path.exists():
+        return None
+    doc = json.loads(path.read_text())
+    r = doc["results"]
+    keys = ("first_100_env_steps", "convergence_env_steps", "final_greedy_success", "first_100_episode",
+            "convergence_episode")
+    sides = {"ours_ppo": r.get("ours", {}).get("runs", []), "sb3_ppo": r.get("sb3_rlzoo", {}).get("runs", [])}
+    out = {"source": "bench/results/ppo.json", "timestamp": doc["timestamp"],
+           "protocol_difference": "SB3 PPO evaluated every 1024 env steps (ours: episode schedule)",
+           "sides": {s: {"seeds": [x["seed"] for x in rows],
+                         **{k: _median([{k: _old_field(x, k)} for x in rows], k) for k in keys}}
+                     for s, rows in sides.items()}}
+    a, b = out["sides"]["ours_ppo"], out["sides"]["sb3_ppo"]
+    out["ratios_ours_over_sb3"] = {k: (a[k]["median_all_seeds"] / b[k]["median_all_seeds"]
+                                       if b[k]["median_all_seeds"] not in (None, 0, float("inf")) else None)
+                                   for k in ("first_100_env_steps", "convergence_env_steps")}
+    thr = RESULTS_DIR / "ppo_throughput.json"
+    if thr.exists():
+        out["ours_throughput"] = json.loads(thr.read_text())["results"].get("table5")
+    return out
+
+
+def _old_field(row: dict, key: str):
+    # ppo.json's SB3 rows have no 100-episode final eval: their last 20-episode eval stands in
+    if key == "final_greedy_success" and key not in row:
+        return row.get("final_eval")
+    return row.get(key)
+
+
+def merge_only() -> dict:
+    """Re-summarize the written runs (and add the reused PPO figures when the run has none)."""
+    import json
+
+    doc = json.loads((RESULTS_DIR / f"{NAME}.json").read_text())["results"]
+    runs = doc["runs"]
+    payload = {**doc, **summarize(runs)}
+    if not any(r["side"] in SIDES["ppo"] and "skipped" not in r for r in runs):
+        payload["ppo_reused"] = reused_ppo()
+    write_result(NAME, payload)
+    plot(runs, RESULTS_DIR / f"{NAME}.png")
+    return payload
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", nargs="+", choices=tuple(SIDES), default=list(SIDES))
@@ -210,7 +260,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=2, help="trials in parallel processes")
     ap.add_argument("--start-deadline", default=None, help="local HH:MM after which no trial starts")
     ap.add_argument("--quick", action="store_true", help="smoke run: 1 seed, 3000 / 4096 steps, _quick files")
+    ap.add_argument("--merge-only", action="store_true", help="re-summarize the written result (no training)")
     args = ap.parse_args(argv)
+    if args.merge_only:
+        return merge_only()
     if args.quick:
         args.seeds, args.dqn_steps, args.ppo_steps = args.seeds[:1], 3000, 4096
     deadline = None

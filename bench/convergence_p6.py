@@ -99,17 +99,17 @@ def study(name: str, args, out: Path) -> dict:
                      "load_avg_start": os.getloadavg()}
     for seed in args.seeds:
         if name == "terms":
-            for term, ov in TERMS.items():
+            for term, ov in ((t, TERMS[t]) for t in args.terms):
                 payload["runs"][f"{term}/{seed}"] = r = _run(seed, args.episodes, args.artifact, ov, out / f"{term}{seed}")
                 print(name, term, seed, r, flush=True)
-                write_result(f"baselines_issue10_{name}", payload | {"terms": TERMS})
+                write_result(f"baselines_issue10_{name}{args.tag}", payload | {"terms": TERMS})
         elif name == "recert":
             rc = RecertifyConfig(every=args.recert_every, model=args.recert_model, levels=tuple(args.recert_levels))
             payload["recertify"] = rc.model_dump(mode="json")
             payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.artifact, {}, out / f"recert{seed}",
                                                   recertify=rc)
             print(name, seed, {k: v for k, v in r.items() if k != "recert"}, r.get("recert"), flush=True)
-            write_result(f"baselines_issue10_{name}", payload)
+            write_result(f"baselines_issue10_{name}{args.tag}", payload)
         else:
             ov = {"env_id": "shieldkit/CartPoleContinuous-v0", "residual": True}
             payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.continuous_artifact, ov,
@@ -121,9 +121,9 @@ def study(name: str, args, out: Path) -> dict:
                           for e in read_jsonl(out / f"residual{seed}" / "evals.jsonl")]
             r["action_sources"] = json.loads(json.dumps(_sources(out / f"residual{seed}")))
             print(name, seed, r, flush=True)
-            write_result(f"baselines_issue10_{name}", payload)
+            write_result(f"baselines_issue10_{name}{args.tag}", payload)
     payload["load_avg_end"] = os.getloadavg()
-    write_result(f"baselines_issue10_{name}", payload | ({"terms": TERMS} if name == "terms" else {}))
+    write_result(f"baselines_issue10_{name}{args.tag}", payload | ({"terms": TERMS} if name == "terms" else {}))
     return payload
 
 
@@ -142,6 +142,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", choices=("terms", "recert", "residual"), default=None,
                     help="issue 10 leftovers instead of the 5-seed convergence run (see study())")
+    ap.add_argument("--terms", nargs="+", choices=tuple(TERMS), default=list(TERMS), help="terms study: which")
+    ap.add_argument("--tag", default="", help="suffix of the study's result file (one process per part)")
     ap.add_argument("--recert-every", type=int, default=10)
     ap.add_argument("--recert-model", choices=("robust", "gp"), default="robust")
     ap.add_argument("--recert-levels", type=float, nargs="+", default=[0.8])
