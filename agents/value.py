@@ -90,6 +90,9 @@ class ValueAgent:
     def greedy(self, obs: np.ndarray) -> int:
         """argmax_a Q(obs, a) for one observation (obs_dim,)."""
         self._obs_np[0] = obs
+        if self._grad_online is not None:  # the same kernels without the module calls (~30 µs less)
+            with torch.no_grad():
+                return int(self._grad_online.q(self._obs_t).argmax())
         with torch.inference_mode():
             return int(self.online(self._obs_t).argmax())
 

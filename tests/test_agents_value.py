@@ -144,6 +144,8 @@ def test_manual_gradients_equal_autograd_bit_for_bit(method, losses):
     assert torch.equal(prio_m, prio_a) if a.cfg.per else prio_m is None  # |TD| only for PER
     for (name, p), r in zip(a.online.named_parameters(), b.online.parameters(), strict=True):
         assert torch.equal(p.grad, r.grad), name
+    x = np.random.default_rng(4).normal(size=(20, 4)).astype(np.float32)
+    assert [a.greedy(o) for o in x] == [b.greedy(o) for o in x] == list(b.act_batch(x))
     for _ in range(5):  # whole updates (clip + direct fused AdamW + Polyak) stay identical
         assert a.update()[0].item() == b.update()[0].item()
     for p, r in zip([*a.online.parameters(), *a.target.parameters()],
