@@ -364,6 +364,30 @@ def test_constant_model_error_adds_exactly_to_the_robust_prediction(lqr):
     assert b.info["model_error"] != a.info["model_error"] == "robust"
 
 
+def test_real_gp_band_enclosure_runs_through_both_certificates(lqr):
+    """G1's rigorous band (band_upper) as the model error: the table and the saturated law (force interval)."""
+    import functools
+
+    gp = pytest.importorskip("shieldkit.safety.gp")
+    enc = pytest.importorskip("shieldkit.safety.gp_enclosure")
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.uniform(-1, 1, 120), rng.uniform(-1, 1, 120), rng.uniform(-0.2, 0.2, 120),
+                         rng.uniform(-1.5, 1.5, 120)])
+    u = rng.choice([-10.0, 10.0], 120)
+    band = gp.fit_gp_band(np.column_stack([X, u]), step(X, u, NOMINAL, masspole=0.11) - step(X, u, NOMINAL),
+                          beta=2.0, seed=0, n_restarts=0)
+    g = certification_grid(lqr.P, None, cells=4)
+    me = functools.partial(enc.band_upper, band)
+    a = certify_discrete(lqr.P, g, param_box=MASS_BOX, refine=0, n_workers=1)
+    b = certify_discrete(lqr.P, g, param_box=MASS_BOX, refine=0, n_workers=1, model_error=me)
+    c = certify_discrete(lqr.P, g, param_box=MASS_BOX, refine=0, n_workers=1, gp=band)  # the adapted spelling
+    np.testing.assert_array_equal(b.upper_next_v, c.upper_next_v)
+    fin = np.isfinite(a.upper_next_v)
+    assert np.all(b.upper_next_v[fin] >= a.upper_next_v[fin]) and np.any(b.upper_next_v[fin] > a.upper_next_v[fin])
+    s = certify_saturated_linear(lqr.P, lqr.K, 10.0, g, param_box=MASS_BOX, refine=0, n_workers=1, model_error=me)
+    assert np.all(np.isinf(s.cell_radius)) and s.info["model_error"] != "robust"
+
+
 def test_model_error_must_be_a_valid_bound(lqr):
     g = certification_grid(lqr.P, None, cells=4)
     with pytest.raises(ConfigError, match="model_error"):

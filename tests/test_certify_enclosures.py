@@ -24,7 +24,7 @@ BOX = {"masspole": (0.08, 0.12), "length": (0.45, 0.55)}
 CONST = np.array([2e-4, 1e-3, 2e-4, 2e-3])
 
 
-def _const_error(lo, hi, force):
+def _const_error(lo, hi, force, force_hi=None):
     return np.broadcast_to(CONST, lo.shape).copy()
 
 
@@ -113,8 +113,8 @@ def test_saturated_enclosures_contain_dense_true_successors(transform):
     g = certification_grid(SAT_P, SAT_NOISE, cells=10, c_max=1.3, transform=T)
     seen = []
 
-    def me(lo, hi, force):
-        seen.append(force)
+    def me(lo, hi, force, force_hi=None):
+        seen.append((force, force_hi))
         return _const_error(lo, hi, force)
 
     ctx, _, _ = cartpole_model(SAT_P, g, (0.0,), NOMINAL, BOX, me, SAT_NOISE, 2, 0, kind="saturated",

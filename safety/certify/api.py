@@ -51,8 +51,9 @@ class CertificationProblem:
             per-step bound ``model_error(lo (n, 4), hi (n, 4), force) -> (n, 4)`` ≥ |x⁺ − step(x,
             u; p)| for every x in the state box [lo, hi] (CONTRACTS I1: the GP band's rigorous
             |μ| + βσ); the model error is then the parameter box ⊕ this bound.  ``force`` is the
-            (n,) commanded force of a discrete action, or for the saturated law the pair
-            (f_lo, f_hi) of (n,) arrays: every input the law can apply on the cell.
+            (n,) commanded force of a discrete action; the saturated law calls
+            ``model_error(lo, hi, f_lo, force_hi=f_hi)`` with every input it can apply on the
+            cell in [f_lo, f_hi] (``functools.partial(band_upper, band)`` fits both).
         gp: deprecated spelling: a GP band object, turned into ``model_error`` with
             :func:`shieldkit.safety.gp_enclosure.band_upper` (G1); not both.
         noise: (4,) sensor-noise bound δ.  c_max: optional cap on the level.
@@ -124,8 +125,8 @@ class _BandError:
     band: object
     fn: object
 
-    def __call__(self, lo, hi, force):
-        return self.fn(self.band, lo, hi, force)
+    def __call__(self, lo, hi, force, force_hi=None):
+        return self.fn(self.band, lo, hi, force, force_hi=force_hi)
 
 
 def observation_terms(grid: Grid, T, noise, float32_obs: bool, saturated: bool):

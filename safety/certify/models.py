@@ -64,8 +64,14 @@ class ErrorModel(Protocol):
 
 
 def _checked_error(me, lo, hi, force) -> np.ndarray:
-    """The additive model-error bound (n, 4) of a callable, validated (finite, ≥ 0, right shape)."""
-    out = np.asarray(me(lo, hi, force), float)
+    """The additive model-error bound (n, 4) of a callable, validated (finite, ≥ 0, right shape).
+
+    ``force``: the (n,) commanded forces, or a pair (f_lo, f_hi) of (n,) arrays (the saturated
+    law's input interval on each cell), passed as ``me(lo, hi, f_lo, force_hi=f_hi)`` — the
+    signature of :func:`shieldkit.safety.gp_enclosure.band_upper` (I1).
+    """
+    out = me(lo, hi, force[0], force_hi=force[1]) if isinstance(force, tuple) else me(lo, hi, force)
+    out = np.asarray(out, float)
     if out.shape != lo.shape or not np.all(np.isfinite(out)) or np.any(out < 0):
         raise ConfigError(f"model_error: must return finite values >= 0 of shape {lo.shape}, got shape {out.shape}")
     return out
