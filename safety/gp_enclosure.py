@@ -1,0 +1,374 @@
+r"""Rigorous enclosure of the GP band ``|μ| + β σ`` over state boxes (interface I1, issue 8 §2–3).
+
+For a box ``[lo, hi]`` of states (x, ẋ, θ, θ̇) and a force ``u`` (a point, or an interval with
+``force_hi``), :func:`band_upper` returns per output ``j`` a number ``U_j`` with
+``|μ_j(z)| + β σ_j(z) ≤ U_j`` for **every** z in the box — no sampling.  What is enclosed:
+
+* the *exact* GP posterior (real arithmetic) of the stored model: kernel ``c exp(−½ |q − q'|²)
+  + ν [q = q']`` on the scaled features ``q = ((z_F − x_mean) / x_scale) / ℓ``, training inputs
+  ``xs = fl(x_train / ℓ)`` and normalized targets ``y_n = fl((y − y_mean) / y_std)`` (these two
+  float arrays, which every consumer computes the same way, *define* the stored model), jitter
+  included in the noise of ``K = c R + (ν + jitter) I``.  σ is the band's predictive std
+  (scikit-learn's ``return_std``: it includes the white noise ν).
+
+**Feature box.**  ``q`` over the box is enclosed with the project's outward-rounded
+:class:`~shieldkit.safety.interval_core.Interval`; ``a`` is its float midpoint, ``h`` the
+half-widths (rounded up), ``r = |h|``.  Boxes with the same feature box (e.g. cells that differ
+only in x, ẋ, which the default features θ, θ̇, u do not see) are evaluated once.
+
+**Mean** ``μ_n(q) = Σ_i β_i e_i(q)``, ``β_i = c α_i``, ``e_i = exp(−½ |q − xs_i|²)``; the
+tighter (intersection) of two sound enclosures:
+
+1. *natural*: each term's range over the box, ``e_i ∈ [e_i(a) e^{−w_i − r²/2}, min(1, e_i(a) e^{w_i})]``
+   with ``w_i = Σ_d |a_d − xs_id| h_d`` (from ``|s|² = |D + v|²`` with ``|D·v| ≤ w``, and
+   ``(|D_d| − h_d)_+² ≥ D_d² − 2 |D_d| h_d`` per dimension), summed with the signs of β_i;
+2. *second-order Taylor* at ``a``: ``μ_n(a) ± (Σ_d |∂_d μ_n(a)| h_d + ½ r² Σ_i |β_i| G_i)``.
+   ``vᵀ∇²e_i v = ((s·v)² − |v|²) e_i``, so ``|vᵀ∇²e_i(ξ) v| ≤ |v|² g(|s|²)`` with
+   ``g(u) = max(1, u − 1) e^{−u/2}`` (≤ 2 e^{−3/2}, decreasing for u ≥ 3); ``G_i`` is g's
+   maximum over ``u ≥ u_lo,i`` and ``u_lo,i = max(0, |D_i|² − 2 w_i)`` bounds |ξ − xs_i|²
+   from below on the box.
+
+  ``α`` is the float solve; the exact ``α* = K⁻¹ y_n`` differs by ``K⁻¹ ρ`` with the residual
+  ``ρ = y_n − K α`` (enclosed once per band), and ``|k(q)ᵀ K⁻¹ ρ| ≤ √(kᵀK⁻¹k) √(ρᵀK⁻¹ρ)
+  ≤ √c |ρ| / √(ν + jitter)`` is added (λ_min(K) ≥ ν + jitter, kᵀK⁻¹k ≤ c).
+
+**Std.**  The latent posterior std ``s(q) = √(c − kᵀK⁻¹k)`` is 1-Lipschitz in the kernel
+metric: ``|s(q) − s(a)| ≤ sd(f(q) − f(a) | data) ≤ d_k(q, a) = √(2c (1 − e^{−|q−a|²/2}))
+≤ √c |q − a| ≤ √c r`` (conditioning only lowers variance); the band's ``σ = y_std √(ν + s²)``
+and ``t ↦ √(ν + t²)`` is increasing, so ``σ(q) ≤ y_std √(ν + min(s̄(a) + √c r, √c)²)``.
+``s̄(a)²`` is a rigorous upper bound of ``s(a)²`` whatever the float error of the factorization:
+for *any* vector ``v``, ``kᵀK⁻¹k ≥ 2 vᵀk − vᵀKv``.  With ``v = W p̃``, ``p̃ = fl(Wᵀ k(a))`` and a
+fixed ``W`` (``rank=None``: ``W = L⁻ᵀ``, then v ≈ K⁻¹k and the bound is tight; ``rank=r``:
+``W = U_r / √λ_r``, the top-r eigenpairs, O(n r) per box, slightly looser), it is
+``2 p̃ᵀ(Wᵀk) − p̃ᵀ M p̃``, ``M = WᵀKW`` enclosed once per band.
+
+**Rounding.**  Quantities computed once per band (M, ρ) and the final scalar combinations are
+bounded with Higham's ``γ_m = m u / (1 − m u)`` (u = 2⁻⁵³; BLAS sums of m terms, any order)
+and libm's exp taken as ≤ 4 ulps; the per-box float evaluations (distances, exps, sums over the
+n training points) get the stated a-priori bound ``E = 2 (n + 20) u Σ|β_i| (1 + D̄ Σ_d h_d + r²)``
+(D̄ = a bound on |a_d − xs_id|) on each mean bound, and the analogous one on the std's p̃ and
+quadratic forms; every final sum is rounded up with ``np.nextafter``.  ``exact_zero`` outputs
+(μ = σ = 0 by the model's definition) give 0.
+
+:func:`band_violations` is the pointwise check of observed transitions against the band.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from shieldkit.safety.gp_band import GPBand
+from shieldkit.safety.gp_posterior import OutputModel, eigen_weights
+from shieldkit.safety.interval_core import Interval, _dn, _up
+from shieldkit.synthesis.errors import ConfigError
+
+__all__ = ["band_upper", "band_upper_global", "band_violations", "mean_enclosure", "std_upper"]
+
+_U = 2.0**-53
+_G_PEAK = 2.0 * np.exp(-1.5) * (1 + 1e-15)  # max_u g(u), at u = 3
+_EXP_REL = 8 * _U  # 4 ulps of libm exp, as a relative bound
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _state_boxes(lo, hi, force, force_hi):
+    lo = np.atleast_2d(np.asarray(lo, dtype=float))
+    hi = np.atleast_2d(np.asarray(hi, dtype=float))
+    if lo.ndim != 2 or lo.shape[1] != 4 or hi.shape != lo.shape:
+        raise ConfigError(f"band_upper: lo, hi must be (n, 4) boxes, got {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+        raise ConfigError("band_upper: boxes need finite lo <= hi")
+    n = lo.shape[0]
+    f_lo = np.broadcast_to(np.asarray(force, dtype=float), (n,)).astype(float)
+    f_hi = f_lo if force_hi is None else np.broadcast_to(np.asarray(force_hi, float), (n,)).astype(float)
+    if not (np.all(np.isfinite(f_lo)) and np.all(np.isfinite(f_hi))) or np.any(f_lo > f_hi):
+        raise ConfigError("band_upper: force must be finite (and force <= force_hi)")
+    return lo, hi, f_lo, f_hi
+
+
+def _feature_box(band: GPBand, lo, hi, f_lo, f_hi) -> Interval:
+    """Standardized features (n, k) as outward-rounded intervals."""
+    cols_lo = np.column_stack([lo, f_lo])
+    cols_hi = np.column_stack([hi, f_hi])
+    if band.input_dim != 5:
+        raise ConfigError(f"band_upper: the band's inputs must be [x, u] (5 columns), not {band.input_dim}")
+    fi = list(band.feature_index)
+    return (Interval(cols_lo[:, fi], cols_hi[:, fi]) - band.x_mean) / band.x_scale
+
+
+# --------------------------------------------------------------------------- per-band constants
+
+
+def _band_consts(band: GPBand, mod: OutputModel, rank: int | None) -> dict:
+    """Once per output: |β|, the exact-α correction, W and the enclosure of M = WᵀKW."""
+    key = ("enclosure", rank)
+    cache = mod.__dict__.setdefault("_enc_cache", {})
+    if key in cache:
+        return cache[key]
+    n, k = mod.xs.shape
+    c, nu = mod.constant, mod.noise + mod.jitter
+    beta = c * mod.alpha
+    from scipy.spatial.distance import cdist
+
+    kf = c * np.exp(-0.5 * cdist(mod.xs, mod.xs, "sqeuclidean"))
+    np.fill_diagonal(kf, c)
+    kf[np.diag_indices(n)] += nu
+    # |K_float − K| entrywise: exp (4 ulps) relative, the distance's rounding at most e⁻¹ (k + 3) u c
+    dk = 12 * _U * np.abs(kf) + (k + 4) * _U * c
+    y = (band.y_train[:, _index_of(band, mod)] - mod.y_mean) / mod.y_std  # as gp_posterior
+    res = y - kf @ mod.alpha
+    gam = (n + 4) * _U / (1 - (n + 4) * _U)
+    res_bound = np.abs(res) * (1 + 2 * _U) + gam * (np.abs(kf) @ np.abs(mod.alpha) + np.abs(y)) \
+        + dk @ np.abs(mod.alpha)
+    ss = float(np.sum(res_bound**2)) * (1 + (n + 2) * _U)
+    dalpha = float(_up(np.sqrt(_up(c * ss / nu * (1 + 4 * _U)))))
+    if rank is None:
+        W = np.ascontiguousarray(mod.low_inv.T)
+    else:
+        W = eigen_weights(mod, int(rank))
+    M = W.T @ kf @ W
+    aW = np.abs(W)
+    gam2 = (2 * n + 4) * _U / (1 - (2 * n + 4) * _U)
+    EM = gam2 * (aW.T @ np.abs(kf) @ aW) + aW.T @ dk @ aW
+    EM = EM * (1 + 4 * n * _U) + 1e-300
+    colsum = aW.sum(axis=0) * (1 + (n + 2) * _U)
+    # ‖μ̃‖_H² = α̃ᵀ (c R) α̃ (the model mean's RKHS norm), rounded up
+    cr = kf.copy()
+    np.fill_diagonal(cr, c)
+    aa = np.abs(mod.alpha)
+    q2 = float(mod.alpha @ cr @ mod.alpha) + float(aa @ dk @ aa) + gam * float(aa @ np.abs(cr) @ aa)
+    hnorm = float(_up(np.sqrt(max(q2, 0.0) * (1 + 4 * _U))))
+    out = {"beta": beta, "abs_beta": np.abs(beta), "S1": float(np.abs(beta).sum() * (1 + (n + 2) * _U)),
+           "dalpha": dalpha, "rk2": float(_up(hnorm * np.sqrt(3 * c) * (1 + 4 * _U))),
+           "rk3": float(_up(hnorm * np.sqrt(15 * c) * (1 + 4 * _U))), "W": W, "M": M, "EM": EM, "absM": np.abs(M), "colsum": colsum,
+           "xs_norm": float(np.sqrt(mod.xs_sq.max()) * (1 + 4 * _U)),
+           "xs_aug": np.ascontiguousarray(np.column_stack([mod.xs, -0.5 * mod.xs_sq, np.full(n, -0.5)]).T),
+           "moments": np.ascontiguousarray(np.column_stack(
+               [beta] + [beta * mod.xs[:, d] for d in range(k)]
+               + [beta * mod.xs[:, d] * mod.xs[:, d2] for d in range(k) for d2 in range(d, k)] + [c * W]))}
+    cache[key] = out
+    return out
+
+
+def _index_of(band: GPBand, mod: OutputModel) -> int:
+    for j, m in enumerate(band._models):
+        if m is mod:
+            return j
+    raise ConfigError("band_upper: output model not in band")
+
+
+# --------------------------------------------------------------------------- the core
+
+
+def _output_bounds(band: GPBand, mod: OutputModel, q: Interval, rank: int | None, chunk: int,
+                   natural_above: float = 0.25):
+    """Per feature box: (mean lo, mean hi) in normalized units and the std upper bound (raw)."""
+    k = q.shape[1]
+    cst = _band_consts(band, mod, rank)
+    qd = Interval(q.lo, q.hi) / mod.length_scale  # outward: contains the exact scaled box
+    a = qd.mid()
+    h = _up(np.maximum(a - qd.lo, qd.hi - a))
+    r2 = _up(np.einsum("ij,ij->i", h, h) * (1 + (k + 2) * _U))
+    m = a.shape[0]
+    n = mod.xs.shape[0]
+    c, nu = mod.constant, mod.noise
+    mu_lo = np.empty(m)
+    mu_hi = np.empty(m)
+    s_up = np.empty(m)
+    W = cst["W"]
+    mom, n_mom = cst["moments"], 1 + k + k * (k + 1) // 2
+    pairs = [(d, d2) for d in range(k) for d2 in range(d, k)]
+    for s in range(0, m, chunk):
+        sl = slice(s, s + chunk)
+        aa, hh, rr2 = a[sl], h[sl], r2[sl]
+        # −½ |a − xs_i|² by one GEMM [a, 1, |a|²] [xs, −½|xs|², −½]ᵀ; absolute error
+        # <= (2k + 6) u D̄² / 2 with D̄ = |a| + max_i |xs_i| (the xs_sq rounding included)
+        aug = np.column_stack([aa, np.ones(aa.shape[0]), np.einsum("ij,ij->i", aa, aa)])
+        t = aug @ cst["xs_aug"]
+        np.clip(t, -600.0, 0.0, out=t)  # −600: no subnormals (100x slower); ea then errs up by < e⁻⁶⁰⁰
+        ea = np.exp(t, out=t)
+        # every point quantity at a from one GEMM: Σβe, Σβ x_d e, Σβ x_d x_d' e and p = Wᵀ k(a)
+        S = ea @ mom
+        mu_a = S[:, 0]
+        lin = np.zeros(aa.shape[0])
+        quad = np.zeros(aa.shape[0])  # ½ Σ_dd' |H_dd'(a)| h_d h_d', H = Σ β_i (D Dᵀ − I) e_i
+        for d in range(k):
+            lin += np.abs(aa[:, d] * mu_a - S[:, 1 + d]) * hh[:, d]
+        for col, (d, d2) in enumerate(pairs):
+            hdd = aa[:, d] * aa[:, d2] * mu_a - aa[:, d] * S[:, 1 + d2] - aa[:, d2] * S[:, 1 + d] \
+                + S[:, 1 + k + col] - (mu_a if d2 == d else 0.0)
+            quad += (0.5 if d2 == d else 1.0) * np.abs(hdd) * hh[:, d] * hh[:, d2]
+        if rr2.max() > natural_above:
+            nat_lo, nat_hi, g_sum = _natural(mod, cst, aa, hh, rr2)
+        else:  # small boxes: the Taylor forms alone (the natural form only wins on large boxes)
+            nat_lo, nat_hi = np.full(aa.shape[0], -np.inf), np.full(aa.shape[0], np.inf)
+            g_sum = np.full(aa.shape[0], np.inf)
+        rem2 = 0.5 * rr2 * np.minimum(g_sum, cst["rk2"])  # second-order remainder
+        rem3 = rr2 * np.sqrt(rr2) * (1 + 4 * _U) / 6.0 * cst["rk3"]  # third-order (RKHS) remainder
+        d1 = np.sqrt(np.einsum("ij,ij->i", aa, aa)) + cst["xs_norm"]
+        eps_e = ((2 * k + 6) * 0.5 * d1**2 + 10) * _U  # relative error of each float e_i(a)
+        hs = hh.sum(axis=1)
+        E = cst["S1"] * (eps_e + (n + 12) * _U) * 1.01 * (1 + 2 * d1 * hs + 2 * (1 + d1**2) * hs**2 + rr2) \
+            + cst["dalpha"] + 1e-250 * cst["S1"] * (1 + d1 * hs + (1 + d1**2) * hs**2)
+        tay = np.minimum(lin + rem2, lin + quad + rem3)
+        tay = _up(_up(tay * (1 + 8 * _U)) + E)
+        mu_lo[sl] = np.maximum(_dn(mu_a - tay), _dn(nat_lo - E))
+        mu_hi[sl] = np.minimum(_up(mu_a + tay), _up(nat_hi + E))
+        # std: s(a)² <= c − (2 p̃ᵀp − p̃ᵀ M p̃), p = Wᵀ k(a)
+        p = S[:, n_mom:]
+        ap = np.abs(p)
+        # |Wᵀk − p̃| <= (eps_e + γ_n) c |W|ᵀ1 (k's float error + GEMM rounding)
+        ep_dot = (ap @ cst["colsum"]) * c * (eps_e + (n + 4) * _U) * 1.01
+        pp = np.einsum("ij,ij->i", p, p)
+        pMp = np.einsum("ij,ij->i", p @ cst["M"], p)
+        slack = 2 * ep_dot + np.einsum("ij,ij->i", ap @ cst["EM"], ap) \
+            + (2 * W.shape[1] + 4) * _U * (2 * pp + np.einsum("ij,ij->i", ap @ cst["absM"], ap))
+        quad_lo = 2 * pp - pMp - _up(slack * (1 + 8 * _U))
+        var_lat = np.maximum(_up(_up(c - quad_lo) * (1 + 4 * _U)), 0.0)
+        s_lat = np.minimum(_up(_up(np.sqrt(var_lat)) + _up(np.sqrt(c) * _up(np.sqrt(rr2)) * (1 + 2 * _U))),
+                           _up(np.sqrt(c)))
+        s_up[sl] = _up(_up(np.sqrt(_up(_up(nu + _up(s_lat * s_lat)) * (1 + 2 * _U)))) * mod.y_std * (1 + 2 * _U))
+    return mu_lo, mu_hi, s_up
+
+
+def _natural(mod: OutputModel, cst: dict, aa, hh, rr2):
+    """Natural enclosure of μ_n over the boxes and the Σ|β_i| G_i of the second-order remainder."""
+    k, n = aa.shape[1], mod.xs.shape[0]
+    beta, abs_beta = cst["beta"], cst["abs_beta"]
+    t = np.zeros((aa.shape[0], n))  # |a − xs_i|² by differences: relative error <= (k + 3) u
+    w = np.zeros_like(t)  # Σ_d |D_d| h_d
+    for d in range(k):
+        D = aa[:, d:d + 1] - mod.xs[None, :, d]
+        t += D * D
+        w += np.abs(D) * hh[:, d:d + 1]
+    w *= 1 + (k + 2) * _U  # rounded up
+    ea = np.exp(np.maximum(-0.5 * t, -600.0))
+    # each term's range inflated by its own relative rounding error (no cancellation hides:
+    # the exponents' absolute errors are <= (t/2 + w + r²/2)(k + 4) u)
+    ew = np.exp(np.minimum(w, 600.0))
+    big = 0.5 * t + w
+    e_hi = np.minimum(ea * ew * (1 + big * ((k + 6) * _U) + 24 * _U), 1.0)
+    e_hi[w >= 600.0] = 1.0  # exp(w) clamped: fall back to e <= 1 (a clamped ea only errs up)
+    e_lo = ea / ew * np.exp(-0.5 * rr2)[:, None]
+    e_lo *= 1 - (big + 0.5 * rr2[:, None]) * ((k + 6) * _U) - 32 * _U
+    e_lo[(big + 0.5 * rr2[:, None] > 590.0) | (e_lo < 0)] = 0.0
+    bpos, bneg = np.maximum(beta, 0.0), np.minimum(beta, 0.0)
+    nat_lo = e_lo @ bpos + e_hi @ bneg
+    nat_hi = e_hi @ bpos + e_lo @ bneg
+    # G_i = max of g(u) = max(1, u − 1) e^{−u/2} over u >= u_lo, with e_hi >= exp(−u_lo / 2)
+    u_lo = np.maximum(t * (1 - (k + 4) * _U) - 2.0 * w, 0.0)
+    g_lo = np.maximum(1.0, u_lo - 1.0) * e_hi
+    G = np.where(u_lo >= 3.0, g_lo, np.maximum(g_lo, _G_PEAK))
+    return nat_lo, nat_hi, G @ abs_beta
+
+
+def _unique_boxes(q: Interval):
+    key = np.concatenate([q.lo, q.hi], axis=1)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    k = q.shape[1]
+    return Interval._raw(uniq[:, :k], uniq[:, k:]), inv.reshape(-1)
+
+
+def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk):
+    lo, hi, f_lo, f_hi = _state_boxes(lo, hi, force, force_hi)
+    n_box, d = lo.shape[0], band.n_outputs
+    mu_abs = np.zeros((n_box, d))
+    s_up = np.zeros((n_box, d))
+    mu_iv = (np.zeros((n_box, d)), np.zeros((n_box, d)))
+    if n_box == 0:
+        return mu_iv, mu_abs, s_up
+    q, inv = _unique_boxes(_feature_box(band, lo, hi, f_lo, f_hi))
+    for j, mod in enumerate(band._models):
+        if mod.exact_zero:
+            continue
+        ml, mh, su = _output_bounds(band, mod, q, rank, chunk)
+        raw = Interval._raw(ml, mh) * mod.y_std + mod.y_mean  # outward
+        mu_iv[0][:, j], mu_iv[1][:, j] = raw.lo[inv], raw.hi[inv]
+        mu_abs[:, j] = raw.mag()[inv]
+        s_up[:, j] = su[inv]
+    return mu_iv, mu_abs, s_up
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def mean_enclosure(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
+                   chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """``(μ_lo, μ_hi)`` (n, d): the exact posterior mean of every output over each box."""
+    (ml, mh), _, _ = _enclose(band, lo, hi, force, force_hi, rank, chunk)
+    return ml, mh
+
+
+def std_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
+              chunk: int = 1024) -> np.ndarray:
+    """(n, d) upper bounds of the band's predictive σ over each box."""
+    return _enclose(band, lo, hi, force, force_hi, rank, chunk)[2]
+
+
+def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
+               chunk: int = 1024) -> np.ndarray:
+    """(n, 4) ``U`` with ``|μ_j(z, u)| + β σ_j(z, u) <= U_j`` for every z in ``[lo, hi]``.
+
+    Args:
+        band: the fitted band (β = ``band.beta``).
+        lo, hi: (n, 4) state boxes (x, ẋ, θ, θ̇), lo <= hi.
+        force: scalar or (n,) force in N; with ``force_hi`` the force interval's lower end.
+        rank: ``W`` of the std bound (module docstring): None = the full ``L⁻ᵀ`` (tightest,
+            O(n_train²) per distinct feature box), an int = top eigenpairs (O(n_train · rank)).
+        chunk: boxes per vectorized block (memory ≈ 8 · chunk · n_train · (k + 6) bytes).
+    """
+    with threadpool_limits(1):  # many small GEMMs: one thread, no spinning on a shared machine
+        _, mu_abs, s_up = _enclose(band, lo, hi, force, force_hi, rank, chunk)
+    out = _up(mu_abs + _up(band.beta * s_up))
+    out[:, band.exact_zero] = 0.0  # μ = σ = 0 by the model's definition (not one ulp above)
+    return out
+
+
+def band_upper_global(band: GPBand, lo, hi, force, force_hi=None, splits: int = 8,
+                      rank: int | None = 32) -> np.ndarray:
+    """(d,) one bound of ``|μ| + β σ`` over one box ``lo, hi`` (4,) × the force (point or interval).
+
+    The box is split into ``splits`` parts along every dimension the GP sees (state features and
+    a force interval) and the maximum of :func:`band_upper` over the parts is returned.
+    """
+    lo = np.asarray(lo, float).reshape(4)
+    hi = np.asarray(hi, float).reshape(4)
+    f_lo = float(force)
+    f_hi = f_lo if force_hi is None else float(force_hi)
+    if int(splits) < 1:
+        raise ConfigError(f"band_upper_global: splits must be >= 1, got {splits!r}")
+    edges = []
+    for dim in range(5):
+        a, b = (lo[dim], hi[dim]) if dim < 4 else (f_lo, f_hi)
+        seen = dim in band.feature_index and b > a
+        edges.append(np.linspace(a, b, int(splits) + 1) if seen else np.array([a, b]))
+    grids = np.meshgrid(*[np.arange(len(e) - 1) for e in edges], indexing="ij")
+    idx = np.stack([g.reshape(-1) for g in grids], axis=1)
+    blo = np.column_stack([edges[d][idx[:, d]] for d in range(5)])
+    bhi = np.column_stack([edges[d][idx[:, d] + 1] for d in range(5)])
+    # the last edge is the box's own end exactly (linspace), so the parts cover the box
+    return band_upper(band, blo[:, :4], bhi[:, :4], blo[:, 4], bhi[:, 4], rank=rank).max(axis=0)
+
+
+def band_violations(band: GPBand, Z, residuals, per_output: bool = False) -> np.ndarray:
+    """Which observed transitions fall outside the band ``|g − μ(z)| <= β σ(z)`` pointwise.
+
+    Args:
+        Z: (N, 5) inputs ``[x, u]`` of the transitions (the force convention of the fit).
+        residuals: (N, d) observed model errors ``g = x⁺ − h(x, u)`` (the GP's targets).
+        per_output: return the (N, d) mask instead of its row-wise any.
+
+    Returns:
+        (N,) bool (or (N, d)): True where some output lies outside ``[μ − βσ, μ + βσ]``
+        (exact posterior, :meth:`GPBand.predict`).  A plant well beyond the fitted data
+        (e.g. 10× the friction) shows up as a large flagged fraction.
+    """
+    g = np.asarray(residuals, dtype=float)
+    z = np.asarray(Z, dtype=float)
+    if g.ndim != 2 or g.shape != (z.shape[0], band.n_outputs):
+        raise ConfigError(f"band_violations: residuals must be ({z.shape[0]}, {band.n_outputs}), got {g.shape}")
+    mu, sd = band.predict(z)
+    out = np.abs(g - mu) > band.beta * sd
+    return out if per_output else out.any(axis=1)
