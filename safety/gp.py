@@ -13,25 +13,10 @@ The band is ``|g_k − μ_k(z)| ≤ β σ_k(z)`` for every output ``k``.
   new observation, not of the latent mean).  That is what a band on observed
   targets needs: the per-episode parameter variation that the features do not
   see shows up as that noise.
-* ``β`` (``beta_mode``; the assumption each states is :data:`BETA_ASSUMPTIONS`):
-
-  - ``"fixed"``: a given β (``beta=2.0``, paper-like); the stored confidence is the one the
-    caller states, or the Bonferroni-implied ``max(0, 1 − 2 d (1 − Φ(β)))``.
-  - ``"bonferroni"``: ``β = Φ⁻¹(1 − (1 − confidence) / (2 d))``, a *pointwise* statement
-    (one input, all d outputs).  Not a bound over a set.
-  - ``"union"``: ``β = Φ⁻¹(1 − (1 − confidence) / (2 d N))``, a union bound over the N
-    points at which a certificate evaluates the band (e.g. its grid cells × actions):
-    holds simultaneously at all of them, under the Bayesian assumption that g is a sample
-    of the fitted GP.
-  - ``"rkhs"``: the frequentist bound of Chowdhury & Gopalan (2017), in the data-dependent
-    form of Fiedler, Scherer & Trimpe (2021, Thm. 1): if each normalized output has RKHS
-    norm ≤ B under the fitted kernel and the observation noise is R-sub-Gaussian, then with
-    probability ≥ 1 − δ/d, for *every* input, |g − μ| ≤ β σ with
-    ``β = B + (R/√λ) sqrt(ln det(λ̄/λ K + λ̄ I) + 2 ln(d/δ))`` (λ the noise variance of the
-    posterior, λ̄ = max(1, λ), K the training Gram matrix).  σ here is the predictive std
-    (≥ the latent one the theorem uses), so the band is conservative.  B and R are stated
-    assumptions (``rkhs_norm``, ``noise_subgaussian``; R defaults to the fitted noise std).
-    The largest β over the outputs is stored.
+* ``β`` (``beta_mode``: "fixed", "bonferroni" (pointwise), "union" (over the N points a
+  certificate evaluates) or "rkhs" (uniform, Chowdhury & Gopalan 2017 / Fiedler et al. 2021));
+  the formulas are in :mod:`shieldkit.safety.gp_beta`, the assumption each states in
+  :data:`BETA_ASSUMPTIONS`.
 
 **Exact outputs.**  Under Gymnasium's explicit Euler step the position rows
 are ``x⁺ = x + τ ẋ`` and ``θ⁺ = θ + τ θ̇`` for every value of the physical
