@@ -16,21 +16,25 @@ For a box ``[lo, hi]`` of states (x, ẋ, θ, θ̇) and a force ``u`` (a point, 
 half-widths (rounded up), ``r = |h|``.  Boxes with the same feature box (e.g. cells that differ
 only in x, ẋ, which the default features θ, θ̇, u do not see) are evaluated once.
 
-**Mean** ``μ_n(q) = Σ_i β_i e_i(q)``, ``β_i = c α_i``, ``e_i = exp(−½ |q − xs_i|²)``; the
-tighter (intersection) of two sound enclosures:
+**Mean** ``μ_n(q) = Σ_i β_i e_i(q)``, ``β_i = c α_i``, ``e_i = exp(−½ |q − xs_i|²)`` (normalized
+units); the intersection of sound enclosures, with ``v = q − a``, ``|v| ≤ r``:
 
-1. *natural*: each term's range over the box, ``e_i ∈ [e_i(a) e^{−w_i − r²/2}, min(1, e_i(a) e^{w_i})]``
-   with ``w_i = Σ_d |a_d − xs_id| h_d`` (from ``|s|² = |D + v|²`` with ``|D·v| ≤ w``, and
-   ``(|D_d| − h_d)_+² ≥ D_d² − 2 |D_d| h_d`` per dimension), summed with the signs of β_i;
-2. *second-order Taylor* at ``a``: ``μ_n(a) ± (Σ_d |∂_d μ_n(a)| h_d + ½ r² Σ_i |β_i| G_i)``.
-   ``vᵀ∇²e_i v = ((s·v)² − |v|²) e_i``, so ``|vᵀ∇²e_i(ξ) v| ≤ |v|² g(|s|²)`` with
-   ``g(u) = max(1, u − 1) e^{−u/2}`` (≤ 2 e^{−3/2}, decreasing for u ≥ 3); ``G_i`` is g's
-   maximum over ``u ≥ u_lo,i`` and ``u_lo,i = max(0, |D_i|² − 2 w_i)`` bounds |ξ − xs_i|²
-   from below on the box.
+1. *Taylor, 3rd order* at ``a``: ``μ_n(a) ± (Σ_d |∂_d μ_n(a)| h_d + ½ Σ_dd' |H_dd'(a)| h_d h_d'
+   + r³/6 · ‖μ_n‖_H √(15 c))``.  The value, gradient and Hessian at ``a`` come from one GEMM
+   of ``e(a)`` with the moments ``[β, β x_d, β x_d x_d']``.  The remainder uses the reproducing
+   property of derivatives: ``|D³μ_n(ξ)[v]³| ≤ ‖μ_n‖_H ‖D³_v k_ξ‖_H = ‖μ_n‖_H √(15 c) |v|³``
+   (15 = |φ⁽⁶⁾(0)| of φ = e^{−s²/2}), with ``‖μ_n‖_H² = αᵀ(cR)α`` enclosed once per band;
+2. *Taylor, 2nd order*: ``μ_n(a) ± (Σ_d |∂_d μ_n(a)| h_d + ½ r² min(‖μ_n‖_H √(3c), Σ_i |β_i| G_i))``,
+   where ``vᵀ∇²e_i v = ((s·v)² − |v|²) e_i`` gives ``|vᵀ∇²e_i(ξ) v| ≤ |v|² g(|s|²)``,
+   ``g(u) = max(1, u − 1) e^{−u/2}`` (≤ 2 e^{−3/2}, decreasing for u ≥ 3), ``G_i`` = g's
+   maximum over ``u ≥ u_lo,i = max(0, |a − xs_i|² − 2 w_i)`` (a lower bound of |ξ − xs_i|² on the
+   box, ``w_i = Σ_d |a_d − xs_id| h_d``);
+3. *natural* (boxes with r² > 0.25 only, where it can win): an enclosure of each term's range
+   ``e_i ∈ [e_i(a) e^{−w_i − r²/2}, min(1, e_i(a) e^{w_i})]`` summed with the signs of β_i.
 
-  ``α`` is the float solve; the exact ``α* = K⁻¹ y_n`` differs by ``K⁻¹ ρ`` with the residual
-  ``ρ = y_n − K α`` (enclosed once per band), and ``|k(q)ᵀ K⁻¹ ρ| ≤ √(kᵀK⁻¹k) √(ρᵀK⁻¹ρ)
-  ≤ √c |ρ| / √(ν + jitter)`` is added (λ_min(K) ≥ ν + jitter, kᵀK⁻¹k ≤ c).
+``α`` is the float solve; the exact ``α* = K⁻¹ y_n`` differs by ``K⁻¹ ρ`` with the residual
+``ρ = y_n − K α`` (enclosed once per band), and ``|k(q)ᵀ K⁻¹ ρ| ≤ √(kᵀK⁻¹k) √(ρᵀK⁻¹ρ)
+≤ √c |ρ| / √(ν + jitter)`` is added (λ_min(K) ≥ ν + jitter, kᵀK⁻¹k ≤ c).
 
 **Std.**  The latent posterior std ``s(q) = √(c − kᵀK⁻¹k)`` is 1-Lipschitz in the kernel
 metric: ``|s(q) − s(a)| ≤ sd(f(q) − f(a) | data) ≤ d_k(q, a) = √(2c (1 − e^{−|q−a|²/2}))
@@ -42,13 +46,15 @@ fixed ``W`` (``rank=None``: ``W = L⁻ᵀ``, then v ≈ K⁻¹k and the bound is
 ``W = U_r / √λ_r``, the top-r eigenpairs, O(n r) per box, slightly looser), it is
 ``2 p̃ᵀ(Wᵀk) − p̃ᵀ M p̃``, ``M = WᵀKW`` enclosed once per band.
 
-**Rounding.**  Quantities computed once per band (M, ρ) and the final scalar combinations are
-bounded with Higham's ``γ_m = m u / (1 − m u)`` (u = 2⁻⁵³; BLAS sums of m terms, any order)
-and libm's exp taken as ≤ 4 ulps; the per-box float evaluations (distances, exps, sums over the
-n training points) get the stated a-priori bound ``E = 2 (n + 20) u Σ|β_i| (1 + D̄ Σ_d h_d + r²)``
-(D̄ = a bound on |a_d − xs_id|) on each mean bound, and the analogous one on the std's p̃ and
-quadratic forms; every final sum is rounded up with ``np.nextafter``.  ``exact_zero`` outputs
-(μ = σ = 0 by the model's definition) give 0.
+**Rounding.**  Quantities computed once per band (M, ρ, ‖μ_n‖_H) are bounded with Higham's
+``γ_m = m u / (1 − m u)`` (u = 2⁻⁵³; BLAS sums of m terms, any order) and libm's exp taken as
+≤ 4 ulps, the same assumption as :mod:`~shieldkit.safety.interval_core`.  Per box, each float
+``e_i(a)`` has relative error ``ε_e ≤ ((2k + 6) D̄² / 2 + 10) u`` (the GEMM distance, D̄ =
+|a| + max_i |xs_i|); the mean bounds get ``E = 1.01 Σ|β_i| (ε_e + (n + 12) u) (1 + 2 D̄ Σh +
+2 (1 + D̄²)(Σh)² + r²)`` (value, gradient and Hessian sums), the std's ``p̃`` and quadratic forms
+the analogous terms; exponents are clamped at −600 (no subnormals; a clamped value only errs
+up, by < e⁻⁶⁰⁰ Σ|β|, also added).  Final combinations are rounded up with ``np.nextafter``.
+``exact_zero`` outputs (μ = σ = 0 by the model's definition) give exactly 0.
 
 :func:`band_violations` is the pointwise check of observed transitions against the band.
 """
@@ -138,7 +144,7 @@ def _band_consts(band: GPBand, mod: OutputModel, rank: int | None) -> dict:
     cr = kf.copy()
     np.fill_diagonal(cr, c)
     aa = np.abs(mod.alpha)
-    q2 = float(mod.alpha @ cr @ mod.alpha) + float(aa @ dk @ aa) + gam * float(aa @ np.abs(cr) @ aa)
+    q2 = float(mod.alpha @ cr @ mod.alpha) + float(aa @ dk @ aa) + gam2 * float(aa @ np.abs(cr) @ aa)
     hnorm = float(_up(np.sqrt(max(q2, 0.0) * (1 + 4 * _U))))
     out = {"beta": beta, "abs_beta": np.abs(beta), "S1": float(np.abs(beta).sum() * (1 + (n + 2) * _U)),
            "dalpha": dalpha, "rk2": float(_up(hnorm * np.sqrt(3 * c) * (1 + 4 * _U))),
