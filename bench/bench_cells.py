@@ -117,7 +117,12 @@ def attractor_bench(names, artifact: str, horizon: int, noise) -> list[dict]:
     time and peak memory; the slice figure of the largest set."""
     import resource
 
-    from shieldkit.safety.cells_attractor import GradedGrid, core_attractor, volume_fraction
+    from shieldkit.safety.cells_attractor import (
+        GradedGrid,
+        core_attractor,
+        falsify_attractor,
+        volume_fraction,
+    )
 
     art = read_artifact(artifact)
     box = {k: list(v) for k, v in art.manifest.uncertainty.items()}
@@ -132,6 +137,8 @@ def attractor_bench(names, artifact: str, horizon: int, noise) -> list[dict]:
         row = {"grid": name, "shape": g.shape.tolist(), "cells": g.n_cells, "noise": list(map(float, noise)),
                **att.stats, "history": list(att.history), **vf, "extents_mc": ext,
                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+        if att.good.any():
+            row["falsification"] = falsify_attractor(att, art.P, art.c_n, noise=noise)
         rows.append(row)
         print(json.dumps({k: row[k] for k in ("grid", "shape", "good_measured", "layers", "K_or_T_mc", "seconds",
                                               "peak_rss_mb")}), flush=True)

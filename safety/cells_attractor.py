@@ -430,3 +430,60 @@ def volume_fraction(att: Attractor, box_lo, box_hi, P=None, c=None, n_samples: i
             out["K_or_T_mc"] = float(att.contains(X, P, c).mean())
             out["K_mc"] = float((np.einsum("ni,ij,nj->n", X, P, X) <= c).mean())
     return out
+
+
+def falsify_attractor(att: Attractor, P, c: float, n_starts: int = 200, masspole=(0.08, 0.12),
+                      noise=(0.0, 0.0, 0.01, 0.01), seed: int = 0, max_plans: int = 1000) -> dict:
+    """The claim on Gymnasium's own CartPole: from true states of T \\ K (rejection samples in K's
+    4 c box), measurements at the corners of δ (float32, cast twice), the measured cell's layer
+    plans run to their ends until a layer-1 plan ends; counts terminations, measurements in a
+    cell that is not good, plan ends outside T and layer-1 ends outside K (all must be 0)."""
+    import itertools
+
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    rng = np.random.default_rng(seed)
+    P = np.asarray(P, float)
+    T = np.eye(4) if att.transform is None else att.transform
+    box = np.sqrt(4 * c * np.diag(np.linalg.inv(P)))
+    starts = np.empty((0, 4))
+    for _ in range(20):
+        if len(starts) >= n_starts:
+            break
+        X = rng.uniform(-box, box, (200_000, 4))
+        starts = np.r_[starts, X[att.contains(X) & (np.einsum("ni,ij,nj->n", X, P, X) > c)]]
+    starts = starts[:n_starts]
+    d = np.asarray(noise, float)
+    corners = np.array(list(itertools.product(*[(-v, v) if v else (0.0,) for v in d])))
+    env = CartPoleEnv()
+    env.reset(seed=seed)
+    out = {"starts": len(starts), "runs": 0, "terminations": 0, "not_good": 0, "left_T": 0, "missed_core": 0,
+           "plans_max": 0}
+    for x0, mp in itertools.product(starts, masspole):
+        env.masspole, env.total_mass, env.polemass_length = mp, mp + env.masscart, mp * env.length
+        x, k = x0.copy(), 0
+        while k < max_plans:
+            xh = (x.astype(np.float32) + corners[rng.integers(len(corners))]).astype(np.float32).astype(float)
+            m = att.grid.cell_index((xh @ T.T)[None])[0]
+            if m < 0 or att.plan[m] < 0:
+                out["not_good"] += 1
+                break
+            env.state, term = x.copy(), False
+            for a in att.plans[att.plan[m]]:
+                if a < 0 or term:
+                    break
+                env.steps_beyond_terminated = None
+                term = env.step(int(a))[2]
+            x, k = np.array(env.state, float), k + 1
+            if term:
+                out["terminations"] += 1
+                break
+            if att.layer[m] == 1:
+                out["missed_core"] += int(x @ P @ x > c)
+                break
+            if not att.contains(x[None])[0]:
+                out["left_T"] += 1
+                break
+        out["runs"] += 1
+        out["plans_max"] = max(out["plans_max"], k)
+    return out
