@@ -178,7 +178,7 @@ def recertify(art, z: np.ndarray, xn: np.ndarray, cfg: RecertifyConfig, out_dir:
     arrays = {**res.to_arrays(), "K": np.asarray(art.arrays["K"], float)}
     if band is not None:
         fields.update(beta=float(band.beta), confidence=cfg.confidence,
-                      gp_hyperparameters=_json(band.hyperparameters()),
+                      gp_hyperparameters=band.hyperparameters(),
                       assumption={"kind": "gp", "statement": (
                           "model error of each step within the GP band (beta sigma) refit on the training run's "
                           f"{n} executed transitions; parameter box {cfg.param_box}")})
@@ -190,15 +190,3 @@ def recertify(art, z: np.ndarray, xn: np.ndarray, cfg: RecertifyConfig, out_dir:
         return RecertResult(False, f"new artifact refused: {err}", c_old, res.c, n, t1 - t0, t2 - t1, None)
     return RecertResult(True, "certified and verified", c_old, float(res.c), n, t1 - t0, t2 - t1, Path(out_dir))
 
-
-def _json(obj):
-    """Plain JSON values (the manifest's ``gp_hyperparameters`` takes JSON only)."""
-    if isinstance(obj, dict):
-        return {str(k): _json(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj

@@ -45,7 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.bench_p6 import _judge, plot_band
+from bench.bench_p6 import _judge, plot_band, style_success_axes
 from bench.common import RESULTS_DIR, write_result
 
 SEEDS = (42, 123, 456, 789, 999)
@@ -189,13 +189,7 @@ def plot(runs: list[dict], path: Path) -> None:
     for ax, pair in zip(axes[0], pairs, strict=False):
         for side in SIDES[pair]:
             plot_band(ax, [r for r in runs if r["side"] == side and "evals" in r], LABELS[side])
-        ax.set_xscale("log")
-        ax.set_xlabel("training env steps (log)")
-        ax.set_ylabel("greedy success, 20 episodes (%)")
-        ax.set_title(f"{pair.upper()}: learned policy alone (DESIGN §10 eval schedule)")
-        ax.set_ylim(-2, 102)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
+        style_success_axes(ax, f"{pair.upper()}: learned policy alone (DESIGN §10 eval schedule)", "upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

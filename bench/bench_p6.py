@@ -200,6 +200,17 @@ def plot_band(ax, runs: list[dict], label: str) -> None:
     ax.fill_between(grid, c.min(0), c.max(0), color=line.get_color(), alpha=0.2)
 
 
+def style_success_axes(ax, title: str, legend_loc: str) -> None:
+    """Log env-step x axis, greedy success (%) y axis, grid and legend of a P6-style figure."""
+    ax.set_xscale("log")
+    ax.set_xlabel("training env steps (log)")
+    ax.set_ylabel("greedy success, 20 episodes (%)")
+    ax.set_title(title)
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(loc=legend_loc, fontsize=8)
+
+
 def plot(parts: dict, path: Path) -> None:
     """Greedy success rate vs env steps: median over seeds and the min–max band."""
     import matplotlib
@@ -213,13 +224,8 @@ def plot(parts: dict, path: Path) -> None:
     for name, res in parts.items():
         if res:
             plot_band(ax, res["runs"], labels[name])
-    ax.set_xscale("log")
-    ax.set_xlabel("training env steps (log)")
-    ax.set_ylabel("greedy success, 20 episodes (%)")
-    ax.set_title("P6: the learned policy alone (no teacher, no shield); median and min–max band")
-    ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    style_success_axes(ax, "P6: the learned policy alone (no teacher, no shield); median and min–max band",
+                       "lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
