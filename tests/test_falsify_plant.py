@@ -85,7 +85,7 @@ def test_band_holds_on_its_plant_and_flags_ten_times_the_friction(art, band):
 
 def test_band_report_counts_by_hand():
     class Band:  # μ = 0, σ = 1, β = 2: |g| <= 2 in every component
-        beta, confidence = 2.0, 0.9
+        beta, confidence, n_outputs = 2.0, 0.9, 4
 
         def predict(self, Z):
             return np.zeros((len(Z), 4)), np.ones((len(Z), 4))

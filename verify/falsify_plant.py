@@ -121,21 +121,24 @@ class BandCheck:
 
 
 def band_report(band, Z: np.ndarray, G: np.ndarray) -> dict:
-    """Fraction of residuals G (N, 4) at Z (N, 5) outside |g − μ| ≤ β σ in some component; the verdict."""
+    """Fraction of residuals G (N, 4) at Z (N, 5) outside |g − μ| ≤ β σ in some component
+    (:func:`~shieldkit.safety.gp_enclosure.band_violations`); the largest |g − μ| / (β σ); the verdict."""
+    from shieldkit.safety.gp_enclosure import band_violations
+
     n = int(Z.shape[0])
     conf = float(band.confidence)
     if n == 0:
         return {"n_checked": 0, "n_outside": 0, "fraction_outside": 0.0, "verdict": "no transitions"}
+    per_output = band_violations(band, Z, G, per_output=True)
+    outside = per_output.any(axis=1)
     mu, sig = band.predict(Z)
     width = band.beta * np.asarray(sig)
-    excess = np.abs(G - mu) - width
-    outside = np.any(excess > 0, axis=1)
-    ratio = np.abs(G - mu) / np.maximum(width, 1e-300)
+    ratio = np.where(width > 0, np.abs(G - mu) / np.maximum(width, 1e-300), 0.0)
     frac = float(outside.mean())
     allowed = 1.0 - conf
     return {"n_checked": n, "n_outside": int(outside.sum()), "fraction_outside": frac,
-            "allowed_fraction": allowed, "max_ratio": float(np.max(np.where(width > 0, ratio, 0.0))),
-            "outside_per_output": [int(v) for v in (excess > 0).sum(axis=0)],
+            "allowed_fraction": allowed, "max_ratio": float(ratio.max()),
+            "outside_per_output": [int(v) for v in per_output.sum(axis=0)],
             "beta": float(band.beta), "confidence": conf,
             "verdict": "outside the GP band" if frac > allowed else "within the GP band"}
 
