@@ -5,6 +5,7 @@ several grid sizes, with and without sensor noise; slices beside the ellipsoid V
     .venv/bin/python -m bench.bench_cells --sizes 60,40,40 --noise 0.01
     .venv/bin/python -m bench.bench_cells --plot-only          # redraw from bench/results/cells_*.npz
     .venv/bin/python -m bench.bench_cells --attractor coarse,fine --artifact DIR   # the core-seeded attractor
+    .venv/bin/python -m bench.bench_cells --sliding-core --artifact DIR            # V(c_n) swept along x
 
 Writes bench/results/cells.json (one row per run), bench/results/cells_<grid>_<noise>.npz (the
 fibers) and bench/results/cells_slices.png.  ``--attractor`` (safety/cells_attractor.py, seeded
@@ -151,6 +152,36 @@ def attractor_bench(names, artifact: str, horizon: int, noise) -> list[dict]:
     return rows
 
 
+class _SlidingCore:
+    """∪_{|s| ≤ s_max} (V(c_n) + s e₁): the core shifted along x (geometry only, not certified;
+    the next lever of issue 13, notes in bench/results/cells_sliding_core.json)."""
+
+    def __init__(self, P, c, s_max):
+        self.P, self.c, self.s_max = np.asarray(P, float), float(c), float(s_max)
+
+    def contains(self, X):
+        X = np.atleast_2d(np.asarray(X, float))
+        # the shift minimising V(x − s e₁), clipped to the allowed range (V is convex in s)
+        s = np.clip(X[:, 0] + X[:, 1:] @ self.P[0, 1:] / self.P[0, 0], -self.s_max, self.s_max)
+        Y = X.copy()
+        Y[:, 0] -= s
+        return np.einsum("ni,ij,nj->n", Y, self.P, Y) <= self.c
+
+
+def sliding_core(artifact: str, s_values=(0.0, 1.0, 1.5, 1.9), n: int = 2_000_000, seed: int = 0) -> list[dict]:
+    """Volume fraction of R of the shifted-core union per s_max (Monte Carlo), and its slices."""
+    art = read_artifact(artifact)
+    X = np.random.default_rng(seed).uniform(-REFERENCE_BOX, REFERENCE_BOX, (n, 4))
+    rows = [{"s_max": float(v), "fraction_R_mc": float(_SlidingCore(art.P, art.c_n, v).contains(X).mean()),
+             "samples": n} for v in s_values]
+    (RESULTS / "cells_sliding_core.json").write_text(json.dumps(rows, indent=2) + "\n")
+    best = rows[-1]
+    plot(_SlidingCore(art.P, art.c_n, best["s_max"]), RESULTS / "cells_sliding_core.png",
+         f"V(c_n) shifted along x, |s| ≤ {best['s_max']:g} m: {100 * best['fraction_R_mc']:.1f} % of R "
+         "(geometry, not certified)", artifact)
+    return rows
+
+
 def _save(fs: FiberSet, path: Path) -> None:
     np.savez(path, lo=fs.zgrid.lo, hi=fs.zgrid.hi, shape=fs.zgrid.shape, a=fs.a, b=fs.b,
              adm_lo=fs.adm_lo, adm_hi=fs.adm_hi, radius=fs.radius, x_eps=fs.x_eps)
@@ -172,8 +203,14 @@ def main(argv=None) -> None:
     ap.add_argument("--plot-only", action="store_true")
     ap.add_argument("--attractor", default=None, help=f"comma-separated attractor grids ({', '.join(ATTRACTOR_GRIDS)}); needs --artifact")
     ap.add_argument("--horizon", type=int, default=5, help="attractor: longest plan H")
+    ap.add_argument("--sliding-core", action="store_true", help="volume of V(c_n) swept along x (needs --artifact)")
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
+    if args.sliding_core:
+        if not args.artifact:
+            ap.error("--sliding-core needs --artifact")
+        print(json.dumps(sliding_core(args.artifact)))
+        return
     if args.attractor:
         if not args.artifact:
             ap.error("--attractor needs --artifact (its V(c_n) is the core)")
