@@ -27,10 +27,11 @@ units); the intersection of sound enclosures, with ``v = q − a``, ``|v| ≤ r`
 2. *Taylor, 2nd order*: ``μ_n(a) ± (Σ_d |∂_d μ_n(a)| h_d + ½ r² min(‖μ_n‖_H √(3c), Σ_i |β_i| G_i))``,
    where ``vᵀ∇²e_i v = ((s·v)² − |v|²) e_i`` gives ``|vᵀ∇²e_i(ξ) v| ≤ |v|² g(|s|²)``,
    ``g(u) = max(1, u − 1) e^{−u/2}`` (≤ 2 e^{−3/2}, decreasing for u ≥ 3), ``G_i`` = g's
-   maximum over ``u ≥ u_lo,i = max(0, |a − xs_i|² − 2 w_i)`` (a lower bound of |ξ − xs_i|² on the
-   box, ``w_i = Σ_d |a_d − xs_id| h_d``);
-3. *natural* (boxes with r² > 0.25 only, where it can win): an enclosure of each term's range
-   ``e_i ∈ [e_i(a) e^{−w_i − r²/2}, min(1, e_i(a) e^{w_i})]`` summed with the signs of β_i.
+   maximum over ``u ≥ u_lo,i`` = the box's minimum of |ξ − xs_i|²;
+3. *global*: ``|μ_n(q)| ≤ ‖μ_n‖_H √k(q, q) = ‖μ_n‖_H √c`` everywhere;
+4. *natural* (boxes with r² > 0.25 only, where it can win): each term's range over the box,
+   ``e_i ∈ [e^{−dmax²/2}, e^{−dmin²/2}]`` with the exact per-dimension distance range, summed
+   with the signs of β_i.
 
 ``α`` is the float solve; the exact ``α* = K⁻¹ y_n`` differs by ``K⁻¹ ρ`` with the residual
 ``ρ = y_n − K α`` (enclosed once per band), and ``|k(q)ᵀ K⁻¹ ρ| ≤ √(kᵀK⁻¹k) √(ρᵀK⁻¹ρ)
@@ -147,7 +148,7 @@ def _band_consts(band: GPBand, mod: OutputModel, rank: int | None) -> dict:
     q2 = float(mod.alpha @ cr @ mod.alpha) + float(aa @ dk @ aa) + gam2 * float(aa @ np.abs(cr) @ aa)
     hnorm = float(_up(np.sqrt(max(q2, 0.0) * (1 + 4 * _U))))
     out = {"beta": beta, "abs_beta": np.abs(beta), "S1": float(np.abs(beta).sum() * (1 + (n + 2) * _U)),
-           "dalpha": dalpha, "rk2": float(_up(hnorm * np.sqrt(3 * c) * (1 + 4 * _U))),
+           "dalpha": dalpha, "cap": float(_up(hnorm * np.sqrt(c) * (1 + 4 * _U) + dalpha)), "rk2": float(_up(hnorm * np.sqrt(3 * c) * (1 + 4 * _U))),
            "rk3": float(_up(hnorm * np.sqrt(15 * c) * (1 + 4 * _U))), "W": W, "M": M, "EM": EM, "absM": np.abs(M), "colsum": colsum,
            "xs_norm": float(np.sqrt(mod.xs_sq.max()) * (1 + 4 * _U)),
            "xs_aug": np.ascontiguousarray(np.column_stack([mod.xs, -0.5 * mod.xs_sq, np.full(n, -0.5)]).T),
@@ -220,8 +221,8 @@ def _output_bounds(band: GPBand, mod: OutputModel, q: Interval, rank: int | None
             + cst["dalpha"] + 1e-250 * cst["S1"] * (1 + d1 * hs + (1 + d1**2) * hs**2)
         tay = np.minimum(lin + rem2, lin + quad + rem3)
         tay = _up(_up(tay * (1 + 8 * _U)) + E)
-        mu_lo[sl] = np.maximum(_dn(mu_a - tay), _dn(nat_lo - E))
-        mu_hi[sl] = np.minimum(_up(mu_a + tay), _up(nat_hi + E))
+        mu_lo[sl] = np.maximum(np.maximum(_dn(mu_a - tay), _dn(nat_lo - E)), -cst["cap"])
+        mu_hi[sl] = np.minimum(np.minimum(_up(mu_a + tay), _up(nat_hi + E)), cst["cap"])
         # std: s(a)² <= c − (2 p̃ᵀp − p̃ᵀ M p̃), p = Wᵀ k(a)
         p = S[:, n_mom:]
         ap = np.abs(p)
@@ -240,32 +241,32 @@ def _output_bounds(band: GPBand, mod: OutputModel, q: Interval, rank: int | None
 
 
 def _natural(mod: OutputModel, cst: dict, aa, hh, rr2):
-    """Natural enclosure of μ_n over the boxes and the Σ|β_i| G_i of the second-order remainder."""
+    """Natural enclosure of μ_n over the boxes and the Σ|β_i| G_i of the second-order remainder.
+
+    Per term the exact distance range over the box: ``dmin² = Σ_d (|D_d| − h_d)_+²`` and
+    ``dmax² = Σ_d (|D_d| + h_d)²``; each exponent's absolute float error is at most
+    ``2 u Σ_d (|D_d| + h_d)² (k + 4)``, so every e is widened by its own relative bound.
+    """
     k, n = aa.shape[1], mod.xs.shape[0]
     beta, abs_beta = cst["beta"], cst["abs_beta"]
-    t = np.zeros((aa.shape[0], n))  # |a − xs_i|² by differences: relative error <= (k + 3) u
-    w = np.zeros_like(t)  # Σ_d |D_d| h_d
+    dmin2 = np.zeros((aa.shape[0], n))
+    dmax2 = np.zeros_like(dmin2)
     for d in range(k):
-        D = aa[:, d:d + 1] - mod.xs[None, :, d]
-        t += D * D
-        w += np.abs(D) * hh[:, d:d + 1]
-    w *= 1 + (k + 2) * _U  # rounded up
-    ea = np.exp(np.maximum(-0.5 * t, -600.0))
-    # each term's range inflated by its own relative rounding error (no cancellation hides:
-    # the exponents' absolute errors are <= (t/2 + w + r²/2)(k + 4) u)
-    ew = np.exp(np.minimum(w, 600.0))
-    big = 0.5 * t + w
-    e_hi = np.minimum(ea * ew * (1 + big * ((k + 6) * _U) + 24 * _U), 1.0)
-    e_hi[w >= 600.0] = 1.0  # exp(w) clamped: fall back to e <= 1 (a clamped ea only errs up)
-    e_lo = ea / ew * np.exp(-0.5 * rr2)[:, None]
-    e_lo *= 1 - (big + 0.5 * rr2[:, None]) * ((k + 6) * _U) - 32 * _U
-    e_lo[(big + 0.5 * rr2[:, None] > 590.0) | (e_lo < 0)] = 0.0
+        D = np.abs(aa[:, d:d + 1] - mod.xs[None, :, d])
+        g = np.maximum(D - hh[:, d:d + 1], 0.0)
+        dmin2 += g * g
+        D += hh[:, d:d + 1]
+        dmax2 += D * D
+    slack = dmax2 * ((k + 6) * 2 * _U)  # >= the absolute error of both exponents (×2: ½ taken below)
+    e_hi = np.minimum(np.exp(np.maximum(-0.5 * dmin2 + slack, -600.0)) * (1 + 2 * _EXP_REL), 1.0)
+    e_lo = np.exp(np.maximum(-0.5 * dmax2 - slack, -700.0)) * (1 - 2 * _EXP_REL)
+    e_lo[dmax2 * 0.5 + slack > 590.0] = 0.0  # clamped: no lower bound but 0
     bpos, bneg = np.maximum(beta, 0.0), np.minimum(beta, 0.0)
     nat_lo = e_lo @ bpos + e_hi @ bneg
     nat_hi = e_hi @ bpos + e_lo @ bneg
-    # G_i = max of g(u) = max(1, u − 1) e^{−u/2} over u >= u_lo, with e_hi >= exp(−u_lo / 2)
-    u_lo = np.maximum(t * (1 - (k + 4) * _U) - 2.0 * w, 0.0)
-    g_lo = np.maximum(1.0, u_lo - 1.0) * e_hi
+    # G_i = max of g(u) = max(1, u − 1) e^{−u/2} over u >= u_lo (the box's min distance²), e_hi >= e^{−u_lo/2}
+    u_lo = np.maximum(dmin2 - 2 * slack, 0.0)
+    g_lo = np.maximum(1.0, u_lo - 1.0) * (1 + 4 * _U) * e_hi
     G = np.where(u_lo >= 3.0, g_lo, np.maximum(g_lo, _G_PEAK))
     return nat_lo, nat_hi, G @ abs_beta
 
@@ -277,7 +278,40 @@ def _unique_boxes(q: Interval):
     return Interval._raw(uniq[:, :k], uniq[:, k:]), inv.reshape(-1)
 
 
-def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk):
+def _split(q: Interval, scale: np.ndarray, max_halfwidth: float, max_parts: int):
+    """Sub-boxes of each box, equal parts along the dimensions wider than ``2 max_halfwidth``
+    (in units of ``scale``), at most ``max_parts`` per box.  Returns (sub-boxes, owner index).
+
+    Consecutive parts share the same float edge and the outer edges are the box's own, so the
+    parts cover the box exactly.
+    """
+    half = (q.hi - q.lo) / (2.0 * scale)
+    parts = np.maximum(np.ceil(half / max_halfwidth), 1.0)
+    total = parts.prod(axis=1)
+    over = total > max_parts
+    if over.any():  # shrink every split dimension by the same factor, then floor
+        k_split = np.maximum((parts[over] > 1).sum(axis=1), 1)
+        f = (max_parts / total[over]) ** (1.0 / k_split)
+        parts[over] = np.maximum(np.floor(parts[over] * f[:, None]), 1.0)
+    parts = parts.astype(np.int64)
+    if np.all(parts == 1):
+        return q, np.arange(q.shape[0])
+    los, his, owners = [], [], []
+    keys, groups = np.unique(parts, axis=0, return_inverse=True)
+    for g, m in enumerate(keys):
+        idx = np.flatnonzero(groups.reshape(-1) == g)
+        grid = np.stack(np.meshgrid(*[np.arange(v) for v in m], indexing="ij"), -1).reshape(-1, len(m))
+        lo, hi = q.lo[idx][:, None, :], q.hi[idx][:, None, :]
+        frac_lo, frac_hi = grid / m, (grid + 1) / m
+        sub_lo = np.where(grid == 0, lo, lo + (hi - lo) * frac_lo)
+        sub_hi = np.where(grid + 1 == m, hi, lo + (hi - lo) * frac_hi)
+        los.append(sub_lo.reshape(-1, len(m)))
+        his.append(sub_hi.reshape(-1, len(m)))
+        owners.append(np.repeat(idx, grid.shape[0]))
+    return Interval._raw(np.concatenate(los), np.concatenate(his)), np.concatenate(owners)
+
+
+def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0.5, max_parts=32):
     lo, hi, f_lo, f_hi = _state_boxes(lo, hi, force, force_hi)
     n_box, d = lo.shape[0], band.n_outputs
     mu_abs = np.zeros((n_box, d))
@@ -289,7 +323,12 @@ def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk):
     for j, mod in enumerate(band._models):
         if mod.exact_zero:
             continue
-        ml, mh, su = _output_bounds(band, mod, q, rank, chunk)
+        sub, owner = _split(q, mod.length_scale, max_halfwidth, max_parts)
+        sl, sh, ss = _output_bounds(band, mod, sub, rank, chunk)
+        ml, mh, su = (np.full(q.shape[0], np.inf), np.full(q.shape[0], -np.inf), np.zeros(q.shape[0]))
+        np.minimum.at(ml, owner, sl)
+        np.maximum.at(mh, owner, sh)
+        np.maximum.at(su, owner, ss)
         raw = Interval._raw(ml, mh) * mod.y_std + mod.y_mean  # outward
         mu_iv[0][:, j], mu_iv[1][:, j] = raw.lo[inv], raw.hi[inv]
         mu_abs[:, j] = raw.mag()[inv]
@@ -301,20 +340,20 @@ def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk):
 
 
 def mean_enclosure(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-                   chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+                   chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """``(μ_lo, μ_hi)`` (n, d): the exact posterior mean of every output over each box."""
-    (ml, mh), _, _ = _enclose(band, lo, hi, force, force_hi, rank, chunk)
+    (ml, mh), _, _ = _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)
     return ml, mh
 
 
 def std_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-              chunk: int = 1024) -> np.ndarray:
+              chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> np.ndarray:
     """(n, d) upper bounds of the band's predictive σ over each box."""
-    return _enclose(band, lo, hi, force, force_hi, rank, chunk)[2]
+    return _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)[2]
 
 
 def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-               chunk: int = 1024) -> np.ndarray:
+               chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> np.ndarray:
     """(n, 4) ``U`` with ``|μ_j(z, u)| + β σ_j(z, u) <= U_j`` for every z in ``[lo, hi]``.
 
     Args:
@@ -324,9 +363,11 @@ def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32
         rank: ``W`` of the std bound (module docstring): None = the full ``L⁻ᵀ`` (tightest,
             O(n_train²) per distinct feature box), an int = top eigenpairs (O(n_train · rank)).
         chunk: boxes per vectorized block (memory ≈ 8 · chunk · n_train · (k + 6) bytes).
+        max_halfwidth, max_parts: a box wider than ``2 max_halfwidth`` length scales in some
+            feature is evaluated as up to ``max_parts`` equal parts (tighter; sound either way).
     """
     with threadpool_limits(1):  # many small GEMMs: one thread, no spinning on a shared machine
-        _, mu_abs, s_up = _enclose(band, lo, hi, force, force_hi, rank, chunk)
+        _, mu_abs, s_up = _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)
     out = _up(mu_abs + _up(band.beta * s_up))
     out[:, band.exact_zero] = 0.0  # μ = σ = 0 by the model's definition (not one ulp above)
     return out
