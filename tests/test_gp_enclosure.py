@@ -200,3 +200,23 @@ def test_band_violations_flags_a_plant_with_ten_times_the_friction(band):
     assert per.shape == (400, 4) and not per[:, [0, 2]].any() and np.array_equal(per.any(axis=1), flagged)
     with pytest.raises(ConfigError):
         band_violations(band, Z10, G10[:, :2])
+
+
+def test_split_parts_cover_the_box_exactly():
+    from shieldkit.safety.gp_enclosure import _split
+    from shieldkit.safety.interval_core import Interval
+
+    q = Interval(np.array([[0.0, -1.0, 0.3], [0.0, 0.0, 0.0]]), np.array([[0.1, 2.0, 0.3], [3.0, 0.5, 0.2]]))
+    sub, owner = _split(q, np.array([1.0, 0.25, 1.0]), 0.5, 32)
+    for b in range(2):
+        s_lo, s_hi = sub.lo[owner == b], sub.hi[owner == b]
+        assert np.all(s_lo >= q.lo[b]) and np.all(s_hi <= q.hi[b])
+        for d in range(3):  # along each dimension the distinct edges chain from lo to hi
+            edges = np.unique(np.concatenate([s_lo[:, d], s_hi[:, d]]))
+            assert edges[0] == q.lo[b, d] and edges[-1] == q.hi[b, d]
+            assert set(np.unique(s_lo[:, d])) | {q.hi[b, d]} == set(edges)
+        assert len(s_lo) <= 32
+    # box 0: 1 × 12 × 1 parts (half-width 1.5 / 0.25 = 6 length scales, 0.5 each); box 1: 3 × 2 × 1
+    assert np.bincount(owner).tolist() == [12, 6]
+    big = Interval(np.zeros((1, 3)), np.full((1, 3), 10.0))
+    assert _split(big, np.ones(3), 0.5, 32)[0].shape[0] <= 32  # 20 × 20 × 20 wanted, capped
