@@ -1,5 +1,6 @@
 """The core-seeded attractor (safety/cells_attractor.py): exact small cases, brute force equals the
-prefix-sum layers, and the cart-pole end boxes contain Gymnasium's own rollouts."""
+prefix-sum layers, the cart-pole end boxes contain Gymnasium's own rollouts, and a tiny real
+attractor survives Gymnasium's CartPole while a wrong plan table does not."""
 
 from __future__ import annotations
 
@@ -14,10 +15,13 @@ from test_cells_cartpole import _gym_rollout  # Gymnasium's own step from a set 
 from shieldkit.safety.cells_attractor import (
     GradedGrid,
     attractor_layers,
+    core_attractor,
+    falsify_attractor,
     plan_context,
     plan_end_boxes,
     start_generators,
 )
+from shieldkit.safety.certify.geometry import resolve_transform
 from shieldkit.safety.plan_search import sequences
 from shieldkit.safety.plans import PLAN_P
 
@@ -154,3 +158,25 @@ def test_graded_grid_index_and_boxes():
     assert il.tolist() == [[0, 0], [1, 0]] and ih.tolist() == [[2, 1], [3, 1]]  # faces count in both cells
     assert ok.tolist() == [True, False]
     assert np.allclose(g.half_widths(np.array([0, 7])), [[0.25, 0.5], [0.375, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def tiny_attractor():
+    """The real construction on a tiny grid in Cholesky coordinates around the default core."""
+    c = 0.2850953712008506
+    T = resolve_transform("cholesky", PLAN_P)
+    g = GradedGrid.uniform([-0.56] * 4, [0.56] * 4, [8, 8, 8, 8])
+    att = core_attractor(g, PLAN_P, c, [-10.0, 10.0], {"masspole": (0.08, 0.12)}, [0.0, 0.0, 0.01, 0.01],
+                         horizon=3, transform=T, state_half=[2.4, 4.0, 0.2094, 2.2])
+    return att, c
+
+
+def test_tiny_attractor_survives_gymnasium_and_a_wrong_plan_table_does_not(tiny_attractor):
+    att, c = tiny_attractor
+    assert att.good.sum() > 0 and np.all(att.layer[att.good] >= 1)
+    res = falsify_attractor(att, PLAN_P, c, n_starts=20)
+    assert res["runs"] > 0 and res["terminations"] == res["not_good"] == res["left_T"] == res["missed_core"] == 0
+    # the falsifier can fail: every plan replaced by its mirror image (the other action)
+    bad = replace(att, plans=np.where(att.plans >= 0, 1 - att.plans, -1).astype(np.int8))
+    res = falsify_attractor(bad, PLAN_P, c, n_starts=20)
+    assert res["terminations"] + res["missed_core"] + res["left_T"] > 0
