@@ -18,7 +18,9 @@ Discrete actions (per-cell tables):
   the membership test (a true state of V(c_n) may be measured ρ_δ = max_{|e|≤δ} ‖e‖_P out).
   With a plan-table artifact, a ``backup`` decision *inside* the certificate starts the
   cell's plan, executed to its end whatever the measurements (``backup_plan``); a backup from
-  outside the certificate never starts one (no certificate covers that start).
+  outside the certificate never starts one (no certificate covers that start).  With a
+  certified reset box (``manifest.reset_box`` > 0) an episode's first decision (after
+  :meth:`ShieldFilter.reset` / ``reset=`` rows) also counts a measurement of R ⊕ δ as inside.
 
 Continuous force (scalar input, closed form; :mod:`shieldkit.safety.projection`):
   V(x⁺) ≤ (‖a + b u‖_P + r)² with the artifact's ``cell_radius`` r, so the admissible set is
