@@ -14,7 +14,10 @@ For a box ``[lo, hi]`` of states (x, ẋ, θ, θ̇) and a force ``u`` (a point, 
 **Feature box.**  ``q`` over the box is enclosed with the project's outward-rounded
 :class:`~shieldkit.safety.interval_core.Interval`; ``a`` is its float midpoint, ``h`` the
 half-widths (rounded up), ``r = |h|``.  Boxes with the same feature box (e.g. cells that differ
-only in x, ẋ, which the default features θ, θ̇, u do not see) are evaluated once.
+only in x, ẋ, which the default features θ, θ̇, u do not see) are evaluated once.  A box wider
+than ``2 max_halfwidth`` length scales (default 0.25) in some feature is evaluated as up to
+``max_parts`` (32) equal parts: σ's Lipschitz step and the Taylor remainders shrink with the part
+(measured on certificate-size cells: bound / sampled max 1.21 unsplit → 1.07 at 0.25, 1.9× the cost).
 
 **Mean** ``μ_n(q) = Σ_i β_i e_i(q)``, ``β_i = c α_i``, ``e_i = exp(−½ |q − xs_i|²)`` (normalized
 units); the intersection of sound enclosures, with ``v = q − a``, ``|v| ≤ r``:
@@ -311,7 +314,7 @@ def _split(q: Interval, scale: np.ndarray, max_halfwidth: float, max_parts: int)
     return Interval._raw(np.concatenate(los), np.concatenate(his)), np.concatenate(owners)
 
 
-def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0.5, max_parts=32):
+def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0.25, max_parts=32):
     lo, hi, f_lo, f_hi = _state_boxes(lo, hi, force, force_hi)
     n_box, d = lo.shape[0], band.n_outputs
     mu_abs = np.zeros((n_box, d))
@@ -340,20 +343,20 @@ def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0
 
 
 def mean_enclosure(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-                   chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                   chunk: int = 1024, max_halfwidth: float = 0.25, max_parts: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """``(μ_lo, μ_hi)`` (n, d): the exact posterior mean of every output over each box."""
     (ml, mh), _, _ = _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)
     return ml, mh
 
 
 def std_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-              chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> np.ndarray:
+              chunk: int = 1024, max_halfwidth: float = 0.25, max_parts: int = 32) -> np.ndarray:
     """(n, d) upper bounds of the band's predictive σ over each box."""
     return _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)[2]
 
 
 def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-               chunk: int = 1024, max_halfwidth: float = 0.5, max_parts: int = 32) -> np.ndarray:
+               chunk: int = 1024, max_halfwidth: float = 0.25, max_parts: int = 32) -> np.ndarray:
     """(n, 4) ``U`` with ``|μ_j(z, u)| + β σ_j(z, u) <= U_j`` for every z in ``[lo, hi]``.
 
     Args:
