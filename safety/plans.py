@@ -212,7 +212,9 @@ class PlanCertificate:
 
 def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_workers, ray_address, progress):
     """Plans for every needed cell of one level: rounds of finer start-set splits for the cells
-    without a plan, or whose c_0 need exceeds ``ctx.decrease_target``.  Returns the arrays."""
+    without a plan (the decrease preference acts inside each round's search; re-splitting the
+    cells that only miss the decrease target cost more than it gained, docs/soundness.md).
+    Returns the arrays."""
     n, k, H = ctx.grid.n_cells, ctx.forces.size, ctx.horizon
     out = {"plan": np.full((n, H), -1, np.int8), "length": np.zeros(n, np.int8),
            "one": np.zeros((n, k), bool), "one_dec": np.zeros((n, k), bool), "upper": np.full((n, k), np.inf),
@@ -238,7 +240,7 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
             out["one_dec"][ch] |= r.one_step_decrease
             none = length[ch] == 0
             ratio[ch[none]] = r.ratio[none]
-        todo = todo[needed[todo] & ((length[todo] == 0) | (need[todo] > ctx.decrease_target))]
+        todo = todo[needed[todo] & (length[todo] == 0)]
         if progress is not None:
             progress({"c": ctx.c, "split": [int(v) for v in split], "n_needed": int(needed.sum()),
                       "n_left": int(todo.size)})
@@ -281,8 +283,8 @@ def certify_backup_plans(
         decrease_epsilon: ε of the k-step decrease V(x_k) ≤ (1 − ε) V(x_0); the certificate
             reports the smallest c_0 the chosen plans allow (and the trade-off over EPS_GRID).
         decrease_c0: None: each cell takes its first returning plan (no preference).  A
-            fraction f of c: the search looks deeper (and splits finer) for cells whose plan
-            needs c_0 > f·c, taking a returning plan that needs less.
+            fraction f of c: the search looks deeper for cells whose plan needs c_0 > f·c,
+            taking a returning plan that needs less.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)

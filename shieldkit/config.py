@@ -122,15 +122,52 @@ class LyapunovConfig(_Section):
 
 
 class GPConfig(_Section):
-    """GP model-error band (DESIGN §6)."""
+    """GP model-error band (DESIGN §6): data on the true-plant variant, fitted residual, β.
 
-    enabled: bool = True
+    ``enabled = false`` is the purely robust certificate (the parameter box is the whole
+    model error); ``enabled = true`` adds the band |μ| + βσ to every step of the certificates
+    that take a model error (the plans and the one-step table).
+    """
+
+    # off by default until the GP-based plan certificate is measured to certify on the default
+    # grid (report_G2.md); true = the GP-based certificate on the friction plant
+    enabled: bool = False
+    plant: Literal["friction", "nominal"] = Field(
+        "friction", description="true-plant variant the data comes from: friction = CartPole-v1 with cart "
+        "(Coulomb) and pole (viscous) friction, Florian 2007 (shieldkit/CartPoleFriction-v0); nominal = "
+        "CartPole-v1 itself")
+    friction_cart: float = Field(0.01, ge=0, le=0.1, description="cart friction coefficient mu_c (plant = friction)")
+    friction_pole: float = Field(0.0005, ge=0, le=0.01, description="pole friction mu_p in N m s (plant = friction)")
     n_transitions: int = Field(3000, ge=50)
     max_points: int = Field(400, ge=20)
     exploration: float = Field(0.2, ge=0, le=1, description="probability of the other action")
     beta: float | None = Field(None, gt=0, description="fixed beta; None = from confidence")
     confidence: float = Field(0.99, gt=0, lt=1)
-    feature_index: tuple[int, ...] = (2, 3, 4)
+    feature_index: tuple[int, ...] = Field(
+        (2, 3, 4), description="GP inputs, indices into [x, x_dot, theta, theta_dot, u]; without x_dot (1) "
+        "the cart friction's sign(x_dot) lands in the white noise, with it the fit is a near-step in x_dot "
+        "whose box enclosure is ~100x the pointwise band (measured, report_G2.md)")
+
+    @field_validator("feature_index")
+    @classmethod
+    def _features(cls, v):
+        if not v or len(set(v)) != len(v) or any(not 0 <= i <= 4 for i in v):
+            raise ValueError(f"need distinct indices in 0..4 (x, x_dot, theta, theta_dot, u), got {list(v)}")
+        return v
+
+    @model_validator(mode="after")
+    def _friction_only_on_the_friction_plant(self):
+        for name in ("friction_cart", "friction_pole"):
+            if self.plant != "friction" and name in self.model_fields_set and getattr(self, name) != 0:
+                raise ValueError(f"{name} is set but plant = {self.plant!r}: friction needs plant = 'friction'")
+        return self
+
+    def variant(self, masspole: tuple[float, float], noise) -> dict:
+        """The :func:`shieldkit.safety.variants.make_true_plant` mapping of the data's plant."""
+        out = {"masspole": [float(m) for m in masspole], "noise": [float(n) for n in noise]}
+        if self.plant == "friction":
+            out.update(friction_cart=float(self.friction_cart), friction_pole=float(self.friction_pole))
+        return out
 
 
 class CertifyConfig(_Section):
@@ -145,6 +182,12 @@ class CertifyConfig(_Section):
     plan_cells: tuple[int, int, int, int] = (20, 20, 20, 20)
     plan_levels: tuple[float, ...] = Field((0.8, 0.7, 0.6), description="levels tried, x the constraint level")
     plan_split: int = Field(5, ge=0, le=6, description="start-set splitting rounds for cells without a plan")
+    decrease_epsilon: float = Field(
+        0.05, ge=0, lt=1, description="k-step decrease V(x_k) <= (1 - epsilon) V(x_0) that the plans certify "
+        "outside the inner level c_0 (the smallest c_0 that holds is searched and reported)")
+    decrease_c0: float | None = Field(
+        None, ge=0, le=1, description="plan search: look deeper / split finer for cells whose plan needs "
+        "c_0 above this fraction of c_n (None: every cell keeps its first returning plan)")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")

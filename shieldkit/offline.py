@@ -7,14 +7,15 @@ Every stage is ``run_<name>(cfg, inp) -> StageResult``: it reads earlier results
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from shieldkit.assumptions import assumption, plant_variant
 from shieldkit.config import RunConfig
+from shieldkit.offline_plans import decrease_statement
 from shieldkit.report import QUIET, Reporter
 from shieldkit.stages import read_stage
 from shieldkit.synthesis import plant
@@ -167,36 +168,43 @@ def choose_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.nd
 
 
 def gp_consumed(cfg: RunConfig) -> bool:
-    """Whether a certificate of this config uses the GP band (only the one-step table does today)."""
-    return cfg.gp.enabled and cfg.certify.discrete_backup == "table"
+    """Whether a certificate of this config uses the GP band: the discrete one (plans or table)
+    takes it as its additive model error when ``gp.enabled``; ``enabled = false`` is robust."""
+    return cfg.gp.enabled
+
+
+def _data_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(P, K) of the data collection: starts in V_P(c_box), the backup sign(K x) on the noisy
+    observation.  For the plans it is the plan certificate's own P (plan-fixed) or the
+    sampled-loop LQR P the plan search starts from, so no search runs before the GP."""
+    src = cfg.lyapunov.source
+    if src == "plan-fixed" and cfg.certify.discrete_backup == "plans":
+        from shieldkit.synthesis.plan_lyapunov import PLAN_P
+
+        return np.array(PLAN_P), lmi_arrays["K_lqr"]
+    if src in ("plan-fixed", "plan-search", "lqr"):
+        return lmi_arrays["P_lqr"], lmi_arrays["K_lqr"]
+    P, K, _ = choose_lyapunov(cfg, lmi_arrays)
+    return P, K
 
 
 def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
     """Safe data on the true plant variant → GP model-error band (skipped when nothing consumes it)."""
-    from shieldkit.safety.data import collect_transitions, linear_backup, model_error_targets
+    from shieldkit.safety.data import collect_model_errors
     from shieldkit.safety.gp import fit_gp_band
-    from shieldkit.safety.variants import make_true_plant
 
     gc = cfg.gp
-    if not gc.enabled:
-        return StageResult("gp", {"enabled": False}, {})
     if not gp_consumed(cfg):
-        return StageResult("gp", {"enabled": False, "skipped": "no certificate of this config consumes the GP band "
-                                  "(the backup plans and the continuous law use the parameter box)"}, {})
-    P, K, _ = choose_lyapunov(cfg, inp.get("lmi").arrays)
+        return StageResult("gp", {"enabled": False}, {})
+    t0 = time.perf_counter()
+    P, K = _data_lyapunov(cfg, inp.get("lmi").arrays)
     params = plant_params(cfg)
     c_box = constraint_level(P, cartpole_state_bounds(params))
-    with inp.report.step(f"safe data: {gc.n_transitions} transitions on the true plant"):
-        Z, Xn = collect_transitions(
-            lambda: make_true_plant({"masspole": list(cfg.uncertainty.masspole)}),
-            linear_backup(K),
-            gc.n_transitions,
-            starts_in_ellipsoid=(P, c_box),
-            exploration=gc.exploration,
-            seed=cfg.seed,
-            policy_input="state",
-        )
-        G = model_error_targets(Z, Xn, params)
+    variant = {**gc.variant(cfg.uncertainty.masspole, cfg.uncertainty.noise), "noise_seed": cfg.seed}
+    with inp.report.step(f"safe data: {gc.n_transitions} transitions on the {gc.plant} plant"):
+        Z, _, G, info = collect_model_errors(variant, K, gc.n_transitions, (P, c_box), exploration=gc.exploration,
+                                             seed=cfg.seed, nominal_params=params)
+    t1 = time.perf_counter()
     with inp.report.step(f"GP model-error band ({min(gc.max_points, len(Z))} points x 4 outputs)"):
         band = fit_gp_band(
             Z,
@@ -207,13 +215,30 @@ def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
             seed=cfg.seed,
             max_points=gc.max_points,
         )
-    meta = {"enabled": True, "n_transitions": int(len(Z)), **band.hyperparameters()}
+    meta = {"enabled": True, "n_transitions": int(len(Z)), "n_episodes": int(info["n_episodes"]),
+            "plant_variant": {k: v for k, v in variant.items() if k != "noise_seed"},
+            "max_abs_error": [float(v) for v in np.abs(G).max(axis=0)],
+            "time_s": {"data": t1 - t0, "fit": time.perf_counter() - t1}, **band.hyperparameters()}
     return StageResult("gp", meta, band.to_arrays(prefix="gp_"))
+
+
+def band_model_error(band):
+    """The certificates' additive per-step model error from a GP band: ``w(lo, hi, force)``
+    = |μ| + βσ enclosed over the state box (shieldkit.safety.gp_enclosure.band_upper; a
+    partial, so it pickles to the workers).  None for no band (the robust certificate)."""
+    if band is None:
+        return None
+    from functools import partial
+
+    from shieldkit.safety.gp_enclosure import band_upper
+
+    return partial(band_upper, band)
 
 
 def _certify_common(cfg: RunConfig, band) -> dict:
     cc = cfg.certify
-    return dict(plant=plant_params(cfg), param_box=param_box(cfg), gp=band, noise=np.asarray(cfg.uncertainty.noise, float),
+    return dict(plant=plant_params(cfg), param_box=param_box(cfg), model_error=band_model_error(band),
+                noise=np.asarray(cfg.uncertainty.noise, float),
                 backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, chunk_size=cc.chunk_size)
 
 
@@ -222,10 +247,14 @@ def run_certify(cfg: RunConfig, inp: StageInputs) -> StageResult:
     from shieldkit.safety.certify import certification_grid, certify_discrete
 
     lmi_arrays = inp.get("lmi").arrays
+    band = load_gp(inp.get("gp")) if gp_consumed(cfg) else None
     if cfg.certify.discrete_backup == "plans":
-        return _certify_plans(cfg, inp, lmi_arrays, _certify_common(cfg, None))
+        from shieldkit.offline_plans import certify_plans
+
+        meta, arrays = certify_plans(cfg, inp.report, lmi_arrays, _certify_common(cfg, band))
+        return StageResult("certify", meta, arrays)
     P, K, how = choose_lyapunov(cfg, lmi_arrays)
-    common = _certify_common(cfg, load_gp(inp.get("gp")))
+    common = _certify_common(cfg, band)
     params, cc = common["plant"], cfg.certify
     # one spare cell on each side so the level search is never limited by the grid edge
     grid = certification_grid(P, common["noise"], cells=cc.cells, params=params, margin_cells=1)
@@ -293,7 +322,7 @@ def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
                                        param_box=common["param_box"])
     P = des["P"]
     grid = certification_grid(P, noise, cells=cc.continuous_cells, params=params, transform="cholesky")
-    kw = {**common, "gp": None}
+    kw = {**common, "model_error": None}
     with inp.report.step(f"continuous certificate ({grid.n_cells:,} cells, u = clip(K x))"):
         t0 = time.perf_counter()
         res = certify_saturated_linear(P, K, params.force_mag, grid, refine=max(cc.refine, 2),
@@ -303,53 +332,6 @@ def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
                "u_max": params.force_mag, "model_error": "robust over the parameter box"}
         meta = _certificate_meta(res, how, float(res.c_cap), time.perf_counter() - t0)
     return StageResult("certify_continuous", meta, _certificate_arrays(res, P, K))
-
-
-def _certify_plans(cfg: RunConfig, inp: StageInputs, lmi_arrays: dict, common: dict) -> StageResult:
-    """Discrete ±F backup plans (safety/plans.py): P reshaped for the sampled loop, then certified.
-
-    The model error is the robust worst case over the parameter box (the GP band is not used
-    by this certificate); the noise enters once per plan, at its start.
-    """
-    from shieldkit.safety.plans import certify_backup_plans
-    from shieldkit.synthesis.plan_lyapunov import PLAN_P, select_plan_lyapunov
-
-    cc = cfg.certify
-    params = common["plant"]
-    forces = (-params.force_mag, params.force_mag)
-    P0, K = lmi_arrays["P_lqr"], lmi_arrays["K_lqr"]
-    if cfg.lyapunov.source == "plan-search":
-        with inp.report.step("P for the sampled two-action loop (seeded Nelder-Mead, pointwise)"):
-            P, rec = select_plan_lyapunov(P0, forces, params, common["param_box"], common["noise"],
-                                          seed=cfg.seed, maxiter=100 * cfg.lyapunov.search_budget)
-        how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
-    elif cfg.lyapunov.source == "plan-fixed":
-        P = np.array(PLAN_P)
-        how = {"source": "plan-fixed", "how": "synthesis.plan_lyapunov.PLAN_P: stored result of an offline Nelder-Mead "
-               "search over a Cholesky factor of P (pointwise one-step worst case under noise and mass)"}
-    else:
-        P, K, how = choose_lyapunov(cfg, lmi_arrays)
-    c_box = constraint_level(P, cartpole_state_bounds(params))
-    with inp.report.step(f"discrete backup plans ({int(np.prod(cc.plan_cells)):,} cells, horizon "
-                        f"{cc.plan_horizon}, levels {list(cc.plan_levels)} x c_box)"):
-        t0 = time.perf_counter()
-        res = certify_backup_plans(
-            P, cells=cc.plan_cells, forces=forces, plant=params, param_box=common["param_box"],
-            noise=common["noise"], horizon=cc.plan_horizon, level_fractions=cc.plan_levels,
-            backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, max_split=cc.plan_split,
-            progress=lambda e: inp.report.note(f"    {json.dumps(e, default=float)}"))
-    summ = res.summary()
-    meta = {
-        "kind": "plans", "lyapunov": how, "c_box": c_box, "c_n": res.c, "c_0": res.c,
-        "n_cells": int(res.grid.n_cells), "n_inside": res.n_needed, "n_failing": res.n_failed,
-        "worst_margin": None if not np.isfinite(res.worst_return_ratio) else float(res.worst_return_ratio - 1.0),
-        "lipschitz": {k: float(v) for k, v in res.region.items()},
-        "failures": [[list(map(float, s)), float(m)] for s, m in res.failures[:10]],
-        "time_s": time.perf_counter() - t0,
-        "plans": {k: v for k, v in summ.items() if k not in ("region",)},
-    }
-    arrays = {**res.to_arrays(), "K": np.atleast_2d(np.asarray(K, float))}
-    return StageResult("certify", meta, arrays)
 
 
 def _common_fields(cfg: RunConfig, lmi_meta: dict, gp_meta: dict, cert_meta: dict) -> dict:
@@ -400,7 +382,8 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
 
     out = inp.out
     lmi_meta = inp.get("lmi").meta
-    gp = inp.get("gp") if cfg.certify.discrete_backup == "table" else StageResult("gp", {}, {})
+    used_gp = gp_consumed(cfg)
+    gp = inp.get("gp") if used_gp else StageResult("gp", {}, {})
     gp_meta, gp_arrays = gp.meta, gp.arrays
     params = plant_params(cfg)
     fm = params.force_mag
@@ -410,28 +393,34 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
 
     cert = inp.get("certify")
     cert_meta, cert_arrays = cert.meta, cert.arrays
-    if cert_meta["c_n"] > 0 and cert_meta.get("kind") == "plans":
-        # the plan certificate covers the model error by the parameter-box worst case: no GP arrays
-        arrays = {"noise_bound": noise, **cert_arrays}
-        fields = _common_fields(cfg, lmi_meta, {}, cert_meta)
-        fields.update(
-            backup={"kind": "plan-table", "gain": "K", "table": "cell_backup",
-                    "plan_horizon": int(cert_arrays["cell_plan"].shape[1]),
-                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
-            action_space={"kind": "discrete", "n": 2},
-        )
-        written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
-    elif cert_meta["c_n"] > 0:
+    plans = cert_meta.get("kind") == "plans"
+    if cert_meta["c_n"] > 0:
+        # the GP arrays travel with the certificate that consumed them (and only then)
         arrays = {"noise_bound": noise, **cert_arrays, **gp_arrays}
         fields = _common_fields(cfg, lmi_meta, gp_meta, cert_meta)
+        what = ("V(c_n) is invariant under the backup plans (limits kept mid-plan)" if plans
+                else "V(c_n) is invariant under the one-step backup table")
         fields.update(
-            backup={"kind": "table", "gain": "K", "table": "cell_backup",
-                    "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+            assumption=assumption(cfg, gp_meta if used_gp else None, certificate=what,
+                                  decrease=decrease_statement(cert_meta) if plans else None),
+            plant_variant=plant_variant(cfg, used_gp),
             action_space={"kind": "discrete", "n": 2},
         )
+        if plans:
+            fields.update(
+                backup={"kind": "plan-table", "gain": "K", "table": "cell_backup",
+                        "plan_horizon": int(cert_arrays["cell_plan"].shape[1]),
+                        "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
+                reset_box=float(cert_meta.get("reset_box", 0.0)),
+                decrease_epsilon=cert_meta.get("decrease_epsilon"),
+            )
+        else:
+            fields["backup"] = {"kind": "table", "gain": "K", "table": "cell_backup",
+                                "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]}
         written["discrete"] = write_artifact(out / "discrete", arrays, **fields)
     else:
-        refused["discrete"] = _empty_message("discrete (+/-10 N table backup)", cert_meta)
+        kind = "discrete (+/-10 N backup plans)" if plans else "discrete (+/-10 N table backup)"
+        refused["discrete"] = _empty_message(kind, cert_meta)
 
     if cfg.certify.continuous and "skipped" not in inp.get("certify_continuous").meta:
         cc = inp.get("certify_continuous")
@@ -442,6 +431,7 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
             arrays = {"noise_bound": noise, **carrays}
             fields = _common_fields(cfg, lmi_meta, {}, cmeta)
             fields.update(
+                assumption=assumption(cfg, None, certificate="V(c_n) is invariant under u = clip(K x)"),
                 backup={"kind": "lqr", "gain": "K", "design": {
                     **cmeta["lyapunov"], "law": "u = clip(K x, -u_max, u_max), K = IT2 gains at theta = 0"}},
                 action_space={"kind": "continuous", "low": [-fm], "high": [fm]},

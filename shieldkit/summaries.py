@@ -38,9 +38,13 @@ def print_gp_summary(meta: dict, console: Console) -> None:
     if not meta.get("enabled"):
         console.print("GP band disabled: model error covered by the robust worst case.")
         return
+    t = meta.get("time_s", {})
     console.print(
-        f"GP band: {meta.get('n_train', '?')} training points of {meta['n_transitions']}, "
-        f"beta = {meta['beta']:.3f} (confidence {meta['confidence']:.3f})"
+        f"GP band on the {meta.get('plant_variant', {})} plant: {meta.get('n_train', '?')} training points of "
+        f"{meta['n_transitions']}, beta = {meta['beta']:.3f} (confidence {meta['confidence']:.3f}, "
+        f"{meta.get('beta_mode', '?')}); max |g| per output {np.round(meta.get('max_abs_error', []), 5).tolist()}; "
+        f"data {t.get('data', float('nan')):.1f} s, fit {t.get('fit', float('nan')):.1f} s",
+        highlight=False,
     )
 
 
@@ -55,7 +59,17 @@ def print_certificate_summary(kind: str, meta: dict, console: Console) -> None:
     t.add_row("P from", json.dumps(meta["lyapunov"]))
     t.add_row("c_n / c_box", f"{meta['c_n']:.5g} / {meta['c_box']:.5g} "
               f"({meta['c_n'] / meta['c_box']:.1%} of the largest in-box level)")
-    t.add_row("c_0 (decrease outside)", f"{meta['c_0']:.5g}")
+    if meta.get("kind") == "plans":
+        eps = meta.get("decrease_epsilon")
+        t.add_row("c_0 / c_n (k-step decrease outside c_0)",
+                  f"{meta['c_0']:.5g} ({meta['c_0'] / meta['c_n']:.1%}), epsilon = {eps}" if eps is not None and
+                  meta["c_n"] > 0 else "no decrease certified (c_0 = c_n)")
+        trade = meta["plans"].get("decrease_tradeoff", {})
+        if trade and meta["c_n"] > 0:
+            t.add_row("  c_0 / c_n per epsilon", ", ".join(f"{e}: {v / meta['c_n']:.2f}" for e, v in trade.items()))
+        t.add_row("model error", str(meta.get("model_error", "parameter box")))
+    else:
+        t.add_row("c_0 (decrease outside)", f"{meta['c_0']:.5g}")
     t.add_row("cells: total / needed / failing",
               f"{meta['n_cells']:,} / {meta['n_inside']:,} / {meta['n_failing']:,}")
     if meta.get("kind") == "plans":
@@ -91,12 +105,30 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
         hist = {int(k): int((L == k).sum()) for k in range(1, int(m.backup.plan_horizon) + 1) if (L == k).any()}
         t.add_row("backup plans", f"horizon {m.backup.plan_horizon}; cells per plan length {hist}")
     t.add_row("c_n / c_0", f"{m.c_n:.5g} / {m.c_0:.5g}")
+    if m.decrease_epsilon is not None:
+        t.add_row("k-step decrease", f"V(x_k) <= (1 - {m.decrease_epsilon:g}) V(x_0) at every plan end from "
+                  f"c_0 < V(x_0) <= c_n (c_0 / c_n = {m.c_0 / m.c_n:.1%})")
+    elif art.cell_plan is not None:
+        t.add_row("k-step decrease", "not certified (c_0 = c_n: invariance only)")
+    if m.reset_box:
+        t.add_row("reset box", f"[-{m.reset_box:g}, {m.reset_box:g}]^4 certified as extra start set")
     t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
               f"{np.round(m.grid.hi, 3).tolist()}")
     cert = m.certificate
     if cert:
         t.add_row("cells needed / failing", f"{cert.get('n_inside')} / {cert.get('n_failing')}")
     t.add_row("beta / confidence", f"{m.beta} / {m.confidence}")
+    a = m.assumption
+    if a:
+        t.add_row("assumption", f"[bold]{a.get('kind')}[/]: {a.get('statement')}")
+        for w in a.get("worst_case", []):
+            t.add_row("  worst case", str(w))
+        for w in a.get("probabilistic", []):
+            t.add_row("  probabilistic", str(w))
+    else:
+        t.add_row("assumption", "not stated (artifact written before the assumption field)")
+    if m.plant_variant:
+        t.add_row("plant variant (GP data)", json.dumps(m.plant_variant))
     t.add_row("LMI", f"{m.solver.name}: {m.solver.status}, certified="
               f"{m.ts_model.get('lmi_certified')}")
     t.add_row("arrays", ", ".join(f"{k}{tuple(v.shape)}" for k, v in m.arrays.items()))

@@ -27,6 +27,12 @@ def test_default_config_file_loads_and_equals_builtin_defaults_where_given():
         ({"gp": {"confidence": 1.5}}, "gp.confidence"),
         ({"certify": {"cells": [0, 1, 2, 3]}}, "certify.cells"),
         ({"certify": {"continuous_cells": [16, 16, 16]}}, "certify.continuous_cells"),
+        ({"gp": {"plant": "ice"}}, "gp.plant"),
+        ({"gp": {"friction_cart": -0.1}}, "gp.friction_cart"),
+        ({"gp": {"plant": "nominal", "friction_pole": 0.001}}, "friction_pole"),
+        ({"gp": {"feature_index": [1, 1, 5]}}, "gp.feature_index"),
+        ({"certify": {"decrease_epsilon": 1.0}}, "certify.decrease_epsilon"),
+        ({"certify": {"decrease_c0": 2.0}}, "certify.decrease_c0"),
     ],
 )
 def test_bad_fields_are_named(data, field):
@@ -42,3 +48,13 @@ def test_malformed_toml_and_missing_file(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_the_gp_plant_variant_and_the_robust_switch():
+    cfg = RunConfig()
+    assert cfg.gp.plant == "friction"
+    assert cfg.gp.variant((0.08, 0.12), (0, 0, 0.01, 0.01)) == {
+        "masspole": [0.08, 0.12], "noise": [0.0, 0.0, 0.01, 0.01], "friction_cart": 0.01, "friction_pole": 0.0005}
+    nominal = parse_config({"gp": {"plant": "nominal"}}).gp
+    assert "friction_cart" not in nominal.variant((0.08, 0.12), (0, 0, 0, 0))
+    assert parse_config({"gp": {"enabled": True}}).gp.enabled is True  # the GP-based certificate, one switch

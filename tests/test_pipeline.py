@@ -114,3 +114,19 @@ def test_an_edited_manifest_number_is_refused(run_dir, tmp_path):
     (copy / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ArtifactError, match="manifest.integrity"):
         read_artifact(copy)
+
+
+def test_the_artifact_states_its_assumption_and_inspect_prints_it(run_dir):
+    """gp.enabled = false: the robust statement, worst-case parts only, no plant variant."""
+    import io
+
+    from shieldkit.summaries import inspect_artifact
+
+    m = read_artifact(run_dir / "continuous").manifest
+    assert m.assumption["kind"] == "robust" and m.assumption["probabilistic"] == []
+    assert "pole mass in [0.08, 0.12] kg" in m.assumption["statement"]
+    assert m.plant_variant == {}
+    buf = io.StringIO()
+    inspect_artifact(run_dir / "continuous", console=Console(file=buf, width=200))
+    out = buf.getvalue()
+    assert "assumption" in out and "robust" in out and "worst case" in out and "sensor noise" in out

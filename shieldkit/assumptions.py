@@ -1,0 +1,69 @@
+"""Under which assumption a certificate holds: the manifest's ``assumption`` and ``plant_variant``.
+
+The model error of every certificate is the parametric box (worst case) ⊕, when the GP stage
+is consumed, the GP band |μ| + βσ (probabilistic, under the GP model with the band's
+confidence); sensor noise, float32 observation rounding, the float floor and the comparison
+slack are worst case.  docs/soundness.md gives the argument; this module only words it.
+"""
+
+from __future__ import annotations
+
+from shieldkit.config import RunConfig
+
+
+def _interval(v) -> str:
+    return f"[{float(v[0]):.4g}, {float(v[1]):.4g}]"
+
+
+def plant_variant(cfg: RunConfig, gp_used: bool) -> dict:
+    """The true-plant variant whose residual the certificate covers ({} = the nominal model)."""
+    if not gp_used:
+        return {}
+    v = cfg.gp.variant(cfg.uncertainty.masspole, cfg.uncertainty.noise)
+    return {"name": cfg.gp.plant, **v, "env_id": "shieldkit/CartPoleFriction-v0" if cfg.gp.plant == "friction"
+            else "CartPole-v1"}
+
+
+def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrease: str | None = None) -> dict:
+    """The manifest's ``assumption``: kind, one-sentence statement, worst-case and probabilistic parts.
+
+    Args:
+        gp_meta: the gp stage's meta when the certificate consumed the band, else None (robust).
+        certificate: what is certified, e.g. "V(c_n) is invariant under the backup plans".
+        decrease: the decrease statement, if any (appended to the statement).
+    """
+    u = cfg.uncertainty
+    box = [f"pole mass in {_interval(u.masspole)} kg"]
+    if u.length is not None:
+        box.append(f"pole half-length in {_interval(u.length)} m")
+    if u.force_gain is not None:
+        box.append(f"force gain in {_interval(u.force_gain)}")
+    noise = [float(n) for n in u.noise]
+    worst = [
+        "parameter box (interval enclosure): " + ", ".join(box),
+        f"sensor noise |n_i| <= delta = {noise}",
+        "float32 observation rounding (in delta)",
+        "float64 plant step rounding (per-step floor) and comparison slack 1e-9",
+    ]
+    tail = ", ".join(box) + f", and every sensor noise within delta = {noise}"
+    if gp_meta is None:
+        statement = f"{certificate} for every {tail}, on the nominal frictionless model (no model error " \
+                    "beyond the parameter box)"
+        out = {"kind": "robust", "statement": statement, "worst_case": worst, "probabilistic": []}
+    else:
+        conf, beta = float(gp_meta["confidence"]), float(gp_meta["beta"])
+        what = "friction residual" if cfg.gp.plant == "friction" else "model residual"
+        statement = (f"{certificate} with probability >= {conf:g} under the GP model of the {what} "
+                     f"(beta = {beta:.4g}, {gp_meta.get('beta_mode', 'band')}), for every {tail}")
+        prob = [f"GP band: |g - mu| <= beta sigma for the one-step model error g = x+ - F(x, u; p) of the "
+                f"{cfg.gp.plant} plant, enclosed as |mu| + beta sigma over each step's reachable box; "
+                f"{gp_meta.get('assumption', '')}".rstrip("; ")]
+        out = {"kind": "gp", "statement": statement, "worst_case": worst, "probabilistic": prob,
+               "confidence": conf, "beta": beta}
+    if decrease:
+        out["statement"] += f"; {decrease}"
+        out["decrease"] = decrease
+    return out
+
+
+__all__ = ["assumption", "plant_variant"]
