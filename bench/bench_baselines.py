@@ -160,11 +160,18 @@ def summarize(runs: list[dict]) -> dict:
     for pair, (ours, peer) in SIDES.items():
         if ours not in out["sides"] or peer not in out["sides"]:
             continue
-        a, b = out["sides"][ours], out["sides"][peer]
-        rat = {}
+        # medians over the seeds both sides finished (a never-reached point counts as +inf);
+        # throughput over the trials that measured it
+        common = sorted({r["seed"] for r in sides[ours]} & {r["seed"] for r in sides[peer]})
+        a = {k: _median([r for r in sides[ours] if r["seed"] in common], k) for k in KEYS}
+        b = {k: _median([r for r in sides[peer] if r["seed"] in common], k) for k in KEYS}
+        rat = {"seeds": common}
         for k in ("first_100_env_steps", "convergence_env_steps", "steps_per_cpu_s", "steps_per_wall_s"):
-            x, y = a[k]["median_all_seeds"], b[k]["median_all_seeds"]
-            rat[k] = None if x is None or y is None or y in (0, float("inf")) else x / y
+            pick = "median_of_reached" if k.startswith("steps_per") else "median_all_seeds"
+            x, y = a[k][pick], b[k][pick]
+            rat[k] = (None if x is None or y is None or y == 0 or (x, y) == (float("inf"),) * 2
+                      else "ours never reached it" if x == float("inf")
+                      else "peer never reached it" if y == float("inf") else x / y)
         by_seed = {}
         for r in sides[ours]:
             q = next((p for p in sides[peer] if p["seed"] == r["seed"]), None)
@@ -231,13 +238,29 @@ def _old_field(row: dict, key: str):
     return row.get(key)
 
 
-def merge_only() -> dict:
-    """Re-summarize the written runs (and add the reused PPO figures when the run has none)."""
+def partial_run(side: str, seed: int, run_dir: Path) -> dict:
+    """A trial of ours cut before its budget (the process killed; its run directory kept): judged
+    on the evaluations it wrote, with no final eval and no throughput (its clock includes evals)."""
+    from shieldkit.agents.metrics import read_jsonl
+
+    evals = [{"env_steps": r["env_steps"], "episodes": r["episode"], "success_rate": r["success_rate"],
+              "mean_length": r["mean_length"]} for r in read_jsonl(Path(run_dir) / "evals.jsonl")]
+    rows = read_jsonl(Path(run_dir) / "metrics.jsonl")
+    return {"side": side, "seed": seed, "partial": True, "cut_at_env_steps": rows[-1]["env_steps"] if rows else 0,
+            "episodes": rows[-1]["episode"] if rows else 0, **_judge(evals), "evals": evals,
+            "final_greedy_success": None, "steps_per_cpu_s": None, "steps_per_wall_s": None}
+
+
+def merge_only(partials=()) -> dict:
+    """Re-summarize the written runs, add ``partials`` ((side, seed, run_dir) of cut trials) and
+    the reused PPO figures when the run has none."""
     import json
 
     doc = json.loads((RESULTS_DIR / f"{NAME}.json").read_text())["results"]
-    runs = doc["runs"]
-    payload = {**doc, **summarize(runs)}
+    runs = [r for r in doc["runs"] if not r.get("partial")]
+    runs += [partial_run(side, int(seed), Path(d)) for side, seed, d in partials]
+    runs.sort(key=lambda x: (x["side"], x["seed"]))
+    payload = {**doc, **summarize(runs), "runs": runs}
     if not any(r["side"] in SIDES["ppo"] and "skipped" not in r for r in runs):
         payload["ppo_reused"] = reused_ppo()
     write_result(NAME, payload)
@@ -255,9 +278,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--start-deadline", default=None, help="local HH:MM after which no trial starts")
     ap.add_argument("--quick", action="store_true", help="smoke run: 1 seed, 3000 / 4096 steps, _quick files")
     ap.add_argument("--merge-only", action="store_true", help="re-summarize the written result (no training)")
+    ap.add_argument("--partial", nargs=3, action="append", default=[], metavar=("SIDE", "SEED", "RUN_DIR"),
+                    help="with --merge-only: add a cut trial of ours from its run directory")
     args = ap.parse_args(argv)
     if args.merge_only:
-        return merge_only()
+        return merge_only(args.partial)
     if args.quick:
         args.seeds, args.dqn_steps, args.ppo_steps = args.seeds[:1], 3000, 4096
     deadline = None

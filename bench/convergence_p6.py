@@ -127,6 +127,38 @@ def study(name: str, args, out: Path) -> dict:
     return payload
 
 
+def collect(runs: list[Path]) -> dict:
+    """Judge run directories as far as they got (a run cut by the time budget has no summary):
+    convergence episode over the evals written so far, terminations, interventions, recerts.
+    Writes ``bench/results/baselines_issue10_partial.json``."""
+    import json
+
+    from bench.common import write_result
+    from shieldkit.agents.evaluation import convergence_episode
+    from shieldkit.agents.metrics import read_jsonl
+
+    out = {}
+    for run in map(Path, runs):
+        rows, evals = read_jsonl(run / "metrics.jsonl"), read_jsonl(run / "evals.jsonl")
+        if not rows:
+            continue
+        steps = rows[-1]["env_steps"]
+        out[run.name] = {
+            "episodes_done": rows[-1]["episode"], "env_steps": steps, "wall_s": rows[-1]["wall_s"],
+            "convergence_episode_so_far": convergence_episode(evals),
+            "first_100_episode": next((e["episode"] for e in evals if e["success_rate"] >= 1.0), None),
+            "evals": [[e["episode"], e["success_rate"]] for e in evals],
+            "train_terminations": sum(r["terminated"] for r in rows),
+            "intervention_rate": sum(r["interventions"] for r in rows) / steps,
+            "summary": json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else None,
+            "recert": read_jsonl(run / "recert.jsonl") if (run / "recert.jsonl").exists() else None,
+            "config": json.loads((run / "run.json").read_text())["config"]["losses"]}
+        print(run.name, {k: v for k, v in out[run.name].items() if k not in ("evals", "config")}, flush=True)
+    write_result("baselines_issue10_partial", {"runs": out, "note": "runs cut by the session's time budget are "
+                                               "judged on the episodes they finished"})
+    return out
+
+
 def _sources(run: Path) -> dict:
     """Total steps per action source over the run (metrics.jsonl's src_* columns)."""
     from shieldkit.agents.metrics import read_jsonl
@@ -142,6 +174,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", choices=("terms", "recert", "residual"), default=None,
                     help="issue 10 leftovers instead of the 5-seed convergence run (see study())")
+    ap.add_argument("--collect", type=Path, nargs="+", default=None, help="judge these run dirs as far as "
+                    "they got (collect()) and exit")
     ap.add_argument("--terms", nargs="+", choices=tuple(TERMS), default=list(TERMS), help="terms study: which")
     ap.add_argument("--tag", default="", help="suffix of the study's result file (one process per part)")
     ap.add_argument("--recert-every", type=int, default=10)
@@ -156,6 +190,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=None, help="keep the run directories here")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
+    if args.collect:
+        return collect(args.collect)
     torch.set_num_threads(1)
     tmp = None if args.out else tempfile.TemporaryDirectory()
     out = args.out or Path(tmp.name)
