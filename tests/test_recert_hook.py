@@ -99,3 +99,18 @@ def test_train_swaps_the_shield_to_the_recertified_artifact(tiny, tmp_path):
     s = res.summary
     assert s["recert_accepted"] == 2 and s["final_artifact"].endswith("ep0002")
     assert json.loads((tmp_path / "run" / "run.json").read_text())["recertify"]["every"] == 1
+
+
+def test_gp_recert_fits_the_band_on_the_data_and_the_band_enters_the_certificate(tiny, tmp_path):
+    # transitions of a plant 5 % heavier in the pole than the nominal: the band is not zero, and
+    # on this coarse grid it costs 0.6 its certificate (4 cells), which the robust re-check passes
+    from shieldkit.synthesis import plant
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, (400, 4)) * np.array([0.5, 0.5, 0.1, 0.5])
+    u = 10.0 * rng.choice([-1.0, 1.0], 400)
+    xn = plant.step(x, u, NOMINAL.with_(masspole=0.105))
+    cfg = RecertifyConfig(model="gp", levels=(0.6,), max_split=2, max_points=300)
+    r = recertify(tiny, np.column_stack([x, u]), xn, cfg, tmp_path / "gp")
+    assert not r.accepted and "not certified" in r.reason and "of 6030 cells" in r.reason
+    assert r.gp_s > 0 and r.certify_s > 0 and not (tmp_path / "gp").exists()
