@@ -18,6 +18,16 @@ start x_0 ∈ S whose measurement lies in m, every true parameter vector in the 
     x_1, …, x_k ∈ X            (no termination mid-plan)
     x_k ∈ S                    (back in the safe set when the plan ends).
 
+**Model error** (``model_error``, issue 8 §3): the true step may be F(x, u; p) + g with
+|g| ≤ w(box of x), e.g. the GP band |μ| + βσ of a friction plant enclosed over the box.  Then
+the claim holds under w's own assumption (for the GP: with its confidence, under the GP
+model); the parameter box, the noise, the float32 rounding and the float floor stay worst
+case.  None: the parameter box is the whole model error (the robust certificate).
+
+**Decrease** (issue 8 §4): for every true start measured in m with c_0 < V(x_0) ≤ c, the
+plan's end satisfies V(x_k) ≤ (1 − ε) V(x_0); c_0 is the smallest level the chosen plans
+allow (``c_0 = c``: no decrease is stated, invariance only).
+
 Plans of length 1 are the classic one-step table.  The runtime shield
 (:mod:`shieldkit.safety.shield`) keeps the agent's proposal when it is one-step admissible
 (``one_step[m, a]``: x⁺ ∈ S for every such start) and otherwise commits to the cell's plan,
@@ -32,12 +42,13 @@ parameters are interval variables, not samples.  Per sub-box the center trajecto
 z_j = F(z_{j−1}, a_j; p_s), z_0 = x_c, and M_j = J_j M_{j−1} + [0, ∂F/∂p·diag(r_p)]
 (J_j = ∂F/∂x at (z_{j−1}, p_s); the last columns are the parameter directions) give
 
-    x_j = z_j + M_j [d; d_p] + ε_j,   |ε_j| ≤ e_j := |J_j| e_{j−1} + ρ_j + η_j,
+    x_j = z_j + M_j [d; d_p] + ε_j,   |ε_j| ≤ e_j := |J_j| e_{j−1} + ρ_j + η_j + w_j,
 
 where ρ_j is the Lagrange remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = (|M_{j−1}[G,0]|1 +
 e_{j−1} in θ, θ̇; r_p) and H̄ the interval enclosure of the Hessian in (θ, θ̇, p) over the
 region |θ| ≤ θ_max + m, |θ̇| ≤ θ̇_max, p in the box (:mod:`shieldkit.safety.lipschitz`)) and
-η_j the stated floating-point floor.  The remainder needs the segment from (z_{j−1}, p_s) to
+η_j the stated floating-point floor, w_j = model_error of the box z_{j−1} ± (|M_{j−1}|1 + e_{j−1})
+(every generator column, parameter directions included; 0 without a model error).  The remainder needs the segment from (z_{j−1}, p_s) to
 (x_{j−1}, p) in that region: the box check keeps the true states in it, and every z_j and
 every start center is required to lie in it too.  Then
 
