@@ -7,8 +7,10 @@ Writes ``bench/results/certify.json``.
 Every measurement runs in its own child process (``--child``), so its peak resident memory
 (``ru_maxrss`` of the child, and of the child's pool workers) is its own and the sizes do not
 share caches. Each child fits the same GP band (300 transitions of a 0.11 kg pole against the
-nominal model, β = 2) and runs ``certify_discrete`` with it, refinement off so every grid size
-does the same work per cell. "Points" are cells; ``cell_action_evals`` counts cell × action.
+nominal model, β = 2) and runs ``certify_discrete`` with the parameter box (intervals) ⊕ the
+band's rigorous enclosure over each cell (``model_error = partial(band_upper, band)``,
+:mod:`shieldkit.safety.gp_enclosure`), refinement off so every grid size does the same work per
+cell. "Points" are cells; ``cell_action_evals`` counts cell × action.
 ``cells_per_cpu_s`` divides by the CPU seconds of the child and its pool workers, which is
 what the code does per core while other processes load the machine. One row without the
 band on the Ray grid shows what the band costs.
@@ -65,7 +67,10 @@ def _cpu() -> float:
 
 def child(spec: dict) -> dict:
     """One certification (``spec``: cells, workers, backend); returns the measurement."""
+    import functools
+
     from shieldkit.safety.certify import certification_grid, certify_discrete
+    from shieldkit.safety.gp_enclosure import band_upper
 
     P = _P()
     band = _band() if spec.get("gp", True) else None
@@ -79,7 +84,8 @@ def child(spec: dict) -> dict:
         ray_started = time.perf_counter() - t
     try:
         t, c0 = time.perf_counter(), _cpu()
-        r = certify_discrete(P, g, param_box=BOX, noise=NOISE, gp=band, refine=0,
+        me = None if band is None else functools.partial(band_upper, band)
+        r = certify_discrete(P, g, param_box=BOX, noise=NOISE, model_error=me, refine=0,
                              n_workers=spec["workers"], backend=spec["backend"],
                              chunk_size=spec.get("chunk", 32_768))
         dt, cpu = time.perf_counter() - t, _cpu() - c0
@@ -163,7 +169,8 @@ def main(argv=None) -> dict:
     rss = {f'{r["n_cells"]}_{r["workers"]}w': r["peak_rss_MB_self"] + r["peak_rss_MB_workers"]
            for r in ok if r["backend"] == "local"}
     payload = {
-        "what": "certify_discrete with a fitted GP band (β = 2, 300 transitions), cart-pole, 2 actions "
+        "what": "certify_discrete, parameter box (interval sub-boxes) ⊕ a fitted GP band's rigorous cell "
+                "enclosure (band_upper; β = 2, 300 transitions), cart-pole, 2 actions "
                 "±10 N, pole mass 0.08–0.12, δ = (0, 0, 0.01, 0.01), refine = 0, one child process per row",
         "load_avg_start": load0, "load_avg_end": os.getloadavg(), "rows": rows, "ray_rows": ray_rows,
         "no_gp_reference_rows": ref_rows, "chunk_65536_rows": chunk_rows,

@@ -60,6 +60,17 @@ def requirement(U_abs, D, vmin, vmax):
     return req, U, dec
 
 
+def _jacobian_minus_eye(e4m, e4r, tau):
+    """(G, |ΔG|) (n, ns, 4, 4) in state coordinates: ∂f/∂x − I of the cart-pole step at the interval
+    centres e4m (n, ns, 4) of its variable entries (lipschitz.VARIABLE_ENTRIES), and the radii."""
+    G = np.zeros(e4m.shape[:2] + (4, 4))
+    R = np.zeros_like(G)
+    G[..., 0, 1] = G[..., 2, 3] = tau
+    for k, (i, j) in enumerate(((1, 2), (1, 3), (3, 2), (3, 3))):
+        G[..., i, j], R[..., i, j] = e4m[..., k], e4r[..., k]
+    return G, R
+
+
 def increment_first_order(ctx, z, h, y, eps, eta, e4m, e4r, parts=None):
     """Tighter increment bound with the exact gradient of ΔV at the center (module docstring, item 4').
 
@@ -98,12 +109,7 @@ def increment_first_order(ctx, z, h, y, eps, eta, e4m, e4r, parts=None):
     else:
         T, Ti = ctx.T, ctx.Tinv
         aT, aTi = np.abs(T), np.abs(Ti)
-        n, ns = e4m.shape[:2]
-        Gm = np.zeros((n, ns, 4, 4))
-        Gr = np.zeros((n, ns, 4, 4))
-        Gm[..., 0, 1] = Gm[..., 2, 3] = tau
-        for k, (i, j) in enumerate(((1, 2), (1, 3), (3, 2), (3, 3))):
-            Gm[..., i, j], Gr[..., i, j] = e4m[..., k], e4r[..., k]
+        Gm, Gr = _jacobian_minus_eye(e4m, e4r, tau)
         G = np.einsum("ij,nsjk,kl->nsil", T, Gm, Ti)  # grid coordinates
         Gr = np.einsum("ij,nsjk,kl->nsil", aT, Gr, aTi)  # |G − G(e4m)| bound
         w = a[:, None, :] + 2 * np.einsum("nsji,nj->nsi", G, Py)  # (n, s, d)
@@ -170,11 +176,7 @@ def increment_saturated(ctx, z, h, kz, uc, du, y, eps, eta, e4m, e4r, bm, br):
     nx = ctx.noise if ctx.noise_x is None else ctx.noise_x
     hx = aTi @ h  # half widths of the cell's state-space bounding box
     n, ns = e4m.shape[:2]
-    J0 = np.zeros((n, ns, 4, 4))
-    dGx = np.zeros((n, ns, 4, 4))
-    J0[..., 0, 1] = J0[..., 2, 3] = tau
-    for k, (i, j) in enumerate(((1, 2), (1, 3), (3, 2), (3, 3))):
-        J0[..., i, j], dGx[..., i, j] = e4m[..., k], e4r[..., k]
+    J0, dGx = _jacobian_minus_eye(e4m, e4r, tau)
     J0 += np.eye(4)
     b = np.zeros((n, ns, 4))
     dbx = np.zeros((n, ns, 4))

@@ -17,7 +17,7 @@ the constants live here and not there):
   widths (each float op there errs by ≤ 2⁻⁵³ relative; a handful of them on magnitudes ≤ 10²
   stays below 1e-13).  The env's own float64 step is *not* in this floor: its rounding is
   enclosed rigorously by running error analysis over the whole region
-  (:func:`shieldkit.safety.intervals.cartpole_rounding_bound` and :func:`step_rounding_bound`).
+  (:func:`shieldkit.safety.certify.tables.step_rounding_bound`, the force an interval).
 * ``F32_REL`` — Gymnasium's CartPole returns the float64 state cast to float32 and the sensor
   noise wrapper casts again: |fl32(fl32(x + n)) − (x + n)| ≤ 2·2⁻²⁴ |x + n| (1 + 2⁻²⁴) ≤
   2⁻²³ (|x| + δ) up to a factor 1 + 2⁻²⁴, which the next ulp of the bound covers.  The
