@@ -129,8 +129,9 @@ class GPConfig(_Section):
     that take a model error (the plans and the one-step table).
     """
 
-    # off by default until the GP-based plan certificate is measured to certify on the default
-    # grid (report_G2.md); true = the GP-based certificate on the friction plant
+    # off by default: with the friction band (~0.006 m/s, 0.009 rad/s per step) 67 % of the
+    # default grid's cells had no plan at 0.8 c_box (1/20 subsample; robust: 2 %, report_G2.md);
+    # true = the GP-based certificate on the friction plant
     enabled: bool = False
     plant: Literal["friction", "nominal"] = Field(
         "friction", description="true-plant variant the data comes from: friction = CartPole-v1 with cart "
