@@ -195,7 +195,8 @@ class PlanCertificate:
             "cell_admissible": (self.one_step.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
             "cell_admissible_decrease": (self.one_step_decrease.astype(np.uint8) * bits).sum(axis=1).astype(np.uint8),
             "cell_upper_next_v": np.asarray(self.upper_next_v, float),
-            "cell_plan_margin": np.where(has, self.c * (1.0 - self.plan_ratio), -np.inf),
+            # plan_ratio is inf where there is no plan: keep it out of the product (0·inf at c = 0)
+            "cell_plan_margin": np.where(has, self.c * (1.0 - np.where(has, self.plan_ratio, 0.0)), -np.inf),
             "noise_bound": np.asarray(self.noise, float),
             "P": np.asarray(self.P, float),
             **self.grid.to_arrays(),
