@@ -113,7 +113,7 @@ def _p6(doc) -> list[str]:
 def main() -> None:
     lines = ["| id | measured (ours vs peer, same run) | target | figure | status |", "|---|---|---|---|---|"]
     machine, loads = None, []
-    for name, fn in (("train", lambda d: _p1(d) + _p1b(d)), ("certify", _p5), ("pipeline", _p5b_p7), ("p6", _p6)):
+    for name, fn in (("p1", lambda d: _p1(d) + _p1b(d)), ("certify", _p5), ("pipeline", _p5b_p7), ("p6", _p6)):
         doc = _load(name)
         if doc is None:
             lines.append(f"| {name} | not measured yet | | | |")
