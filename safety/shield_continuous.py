@@ -188,7 +188,10 @@ class _OneRow:
         cell = self.cell(xs)
         r = self.radius[cell] if cell >= 0 else math.nan
         inside = cell >= 0 and math.isfinite(r) and bool(self.inside_one(xs, cell))
-        a, b = affine_terms(*xs, self.params, math)
+        try:
+            a, b = affine_terms(*xs, self.params, math)
+        except OverflowError:  # finite but huge (θ̇² beyond float range): numpy's inf semantics decide it
+            return None
         ub = min(max(_dot4(self.K, xs), self.low), self.high)
         finp = math.isfinite(uh)
         u, code, margin = _decision(sf, _PY, True, inside, self.quad(xs, xs), r, self.quad(a, a), self.quad(a, b),

@@ -86,8 +86,12 @@ def _V(art, x):
 def test_reset_box_is_consumed_only_with_a_certifying_plan_table(arts, real_art, tmp_path):  # noqa: F811
     with_r, old = arts
     assert with_r.manifest.reset_box == R and old.manifest.reset_box == 0.0
-    # the digest of an artifact without the field is unchanged (old artifacts keep verifying)
-    assert old.manifest.integrity == real_art.manifest.integrity
+    # at its default the field is outside the digest: a manifest written before the field
+    # existed (no "reset_box" key at all) verifies with the same integrity
+    doc = json.loads((old.path / "manifest.json").read_text())
+    doc.pop("reset_box", None)
+    (old.path / "manifest.json").write_text(json.dumps(doc))
+    assert read_artifact(old.path).manifest.integrity == old.manifest.integrity
     cert = json.loads(real_art.manifest.model_dump_json())["certificate"]
     bad = dict(cert, plans=dict(cert["plans"], reset_covered=False))
     with pytest.raises(ArtifactError, match="reset_covered"):
