@@ -24,6 +24,7 @@ def falsify_artifact(
     friction_pole: float | None = None,
     n_band: int = 20_000,
     out: Path | None = None,
+    show_json: bool = True,
 ) -> dict:
     """Try to break an artifact's certificate on the true plant (mismatch and noise in bounds).
 
@@ -84,7 +85,13 @@ def falsify_artifact(
     res["flags"] = flags
     for f in flags:
         console.print(f"[bold red]{f}[/]", highlight=False)
-    console.print_json(json.dumps(res, default=float))
+    if show_json:
+        console.print_json(json.dumps(res, default=float))
+    else:  # the main job: one line per run, the whole result goes to run_summary.json
+        for key, r in res.items():
+            if isinstance(r, dict) and "n_terminated" in r:
+                console.print(f"  {key}: {r['n_terminated']} terminations in {r.get('n_starts', '?'):,} starts",
+                              highlight=False)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(res, indent=2, default=float) + "\n")
@@ -110,7 +117,8 @@ def falsify_flags(agent: str, rep) -> list[str]:
     return flags
 
 
-def shield_demo(path: Path, episodes: int = 20, seed: int = 0, console: Console | None = None) -> dict:
+def shield_demo(path: Path, episodes: int = 20, seed: int = 0, console: Console | None = None,
+                show_json: bool = True) -> dict:
     """A random agent on the true plant variant, with and without the shield built from ``path``."""
 
     from shieldkit.safety.artifact import read_artifact
@@ -146,5 +154,9 @@ def shield_demo(path: Path, episodes: int = 20, seed: int = 0, console: Console 
 
     with report.step(f"random agent, {episodes} episodes, with and without the shield"):
         res = {"shielded": run(True), "unshielded": run(False), "variant": variant}
-    console.print_json(json.dumps(res, default=float))
+    if show_json:
+        console.print_json(json.dumps(res, default=float))
+    else:
+        console.print(f"  random agent: {res['shielded']['terminations']}/{episodes} terminations shielded, "
+                      f"{res['unshielded']['terminations']}/{episodes} unshielded", highlight=False)
     return res

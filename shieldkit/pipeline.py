@@ -123,8 +123,8 @@ def main_job(cfg: RunConfig, out: Path, console: Console | None = None) -> dict:
         results[kind] = {
             "artifact": str(path),
             **falsify_artifact(path, n_starts=cfg.falsify.n_starts, horizon=cfg.falsify.horizon,
-                               seed=cfg.seed, console=console),
-            "shield_demo": shield_demo(path, seed=cfg.seed, console=console),
+                               seed=cfg.seed, console=console, show_json=False),
+            "shield_demo": shield_demo(path, seed=cfg.seed, console=console, show_json=False),
         }
     if (Path(out) / "discrete" / "manifest.json").is_file():
         from shieldkit.main_online import print_summary, train_verify_report
