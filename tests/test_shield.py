@@ -889,8 +889,9 @@ def test_real_certificate_wrapper_passes_check_env_and_keeps_admissible_proposal
     A = rng.integers(0, 2, len(X))
     bits = real_art.admissible_actions(X) if hasattr(real_art, "admissible_actions") else None
     n_kept = 0
+    f = ShieldFilter(real_art)
     for x, a in zip(X, A, strict=True):
-        f = ShieldFilter(real_art)  # no plan running
+        f.reset()  # no plan running: every state is a fresh first decision, as for a new filter
         ex, rec = f.filter(x, int(a))
         cell = real_art.cell_index(x[None])[0]
         if (int(real_art.arrays["cell_admissible"][cell]) >> int(a)) & 1:
