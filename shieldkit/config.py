@@ -142,18 +142,34 @@ class GPConfig(_Section):
     n_transitions: int = Field(3000, ge=50)
     max_points: int = Field(400, ge=20)
     exploration: float = Field(0.2, ge=0, le=1, description="probability of the other action")
-    beta: float | None = Field(None, gt=0, description="fixed beta; None = from confidence")
+    zero_velocity_probes: float = Field(
+        0.15, ge=0, lt=1, description="fraction of the transitions that are one-step probes from x_dot = 0 "
+        "exactly (the feature sgn(x_dot) = 0 the band is also asserted at; safety/data.py)")
+    beta_mode: Literal["fixed", "bonferroni", "union", "rkhs"] | None = Field(
+        "rkhs", description="rkhs: uniform over every input (Chowdhury & Gopalan 2017), assumes RKHS norm "
+        "<= rkhs_norm and R-sub-Gaussian noise; union: simultaneous at union_points points (Bayesian; not a "
+        "box statement); bonferroni: pointwise; fixed: beta as given; None: fixed if beta is set, else "
+        "bonferroni (safety/gp_beta.py)")
+    beta: float | None = Field(None, gt=0, description="fixed beta (beta_mode = 'fixed')")
     confidence: float = Field(0.99, gt=0, lt=1)
+    rkhs_norm: float | None = Field(
+        10.0, ge=0, description="rkhs: the assumed bound B on each normalized output's RKHS norm under the "
+        "fitted kernel (the fitted posterior means measure ~4 on the friction data)")
+    noise_subgaussian: float | None = Field(
+        None, gt=0, description="rkhs: the noise's sub-Gaussian constant R in normalized target units "
+        "(None: the fitted noise std)")
+    union_points: int | None = Field(None, ge=1, description="union: the number N of evaluation points")
     feature_index: tuple[int, ...] = Field(
-        (2, 3, 4), description="GP inputs, indices into [x, x_dot, theta, theta_dot, u]; without x_dot (1) "
-        "the cart friction's sign(x_dot) lands in the white noise, with it the fit is a near-step in x_dot "
-        "whose box enclosure is ~100x the pointwise band (measured, report_G2.md)")
+        (2, 3, 4, 5), description="GP inputs, indices into [x, x_dot, theta, theta_dot, u] or 5 = sgn(x_dot) "
+        "(safety/gp_features.py): the cart's Coulomb friction depends on x_dot only through its sign; without "
+        "it the sign jump lands in the white noise, with x_dot itself the fit is a near-step whose box "
+        "enclosure is ~100x the pointwise band")
 
     @field_validator("feature_index")
     @classmethod
     def _features(cls, v):
-        if not v or len(set(v)) != len(v) or any(not 0 <= i <= 4 for i in v):
-            raise ValueError(f"need distinct indices in 0..4 (x, x_dot, theta, theta_dot, u), got {list(v)}")
+        if not v or len(set(v)) != len(v) or any(not 0 <= i <= 5 for i in v):
+            raise ValueError(f"need distinct indices in 0..5 (x, x_dot, theta, theta_dot, u, sgn(x_dot)), got {list(v)}")
         return v
 
     @model_validator(mode="after")
@@ -162,6 +178,37 @@ class GPConfig(_Section):
             if self.plant != "friction" and name in self.model_fields_set and getattr(self, name) != 0:
                 raise ValueError(f"{name} is set but plant = {self.plant!r}: friction needs plant = 'friction'")
         return self
+
+    @model_validator(mode="after")
+    def _beta_mode_parameters(self):
+        mode = self.resolved_beta_mode()
+        if mode == "fixed" and self.beta is None:
+            raise ValueError("beta_mode = 'fixed' needs beta (the fixed band width)")
+        if mode != "fixed" and self.beta is not None:
+            raise ValueError(f"beta is set but beta_mode = {mode!r}: a fixed beta needs beta_mode = 'fixed'")
+        if mode == "rkhs" and self.rkhs_norm is None:
+            raise ValueError("beta_mode = 'rkhs' needs rkhs_norm (the assumed RKHS norm bound B)")
+        if mode == "union" and self.union_points is None:
+            raise ValueError("beta_mode = 'union' needs union_points (the certificate's evaluation points)")
+        return self
+
+    def resolved_beta_mode(self) -> str:
+        if self.beta_mode is not None:
+            return self.beta_mode
+        return "fixed" if self.beta is not None else "bonferroni"
+
+    def fit_kwargs(self) -> dict:
+        """The :func:`shieldkit.safety.gp.fit_gp_band` keywords of this section (besides Z, G, seed)."""
+        mode = self.resolved_beta_mode()
+        return dict(feature_index=tuple(self.feature_index), beta=self.beta, confidence=self.confidence,
+                    beta_mode=mode, max_points=self.max_points,
+                    n_points=self.union_points if mode == "union" else None,
+                    rkhs_norm=self.rkhs_norm if mode == "rkhs" else None,
+                    noise_subgaussian=self.noise_subgaussian if mode == "rkhs" else None)
+
+    def collect_kwargs(self) -> dict:
+        """The :func:`shieldkit.safety.data.collect_model_errors` keywords of this section."""
+        return dict(exploration=self.exploration, zero_velocity_probes=self.zero_velocity_probes)
 
     def variant(self, masspole: tuple[float, float], noise) -> dict:
         """The :func:`shieldkit.safety.variants.make_true_plant` mapping of the data's plant."""
