@@ -202,19 +202,11 @@ def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
     c_box = constraint_level(P, cartpole_state_bounds(params))
     variant = {**gc.variant(cfg.uncertainty.masspole, cfg.uncertainty.noise), "noise_seed": cfg.seed}
     with inp.report.step(f"safe data: {gc.n_transitions} transitions on the {gc.plant} plant"):
-        Z, _, G, info = collect_model_errors(variant, K, gc.n_transitions, (P, c_box), exploration=gc.exploration,
-                                             seed=cfg.seed, nominal_params=params)
+        Z, _, G, info = collect_model_errors(variant, K, gc.n_transitions, (P, c_box), seed=cfg.seed,
+                                             nominal_params=params, **gc.collect_kwargs())
     t1 = time.perf_counter()
     with inp.report.step(f"GP model-error band ({min(gc.max_points, len(Z))} points x 4 outputs)"):
-        band = fit_gp_band(
-            Z,
-            G,
-            feature_index=gc.feature_index,
-            beta=gc.beta,
-            confidence=None if gc.beta is not None else gc.confidence,
-            seed=cfg.seed,
-            max_points=gc.max_points,
-        )
+        band = fit_gp_band(Z, G, seed=cfg.seed, **gc.fit_kwargs())
     meta = {"enabled": True, "n_transitions": int(len(Z)), "n_episodes": int(info["n_episodes"]),
             "plant_variant": {k: v for k, v in variant.items() if k != "noise_seed"},
             "max_abs_error": [float(v) for v in np.abs(G).max(axis=0)],
