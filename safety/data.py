@@ -106,6 +106,7 @@ def collect_transitions(
     force: str = "commanded",
     policy_input: str = "observation",
     return_info: bool = False,
+    zero_velocity_probes: float = 0.0,
 ):
     """Collect ``n_steps`` transitions from a true-plant variant.
 
@@ -126,6 +127,12 @@ def collect_transitions(
         seed: seeds the env (first reset) and the exploration / start draws.
         force: ``"commanded"`` (default) or ``"applied"``; see the module doc.
         return_info: also return ``{"episode": (N,), "params": {name: (N,)}, "n_episodes"}``.
+        zero_velocity_probes: in [0, 1), the fraction of the ``n_steps`` transitions that are
+            one-step probes from a state with ``ẋ = 0`` exactly (drawn in the ellipsoid, ẋ set
+            to 0, kept if still inside it and non-terminal; needs ``starts_in_ellipsoid``): the
+            feature ``sgn(ẋ)`` of :mod:`~shieldkit.safety.gp_features` takes the value 0 there,
+            where a Coulomb friction vanishes, and a band asserted at ``sgn(ẋ) = 0`` needs data
+            at it.  The probes are the last rows, one episode each.
 
     Returns:
         ``Z`` (N, 5) = ``[x, u]`` with x the true state, and ``X_next`` (N, 4) true
@@ -138,6 +145,10 @@ def collect_transitions(
         raise ConfigError(f"collect.exploration: must lie in [0, 1], got {exploration!r}")
     if force not in ("commanded", "applied"):
         raise ConfigError(f"collect.force: 'commanded' or 'applied', got {force!r}")
+    if not (0.0 <= float(zero_velocity_probes) < 1.0):
+        raise ConfigError(f"collect.zero_velocity_probes: must lie in [0, 1), got {zero_velocity_probes!r}")
+    if zero_velocity_probes > 0 and starts_in_ellipsoid is None:
+        raise ConfigError("collect.zero_velocity_probes: needs starts_in_ellipsoid (the probes start in it)")
     if policy_input not in ("observation", "state"):
         raise ConfigError(f"collect.policy_input: 'observation' or 'state', got {policy_input!r}")
     env = env_factory if isinstance(env_factory, gym.Env) else env_factory()
@@ -156,12 +167,16 @@ def collect_transitions(
     thresholds = CartPoleParams(x_threshold=float(base.x_threshold),
                                 theta_threshold=float(base.theta_threshold_radians))
 
-    def start(first: bool):
+    def start(first: bool, zero_xdot: bool = False):
         obs, _ = env.reset(seed=int(seed) if first else None)
         if ell is None:
             return obs
         for _ in range(1000):
             x0 = sample_in_ellipsoid(ell[0], ell[1], 1, rng)[0]
+            if zero_xdot:
+                x0[1] = 0.0
+                if float(x0 @ ell[0] @ x0) > ell[1]:
+                    continue
             if not plant.is_terminal(x0, thresholds):
                 base.state = x0.astype(np.float64)
                 return _observation_of(env, base.state)
@@ -175,7 +190,11 @@ def collect_transitions(
     params = {k: np.empty(n_steps) for k in pnames}
     ep = 0
     obs = start(True)
+    n_main = n_steps - int(round(float(zero_velocity_probes) * n_steps))
     for t in range(n_steps):
+        if t >= n_main:  # a one-step probe from ẋ = 0 (its own episode)
+            ep += int(t > 0)
+            obs = start(t == 0, zero_xdot=True)
         s = np.array(base.state, dtype=np.float64)
         a = policy(s.copy() if policy_input == "state" else obs)
         if continuous:
@@ -200,6 +219,8 @@ def collect_transitions(
         X_next[t] = s_next
         episode[t] = ep
         left = ell is not None and float(s_next @ ell[0] @ s_next) > ell[1]
+        if t + 1 >= n_main:
+            continue  # the probes restart themselves
         if terminated or truncated or left:
             ep += 1
             if t + 1 < n_steps:
@@ -241,7 +262,8 @@ def model_error_targets(
 
 def collect_model_errors(variant: dict, K, n_steps: int, starts_in_ellipsoid: tuple,
                          exploration: float = 0.1, seed: int = 0,
-                         nominal_params: CartPoleParams = NOMINAL, policy_input: str = "observation"):
+                         nominal_params: CartPoleParams = NOMINAL, policy_input: str = "observation",
+                         zero_velocity_probes: float = 0.0):
     """Safe data on a true-plant variant and its model errors, in one call.
 
     ``variant``: a :func:`~shieldkit.safety.variants.make_true_plant` mapping (e.g.
@@ -250,6 +272,7 @@ def collect_model_errors(variant: dict, K, n_steps: int, starts_in_ellipsoid: tu
     linear backup ``sign(K x)`` acting on the noisy observation).  Returns ``(Z (N, 5),
     X_next (N, 4), G (N, 4), info)`` with ``G`` the errors against the nominal step at each
     transition's own parameters (module doc) and ``info`` as ``collect_transitions``'s.
+    ``zero_velocity_probes``: the fraction of one-step probes from ``ẋ = 0`` (``collect_transitions``).
     """
     from shieldkit.safety.variants import make_true_plant
 
@@ -257,6 +280,6 @@ def collect_model_errors(variant: dict, K, n_steps: int, starts_in_ellipsoid: tu
     Z, Xn, info = collect_transitions(
         lambda: make_true_plant(cfg), linear_backup(K, continuous=bool(cfg.get("continuous", False))),
         n_steps, starts_in_ellipsoid=starts_in_ellipsoid, exploration=exploration, seed=seed,
-        policy_input=policy_input, return_info=True)
+        policy_input=policy_input, return_info=True, zero_velocity_probes=zero_velocity_probes)
     G = model_error_targets(Z, Xn, nominal_params, per_transition=info["params"])
     return Z, Xn, G, info

@@ -15,6 +15,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from shieldkit.safety.gp_beta import BETA_MODES
+from shieldkit.safety.gp_features import check_feature_index, feature_matrix
 from shieldkit.safety.gp_posterior import (
     JITTER,
     OutputModel,
@@ -34,7 +35,8 @@ class GPBand:
     """Model-error band ``|g − μ(z)| ≤ β σ(z)`` (build with :func:`fit_gp_band`).
 
     Attributes:
-        feature_index: columns of ``Z`` the GP sees.
+        feature_index: columns of ``Z`` the GP sees, or 5 = the derived ``sgn(ẋ)``
+            (:mod:`~shieldkit.safety.gp_features`).
         x_mean, x_scale: feature standardization (training mean / std).
         x_train: (n, k) standardized training features.
         y_train: (n, d) raw training targets (model errors).
@@ -81,6 +83,10 @@ class GPBand:
             arr = np.asarray(arr)
             if arr.shape != shape:
                 raise ArtifactError(f"GP band: {name} has shape {arr.shape}, expected {shape}")
+        try:
+            check_feature_index(self.feature_index, int(self.input_dim))
+        except ConfigError as exc:
+            raise ArtifactError(f"GP band: {exc}") from None
         if len(self.feature_index) != k:
             raise ArtifactError(
                 f"GP band: feature_index has {len(self.feature_index)} entries, x_train has {k} columns"
@@ -130,13 +136,14 @@ class GPBand:
     # ------------------------------------------------------------------ prediction
 
     def features(self, Z: np.ndarray) -> np.ndarray:
-        """Standardized GP features ``(Z[:, feature_index] − x_mean) / x_scale``."""
+        """Standardized GP features ``(φ(Z) − x_mean) / x_scale``, φ = the columns of
+        ``feature_index`` (index 5: ``sgn(Z[:, 1])``, :func:`~shieldkit.safety.gp_features.feature_matrix`)."""
         z = np.asarray(Z, dtype=float)
         if z.ndim != 2 or z.shape[1] != self.input_dim:
             raise ConfigError(
                 f"GP band predict: Z must have shape (M, {self.input_dim}), got {z.shape}"
             )
-        xf = (z[:, list(self.feature_index)] - self.x_mean) / self.x_scale
+        xf = (feature_matrix(z, self.feature_index) - self.x_mean) / self.x_scale
         if not np.all(np.isfinite(xf)):
             bad = int((~np.isfinite(xf).all(axis=1)).sum())
             raise ConfigError(f"GP band predict: {bad} rows of Z have NaN or inf features")

@@ -13,8 +13,12 @@ For a box ``[lo, hi]`` of states (x, ẋ, θ, θ̇) and a force ``u`` (a point, 
 
 **Feature box.**  ``q`` over the box is enclosed with the project's outward-rounded
 :class:`~shieldkit.safety.interval_core.Interval`; ``a`` is its float midpoint, ``h`` the
-half-widths (rounded up), ``r = |h|``.  Boxes with the same feature box (e.g. cells that differ
-only in x, ẋ, which the default features θ, θ̇, u do not see) are evaluated once.  A box wider
+half-widths (rounded up), ``r = |h|``.  With the derived feature ``s = sgn(ẋ)`` (index 5) a box
+becomes one feature box per sign value its ẋ range attains (``{−1}``, ``{+1}``, or up to
+``{−1, 0, +1}`` when it straddles 0), ``s`` a point in each, and the box's bound is the maximum
+over them (:mod:`~shieldkit.safety.gp_features`: sound for every true state of the box).  Boxes
+with the same feature box (e.g. cells that differ only in x, which the features do not see) are
+evaluated once.  A box wider
 than ``2 max_halfwidth`` length scales (default 0.25) in some feature is evaluated as up to
 ``max_parts`` (32) equal parts: σ's Lipschitz step and the Taylor remainders shrink with the part
 (measured on certificate-size cells: bound / sampled max 1.21 unsplit → 1.07 at 0.25, 1.9× the cost).
@@ -69,6 +73,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from shieldkit.safety.gp_band import GPBand
+from shieldkit.safety.gp_features import feature_boxes
 from shieldkit.safety.gp_posterior import OutputModel, eigen_weights
 from shieldkit.safety.interval_core import Interval, _dn, _up
 from shieldkit.synthesis.errors import ConfigError
@@ -98,14 +103,13 @@ def _state_boxes(lo, hi, force, force_hi):
     return lo, hi, f_lo, f_hi
 
 
-def _feature_box(band: GPBand, lo, hi, f_lo, f_hi) -> Interval:
-    """Standardized features (n, k) as outward-rounded intervals."""
-    cols_lo = np.column_stack([lo, f_lo])
-    cols_hi = np.column_stack([hi, f_hi])
+def _feature_box(band: GPBand, lo, hi, f_lo, f_hi) -> tuple[Interval, np.ndarray]:
+    """Standardized features (m, k) as outward-rounded intervals, and the state box of each row
+    (m = n without ``sgn(ẋ)``; with it one row per attained sign, :func:`gp_features.feature_boxes`)."""
     if band.input_dim != 5:
         raise ConfigError(f"band_upper: the band's inputs must be [x, u] (5 columns), not {band.input_dim}")
-    fi = list(band.feature_index)
-    return (Interval(cols_lo[:, fi], cols_hi[:, fi]) - band.x_mean) / band.x_scale
+    raw, owner = feature_boxes(band.feature_index, lo, hi, f_lo, f_hi)
+    return (raw - band.x_mean) / band.x_scale, owner
 
 
 # --------------------------------------------------------------------------- per-band constants
@@ -322,7 +326,9 @@ def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0
     mu_iv = (np.zeros((n_box, d)), np.zeros((n_box, d)))
     if n_box == 0:
         return mu_iv, mu_abs, s_up
-    q, inv = _unique_boxes(_feature_box(band, lo, hi, f_lo, f_hi))
+    fb, rep_owner = _feature_box(band, lo, hi, f_lo, f_hi)
+    q, inv = _unique_boxes(fb)
+    one = rep_owner.size == n_box  # no replicas: every state box has exactly one feature box
     for j, mod in enumerate(band._models):
         if mod.exact_zero:
             continue
@@ -333,9 +339,18 @@ def _enclose(band: GPBand, lo, hi, force, force_hi, rank, chunk, max_halfwidth=0
         np.maximum.at(mh, owner, sh)
         np.maximum.at(su, owner, ss)
         raw = Interval._raw(ml, mh) * mod.y_std + mod.y_mean  # outward
-        mu_iv[0][:, j], mu_iv[1][:, j] = raw.lo[inv], raw.hi[inv]
-        mu_abs[:, j] = raw.mag()[inv]
-        s_up[:, j] = su[inv]
+        r_lo, r_hi, r_mag, r_s = raw.lo[inv], raw.hi[inv], raw.mag()[inv], su[inv]
+        if one:
+            mu_iv[0][rep_owner, j], mu_iv[1][rep_owner, j] = r_lo, r_hi
+            mu_abs[rep_owner, j], s_up[rep_owner, j] = r_mag, r_s
+            continue
+        # replicas (one per attained sgn ẋ): the state box's bound is the max over them
+        m_lo, m_hi = np.full(n_box, np.inf), np.full(n_box, -np.inf)
+        np.minimum.at(m_lo, rep_owner, r_lo)
+        np.maximum.at(m_hi, rep_owner, r_hi)
+        np.maximum.at(mu_abs[:, j], rep_owner, r_mag)
+        np.maximum.at(s_up[:, j], rep_owner, r_s)
+        mu_iv[0][:, j], mu_iv[1][:, j] = m_lo, m_hi
     return mu_iv, mu_abs, s_up
 
 

@@ -17,8 +17,8 @@ from shieldkit.safety.gp_beta import (
     rkhs_beta,
     union_beta,
 )
+from shieldkit.safety.gp_features import check_feature_index, feature_matrix, feature_names
 from shieldkit.safety.gp_posterior import JITTER
-from shieldkit.safety.gp_storage import ZSTATE_NAMES
 from shieldkit.synthesis.errors import ConfigError, GPFitError
 
 __all__ = ["CONSTANT_BOUNDS", "LENGTH_SCALE_BOUNDS", "MIN_POINTS", "NOISE_BOUNDS", "fit_gp_band"]
@@ -53,8 +53,9 @@ def fit_gp_band(
     Args:
         Z: (N, D) inputs ``[x, u]`` (D = 5 for the cart-pole).
         G: (N, d) model errors ``x⁺ − h(x, u)``.
-        feature_index: columns of ``Z`` the GP sees (default θ, θ̇, u: the cart-pole
-            accelerations do not depend on x, ẋ).
+        feature_index: columns of ``Z`` the GP sees (θ, θ̇, u: the frictionless cart-pole's
+            accelerations do not depend on x, ẋ), or 5 = the derived ``sgn(ẋ)``, through which
+            alone a Coulomb cart friction depends on ẋ (:mod:`~shieldkit.safety.gp_features`).
         beta: fixed band width; ``None`` derives it from ``confidence`` (Bonferroni).
         confidence: stated joint confidence in (0, 1); with ``beta=None`` it sets β.
         seed: seeds the subsampling and scikit-learn's optimizer restarts.
@@ -91,11 +92,7 @@ def fit_gp_band(
         raise GPFitError(
             f"GP data: Z has {z.shape[0]} rows but G has {g.shape[0]}; they must match"
         )
-    fi = tuple(int(i) for i in feature_index)
-    if len(fi) == 0 or len(set(fi)) != len(fi) or min(fi) < 0 or max(fi) >= z.shape[1]:
-        raise ConfigError(
-            f"gp.feature_index: {list(fi)} must be distinct columns of Z (0..{z.shape[1] - 1})"
-        )
+    fi = check_feature_index(feature_index, z.shape[1])
     if max_points < MIN_POINTS:
         raise ConfigError(f"gp.max_points: must be >= {MIN_POINTS}, got {max_points}")
     d = g.shape[1]
@@ -127,7 +124,7 @@ def fit_gp_band(
         conf_v = float(confidence) if confidence is not None else implied_confidence(beta_v, d)
         mode = "fixed"
 
-    bad_z = ~np.isfinite(z[:, list(fi)]).all(axis=1)
+    bad_z = ~np.isfinite(feature_matrix(z, fi)).all(axis=1)
     bad_g = ~np.isfinite(g).all(axis=1)
     if bad_z.any() or bad_g.any():
         raise GPFitError(
@@ -142,14 +139,14 @@ def fit_gp_band(
     if n_all > max_points:
         rng = np.random.default_rng(seed)
         idx = np.sort(rng.choice(n_all, size=max_points, replace=False))
-    xf = z[idx][:, list(fi)]
+    xf = feature_matrix(z[idx], fi)
     y = g[idx]
     n = xf.shape[0]
 
     x_mean = xf.mean(axis=0)
     x_std = xf.std(axis=0)
-    const_cols = [ZSTATE_NAMES[i] if i < len(ZSTATE_NAMES) else f"z{i}"
-                  for i, s in zip(fi, x_std, strict=True) if not s > 1e-12 * max(1.0, np.abs(x_mean).max())]
+    const_cols = [name for name, s in zip(feature_names(fi), x_std, strict=True)
+                  if not s > 1e-12 * max(1.0, np.abs(x_mean).max())]
     if len(const_cols) == len(fi):
         raise GPFitError("GP data: all training inputs are identical; the GP would be singular")
     if const_cols:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from shieldkit.safety.gp_beta import BETA_ASSUMPTIONS, BETA_MODES
+from shieldkit.safety.gp_features import ZSTATE_NAMES, feature_names
 from shieldkit.synthesis.errors import ArtifactError
 
 if TYPE_CHECKING:
@@ -20,7 +21,6 @@ if TYPE_CHECKING:
 
 __all__ = ["FORMAT_VERSION", "ZSTATE_NAMES", "band_arrays", "band_fields_from_arrays", "band_summary"]
 
-ZSTATE_NAMES = ("x", "x_dot", "theta", "theta_dot", "u")
 FORMAT_VERSION = 1
 
 
@@ -44,7 +44,7 @@ def band_summary(band: GPBand) -> dict:
     return {
         "kernel": "ConstantKernel * RBF(anisotropic) + WhiteKernel, normalize_y=True",
         "feature_index": list(band.feature_index),
-        "features": [ZSTATE_NAMES[i] if i < len(ZSTATE_NAMES) else f"z{i}" for i in band.feature_index],
+        "features": feature_names(band.feature_index),
         "x_mean": [float(v) for v in band.x_mean],
         "x_scale": [float(v) for v in band.x_scale],
         "n_train": band.n_train,
