@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from shieldkit.agents.gate import TeacherGate
 from shieldkit.agents.ppo import PPOConfig
+from shieldkit.agents.recertify import RecertifyConfig
 from shieldkit.agents.shaping import ShapingConfig
 from shieldkit.synthesis.errors import ConfigError
 
@@ -118,6 +119,11 @@ class TrainConfig(_Section):
     checkpoint_every: int = Field(10, ge=1, description="episodes between checkpoints")
     checkpoint_buffer: bool = Field(True, description="include the replay buffer (exact resume)")
     threads: int = Field(1, ge=1, description="torch threads")
+    # a [train.recertify] table switches it on (TOML has no null: absent = off, the default,
+    # since one robust attempt costs about as much CPU as the whole 30-episode run)
+    recertify: RecertifyConfig | None = Field(
+        None, description="re-certify the shield every K episodes on the run's own transitions "
+        "(agents/recertify.py); absent = off")
 
     @model_validator(mode="after")
     def _eps(self):
@@ -125,6 +131,9 @@ class TrainConfig(_Section):
             raise ValueError("agent.eps_end must be <= agent.eps_start")
         if self.residual and self.env_id != "shieldkit/CartPoleContinuous-v0":
             raise ValueError("residual = true needs env_id = 'shieldkit/CartPoleContinuous-v0'")
+        if self.recertify is not None and (self.residual or not self.shield):
+            raise ValueError("recertify needs shield = true and residual = false (it re-certifies the "
+                             "discrete plan-table shield)")
         return self
 
 

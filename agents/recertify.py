@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from shieldkit.synthesis.errors import ConfigError
 
@@ -41,7 +41,8 @@ __all__ = ["RecertifyConfig", "RecertResult", "TransitionLog", "recertify"]
 
 
 class RecertifyConfig(BaseModel):
-    """Settings of the re-certification hook (off unless passed to ``train``)."""
+    """Settings of the re-certification hook: off unless given as ``[train.recertify]``
+    (``TrainConfig.recertify``), ``shieldkit train --recertify`` or ``train(recertify=...)``."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -56,6 +57,16 @@ class RecertifyConfig(BaseModel):
     confidence: float = Field(0.95, gt=0, lt=1, description="GP band confidence (Bonferroni β)")
     max_split: int = Field(5, ge=0, description="start-set splitting rounds (the config's plan_split)")
     workers: int = Field(1, ge=1, description="processes of the certificate (the loop runs on one)")
+
+    @field_validator("levels")
+    @classmethod
+    def _levels(cls, v):
+        # a level above 1 x c_box leaves the constraint box: no plan can be certified there
+        if any(not 0 < f <= 1 for f in v):
+            raise ValueError(f"need fractions in (0, 1], got {list(v)}")
+        if list(v) != sorted(v, reverse=True):
+            raise ValueError(f"need the largest first (the first that certifies is kept), got {list(v)}")
+        return v
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ CONTRACTS §B. A step: the gate picks the proposer (teacher with probability α_
 ``checkpoint_every`` episodes hold the agent, the buffer, every RNG and the counters, so a
 killed run resumed with ``resume=True`` ends identical to an uninterrupted one.
 
-Optional, off by default: ``recertify=RecertifyConfig(...)`` re-certifies the shield every K
+Optional, off by default: ``cfg.recertify`` (``[train.recertify]``, or the ``recertify=``
+argument, which wins) re-certifies the shield every K
 episodes on the run's own executed transitions (:mod:`shieldkit.agents.recertify`) and swaps
 the shield to the new artifact (``OUT/recert/ep<E>``) only when it is certified and reads back;
 ``OUT/recert.jsonl`` logs every attempt.
@@ -101,7 +102,9 @@ def _run_json(method, seed, episodes, cfg, art, shielded) -> dict:
     a = None if art is None else {"path": str(art.path), "manifest_digest": manifest_digest(art.manifest),
                                   "backup_kind": art.manifest.backup.kind}
     return {"method": method, "seed": seed, "episodes": episodes,
-            "config": cfg.model_dump(mode="json"), "artifact": a, "shield": shielded,
+            # recertify off: left out, so runs (and checkpoints) from before the field resume
+            "config": cfg.model_dump(mode="json", exclude={"recertify"} if cfg.recertify is None else None),
+            "artifact": a, "shield": shielded,
             "teacher": cfg.teacher, "toolkit_version": _toolkit_version()}
 
 
@@ -114,10 +117,12 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
     ``artifact``: directory (or Artifact) of the certificate; ``None`` trains unshielded.
     ``resume``: continue from ``out/checkpoints/last.pt`` when it exists (same method, seed
     and config required). ``recertify``: the optional re-certification hook (module doc;
-    needs the shield and a plan-table artifact). Raises ConfigError, ArtifactError or
+    needs the shield and a plan-table artifact); given, it replaces ``cfg.recertify``. Raises ConfigError, ArtifactError or
     CheckpointError on bad input.
     """
     if method == "ppo":
+        if recertify is not None or (cfg is not None and cfg.recertify is not None):
+            raise ConfigError("train.recertify is for the value agents; method 'ppo' has no re-certification hook")
         try:
             from shieldkit.agents.ppo import train_ppo
         except ImportError as err:
@@ -133,6 +138,9 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
     if agent is not None:
         cfg = cfg.model_copy(update={"agent": agent.cfg})
     cfg = resolve("dqn" if method == "custom" else method, cfg)  # custom: no teacher unless set
+    if recertify is not None:  # one source of truth: run.json's config holds what ran
+        cfg = cfg.model_copy(update={"recertify": recertify})
+    recertify = cfg.recertify
     torch.set_num_threads(cfg.threads)
     art = None
     if artifact is not None and cfg.shield:
@@ -182,6 +190,7 @@ def train(method: str = "hybrid-d3qn", artifact=None, cfg: TrainConfig | None = 
         start, c = int(st["episode"]), json.loads(st["counters"])
         if tlog is not None:
             tlog.load_state_dict(st["transitions"])
+            _write_recert_log(out, c.get("recert", []))  # drop attempts after the checkpoint
             if c.get("artifact_dir"):
                 env, art = _swap_shield(env, c["artifact_dir"], cfg, agent, n_actions)
         if "buffer" not in st["agent"]:
@@ -300,11 +309,17 @@ def _recertify_step(env, art, tlog: TransitionLog, rc: RecertifyConfig, cfg: Tra
     r = recertify(art, *tlog.arrays(), rc, out / "recert" / f"ep{ep:04d}", seed=seed)
     c["recert_s"] = c.get("recert_s", 0.0) + time.perf_counter() - t
     c.setdefault("recert", []).append(r.row(ep))
-    (out / "recert.jsonl").write_text("".join(json.dumps(row) + "\n" for row in c["recert"]), encoding="utf-8")
+    _write_recert_log(out, c["recert"])
     if r.accepted:
         c["artifact_dir"] = str(r.artifact_dir)
         env, art = _swap_shield(env, r.artifact_dir, cfg, agent, n_actions)
     return env, art
+
+
+def _write_recert_log(out: Path, rows: list[dict]) -> None:
+    """``OUT/recert.jsonl``, rewritten whole: it always equals the attempts the state holds."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recert.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows), encoding="utf-8")
 
 
 def _finish(out: Path, agent: ValueAgent, method: str, cfg: TrainConfig, seed: int, c: dict,

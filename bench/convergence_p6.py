@@ -76,7 +76,8 @@ def _run(seed: int, episodes: int, artifact: str, overrides: dict, out: Path, **
     c0 = time.process_time()
     s = train("hybrid-d3qn", artifact, TrainConfig.model_validate(overrides), episodes, seed, out,
               resume=False, progress=False, **kw).summary
-    row = {k: s.get(k) for k in SUMMARY_KEYS} | {"cpu_s": time.process_time() - c0}
+    cpu = time.process_time() - c0  # the whole train(): episodes, evals, checkpoints, final eval, recerts
+    row = {k: s.get(k) for k in SUMMARY_KEYS} | {"cpu_s": cpu, "steps_per_cpu_s": s["env_steps"] / cpu}
     for k in ("recertifications", "recert_accepted", "recert_s", "final_artifact"):
         if k in s:
             row[k] = s[k]
@@ -88,7 +89,8 @@ def _run(seed: int, episodes: int, artifact: str, overrides: dict, out: Path, **
 
 def study(name: str, args, out: Path) -> dict:
     """Issue 10 leftovers, 25 episodes by default: ``terms`` (Lipschitz / Lyapunov on and off),
-    ``recert`` (re-certification every K episodes against training time), ``residual``
+    ``recert`` (re-certification every K episodes against training time; ``--recert-model gp``
+    on ``--env-id shieldkit/CartPoleFriction-v0`` asks whether the data grow the set), ``residual``
     (residual mode on the continuous-force env). Writes ``bench/results/baselines_issue10_<name>.json``."""
     import os
 
@@ -104,10 +106,11 @@ def study(name: str, args, out: Path) -> dict:
                 print(name, term, seed, r, flush=True)
                 write_result(f"baselines_issue10_{name}{args.tag}", payload | {"terms": TERMS})
         elif name == "recert":
-            rc = RecertifyConfig(every=args.recert_every, model=args.recert_model, levels=tuple(args.recert_levels))
-            payload["recertify"] = rc.model_dump(mode="json")
-            payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.artifact, {}, out / f"recert{seed}",
-                                                  recertify=rc)
+            rc = RecertifyConfig(every=args.recert_every, model=args.recert_model, levels=tuple(args.recert_levels),
+                                 param_box=args.recert_param_box)
+            payload["recertify"], payload["env_id"] = rc.model_dump(mode="json"), args.env_id
+            payload["runs"][str(seed)] = r = _run(seed, args.episodes, args.artifact, {"env_id": args.env_id},
+                                                  out / f"recert{seed}", recertify=rc)
             print(name, seed, {k: v for k, v in r.items() if k != "recert"}, r.get("recert"), flush=True)
             write_result(f"baselines_issue10_{name}{args.tag}", payload)
         else:
@@ -181,6 +184,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--recert-every", type=int, default=10)
     ap.add_argument("--recert-model", choices=("robust", "gp"), default="robust")
     ap.add_argument("--recert-levels", type=float, nargs="+", default=[0.8])
+    ap.add_argument("--recert-param-box", choices=("nominal", "artifact"), default="nominal",
+                    help="gp: the band replaces the artifact's parameter box, or adds to it")
+    ap.add_argument("--env-id", default="CartPole-v1", help="recert study: the training plant "
+                    "(e.g. shieldkit/CartPoleFriction-v0, whose friction the GP band learns)")
     ap.add_argument("--continuous-artifact", default="artifacts/cartpole/continuous")
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--seeds", type=int, nargs="+", default=[42, 123, 456, 789, 999])

@@ -29,6 +29,17 @@ def train(
         None, "--resume", help="Continue the run in this directory from its last checkpoint "
         "(method, seed, episodes and artifact default to the run's own)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Rich progress bar."),
+    recertify: bool | None = typer.Option(
+        None, "--recertify/--no-recertify", help="Re-certify the shield every K episodes on the "
+        "run's own executed transitions and swap to the new certificate only when it verifies "
+        "(RUN/recert.jsonl logs each attempt). Settings: the config's \\[train.recertify] table, "
+        "else the defaults (every 10, robust, levels 0.9 0.8). Default: on exactly when the "
+        "config has that table. Costs about 30 CPU-s per robust attempt on the default artifact."),
+    recertify_every: int | None = typer.Option(
+        None, "--recertify-every", help="Episodes between re-certifications (implies --recertify)."),
+    recertify_model: str | None = typer.Option(
+        None, "--recertify-model", help="robust (the artifact's parameter box) or gp (a GP band "
+        "refit on the run's data; implies --recertify)."),
 ) -> None:
     """Train METHOD for N episodes into RUN: metrics, evaluations, checkpoints, final policy."""
     from shieldkit.agents.train import train as run_train
@@ -57,6 +68,7 @@ def train(
             from shieldkit.resources import default_config_path
             config = default_config_path()
         cfg = load_config(config).train
+    cfg = _apply_recertify(cfg, recertify, recertify_every, recertify_model, resumed=resume is not None)
     episodes = episodes if episodes is not None else prev.get("episodes")
     if episodes is None:
         raise ConfigError("--episodes N is required")
@@ -68,3 +80,27 @@ def train(
                   f"final greedy success {s['final_greedy_success']:.0%}, "
                   f"training terminations {s['train_terminations']}, "
                   f"intervention rate {s['intervention_rate']:.2%}, {s['steps_per_s']:.0f} env steps/s")
+    if "recertifications" in s:
+        console.print(f"re-certifications {s['recertifications']} ({s['recert_accepted']} accepted, "
+                      f"{s['recert_s']:.0f} s; log {res.run_dir / 'recert.jsonl'}); final certificate "
+                      f"{s['final_artifact'] or 'the original artifact'}")
+
+
+def _apply_recertify(cfg, on: bool | None, every: int | None, model: str | None, resumed: bool):
+    """``cfg`` with the --recertify options applied; a bad value raises ConfigError naming
+    ``train.recertify.<field>``. A resumed run keeps its own settings (changing them would
+    make it another run)."""
+    given = every is not None or model is not None
+    if not given and on is None:
+        return cfg
+    if resumed:
+        raise ConfigError("--recertify/--no-recertify/--recertify-every/--recertify-model cannot change a "
+                          "resumed run; it keeps the settings in its run.json")
+    if on is False:
+        if given:
+            raise ConfigError("--no-recertify contradicts --recertify-every/--recertify-model")
+        return cfg.model_copy(update={"recertify": None})
+    from shieldkit.agents.config import parse_train_config
+    rc = cfg.recertify.model_dump(mode="json") if cfg.recertify is not None else {}
+    rc.update({k: v for k, v in (("every", every), ("model", model)) if v is not None})
+    return parse_train_config({**cfg.model_dump(mode="json"), "recertify": rc}, "(--recertify options)")

@@ -7,6 +7,7 @@ accept case (0.8 → 0.6) and an exact reject case (0.8 alone).
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,22 +84,75 @@ def test_recert_rejects_an_uncertified_level_and_too_little_data(tiny, tmp_path)
     assert not r.accepted and "only 50 transitions" in r.reason and r.certify_s == 0.0
 
 
-def test_train_swaps_the_shield_to_the_recertified_artifact(tiny, tmp_path):
-    cfg = TrainConfig.model_validate({
-        "max_steps": 80, "checkpoint_every": 1,
-        "agent": {"hidden": [16], "stream_hidden": 8, "learning_starts": 32, "batch_size": 16},
-        "eval": {"n_episodes": 2, "every_until": 3, "final_episodes": 2}})
-    rc = RecertifyConfig(every=1, levels=(0.6,), min_transitions=50, max_split=2)
-    res = train("hybrid-d3qn", tiny, cfg, episodes=3, seed=0, out=tmp_path / "run", progress=False, recertify=rc)
-    rows = [json.loads(line) for line in (tmp_path / "run" / "recert.jsonl").read_text().splitlines()]
+RUN_CFG = {"max_steps": 80, "checkpoint_every": 1,
+           "agent": {"hidden": [16], "stream_hidden": 8, "learning_starts": 32, "batch_size": 16},
+           "eval": {"n_episodes": 2, "every_until": 3, "final_episodes": 2}}
+RUN_RC = RecertifyConfig(every=1, levels=(0.6,), min_transitions=50, max_split=2)
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def recert_run(tiny, tmp_path_factory):
+    """3 episodes, re-certified after episodes 1 and 2 (not after the last), uninterrupted."""
+    out = tmp_path_factory.mktemp("recert") / "run"
+    res = train("hybrid-d3qn", tiny, TrainConfig.model_validate(RUN_CFG), episodes=3, seed=0, out=out,
+                progress=False, recertify=RUN_RC)
+    return out, res.summary
+
+
+def test_train_swaps_the_shield_to_the_recertified_artifact(recert_run):
+    out, s = recert_run
+    rows = _lines(out / "recert.jsonl")
     assert [r["episode"] for r in rows] == [1, 2]  # every episode but the last
-    steps = [json.loads(line)["env_steps"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["env_steps"] for r in _lines(out / "metrics.jsonl")]
     assert all(r["accepted"] for r in rows)
     assert [r["n_transitions"] for r in rows] == steps[:2]  # every executed step, no more
     assert rows[0]["c_old"] == pytest.approx(0.5 * C_BOX) and rows[1]["c_old"] == pytest.approx(0.6 * C_BOX)
-    s = res.summary
     assert s["recert_accepted"] == 2 and s["final_artifact"].endswith("ep0002")
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["recertify"]["every"] == 1
+    run = json.loads((out / "run.json").read_text())
+    assert run["recertify"]["every"] == 1 and run["config"]["recertify"] == run["recertify"]
+
+
+def test_run_killed_after_a_recert_resumes_exactly(recert_run, tiny, tmp_path, monkeypatch):
+    # killed in the worst window: episode 2's new artifact is written and in use, but the
+    # checkpoint still says episode 1 (shield: ep0001's artifact, 1 logged attempt)
+    import shieldkit.agents.train as tr
+
+    real = tr._recertify_step
+
+    def dies_after_episode_2(*a, **kw):
+        out = real(*a, **kw)
+        if a[8] == 2:  # _recertify_step(env, art, tlog, rc, cfg, agent, n_actions, out, ep, ...)
+            raise KeyboardInterrupt("killed")
+        return out
+
+    run, cfg = tmp_path / "run", TrainConfig.model_validate(RUN_CFG)
+    monkeypatch.setattr(tr, "_recertify_step", dies_after_episode_2)
+    with pytest.raises(KeyboardInterrupt):
+        train("hybrid-d3qn", tiny, cfg, episodes=3, seed=0, out=run, progress=False, recertify=RUN_RC)
+    assert len(_lines(run / "recert.jsonl")) == 2 and (run / "recert" / "ep0002").is_dir()
+    monkeypatch.setattr(tr, "_recertify_step", real)
+    s = train("hybrid-d3qn", tiny, cfg, episodes=3, seed=0, out=run, progress=False, resume=True,
+              recertify=RUN_RC).summary
+    ref, _ = recert_run
+
+    def strip(rows, drop=("wall_s", "gp_s", "certify_s")):
+        return [{k: Path(v).name if k == "artifact" and v else v for k, v in r.items() if k not in drop}
+                for r in rows]
+    for name in ("metrics.jsonl", "evals.jsonl", "recert.jsonl"):
+        assert strip(_lines(run / name)) == strip(_lines(ref / name)), name
+    same = ("convergence_episode", "final_greedy_success", "train_terminations", "intervention_rate",
+            "env_steps", "recertifications", "recert_accepted")
+    assert {k: s[k] for k in same} == {k: recert_run[1][k] for k in same}
+    assert Path(s["final_artifact"]) == run / "recert" / "ep0002"
+    # a resume must not change the hook: another RecertifyConfig is another run
+    from shieldkit.agents.checkpoints import CheckpointError
+    with pytest.raises(CheckpointError, match="differs"):
+        train("hybrid-d3qn", tiny, cfg, episodes=4, seed=0, out=run, progress=False, resume=True,
+              recertify=RUN_RC.model_copy(update={"every": 2}))
 
 
 def test_gp_recert_fits_the_band_on_the_data_and_the_band_enters_the_certificate(tiny, tmp_path):
