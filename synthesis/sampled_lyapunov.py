@@ -41,7 +41,8 @@ def noise_invariant_lyapunov(K, noise, u_max: float = 10.0, params: CartPolePara
     θ ∈ ±theta_range, θ̇ ∈ ±theta_dot_range, u ∈ [−u_max, u_max], the parameter-box corners,
     with the ellipsoid xᵀPx ≤ 1 inside ``bounds`` (default |x| ≤ 2.4, |θ| ≤ 0.2) and
     |Kx| ≤ u_max − w̄ (no saturation).  Then V(x⁺) ≤ 1 − μ on the boundary for every Jacobian
-    sample (a design step, not a proof: the grid certificate decides).  Returns
+    sample (a design step, not a proof: the grid certificate decides).  ``solver`` "CLARABEL"
+    passes the conic data straight to Clarabel; any other name goes through cvxpy.  Returns
     dict(P, mu, lam, wbar).  Raises ConfigError if no λ is feasible.
     """
     K = np.asarray(K, float).ravel()
@@ -66,31 +67,107 @@ def noise_invariant_lyapunov(K, noise, u_max: float = 10.0, params: CartPolePara
         Js.append(J + np.outer(b, K))
         bs.append(b)
     cons_b = bounds if bounds is not None else ((np.eye(4)[0], 2.4), (np.eye(4)[2], 0.2))
+    cons_b = (*cons_b, (K, u_max - wbar))
+    solve = _solve_clarabel if solver == "CLARABEL" else _solve_cvxpy
     best = None
     for lam in lams:
-        P = cp.Variable((4, 4), symmetric=True)
-        nu = cp.Variable(nonneg=True)
-        mu = cp.Variable()
-        cons = [P >> 1e-6 * np.eye(4), lam + nu * wbar**2 <= 1 - mu]
-        for J, b in zip(Js, bs, strict=True):
-            Jb = np.column_stack([J, b])
-            M = cp.bmat([[lam * P, np.zeros((4, 1))], [np.zeros((1, 4)), cp.reshape(nu, (1, 1), order="C")]])
-            cons.append(Jb.T @ P @ Jb - M << 0)
-        for c, bnd in (*cons_b, (K, u_max - wbar)):
-            cons.append(cp.bmat([[P, np.asarray(c, float)[:, None]], [np.asarray(c, float)[None, :],
-                                                                       np.array([[bnd**2]])]]) >> 0)
-        prob = cp.Problem(cp.Maximize(mu), cons)
         try:
-            prob.solve(solver=solver)
+            out = solve(Js, bs, wbar, float(lam), cons_b, solver)
         except Exception:  # noqa: BLE001 - a failed λ is skipped
             continue
-        if prob.status == "optimal" and mu.value is not None and mu.value > 0:
-            if best is None or mu.value > best["mu"]:
-                Pv = (P.value + P.value.T) / 2
-                best = {"P": Pv, "mu": float(mu.value), "lam": float(lam), "wbar": wbar}
+        if out is not None and out[1] > 0 and (best is None or out[1] > best["mu"]):
+            best = {"P": out[0], "mu": float(out[1]), "lam": float(lam), "wbar": wbar}
     if best is None:
         raise ConfigError("noise_invariant_lyapunov: no λ gives a feasible invariant ellipsoid for this K and δ")
     return best
+
+
+def _sym_basis(n: int) -> np.ndarray:
+    """(n(n+1)/2, n, n): E_ab = e_a e_bᵀ + e_b e_aᵀ (a < b) and e_a e_aᵀ, so P = Σ_k p_k E_k over a ≤ b."""
+    E = np.zeros((n * (n + 1) // 2, n, n))
+    rows, cols = np.triu_indices(n)
+    E[np.arange(rows.size), rows, cols] = E[np.arange(rows.size), cols, rows] = 1.0
+    return E
+
+
+_E4 = _sym_basis(4)
+
+
+def _svec(M: np.ndarray) -> np.ndarray:
+    """(..., n, n) -> (..., n(n+1)/2): Clarabel's PSD-triangle order (upper triangle by columns, off-diagonal × √2)."""
+    n = M.shape[-1]
+    r, c = np.array([(i, j) for j in range(n) for i in range(j + 1)]).T
+    return M[..., r, c] * np.where(r == c, 1.0, np.sqrt(2.0))
+
+
+def _solve_clarabel(Js, bs, wbar: float, lam: float, cons_b, solver: str):
+    """The λ-LMI of :func:`noise_invariant_lyapunov` as conic data for Clarabel, built with numpy.
+
+    Variables z = (p (10, the upper triangle of P), ν, μ); minimize −μ subject to b − A z ∈ K with
+    K = PSD(4) × R₊² × PSD(5)^(N + len(cons_b)).  The same constraints as :func:`_solve_cvxpy`
+    (cvxpy's canonicalization of the 450 5×5 LMIs cost ~4 CPU-s per λ; this takes milliseconds).
+    Returns (P (4, 4), μ) or None unless Clarabel reports Solved.
+    """
+    import clarabel
+    import scipy.sparse as sp
+
+    Jb = np.concatenate([np.asarray(Js, float), np.asarray(bs, float)[:, :, None]], axis=2)  # (N, 4, 5)
+    n = Jb.shape[0]
+    pad = np.zeros((10, 5, 5))
+    pad[:, :4, :4] = _E4
+    nu5 = np.zeros((5, 5))
+    nu5[4, 4] = 1.0
+    # P ⪰ 1e-6 I
+    rows = [np.hstack([-_svec(_E4).T, np.zeros((10, 2))])]
+    rhs = [-_svec(1e-6 * np.eye(4))]
+    # λ + ν w̄² ≤ 1 − μ and ν ≥ 0
+    rows.append(np.array([[0.0] * 10 + [wbar**2, 1.0], [0.0] * 10 + [-1.0, 0.0]]))
+    rhs.append(np.array([1.0 - lam, 0.0]))
+    # [JᵀPJ − λP, JᵀPb; bᵀPJ, bᵀPb − ν] ⪯ 0, i.e. svec(blkdiag(λP, ν) − Jbᵀ P Jb) in PSD(5)
+    g = _svec(lam * pad[None] - np.einsum("nai,kab,nbj->nkij", Jb, _E4, Jb))  # (N, 10, 15)
+    cols = np.concatenate([g, np.broadcast_to(_svec(nu5), (n, 1, 15)), np.zeros((n, 1, 15))], axis=1)
+    rows.append(-cols.transpose(0, 2, 1).reshape(n * 15, 12))
+    rhs.append(np.zeros(n * 15))
+    # [[P, c], [cᵀ, bnd²]] ⪰ 0: xᵀPx ≤ 1 inside |c x| ≤ bnd
+    for c, bnd in cons_b:
+        c = np.asarray(c, float)
+        f0 = np.zeros((5, 5))
+        f0[:4, 4] = f0[4, :4] = c
+        f0[4, 4] = bnd**2
+        rows.append(np.hstack([-_svec(pad).T, np.zeros((15, 2))]))
+        rhs.append(_svec(f0))
+    cones = [clarabel.PSDTriangleConeT(4), clarabel.NonnegativeConeT(2)]
+    cones += [clarabel.PSDTriangleConeT(5)] * (n + len(cons_b))
+    q = np.zeros(12)
+    q[11] = -1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    sol = clarabel.DefaultSolver(sp.csc_matrix((12, 12)), q, sp.csc_matrix(np.vstack(rows)), np.concatenate(rhs),
+                                 cones, settings).solve()
+    if str(sol.status) != "Solved":
+        return None
+    x = np.asarray(sol.x, float)
+    return np.einsum("k,kab->ab", x[:10], _E4), float(x[11])
+
+
+def _solve_cvxpy(Js, bs, wbar: float, lam: float, cons_b, solver: str):
+    """The same λ-LMI through cvxpy (any installed SDP solver, e.g. SCS); (P, μ) or None unless optimal."""
+    P = cp.Variable((4, 4), symmetric=True)
+    nu = cp.Variable(nonneg=True)
+    mu = cp.Variable()
+    cons = [P >> 1e-6 * np.eye(4), lam + nu * wbar**2 <= 1 - mu]
+    for J, b in zip(Js, bs, strict=True):
+        Jb = np.column_stack([J, b])
+        M = cp.bmat([[lam * P, np.zeros((4, 1))], [np.zeros((1, 4)), cp.reshape(nu, (1, 1), order="C")]])
+        cons.append(Jb.T @ P @ Jb - M << 0)
+    for c, bnd in cons_b:
+        cons.append(cp.bmat([[P, np.asarray(c, float)[:, None]], [np.asarray(c, float)[None, :],
+                                                                   np.array([[bnd**2]])]]) >> 0)
+    prob = cp.Problem(cp.Maximize(mu), cons)
+    prob.solve(solver=solver)
+    if prob.status != "optimal" or mu.value is None:
+        return None
+    return (P.value + P.value.T) / 2, float(mu.value)
 
 
 
