@@ -24,6 +24,25 @@ def plant_variant(cfg: RunConfig, gp_used: bool) -> dict:
             else "CartPole-v1"}
 
 
+def _gp_details(gp_meta: dict) -> list[str]:
+    """The band's inputs (and what it asserts at sgn(x_dot)) and the β mode's stated parameters."""
+    out = []
+    feats = gp_meta.get("features")
+    if feats:
+        line = f"GP inputs: ({', '.join(feats)}); g is taken as a function of these alone"
+        if "sgn_x_dot" in feats:
+            line += ("; sgn_x_dot = sgn(x_dot) in {-1, 0, +1}: a box's bound is the maximum over every sign its "
+                     "x_dot range attains (0 included, where the data has one-step probes from x_dot = 0)")
+        out.append(line)
+    rk = (gp_meta.get("fit") or {}).get("rkhs")
+    if gp_meta.get("beta_mode") == "rkhs" and rk:
+        r = rk.get("noise_subgaussian")
+        out.append(f"rkhs beta: assumed RKHS norm B = {max(rk['rkhs_norm']):g} per normalized output, noise "
+                   + ("sub-Gaussian with R = the fitted noise std" if r is None else f"R = {max(r):g}-sub-Gaussian")
+                   + " (Chowdhury & Gopalan 2017); uniform over every input, so over every box")
+    return out
+
+
 def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrease: str | None = None) -> dict:
     """The manifest's ``assumption``: kind, one-sentence statement, worst-case and probabilistic parts.
 
@@ -58,6 +77,7 @@ def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrea
         prob = [f"GP band: |g - mu| <= beta sigma for the one-step model error g = x+ - F(x, u; p) of the "
                 f"{cfg.gp.plant} plant, enclosed as |mu| + beta sigma over each step's reachable box; "
                 f"{gp_meta.get('assumption', '')}".rstrip("; ")]
+        prob += _gp_details(gp_meta)
         out = {"kind": "gp", "statement": statement, "worst_case": worst, "probabilistic": prob,
                "confidence": conf, "beta": beta}
     if decrease:

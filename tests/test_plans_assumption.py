@@ -33,3 +33,15 @@ def test_uncertain_length_and_gain_are_listed():
     cfg = parse_config({"uncertainty": {"length": [0.45, 0.55], "force_gain": [0.9, 1.1]}})
     a = assumption(cfg, None, certificate="x")
     assert "pole half-length in [0.45, 0.55] m" in a["worst_case"][0] and "force gain in [0.9, 1.1]" in a["statement"]
+
+
+def test_gp_statement_states_the_sign_feature_and_the_rkhs_parameters():
+    meta = {"confidence": 0.99, "beta": 17.3, "beta_mode": "rkhs", "assumption": "uniformly over every input",
+            "features": ["theta", "theta_dot", "u", "sgn_x_dot"],
+            "fit": {"rkhs": {"rkhs_norm": [10.0, 10.0, 10.0, 10.0], "noise_subgaussian": None}}}
+    a = assumption(RunConfig(), meta, certificate="V(c_n) is invariant under the backup plans")
+    assert "rkhs" in a["statement"] and "17.3" in a["statement"]
+    text = " ".join(a["probabilistic"])
+    assert "sgn_x_dot" in text and "0 included" in text and "B = 10" in text and "fitted noise std" in text
+    meta["fit"]["rkhs"]["noise_subgaussian"] = [0.0, 0.02, 0.0, 0.03]
+    assert "R = 0.03-sub-Gaussian" in " ".join(assumption(RunConfig(), meta, certificate="x")["probabilistic"])
