@@ -5,7 +5,8 @@ hands the run's own executed transitions — true states before and after each s
 and the executed force, i.e. data collected safely inside the certificate — to
 :func:`recertify`, which
 
-1. (``model="gp"``) refits the GP model-error band on them (``safety.gp.fit_gp_band``, targets
+1. (``model="gp"``) refits the GP model-error band on them (``safety.gp.fit_gp_band`` with the
+   pipeline's [gp] defaults: rkhs β, inputs θ, θ̇, u, sgn(ẋ); targets
    ``x⁺ − F(x, u; nominal)`` by ``safety.data.model_error_targets``) and passes its rigorous
    box enclosure (``safety.gp_enclosure.band_upper``) to the plan certificate as the additive
    model error; ``param_box="nominal"`` lets the band replace the artifact's parameter box
@@ -54,9 +55,24 @@ class RecertifyConfig(BaseModel):
                                       description="fractions of the constraint level, largest first")
     min_transitions: int = Field(200, ge=10, description="skip while fewer transitions are logged")
     max_points: int = Field(500, ge=10, description="GP training points (seeded subsample)")
-    confidence: float = Field(0.95, gt=0, lt=1, description="GP band confidence (Bonferroni β)")
+    # the GP settings mirror the pipeline's [gp] defaults (shieldkit/config.py GPConfig): the
+    # rkhs beta is uniform over every input, the only mode that is a statement about a box
+    confidence: float = Field(0.99, gt=0, lt=1, description="GP band confidence")
+    beta_mode: Literal["rkhs", "bonferroni"] = Field(
+        "rkhs", description="GP band width: rkhs (uniform, Chowdhury & Gopalan 2017) or bonferroni (pointwise)")
+    rkhs_norm: float = Field(10.0, ge=0, description="rkhs: the assumed RKHS-norm bound B")
+    feature_index: tuple[int, ...] = Field(
+        (2, 3, 4, 5), min_length=1, description="GP inputs: indices into [x, x_dot, theta, theta_dot, u], "
+        "5 = sgn(x_dot) (the Coulomb cart friction depends on x_dot only through its sign)")
     max_split: int = Field(5, ge=0, description="start-set splitting rounds (the config's plan_split)")
     workers: int = Field(1, ge=1, description="processes of the certificate (the loop runs on one)")
+
+    @field_validator("feature_index")
+    @classmethod
+    def _features(cls, v):
+        if len(set(v)) != len(v) or any(not 0 <= i <= 5 for i in v):
+            raise ValueError(f"need distinct indices in 0..5 (x, x_dot, theta, theta_dot, u, sgn(x_dot)), got {list(v)}")
+        return v
 
     @field_validator("levels")
     @classmethod
@@ -141,8 +157,9 @@ def _gp_model_error(z, xn, params, cfg: RecertifyConfig, seed: int):
     from shieldkit.safety.data import model_error_targets
     from shieldkit.safety.gp import fit_gp_band
 
-    band = fit_gp_band(z, model_error_targets(z, xn, params), confidence=cfg.confidence, seed=seed,
-                       max_points=cfg.max_points)
+    band = fit_gp_band(z, model_error_targets(z, xn, params), feature_index=cfg.feature_index,
+                       confidence=cfg.confidence, beta_mode=cfg.beta_mode, seed=seed, max_points=cfg.max_points,
+                       rkhs_norm=cfg.rkhs_norm if cfg.beta_mode == "rkhs" else None)
     return band, functools.partial(band_upper, band)  # picklable: the certificate's workers get it
 
 
@@ -191,7 +208,7 @@ def recertify(art, z: np.ndarray, xn: np.ndarray, cfg: RecertifyConfig, out_dir:
         fields.update(beta=float(band.beta), confidence=cfg.confidence,
                       gp_hyperparameters=band.hyperparameters(),
                       assumption={"kind": "gp", "statement": (
-                          "model error of each step within the GP band (beta sigma) refit on the training run's "
+                          f"model error of each step within the GP band ({cfg.beta_mode} beta sigma) refit on the training run's "
                           f"{n} executed transitions; parameter box {cfg.param_box}")})
         arrays.update(band.to_arrays(prefix="gp_"))
     try:
