@@ -371,7 +371,8 @@ def std_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
 
 
 def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32,
-               chunk: int = 1024, max_halfwidth: float = 0.25, max_parts: int = 32) -> np.ndarray:
+               chunk: int = 1024, max_halfwidth: float = 0.25, max_parts: int = 32,
+               table: bool = True) -> np.ndarray:
     """(n, 4) ``U`` with ``|μ_j(z, u)| + β σ_j(z, u) <= U_j`` for every z in ``[lo, hi]``.
 
     Args:
@@ -383,7 +384,20 @@ def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32
         chunk: boxes per vectorized block (memory ≈ 8 · chunk · n_train · (k + 6) bytes).
         max_halfwidth, max_parts: a box wider than ``2 max_halfwidth`` length scales in some
             feature is evaluated as up to ``max_parts`` equal parts (tighter; sound either way).
+        table: serve scalar point forces from the band's lazily built table of these bounds over
+            (θ, θ̇) cells (:mod:`~shieldkit.safety.gp_table`: the maximum over the cells that cover
+            the box, sound; boxes it does not cover take this function's direct path).  Only with
+            the default rank / chunk / splitting, which the table entries use.
     """
+    defaults = rank == 32 and max_halfwidth == 0.25 and max_parts == 32
+    if table and defaults and force_hi is None and np.ndim(force) == 0:
+        from shieldkit.safety.gp_table import tabulated_band_upper
+
+        lo_, hi_, _, _ = _state_boxes(lo, hi, force, None)
+        with threadpool_limits(1):
+            out = tabulated_band_upper(band, lo_, hi_, float(force))
+        if out is not None:
+            return out
     with threadpool_limits(1):  # many small GEMMs: one thread, no spinning on a shared machine
         _, mu_abs, s_up = _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)
     out = _up(mu_abs + _up(band.beta * s_up))

@@ -1,0 +1,167 @@
+r"""A tabulated, still rigorous, enclosure of the GP band for the plan certificate's many small boxes.
+
+The plan certificate asks :func:`~shieldkit.safety.gp_enclosure.band_upper` for ``|μ| + βσ`` over
+one box per node and step — millions of boxes, ~22 µs each at n_train = 400.  The band's features
+(θ, θ̇, u, sgn ẋ) take a box to a rectangle in (θ, θ̇) at a point force and a finite set of signs,
+so the bound can be read from a table:
+
+* **Table.**  Edges ``E_θ`` (``n_theta + 1``) and ``E_θ̇`` (``n_theta_dot + 1``) over a region,
+  and for each tabulated force ``u`` and sign ``s ∈ {−1, 0, +1}`` the rigorous bound
+  ``T[u, s, i, j] = band_upper`` over the cell ``[E_θ[i], E_θ[i+1]] × [E_θ̇[j], E_θ̇[j+1]]``
+  (the very float edges), with ẋ fixed to a value of sign ``s``.
+* **Query.**  For a box with ``θ ∈ [a, b]``, ``θ̇ ∈ [c, d]``: ``i0`` = the last edge ``≤ a``,
+  ``i1`` = the first edge ``≥ b`` (exact float comparisons, ``np.searchsorted``), likewise
+  ``j0, j1``; the cells ``i0 .. i1 − 1`` × ``j0 .. j1 − 1`` cover the box, so the maximum of ``T``
+  over them and over the box's attained signs bounds ``|μ| + βσ`` at every point of the box.
+* **Fallback.**  A box outside the region, with a force that is not tabulated, with a force
+  interval, or covering more than ``max_cells`` cells per dimension, goes to ``band_upper``
+  itself.  So the result is sound for every box; the table only changes the cost (and loosens the
+  bound by at most the variation of the band over one cell, measured in the tests).
+
+The table needs features ⊆ (θ, θ̇, u, sgn ẋ) (raw x and ẋ are not features, so they do not
+enter); other bands always take the direct path.  :func:`tabulated_band_upper` builds the table
+lazily, once per band object (and once per worker process), over the training data's θ, θ̇
+range widened by ``widen`` and the distinct training forces (when there are at most 4).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldkit.safety.gp_band import GPBand
+from shieldkit.safety.gp_features import SIGN_X_DOT
+
+__all__ = ["BandTable", "build_table", "tabulated_band_upper"]
+
+_TABLE_FEATURES = {2, 3, 4, SIGN_X_DOT}
+
+
+class BandTable:
+    """``T`` (n_force, 3, n_theta, n_theta_dot, d) over the edges; signs in the order (−1, 0, +1).
+
+    Range maxima come from a 2-D sparse table: ``S[kx][ky][..., i, j]`` = max of ``T`` over the
+    ``2^kx × 2^ky`` cells from ``(i, j)``; a query range is covered by four (overlapping) such
+    blocks, so its maximum is exact (max is idempotent).
+    """
+
+    def __init__(self, forces, e_theta, e_theta_dot, T, max_cells: int, force_free: bool = False):
+        self.forces = np.asarray(forces, float)
+        self.force_free = bool(force_free)  # u is not a feature: one table serves every force
+        self.e_theta, self.e_theta_dot = np.asarray(e_theta, float), np.asarray(e_theta_dot, float)
+        self.T = np.asarray(T, float)
+        self.max_cells = int(max_cells)
+        levels = int(np.floor(np.log2(max(self.max_cells, 1)))) + 1
+        self.S = []
+        rows = [self.T]
+        for _ in range(1, levels):  # doubling along θ: S_k[i] = max(S_{k−1}[i], S_{k−1}[i + 2^{k−1}])
+            prev, h = rows[-1], 2 ** (len(rows) - 1)
+            nxt = prev.copy()
+            nxt[..., :-h, :, :] = np.maximum(prev[..., :-h, :, :], prev[..., h:, :, :])
+            rows.append(nxt)
+        for r in rows:
+            cols = [r]
+            for _ in range(1, levels):
+                prev, h = cols[-1], 2 ** (len(cols) - 1)
+                nxt = prev.copy()
+                nxt[..., :-h, :] = np.maximum(prev[..., :-h, :], prev[..., h:, :])
+                cols.append(nxt)
+            self.S.append(cols)
+
+    def lookup(self, lo, hi, force) -> tuple[np.ndarray, np.ndarray]:
+        """(n, d) bounds from the table and the (n,) mask of the boxes it serves (the rest: NaN)."""
+        n, d = lo.shape[0], self.T.shape[-1]
+        out = np.full((n, d), np.nan)
+        fi = np.array([0]) if self.force_free else np.flatnonzero(self.forces == force)
+        if fi.size == 0:
+            return out, np.zeros(n, bool)
+        f = int(fi[0])
+        et, ed = self.e_theta, self.e_theta_dot
+        i0 = np.searchsorted(et, lo[:, 2], "right") - 1  # et[i0] <= θ_lo
+        i1 = np.searchsorted(et, hi[:, 2], "left")  # et[i1] >= θ_hi
+        j0 = np.searchsorted(ed, lo[:, 3], "right") - 1
+        j1 = np.searchsorted(ed, hi[:, 3], "left")
+        # a point range on an edge (i1 == i0: θ_lo = θ_hi = et[i0]) is in cell i0
+        i1 = np.maximum(i1, i0 + 1)
+        j1 = np.maximum(j1, j0 + 1)
+        ok = (i0 >= 0) & (i1 <= et.size - 1) & (j0 >= 0) & (j1 <= ed.size - 1)
+        ok &= (i1 - i0 <= self.max_cells) & (j1 - j0 <= self.max_cells)
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            return out, ok
+        a0, a1, b0, b1 = i0[idx], i1[idx], j0[idx], j1[idx]
+        kx = np.floor(np.log2(a1 - a0)).astype(int)  # 2^kx <= length < 2^(kx+1)
+        ky = np.floor(np.log2(b1 - b0)).astype(int)
+        xd_lo, xd_hi = lo[idx, 1], hi[idx, 1]
+        attained = (xd_lo < 0, (xd_lo <= 0) & (xd_hi >= 0), xd_hi > 0)
+        best = np.full((idx.size, d), -np.inf)
+        for gx in np.unique(kx):
+            for gy in np.unique(ky[kx == gx]):
+                g = np.flatnonzero((kx == gx) & (ky == gy))
+                Sg = self.S[gx][gy][f]  # (3, n_theta, n_theta_dot, d)
+                ia, ib = a0[g], a1[g] - 2 ** gx
+                ja, jb = b0[g], b1[g] - 2 ** gy
+                for s in range(3):
+                    m = attained[s][g]
+                    if not m.any():
+                        continue
+                    gs, Ss = g[m], Sg[s]
+                    v = np.maximum(np.maximum(Ss[ia[m], ja[m]], Ss[ia[m], jb[m]]),
+                                   np.maximum(Ss[ib[m], ja[m]], Ss[ib[m], jb[m]]))
+                    best[gs] = np.maximum(best[gs], v)
+        out[idx] = best
+        return out, ok
+
+
+def build_table(band: GPBand, theta_range, theta_dot_range, forces, n_theta: int = 64,
+                n_theta_dot: int = 64, max_cells: int = 12, force_free: bool = False) -> BandTable:
+    """Tabulate ``band_upper`` over the (θ, θ̇) cells of the ranges, per force and sign (module doc)."""
+    from shieldkit.safety.gp_enclosure import band_upper
+
+    et = np.linspace(theta_range[0], theta_range[1], int(n_theta) + 1)
+    ed = np.linspace(theta_dot_range[0], theta_dot_range[1], int(n_theta_dot) + 1)
+    I, J = np.meshgrid(np.arange(n_theta), np.arange(n_theta_dot), indexing="ij")
+    I, J = I.ravel(), J.ravel()
+    m = I.size
+    T = np.empty((len(forces), 3, n_theta, n_theta_dot, band.n_outputs))
+    for f, u in enumerate(forces):
+        for s, xd in enumerate((-1.0, 0.0, 1.0)):  # ẋ of sign s: the only way ẋ enters the band
+            lo = np.column_stack([np.zeros(m), np.full(m, xd), et[I], ed[J]])
+            hi = np.column_stack([np.zeros(m), np.full(m, xd), et[I + 1], ed[J + 1]])
+            T[f, s] = band_upper(band, lo, hi, float(u), table=False).reshape(n_theta, n_theta_dot, -1)
+    return BandTable(forces, et, ed, T, max_cells, force_free)
+
+
+def _auto_table(band: GPBand, widen: float = 0.5) -> BandTable | None:
+    cache = band.__dict__.setdefault("_table_cache", {})
+    if "auto" in cache:
+        return cache["auto"]
+    table = None
+    if set(band.feature_index) <= _TABLE_FEATURES and band.input_dim == 5:
+        fi = list(band.feature_index)
+        raw = band.x_train * band.x_scale + band.x_mean  # the training features, raw units
+        cols = {f: raw[:, k] for k, f in enumerate(fi)}
+        u = np.unique(cols[4]) if 4 in cols else np.array([0.0])
+        if u.size <= 4 and 2 in cols and 3 in cols:
+            rng = []
+            for f in (2, 3):
+                a, b = float(cols[f].min()), float(cols[f].max())
+                w = (b - a) * widen
+                rng.append((a - w, b + w))
+            table = build_table(band, rng[0], rng[1], u, force_free=4 not in cols)
+    cache["auto"] = table
+    return table
+
+
+def tabulated_band_upper(band: GPBand, lo, hi, force) -> np.ndarray | None:
+    """``band_upper`` through the band's table for a scalar point force (None: no table applies)."""
+    table = _auto_table(band)
+    if table is None or np.ndim(force) != 0:
+        return None
+    out, ok = table.lookup(lo, hi, float(force))
+    if not ok.all():
+        from shieldkit.safety.gp_enclosure import band_upper
+
+        rest = np.flatnonzero(~ok)
+        out[rest] = band_upper(band, lo[rest], hi[rest], float(force), table=False)
+    return out
+

@@ -1,0 +1,107 @@
+"""The tabulated band enclosure (safety/gp_table.py): sound on dense samples (boxes on edges, across
+x_dot = 0, point boxes), the sparse-table range maximum equals the brute-force maximum, boxes it does
+not cover take the direct path bit for bit, and it is within a few % of the direct enclosure."""
+
+import numpy as np
+import pytest
+
+from shieldkit.safety.gp import fit_gp_band
+from shieldkit.safety.gp_enclosure import band_upper
+from shieldkit.safety.gp_features import SIGN_X_DOT
+from shieldkit.safety.gp_table import BandTable, _auto_table, build_table
+from shieldkit.synthesis import plant
+
+SPAN = np.array([0.5, 1.0, 0.2, 1.5])
+
+
+@pytest.fixture(scope="module")
+def band():
+    from shieldkit.safety.friction import friction_step
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-SPAN, SPAN, (200, 4))
+    X[:30, 1] = 0.0
+    u = rng.choice([-10.0, 10.0], 200)
+    mp = rng.uniform(0.08, 0.12, 200)
+    G = friction_step(X, u, 0.01, 5e-4, masspole=mp) - plant.step(X, u, masspole=mp)
+    return fit_gp_band(np.column_stack([X, u]), G, feature_index=(2, 3, 4, SIGN_X_DOT), confidence=0.95,
+                       seed=0, n_restarts=0, beta_mode="rkhs", rkhs_norm=10.0)
+
+
+def test_the_table_is_built_once_over_the_training_range(band):
+    t = _auto_table(band)
+    assert t is _auto_table(band) and t.forces.tolist() == [-10.0, 10.0] and not t.force_free
+    assert t.e_theta[0] < -0.2 and t.e_theta[-1] > 0.2 and t.e_theta_dot[-1] > 1.5
+
+
+def test_dense_samples_lie_inside_the_tabulated_bound(band):
+    rng = np.random.default_rng(2)
+    t = _auto_table(band)
+    n = 60
+    c = rng.uniform(-SPAN, SPAN, (n, 4))
+    c[:25, 1] = rng.uniform(-0.03, 0.03, 25)  # across x_dot = 0
+    w = rng.uniform(0, 1, (n, 4)) * np.array([0.3, 0.1, 0.04, 0.3])
+    w[:6] = 0.0
+    c[:3, 2], c[:3, 3] = t.e_theta[[10, 20, 30]], t.e_theta_dot[[5, 6, 7]]  # point boxes on table edges
+    c[3:6, 1] = 0.0
+    lo, hi = c - w / 2, c + w / 2
+    lo[6:9, 2], hi[6:9, 2] = t.e_theta[[3, 4, 5]], t.e_theta[[5, 7, 9]]  # boxes spanning whole cells
+    f = rng.choice([-10.0, 10.0], n)
+    for i in range(n):
+        U = band_upper(band, lo[i:i + 1], hi[i:i + 1], float(f[i]))[0]
+        S = np.vstack([rng.uniform(lo[i], hi[i], (300, 4)), lo[i], hi[i]])
+        S[:40, 1] = np.where(lo[i, 1] <= 0 <= hi[i, 1], 0.0, S[:40, 1])
+        mu, sd = band.predict(np.column_stack([S, np.full(len(S), f[i])]))
+        assert np.all(np.abs(mu) + band.beta * sd <= U)
+
+
+def test_tabulated_vs_direct_on_certificate_size_boxes(band):
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-SPAN, SPAN, (3000, 4))
+    hw = rng.uniform(0, 1, (3000, 4)) * np.array([0.05, 0.05, 0.01, 0.1])
+    Ut = band_upper(band, c - hw, c + hw, 10.0)
+    Ud = band_upper(band, c - hw, c + hw, 10.0, table=False)
+    r = Ut[:, [1, 3]] / Ud[:, [1, 3]]
+    assert np.median(r) < 1.01 and r.max() < 1.25  # the price of one cell's variation
+    assert np.all(Ut[:, [0, 2]] == 0)
+
+
+def test_uncovered_boxes_and_other_forces_take_the_direct_path(band):
+    lo = np.array([[0.0, 0.1, 0.5, 0.0], [0.0, 0.1, 0.0, 0.0], [0.0, -0.1, -0.01, -2.0]])
+    hi = np.array([[0.0, 0.2, 0.6, 0.1], [0.0, 0.2, 0.01, 0.1], [0.0, 0.1, 0.01, 2.0]])
+    # row 0: θ outside the region; row 2: wider than max_cells in θ̇
+    direct = band_upper(band, lo, hi, 10.0, table=False)
+    tab = band_upper(band, lo, hi, 10.0)
+    np.testing.assert_array_equal(tab[[0, 2]], direct[[0, 2]])
+    np.testing.assert_array_equal(band_upper(band, lo, hi, 3.0), band_upper(band, lo, hi, 3.0, table=False))
+    np.testing.assert_array_equal(band_upper(band, lo, hi, 10.0, force_hi=10.0),
+                                  band_upper(band, lo, hi, 10.0, force_hi=10.0, table=False))
+    np.testing.assert_array_equal(band_upper(band, lo, hi, 10.0, rank=8), band_upper(band, lo, hi, 10.0, rank=8,
+                                                                                     table=False))
+
+
+def test_sparse_range_max_equals_brute_force():
+    rng = np.random.default_rng(4)
+    T = rng.uniform(0, 1, (1, 3, 20, 16, 2))
+    et, ed = np.linspace(-1, 1, 21), np.linspace(-2, 2, 17)
+    tab = BandTable([5.0], et, ed, T, max_cells=9)
+    for _ in range(300):
+        i0, j0 = rng.integers(0, 20), rng.integers(0, 16)
+        i1, j1 = rng.integers(i0 + 1, min(i0 + 9, 20) + 1), rng.integers(j0 + 1, min(j0 + 9, 16) + 1)
+        s_lo, s_hi = sorted(rng.choice([-1.0, 0.0, 1.0], 2))
+        lo = np.array([[0.0, s_lo, et[i0], ed[j0]]])
+        hi = np.array([[0.0, s_hi, et[i1], ed[j1]]])
+        got, ok = tab.lookup(lo, hi, 5.0)
+        signs = [k for k, v in enumerate((-1.0, 0.0, 1.0)) if s_lo <= v <= s_hi]
+        want = T[0][signs][:, i0:i1, j0:j1].max(axis=(0, 1, 2))
+        assert ok[0]
+        np.testing.assert_array_equal(got[0], want)
+    assert not tab.lookup(lo, hi, 4.0)[1].any()  # an untabulated force
+
+
+def test_build_table_entries_are_the_direct_bounds(band):
+    t = build_table(band, (-0.1, 0.1), (-1.0, 1.0), [10.0], n_theta=4, n_theta_dot=4)
+    lo = np.array([[0.0, 0.0, t.e_theta[1], t.e_theta_dot[2]]])
+    hi = np.array([[0.0, 0.0, t.e_theta[2], t.e_theta_dot[3]]])
+    # equal up to the GEMM's batch-dependent rounding (both are rigorous bounds)
+    np.testing.assert_allclose(t.T[0, 1, 1, 2], band_upper(band, lo, hi, 10.0, table=False)[0], rtol=1e-9)
