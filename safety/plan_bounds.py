@@ -25,10 +25,26 @@ from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
 from shieldkit.synthesis.validate import param_intervals as _param_intervals
 
-#: relative slack of every final float comparison (V ≤ c, |x_i| ≤ limit): the computed
-#: quadratic forms and bounds carry a relative error below ~1e-13 (a few dozen flops on
-#: terms of size ≤ 10²·c), so 1e-9 is a stated, generous margin (docs/soundness.md)
+#: relative slack of every final float comparison (V ≤ c, |x_i| ≤ limit).  Half of it is the
+#: proven float margin: :func:`fp_covered` checks, per node, that the float error of every
+#: compared quantity is ≤ ½ SLACK · level (else the node is refused); the other half keeps
+#: the comparison strict (docs/soundness.md §2 (e))
 SLACK = 1e-9
+#: unit roundoff of IEEE double (round to nearest)
+U64 = 2.0**-53
+#: stated bound on the roundings along any path of a compared quantity's computation: matmuls
+#: and quadratic forms over ≤ 4 states × ≤ 16 generators, the ℓ1 sums, the box sup's ≤ 16²
+#: terms (a few hundred), and the eigenvalue bound (LAPACK's symmetric eigensolver is
+#: backward stable: |λ̂ − λ| ≤ p(q) u ‖Q‖₂, ‖Q‖₂ ≤ Σ|Q_ij|; times q in box_quad_sup; stated:
+#: q·p(q) ≤ 1000 for q ≤ 16)
+FP_CHAIN = 1000
+#: γ_N = N u / (1 − N u) (Higham, Accuracy and Stability, Lemma 3.1): a computed polynomial
+#: expression whose every path has ≤ N roundings errs by ≤ γ_N · Σ|terms|
+FP_GAMMA = FP_CHAIN * U64 / (1 - FP_CHAIN * U64)
+#: Σ|terms| of every V-type bound of a node (the increment, absolute and direct forms, the ε
+#: increment, err, cap) is ≤ FP_TERMS · (aᵀ|P|a + bᵀ|P|b + cap) with a = |z| + |MG|1 + e and
+#: b = |x_c| + |G|1 (each monomial p_ij u_i v_j with |u| ≤ a or b appears in ≤ 8 of the sums)
+FP_TERMS = 8.0
 #: absolute + relative floor added to the error e_j each step for the float computation of
 #: z_j, J_j and M_j and for the env's own float64 step (≤ ~3e-13 for magnitudes ≤ 10²)
 FP_FLOOR = 1e-12
@@ -72,6 +88,14 @@ class _PlanCtx:
 
 def _quad(P, x):
     return np.einsum("...i,ij,...j->...", x, P, x)
+
+
+def fp_covered(mag, level) -> np.ndarray:
+    """True where the float error of a compared quantity with Σ|terms| ≤ FP_TERMS · ``mag`` is at
+    most ½ SLACK · ``level``, so ``computed ≤ level (1 − SLACK)`` proves ``exact ≤ level``
+    (and ``computed ≥ level (1 + SLACK)`` proves ``exact > level``).  Where False the caller must
+    take the conservative side (refuse a return, keep a start alive)."""
+    return FP_TERMS * FP_GAMMA * np.asarray(mag, float) <= 0.5 * SLACK * np.asarray(level, float)
 
 
 def _model_error(ctx, lo, hi, u: float) -> np.ndarray:
@@ -138,7 +162,9 @@ class NodeVerdict(NamedTuple):
     box_ok: true states in X and in the region at this step, Taylor points in the region;
     return_ok: box_ok and V(x_j) ≤ c; ratio: the bound of V(x_j) / c; decrease_ok: box_ok
     and V(x_j) < V(x_0) for every start; increment: bound of sup V(x_j) − V(x_0); next_v:
-    bound of V(x_j).  All (n,).
+    bound of V(x_j); increment_eps: bound of sup V(x_j) − (1 − ε) V(x_0) at ε =
+    ``ctx.decrease_eps`` (the exact quadratic form in the start offset d, so tighter than
+    increment + ε V on thick start sets).  All (n,).
     """
 
     box_ok: np.ndarray
@@ -147,6 +173,29 @@ class NodeVerdict(NamedTuple):
     decrease_ok: np.ndarray
     increment: np.ndarray
     next_v: np.ndarray
+    increment_eps: np.ndarray
+
+
+def _box_ok(ctx, xc, z, MG, e, absG1=None) -> np.ndarray:
+    """(n,) true states of the node in X and in the derivative-bound region, and its Taylor
+    points z_j in that region, for every parameter sub-box."""
+    absG1 = np.abs(MG).sum(-1) if absG1 is None else absG1
+    zlo, zhi = z - absG1 - e, z + absG1 + e
+    # x_j = x_0 + (x_j - x_0) with x_0 in the start box ∩ S's bounding box
+    g1 = np.abs(ctx.G).sum(-1)
+    lo0 = np.maximum(xc - g1, -ctx.sb)[:, None, :]
+    hi0 = np.minimum(xc + g1, ctx.sb)[:, None, :]
+    dd = np.abs(MG - ctx.G).sum(-1) + e
+    dz = z - xc[:, None, :]
+    lo = np.maximum(zlo, lo0 + dz - dd)
+    hi = np.minimum(zhi, hi0 + dz + dd)
+    ub = np.maximum(np.abs(lo), np.abs(hi))
+    # each of lo, hi is (a max / min of) sums of ≤ 4 terms bounded by |z|, |MG|1, e or by
+    # |lo0| ≤ |x_c| + |G|1, |dz| ≤ |z| + |x_c|, dd (max and min are exact): its float error is
+    # covered by ½ SLACK · bound where fp_covered holds (FP_TERMS ≥ 4 covers it)
+    mag = 2 * (np.abs(z) + (np.abs(xc) + g1)[:, None, :]) + absG1 + e + dd
+    fp_ok = np.all(fp_covered(mag, ctx.bound), axis=(1, 2))
+    return fp_ok & np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
 
 
 def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
@@ -154,18 +203,7 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`)."""
     G = ctx.G
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
-    zlo, zhi = z - absG1 - e, z + absG1 + e
-    # x_j = x_0 + (x_j - x_0) with x_0 in the start box ∩ S's bounding box
-    g1 = np.abs(G).sum(-1)
-    lo0 = np.maximum(xc - g1, -ctx.sb)[:, None, :]
-    hi0 = np.minimum(xc + g1, ctx.sb)[:, None, :]
-    dd = np.abs(MG - G).sum(-1) + e
-    dz = z - xc[:, None, :]
-    lo = np.maximum(zlo, lo0 + dz - dd)
-    hi = np.minimum(zhi, hi0 + dz + dd)
-    ub = np.maximum(np.abs(lo), np.abs(hi))
-    # true states in X and in the region; the Taylor points z_j in the derivative-bound region
-    box_ok = np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
+    box_ok = _box_ok(ctx, xc, z, MG, e, absG1)
     P, aP = ctx.P, ctx.absP
     Pz = z @ P
     PMG = np.matmul(P, MG)
@@ -202,27 +240,63 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     if undecided.any():
         nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
             (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
-    nxt = np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q).max(axis=1)
-    inc = (base + quad_b).max(axis=1)
+    # the float error of every V-type bound below is ≤ ½ SLACK·c where fp_covered holds (the
+    # magnitudes a = |z| + |MG|1 + e, b = |x_c| + |G|1); elsewhere the node proves nothing
+    b = np.abs(xc) + np.abs(G).sum(-1)
+    mag = _quad(aP, np.abs(z) + absG1 + e) + _quad(aP, b)[:, None] + cap
+    fp_ok = fp_covered(mag, ctx.c)
+    nxt = np.where(fp_ok, np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q), np.inf).max(axis=1)
+    inc = np.where(fp_ok, base + quad_b, np.inf).max(axis=1)
     dec = inc < -SLACK * ctx.c  # V(x_j) < V(x_0) for every start (stability, mode decrease)
-    return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt)
+    inc_eps = inc
+    if ctx.decrease_eps > 0:
+        inc_eps = np.where(fp_ok.all(axis=1), _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q), np.inf)
+    return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
 
 
-def decrease_requirement(inc, next_v, vmax, vmin, eps: float, c: float) -> np.ndarray:
+def _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q) -> np.ndarray:
+    """(n,) bound of sup_d V(x_j) − (1 − ε) V(x_0) over the start zonotope x_0 = x_c + G d.
+
+    x_j = z + M G d + ε_j, so V(x_j) − (1 − ε)V(x_0) = V(z) − (1 − ε)V(x_c)
+    + 2 dᵀ(GᵀMᵀPz − (1 − ε)GᵀPx_c) + dᵀ(GᵀMᵀPMG − (1 − ε)GᵀPG)d + [ε_j terms ≤ err]: the
+    linear part is bounded by its ℓ1 norm, the quadratic part by the box sup (the cheap
+    elementwise bound, the eigenvalue bound where it decides the sign test).  Exact in d, so it
+    is the tight k-step decrease test on thick start sets where vmax − vmin is large.
+    """
+    a = 1.0 - ctx.decrease_eps
+    G = ctx.G
+    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - a * (xc @ ctx.P @ G)[:, None, :])
+    Q = MPM - a * (G.T @ ctx.P @ G)[None, None]
+    Q = (Q + np.swapaxes(Q, -1, -2)) / 2
+    base = _quad(ctx.P, z) - a * _quad(ctx.P, xc)[:, None] + np.abs(w).sum(-1) + err
+    eye = np.eye(q, dtype=bool)
+    qb = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
+    undecided = (base + qb > -SLACK * ctx.c) & (base <= -SLACK * ctx.c)
+    if undecided.any():
+        qb[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
+    return (base + qb).max(axis=1)
+
+
+def decrease_requirement(inc, next_v, vmax, vmin, eps: float, c: float, inc_eps=None) -> np.ndarray:
     """Smallest c_0 such that V(x_k) ≤ (1 − ε) V(x_0) for every start of the node with
     c_0 < V(x_0) ≤ c (n,); inc, next_v from :class:`NodeVerdict`, vmax / vmin (n,) bounds of V
-    over the start (sub-)zonotope (vmax ≥ V ≥ vmin).  0 when the decrease holds for every start.
+    over the start (sub-)zonotope (vmax ≥ V ≥ vmin); inc_eps (n,) optional: a bound of
+    sup V(x_k) − (1 − ε) V(x_0) at this ε (``NodeVerdict.increment_eps``).  0 when the decrease
+    holds for every start.
 
     Sound, each case: (a) inc + ε·min(vmax, c) ≤ 0 ⇒ V(x_k) ≤ V(x_0) − ε V(x_0) for every start
-    with V(x_0) ≤ c; (b) next_v ≤ (1 − ε) vmin ⇒ V(x_k) ≤ (1 − ε) V(x_0); (c) else with
-    c_0 ≥ next_v / (1 − ε), V(x_0) > c_0 gives (1 − ε) V(x_0) > next_v ≥ V(x_k), and with
-    c_0 ≥ min(vmax, c) no start of the node has c_0 < V(x_0) ≤ c.  Comparisons keep SLACK.
+    with V(x_0) ≤ c; (a') inc_eps ≤ 0 ⇒ the same for every start; (b) next_v ≤ (1 − ε) vmin ⇒
+    V(x_k) ≤ (1 − ε) V(x_0); (c) else with c_0 ≥ next_v / (1 − ε), V(x_0) > c_0 gives
+    (1 − ε) V(x_0) > next_v ≥ V(x_k), and with c_0 ≥ min(vmax, c) no start of the node has
+    c_0 < V(x_0) ≤ c.  Comparisons keep SLACK.
     """
     if not 0.0 <= eps < 1.0:
         raise ConfigError(f"decrease_epsilon: must be in [0, 1), got {eps}")
     vm = np.minimum(vmax, c)
     keep = (1.0 - eps) * (1.0 - SLACK)
     ok = (inc + eps * vm <= -SLACK * c) | (next_v <= keep * vmin) | (vmin > c * (1 + SLACK))
+    if inc_eps is not None:
+        ok |= np.asarray(inc_eps) <= -SLACK * c
     return np.where(ok, 0.0, np.minimum(vm, next_v / keep))
 
 

@@ -10,14 +10,17 @@ from typing import NamedTuple
 
 import numpy as np
 
+from shieldkit.safety.certify.bounds import box_quad_sup as _box_quad_sup
 from shieldkit.safety.plan_bounds import (
     EPS_GRID,
     SLACK,
+    _box_ok,
     _node_checks,
     _PlanCtx,
     _quad,
     _step_node,
     decrease_requirement,
+    fp_covered,
 )
 
 
@@ -47,20 +50,27 @@ class ChunkPlans(NamedTuple):
     c0_grid: np.ndarray
 
 
-def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
-    """Plans for the measured cells of ``job = (idx, split)``.
+class _Starts(NamedTuple):
+    """The alive sub-starts of one chunk of cells (m of them), :func:`_sub_starts`."""
 
-    Each cell's start set (cell ⊕ δ, a zonotope with generators G) is split into split^q
-    sub-zonotopes; those that hold no state of S (V_min > c) are dropped and the plan must
-    work for all the others.  The search is depth first, children scored before either is
-    expanded: a cell takes the first plan that returns, and keeps looking below it (up to H)
-    while that plan's c_0 need exceeds ``ctx.decrease_target``, taking any later returning plan
-    whose need is smaller (``decrease_target = inf``: the first returning plan, no preference).
-    """
-    idx, split = job
+    X: np.ndarray  # (m, 4) sub-start centers
+    owner: np.ndarray  # (m,) position of the sub-start's cell in the chunk
+    vmax0: np.ndarray  # (m,) V(x_0) ≤ vmax0 for every start (the return test's cap)
+    vmaxd: np.ndarray  # (m,) the tighter V bounds of the decrease tests (min / max of two sound forms)
+    vmind: np.ndarray
+    bad_cell: np.ndarray  # (n,) some sub-start leaves the region of the bounds: no plan
+    vacuous: np.ndarray  # (n,) no sub-start meets S ∪ R
+    ctx_sub: _PlanCtx  # ctx with the sub-start generators [G / split, 0_params]
+
+
+def _sub_starts(ctx: _PlanCtx, idx, split) -> _Starts:
+    """Split each cell's start set (cell ⊕ δ, a zonotope with generators G) into split^q
+    sub-zonotopes and drop those that hold no state of S ∪ R (V_min > c and missing R).
+
+    V on a sub-start x_c + G d: (‖x_c‖_P ∓ r0)² with r0² = 1ᵀ|GᵀPG|1 (the return test's
+    form), and for the decrease tests also V(x_c) ± |2GᵀPx_c|ᵀ1 (+ the box sup of dᵀGᵀPGd
+    above, ≥ 0 below), whichever is tighter; both are sound."""
     n = idx.size
-    H, k = ctx.horizon, ctx.forces.size
-    ns = ctx.S.shape[0]
     split = np.asarray(split, np.int64)
     G = ctx.G / split
     q = G.shape[1]
@@ -68,8 +78,10 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     xc_cell = ctx.grid.centers(idx) @ ctx.Tinv.T
     X = (xc_cell[:, None, :] + (offs @ G.T)[None]).reshape(-1, 4)
     owner = np.repeat(np.arange(n), offs.shape[0])
-    r0 = np.sqrt(np.ones(q) @ np.abs(G.T @ ctx.P @ G) @ np.ones(q))
-    nz = np.sqrt(np.maximum(_quad(ctx.P, X), 0.0))
+    GPG = G.T @ ctx.P @ G
+    r0 = np.sqrt(np.ones(q) @ np.abs(GPG) @ np.ones(q))
+    v_c = np.maximum(_quad(ctx.P, X), 0.0)
+    nz = np.sqrt(v_c)
     # keeping a sub-start that misses S is only conservative: slack towards "alive"
     alive = np.maximum(nz - r0, 0.0) ** 2 <= ctx.c * (1 + SLACK)
     # the start set must lie in the region of validity of the bounds (|x_0| <= S's box too),
@@ -78,21 +90,64 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
                 & np.all(np.abs(X) <= ctx.valid, axis=1))
     vmax = (nz + r0) ** 2 * (1 + SLACK)
     vmin = np.maximum(nz - r0, 0.0) ** 2 * (1 - SLACK)
+    lin = 2 * np.abs(X @ ctx.P @ G).sum(-1)
+    qsup = float(_box_quad_sup(GPG, np.ones(q)))
+    vmaxd = np.minimum(vmax, (v_c + lin + qsup) * (1 + SLACK))
+    vmind = np.maximum(vmin, (v_c - lin) * (1 - SLACK))
+    # float error of these V bounds: Σ|terms| ≤ 2(|X|ᵀ|P||X| + |G|1ᵀ|P||G|1) (fp_covered); where
+    # it is not covered by ½ SLACK·c take the conservative side: alive, V unbounded / 0
+    fp_ok = fp_covered(_quad(ctx.absP, np.abs(X)) + _quad(ctx.absP, np.abs(G).sum(-1)), ctx.c)
+    alive |= ~fp_ok
+    vmax, vmaxd = np.where(fp_ok, vmax, np.inf), np.where(fp_ok, vmaxd, np.inf)
+    vmind = np.where(fp_ok, vmind, 0.0)
     cap0 = np.minimum(ctx.c, vmax)
+    capd = np.minimum(ctx.c, vmaxd)
     if ctx.reset > 0:
         # reset cells: the starts are (cell ⊕ δ) ∩ (S ∪ R); R-starts may lie outside S, so only
         # V ≤ V_max is known for them
         reset_cell = np.all(np.abs(xc_cell) - np.abs(ctx.G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
         meets_r = reset_cell[owner] & np.all(np.abs(X) - np.abs(G).sum(-1) <= ctx.reset * (1 + SLACK), axis=1)
+        # an uncovered float error counts as meeting R (the conservative side: more starts, cap V_max)
+        meets_r |= ~np.all(fp_covered(np.abs(X) + np.abs(G).sum(-1), ctx.reset), axis=1)
         alive |= meets_r
         # V ≤ max(c, max_R V) on S ∪ R (V convex: its max on R is at a vertex); sub-starts that
         # miss R hold states of S only
-        cap0 = np.where(meets_r, np.minimum(vmax, ctx.reset_vmax * (1 + SLACK)), cap0)
+        rv = ctx.reset_vmax * (1 + SLACK)
+        cap0 = np.where(meets_r, np.minimum(vmax, rv), cap0)
+        capd = np.where(meets_r, np.minimum(vmaxd, rv), capd)
     bad_cell = np.zeros(n, bool)
     np.logical_or.at(bad_cell, owner[alive & ~alive_in], True)
-    X, owner, vmax0, vmin0 = X[alive], owner[alive], cap0[alive], vmin[alive]
     # a cell whose every sub-start misses S holds no measurement of a state of S
-    vacuous = np.bincount(owner, minlength=n) == 0
+    vacuous = np.bincount(owner[alive], minlength=n) == 0
+    # the parameter directions join the generators (zero in x_0): x_j = z_j + M_j [G, 0] d + ε_j
+    ctx_sub = replace(ctx, G=np.concatenate([G, np.zeros((4, ctx.pidx.size))], axis=1))
+    return _Starts(X[alive], owner[alive], cap0[alive], capd[alive], vmind[alive], bad_cell,
+                   vacuous, ctx_sub)
+
+
+def _node0(st: _Starts, sel, ns):
+    """The start node (z_0 = x_c, M_0 G = [G, 0], e_0 = 0) of the sub-starts ``sel``, per parameter sub-box."""
+    z0 = np.broadcast_to(st.X[sel, None, :], (sel.size, ns, 4)).copy()
+    MG0 = np.broadcast_to(st.ctx_sub.G, (sel.size, ns) + st.ctx_sub.G.shape).copy()
+    return z0, MG0, np.zeros((sel.size, ns, 4))
+
+
+def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
+    """Plans for the measured cells of ``job = (idx, split)``.
+
+    Each cell's start set is split into sub-starts (:func:`_sub_starts`); the plan must work for
+    every alive one.  The search is depth first, children scored before either is expanded: a
+    cell takes the first plan that returns, and keeps looking below it (up to H) while that
+    plan's c_0 need exceeds ``ctx.decrease_target``, taking any later returning plan whose need
+    is smaller (``decrease_target = inf``: the first returning plan, no preference).
+    """
+    idx, split = job
+    n = idx.size
+    H, k = ctx.horizon, ctx.forces.size
+    ns = ctx.S.shape[0]
+    st = _sub_starts(ctx, idx, split)
+    X, owner, vmax0, vmaxd, vmind = st.X, st.owner, st.vmax0, st.vmaxd, st.vmind
+    bad_cell, vacuous, ctx_sub = st.bad_cell, st.vacuous, st.ctx_sub
     plan = np.full((n, H), -1, np.int8)
     length = np.zeros(n, np.int8)
     one = np.zeros((n, k), bool)
@@ -101,8 +156,6 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     ratio = np.full(n, np.inf)
     need = np.full(n, np.inf)
     need_grid = np.full((n, len(EPS_GRID)), np.inf)
-    # the parameter directions join the generators (zero in x_0): x_j = z_j + M_j [G, 0] d + ε_j
-    ctx_sub = replace(ctx, G=np.concatenate([G, np.zeros((4, ctx.pidx.size))], axis=1))
 
     def cell_all(flag, own):
         bad = np.zeros(n, bool)
@@ -130,13 +183,14 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
                 one_dec[here, a] = ret_c[here] & cell_all(v.decrease_ok, own)[here]
             ret = here[ret_c[here]]
             if ret.size:
-                req = decrease_requirement(v.increment, v.next_v, vmax0[sel], vmin0[sel], ctx.decrease_eps, ctx.c)
+                req = decrease_requirement(v.increment, v.next_v, vmaxd[sel], vmind[sel], ctx.decrease_eps, ctx.c,
+                                           v.increment_eps)
                 req_c = cell_max(req, own)
                 better = (length[ret] == 0) | ((need[ret] > ctx.decrease_target) & (req_c[ret] < need[ret]))
                 hit = ret[better]
                 if hit.size:
                     grid_c = cell_max(np.column_stack([
-                        decrease_requirement(v.increment, v.next_v, vmax0[sel], vmin0[sel], eps, ctx.c)
+                        decrease_requirement(v.increment, v.next_v, vmaxd[sel], vmind[sel], eps, ctx.c)
                         for eps in EPS_GRID]), own, (n, len(EPS_GRID)))
                     length[hit] = len(seq)
                     plan[hit] = -1
@@ -157,9 +211,7 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
 
     todo = np.flatnonzero(~bad_cell[owner])
     if todo.size:
-        z0 = np.broadcast_to(X[todo, None, :], (todo.size, ns, 4)).copy()
-        MG0 = np.broadcast_to(ctx_sub.G, (todo.size, ns) + ctx_sub.G.shape).copy()
-        dfs(todo, z0, MG0, np.zeros((todo.size, ns, 4)), ())
+        dfs(todo, *_node0(st, todo, ns), ())
     length[bad_cell] = 0
     plan[bad_cell] = -1
     one[bad_cell] = False
@@ -168,6 +220,50 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     need[length == 0] = np.inf
     need_grid[length == 0] = np.inf
     return ChunkPlans(plan, length, one, one_dec, up1, ratio, vacuous, need, need_grid)
+
+
+def _plan_decrease_need(ctx: _PlanCtx, job) -> np.ndarray:
+    """The k-step decrease need of each cell's *given* plan on a finer start-set split (n,).
+
+    ``job = (idx, split, plan (n, H'), length (n,))``.  The plans already return (they were
+    certified at a coarser split); here only the decrease figures are recomputed, on one path per
+    sub-start instead of a search tree, so a fine split is affordable.  Sound for the same plan:
+    every sub-start of the finer split is a subset of a coarse one, and each bound below is an
+    enclosure for its own sub-start.  A cell gets ``inf`` (keep the coarse need) when some
+    sub-start's node leaves X or the derivative-bound region at some step (then the fine bounds of
+    that sub-start are not valid), and 0 when no sub-start meets S ∪ R.
+    """
+    idx, split, plan, length = job
+    n, k, ns = idx.size, ctx.forces.size, ctx.S.shape[0]
+    st = _sub_starts(ctx, idx, split)
+    need = np.zeros(n)
+    need[st.bad_cell] = np.inf
+    sel = np.flatnonzero(~st.bad_cell[st.owner])
+    if sel.size == 0:
+        return need
+    own = st.owner[sel]
+    z, MG, e = _node0(st, sel, ns)
+    L = length[own].astype(np.int64)
+    ok = np.ones(sel.size, bool)
+    req = np.zeros(sel.size)
+    for j in range(int(L.max())):
+        for a in range(k):
+            r = np.flatnonzero((L > j) & (plan[own, j] == a) & ok)
+            if r.size == 0:
+                continue
+            z1, MG1, e1 = _step_node(st.ctx_sub, z[r], MG[r], e[r], a)
+            z[r], MG[r], e[r] = z1, MG1, e1
+            end = L[r] == j + 1
+            # the box / region check at every step (cheap); the full verdict at the plan's end
+            ok[r[~end]] &= _box_ok(st.ctx_sub, st.X[sel[r[~end]]], z1[~end], MG1[~end], e1[~end])
+            if end.any():
+                re = r[end]
+                v = _node_checks(st.ctx_sub, st.X[sel[re]], z1[end], MG1[end], e1[end], st.vmax0[sel[re]])
+                ok[re] &= v.box_ok
+                req[re] = decrease_requirement(v.increment, v.next_v, st.vmaxd[sel[re]], st.vmind[sel[re]],
+                                               ctx.decrease_eps, ctx.c, v.increment_eps)
+    np.maximum.at(need, own, np.where(ok, req, np.inf))
+    return need
 
 
 def _split_schedule(P, G, levels):
@@ -190,6 +286,8 @@ def _needed_cells(P, grid, Tinv, G, c, reset=0.0, chunk=262_144):
         xc = grid.centers(idx) @ Tinv.T
         nz = np.sqrt(np.maximum(_quad(P, xc), 0.0))
         out[idx] = np.maximum(nz - r0, 0.0) ** 2 <= c * (1 + SLACK)  # more cells needed: conservative
+        # where the float error of V_min is not covered by ½ SLACK·c (fp_covered), the cell is needed
+        out[idx] |= ~fp_covered(_quad(np.abs(P), np.abs(xc)) + _quad(np.abs(P), g1), c)
         if reset > 0:
             out[idx] |= np.all(np.abs(xc) - g1 <= reset * (1 + SLACK), axis=1)
     return out

@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -104,7 +104,13 @@ from shieldkit.safety.plan_bounds import (  # noqa: F401
     _start_generators,
     _step_node,
 )
-from shieldkit.safety.plan_search import _needed_cells, _plan_chunk, _split_schedule, sequences
+from shieldkit.safety.plan_search import (
+    _needed_cells,
+    _plan_chunk,
+    _plan_decrease_need,
+    _split_schedule,
+    sequences,
+)
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plan_lyapunov import PLAN_P  # noqa: F401  (re-exported: the plan certificate's default P)
 from shieldkit.synthesis.plant import CartPoleParams
@@ -259,6 +265,65 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
     return out
 
 
+def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n_workers, ray_address, progress):
+    """Lower c_0 after invariance: a descending search over target levels t (fractions of c).
+
+    For each t, only the cells whose chosen plan needs c_0 > t are worked on, with three levers
+    in order of cost: (1) a plan search (depth ``horizon``, ≥ H) that keeps looking below the
+    first returning plan until one needs ≤ t, at the coarse split and then at ``search_split``
+    finer start-set splits; (2) the decrease figures of the cell's plan recomputed on
+    ``split`` finer splits along that one plan (:func:`_plan_decrease_need`).  Every plan
+    taken returns (the search only records returning plans), so invariance is unchanged.
+    The search stops at the first t some cell cannot meet; c_0 is then the largest need.
+    Works in place on ``r`` (plan, length, ratio, need); returns the levels tried."""
+    c = ctx.c
+    plan, length, need, ratio = r["plan"], r["length"], r["need"], r["ratio"]
+    ctx_d = replace(ctx, horizon=int(opts["horizon"]))
+    sched = _split_schedule(ctx.P, ctx.G, max(int(opts["split"]), int(opts["search_split"])))
+    log = []
+
+    for frac in opts["levels"]:
+        t = float(frac) * c
+        ctx_t = replace(ctx_d, decrease_target=t)
+        t1 = time.perf_counter()
+        has = needed & (length > 0)
+        for lev in range(int(opts["search_split"]) + 1):
+            todo = np.flatnonzero(has & (need > t))
+            if todo.size == 0:
+                break
+            split = sched[lev]
+            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
+            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
+            parts = map_chunks(_plan_chunk, ctx_t, [(ch, split) for ch in per_chunks], backend, n_workers, ray_address)
+            for ch, p in zip(per_chunks, parts, strict=True):
+                got = (p.length > 0) & (p.c0_need < need[ch])
+                g = ch[got]
+                plan[g] = -1
+                plan[g, : p.plan.shape[1]] = p.plan[got]
+                length[g], ratio[g], need[g] = p.length[got], p.ratio[got], p.c0_need[got]
+                r["need_grid"][g] = p.c0_grid[got]  # the trade-off figures of the new plan
+        for lev in range(1, int(opts["split"]) + 1):
+            todo = np.flatnonzero(has & (need > t))
+            if todo.size == 0:
+                break
+            split = sched[lev]
+            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
+            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
+            parts = map_chunks(_plan_decrease_need, ctx_t, [(ch, split, plan[ch], length[ch]) for ch in per_chunks],
+                               backend, n_workers, ray_address)
+            for ch, nf in zip(per_chunks, parts, strict=True):
+                need[ch] = np.minimum(need[ch], nf)
+        left = int((has & (need > t)).sum())
+        entry = {"decrease_target": t / c, "n_above": left, "c_0": float(min(c, need[has].max())) if has.any() else 0.0,
+                 "seconds": time.perf_counter() - t1}
+        log.append(entry)
+        if progress is not None:
+            progress(entry)
+        if left:
+            break
+    return log
+
+
 def certify_backup_plans(
     P, c=None, cells=16, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
     horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
@@ -267,6 +332,7 @@ def certify_backup_plans(
     theta_margin: float = 0.03, float32_obs: bool = True, reset_box: float = 0.05,
     require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
     model_error: ModelError | None = None, decrease_epsilon: float = 0.05, decrease_c0: float | None = None,
+    decrease_levels=(), decrease_split: int = 0, decrease_search_split: int = 0, decrease_horizon: int | None = None,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
 
@@ -297,6 +363,11 @@ def certify_backup_plans(
         decrease_c0: None: each cell takes its first returning plan (no preference).  A
             fraction f of c: the search looks deeper for cells whose plan needs c_0 > f·c,
             taking a returning plan that needs less.
+        decrease_levels: after invariance, the descending targets t (fractions of c) of the
+            decrease phase (:func:`_decrease_phase`); () skips it.  decrease_search_split: the
+            finer start-set splits its plan search also tries; decrease_split: the finer splits
+            on which a plan's decrease figures are recomputed; decrease_horizon: the depth of its
+            plan search (≥ horizon, ≤ 10; None: horizon).
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
@@ -317,6 +388,15 @@ def certify_backup_plans(
         raise ConfigError(f"decrease_epsilon: must be in [0, 1), got {decrease_epsilon}")
     if decrease_c0 is not None and not 0.0 <= float(decrease_c0) <= 1.0:
         raise ConfigError(f"decrease_c0: a fraction of c in [0, 1], got {decrease_c0}")
+    levels_d = tuple(float(f) for f in decrease_levels)
+    if any(not 0.0 <= f <= 1.0 for f in levels_d) or list(levels_d) != sorted(levels_d, reverse=True):
+        raise ConfigError(f"decrease_levels: descending fractions of c in [0, 1], got {list(decrease_levels)}")
+    H_d = int(horizon) if decrease_horizon is None else int(decrease_horizon)
+    if not int(horizon) <= H_d <= 10:
+        raise ConfigError(f"decrease_horizon: must be in horizon..10 = {int(horizon)}..10, got {decrease_horizon}")
+    for name, v in (("decrease_split", decrease_split), ("decrease_search_split", decrease_search_split)):
+        if not 0 <= int(v) <= 6:
+            raise ConfigError(f"{name}: splitting rounds must be in 0..6, got {v}")
     if model_error is not None and not callable(model_error):
         raise ConfigError(f"model_error: must be a callable (lo, hi, force) -> (n, 4) or None, got {model_error!r}")
     T = resolve_transform(transform, P)
@@ -364,9 +444,16 @@ def certify_backup_plans(
         reset_in_grid = bool(np.all(grid.cell_index(reset_meas.reshape(-1, 4) @ Tm.T) >= 0)) if reset > 0 else True
         needed = _needed_cells(P, grid, Tinv, G, lev, reset)
         r = _certify_level(ctx, needed, max_split, chunk_size, backend, n_workers, ray_address, progress)
-        plan, length, ratio = r["plan"], r["length"], r["ratio"]
-        failed = needed & (length == 0)
+        failed = needed & (r["length"] == 0)
         ok = not failed.any()
+        dec_log = []
+        if ok and levels_d and eps > 0:
+            if H_d > r["plan"].shape[1]:
+                r["plan"] = np.concatenate([r["plan"], np.full((r["plan"].shape[0], H_d - r["plan"].shape[1]), -1,
+                                                               np.int8)], axis=1)
+            opts = {"levels": levels_d, "split": decrease_split, "search_split": decrease_search_split, "horizon": H_d}
+            dec_log = _decrease_phase(ctx, needed, r, opts, chunk_size, backend, n_workers, ray_address, progress)
+        plan, length, ratio = r["plan"], r["length"], r["ratio"]
         fi = np.flatnonzero(failed)
         order = fi[np.argsort(-np.nan_to_num(ratio[fi], posinf=1e9))[:n_fail_report]]
         failures = [((grid.centers(np.array([i]))[0] @ Tinv.T).tolist(), float(ratio[i])) for i in order]
@@ -375,10 +462,13 @@ def certify_backup_plans(
         # need over those cells' plans (cells needed for R alone have need 0 for R \ S starts)
         has = needed & (length > 0)
         c_0 = float(min(lev, r["need"][has].max())) if ok and has.any() else float(lev)
-        trade = {str(e): float(min(lev, r["need_grid"][has, i].max())) if ok and has.any() else float(lev)
+        # the trade-off grid uses the tests (a), (b), (c); at ε' ≤ ε the need at ε holds too
+        grid_need = np.where(np.asarray(EPS_GRID)[None, :] <= eps, np.minimum(r["need_grid"], r["need"][:, None]),
+                             r["need_grid"])
+        trade = {str(e): float(min(lev, grid_need[has, i].max())) if ok and has.any() else float(lev)
                  for i, e in enumerate(EPS_GRID)}
         entry = {"c": float(lev), "n_needed": int(needed.sum()), "n_failed": int(failed.sum()), "c_0": c_0,
-                 "seconds": time.perf_counter() - t1}
+                 "seconds": time.perf_counter() - t1, "decrease_phase": dec_log}
         tried.append(entry)
         if progress is not None:
             progress(entry)
@@ -396,7 +486,7 @@ def certify_backup_plans(
             f"no backup-plan certificate: at every level tried some measured cells have no plan of length "
             f"<= {horizon} (last: {result['n_failed']} of {result['n_needed']} at c = {result['c_tried']:.4g}); "
             "increase the horizon or the grid, or reduce the noise/uncertainty")
-    return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(horizon), region=region,
+    return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(result["plan"].shape[1]), region=region,
                            levels_tried=tried, timing=timing, param_box={k: list(v) for k, v in (param_box or {}).items()},
                            decrease_epsilon=eps, model_error=model_error is not None, **result)
 
