@@ -191,7 +191,7 @@ def certify(problem: CertificationProblem, options: ExecutionOptions = Execution
     if saturated and law.radius:
         t3 = time.perf_counter()
         rad, rinfo = continuous_radius(res, ctx, params, pr.param_box, me, law.K, law.u_max, pr.n_param,
-                                       op.chunk_size)
+                                       op.chunk_size, op.backend, op.n_workers, op.ray_address)
         timing["radius_s"] = time.perf_counter() - t3
         res = replace(res, cell_radius=rad, info={**res.info, **rinfo})
     return res

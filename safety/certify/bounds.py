@@ -27,6 +27,17 @@ def quad_form(P, x):
     return _dot(x @ P, x)
 
 
+def v_range(P, absP, z, h):
+    """(V_min, V_max) (N,) of V over the cells z ± h (z (N, d), h (d,) or (N, d)), with the slack.
+
+    The same operations as :func:`cell_bounds` (so the same floats): the cheap first test of
+    the driver, which evaluates the expensive bounds only on cells that meet the level cap.
+    """
+    nz = np.sqrt(np.maximum(_dot(z @ P, z), 0.0))
+    r = np.sqrt(quad_form(absP, h))
+    return np.maximum(nz - r, 0.0) ** 2 * (1 - SLACK), (nz + r) ** 2 * (1 + SLACK)
+
+
 def cell_bounds(P, absP, z, h, yhat, eps, eta, parts=None):
     """Bounds of one action on cells (module docstring, items 3–5).
 

@@ -20,12 +20,44 @@ from shieldkit.safety.lipschitz import lipschitz_constants
 from shieldkit.synthesis.errors import CertificationError
 
 
-def true_chunk(ctx, flat):
-    """Bounds of every action on the true cells ``flat`` (worker function; see models.ErrorModel)."""
+def true_chunk(ctx, flat, c_cap=np.inf):
+    """Bounds of every action on the true cells ``flat`` (worker function; see models.ErrorModel).
+
+    With a finite ``c_cap`` the bounds are evaluated only on cells with V_min <= c_cap (the cheap
+    :meth:`v_range` test first): a cell above the cap holds no state of any level the search can
+    return (every use of req, U, D and dec is masked by V_min <= c <= c_cap), so its entries are
+    filled with the conservative req = U = D = inf, dec = False and its V_min, V_max are exact.
+    """
     g = ctx.grid
     idx = g.unravel(flat)
     z = g.centers(flat)
-    return ctx.eval_cells(z, g.half_widths, idx, None, 1, ctx.sub_index(idx))
+    h = g.half_widths
+    if not np.isfinite(c_cap):
+        return ctx.eval_cells(z, h, idx, None, 1, ctx.sub_index(idx))
+    vmin, vmax = ctx.v_range(z, h)
+    live = np.flatnonzero(vmin <= c_cap)
+    n, k = flat.size, ctx.n_actions
+    req, U, D = (np.full((n, k), np.inf) for _ in range(3))
+    dec = np.zeros((n, k), bool)
+    if live.size:
+        il = idx[live]
+        out = ctx.eval_cells(z[live], h, il, None, 1, ctx.sub_index(il))
+        for arr, val in zip((req, U, D, dec, vmin, vmax), out, strict=True):
+            arr[live] = val
+    return req, U, D, dec, vmin, vmax
+
+
+def _true_job(ctx, job):
+    """Worker function of the first pass: ``job`` = (flat cells, c_cap)."""
+    return true_chunk(ctx, job[0], job[1])
+
+
+def split_jobs(n_items: int, per: int, n_workers: int) -> int:
+    """Items per job: at most ``per``, and small enough that ``n_workers`` jobs exist when there are
+    that many items (one job would leave the other workers idle; results do not depend on it)."""
+    if n_workers > 1 and n_items > 1:
+        per = min(per, -(-n_items // n_workers))
+    return max(1, per)
 
 
 def refine_chunk(ctx, job):
@@ -59,8 +91,9 @@ def run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address
     timing = {} if timing is None else timing
     t0 = time.perf_counter()
     k = ctx.n_actions
-    chunks = list(grid.chunks(chunk_size // max(k, 1) or 1))
-    parts = map_chunks(true_chunk, ctx, chunks, backend, n_workers, ray_address)
+    per = split_jobs(grid.n_cells, chunk_size // max(k, 1) or 1, n_workers)
+    jobs = [(flat, c_cap) for flat in grid.chunks(per)]
+    parts = map_chunks(_true_job, ctx, jobs, backend, n_workers, ray_address)
     req = np.concatenate([p[0] for p in parts])
     U = np.concatenate([p[1] for p in parts])
     D = np.concatenate([p[2] for p in parts])
@@ -92,7 +125,7 @@ def run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address
             return c_n, False
         order = np.argsort(vmin_t[ti], kind="stable")[:max_refine]
         ti, ai = ti[order], ai[order]
-        per = max(1, chunk_size // (kf**grid.dim))
+        per = split_jobs(ti.size, max(1, chunk_size // (kf**grid.dim)), n_workers)
         jobs = [(ti[s : s + per], None if ctx.continuous else ai[s : s + per], kf)
                 + ((cap,) if ctx.continuous else ())
                 for s in range(0, ti.size, per)]
@@ -139,6 +172,7 @@ def run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address
     timing["finish_s"] = time.perf_counter() - t2
     timing["total_s"] = time.perf_counter() - t0
     info = {"levels_per_refine": levels, "n_cell_action_evals": n_evals, "n_refine_subcell_evals": n_ref_evals,
+            "n_cells_above_cap": int((vmin_t > c_cap).sum()),
             "n_refined_pairs": int(refined.sum()), "neighbour_radius": [int(r) for r in radius]}
     return out, info, L_pi
 

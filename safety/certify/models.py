@@ -36,6 +36,7 @@ from shieldkit.safety.certify.bounds import (
     increment_first_order,
     increment_saturated,
     requirement,
+    v_range,
 )
 from shieldkit.safety.certify.fp import FP_FLOOR, SLACK, interval_mid_rad
 from shieldkit.safety.grid import Grid
@@ -61,6 +62,9 @@ class ErrorModel(Protocol):
 
     def eval_cells(self, z, h, idx, actions, f=1, sub_idx=None) -> tuple:
         """(req, U, D, dec) (N, k) and (V_min, V_max) (N,); ``actions`` (N,) or None = every action."""
+
+    def v_range(self, z, h) -> tuple:
+        """(V_min, V_max) (N,) exactly as :meth:`eval_cells` returns them, without the bounds."""
 
 
 def _checked_error(me, lo, hi, force) -> np.ndarray:
@@ -104,6 +108,12 @@ class _Base:
 
     def sub_index(self, idx, offs=None, kf=1):
         return None
+
+    def v_range(self, z, h):
+        """(V_min, V_max) (N,) of the true cells z ± h as :meth:`eval_cells` computes them (cheap)."""
+        if self.hpad is not None:
+            h = h + self.hpad
+        return v_range(self.P, self.absP, z, h)
 
     def predict(self, z, h, force, f, sub_idx):
         """(ŷ, ε, extra): next-centre enclosure in grid coordinates; ``extra`` feeds ``increment``."""

@@ -3,10 +3,12 @@ r"""The per-cell error radius of the continuous shield (``cell_radius``, docs/ar
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 
 import numpy as np
 
-from shieldkit.safety.certify.driver import true_chunk
+from shieldkit.safety.backends import map_chunks
+from shieldkit.safety.certify.driver import split_jobs, true_chunk
 from shieldkit.safety.certify.fp import SLACK, up
 from shieldkit.safety.certify.tables import _sub_params, cartpole_model
 from shieldkit.safety.intervals import cartpole_step_enclosure, param_dict
@@ -30,7 +32,50 @@ def radius_raw(grid, flat, Ti, plo, phi, params, u_max, e_const, aPx):
     return up(np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e)) * (1 + SLACK))
 
 
-def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_param, chunk_size):
+@dataclass(frozen=True)
+class _RadiusJob:
+    """What a worker needs for the radius of a chunk of cells (picklable)."""
+
+    nctx: object  # the nominal, noise-free saturated model of the backup check
+    Ti: np.ndarray
+    plo: np.ndarray
+    phi: np.ndarray
+    params: object
+    u_max: float
+    e_const: np.ndarray
+    aPx: np.ndarray
+    v_out: float
+    c_n: float
+
+
+def _radius_chunk(job: _RadiusJob, flat):
+    """(r, ok, rel) (n,) of the cells ``flat``: the raw radius, the backup check, V_min <= v_out.
+
+    Cells with V_min > v_out (the cheap :meth:`v_range` test of the nominal model) are not
+    relevant, so neither bound is evaluated there (r = inf, ok = rel = False); the others get
+    exactly the per-cell computation of the full pass.
+    """
+    nctx, grid = job.nctx, job.nctx.grid
+    vmin0, _ = nctx.v_range(grid.centers(flat), grid.half_widths)
+    at = vmin0 <= job.v_out
+    live = flat[at]
+    n = flat.size
+    r, ok, rel = np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, bool)
+    if live.size == 0:
+        return r, ok, rel
+    rl = radius_raw(grid, live, job.Ti, job.plo, job.phi, job.params, job.u_max, job.e_const, job.aPx)
+    # backup admissibility on cell ∩ {V <= v_out}
+    req, U, D, dec, vmin, vmax = true_chunk(nctx, live)
+    unom = np.minimum(U[:, 0], np.minimum(vmax, job.v_out) + D[:, 0])  # min(U_abs, V_max + D)
+    rl_rel = vmin <= job.v_out
+    r[at] = rl
+    rel[at] = rl_rel
+    ok[at] = rl_rel & ((np.sqrt(np.maximum(unom, 0.0)) + rl) * (1 + SLACK) <= np.sqrt(job.c_n))
+    return r, ok, rel
+
+
+def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_param, chunk_size,
+                      backend: str = "local", n_workers: int = 1, ray_address: str | None = None):
     """Per-cell error radius of the continuous shield (docs/artifact.md) and the backup check.
 
     For a measured x̂ in the cell (state-space bounding box: center x_c, half widths h_x), the
@@ -74,16 +119,13 @@ def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_para
     # nominal, noise-free context for the backup check (same grid / coordinates)
     nctx, _, _ = cartpole_model(P, grid, (0.0,), params, None, None, np.zeros(4), n_param, 0, kind="saturated",
                                K=K, u_max=u_max, T=T)
+    job = _RadiusJob(nctx, Ti, ctx.plo, ctx.phi, params, float(u_max), e_noise + e_var + ctx.fp_env, aPx,
+                     float(v_out), float(res.c_n))
+    flats = list(grid.chunks(split_jobs(n_cells, max(1, chunk_size // 4), n_workers)))
     n_adm = 0
     n_rel = 0
-    for flat in grid.chunks(max(1, chunk_size // 4)):
-        r = radius_raw(grid, flat, Ti, ctx.plo, ctx.phi, params, u_max, e_noise + e_var + ctx.fp_env, aPx)
-        # backup admissibility on cell ∩ {V <= v_out}
-        req, U, D, dec, vmin, vmax = true_chunk(nctx, flat)
-        U_abs = U[:, 0]  # min(U_abs, V_max + D)
-        unom = np.minimum(U_abs, np.minimum(vmax, v_out) + D[:, 0])
-        rel = vmin <= v_out
-        ok = rel & ((np.sqrt(np.maximum(unom, 0.0)) + r) * (1 + SLACK) <= np.sqrt(res.c_n))
+    for flat, (r, ok, rel) in zip(flats, map_chunks(_radius_chunk, job, flats, backend, n_workers, ray_address),
+                                  strict=True):
         rad[flat] = np.where(ok, r, np.inf)
         n_adm += int(ok.sum())
         n_rel += int(rel.sum())
