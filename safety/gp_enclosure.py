@@ -78,7 +78,7 @@ from shieldkit.safety.gp_posterior import OutputModel, eigen_weights
 from shieldkit.safety.interval_core import Interval, _dn, _up
 from shieldkit.synthesis.errors import ConfigError
 
-__all__ = ["band_upper", "band_upper_global", "band_violations", "mean_enclosure", "std_upper"]
+__all__ = ["band_interval", "band_upper", "band_upper_global", "band_violations", "mean_enclosure", "std_upper"]
 
 _U = 2.0**-53
 _G_PEAK = 2.0 * np.exp(-1.5) * (1 + 1e-15)  # max_u g(u), at u = 3
@@ -403,6 +403,29 @@ def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32
     out = _up(mu_abs + _up(band.beta * s_up))
     out[:, band.exact_zero] = 0.0  # μ = σ = 0 by the model's definition (not one ulp above)
     return out
+
+
+def band_interval(band: GPBand, lo, hi, force, force_hi=None, table: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(g_lo, g_hi)`` (n, 4): the band as a signed interval over each box, ``μ_lo − βσ_up <= g <=
+    μ_hi + βσ_up`` for every z in ``[lo, hi]`` (same enclosures and table as :func:`band_upper`).
+
+    The centre ``(g_lo + g_hi) / 2`` is the mean's drift and the half width ``(μ_hi − μ_lo)/2 + βσ_up``
+    the symmetric part, for a certificate that shifts its centre trajectory by the drift.
+    """
+    if table and force_hi is None and np.ndim(force) == 0:
+        from shieldkit.safety.gp_table import tabulated_band_interval
+
+        lo_, hi_, _, _ = _state_boxes(lo, hi, force, None)
+        out = tabulated_band_interval(band, lo_, hi_, float(force))
+        if out is not None:
+            return out
+    with threadpool_limits(1):
+        (ml, mh), _, su = _enclose(band, lo, hi, force, force_hi, 32, 1024)
+    bs = _up(band.beta * su)
+    g_lo, g_hi = _dn(ml - bs), _up(mh + bs)
+    g_lo[:, band.exact_zero] = 0.0
+    g_hi[:, band.exact_zero] = 0.0
+    return g_lo, g_hi
 
 
 def band_upper_global(band: GPBand, lo, hi, force, force_hi=None, splits: int = 8,

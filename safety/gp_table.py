@@ -27,17 +27,20 @@ range widened by ``widen`` and the distinct training forces (when there are at m
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from shieldkit.safety.gp_band import GPBand
 from shieldkit.safety.gp_features import SIGN_X_DOT
+from shieldkit.safety.interval_core import _dn, _up
 
-__all__ = ["BandTable", "build_table", "tabulated_band_upper"]
+__all__ = ["BandTable", "build_table", "tabulated_band_interval", "tabulated_band_upper"]
 
 _TABLE_FEATURES = {2, 3, 4, SIGN_X_DOT}
 
 
 class BandTable:
-    """``T`` (n_force, 3, n_theta, n_theta_dot, d) over the edges; signs in the order (−1, 0, +1).
+    """``T`` (n_force, 3, n_theta, n_theta_dot, channels) over the edges; signs in the order (−1, 0, +1);
+    a lookup returns each channel's maximum over the cells and signs that cover a box.
 
     Range maxima come from a 2-D sparse table: ``S[kx][ky][..., i, j]`` = max of ``T`` over the
     ``2^kx × 2^ky`` cells from ``(i, j)``; a query range is covered by four (overlapping) such
@@ -68,7 +71,7 @@ class BandTable:
             self.S.append(cols)
 
     def lookup(self, lo, hi, force) -> tuple[np.ndarray, np.ndarray]:
-        """(n, d) bounds from the table and the (n,) mask of the boxes it serves (the rest: NaN)."""
+        """(n, channels) maxima from the table and the (n,) mask of the boxes it serves (the rest: NaN)."""
         n, d = lo.shape[0], self.T.shape[-1]
         out = np.full((n, d), np.nan)
         fi = np.array([0]) if self.force_free else np.flatnonzero(self.forces == force)
@@ -114,20 +117,27 @@ class BandTable:
 
 def build_table(band: GPBand, theta_range, theta_dot_range, forces, n_theta: int = 64,
                 n_theta_dot: int = 64, max_cells: int = 12, force_free: bool = False) -> BandTable:
-    """Tabulate ``band_upper`` over the (θ, θ̇) cells of the ranges, per force and sign (module doc)."""
-    from shieldkit.safety.gp_enclosure import band_upper
+    """Tabulate the band's enclosure over the (θ, θ̇) cells of the ranges, per force and sign.
+
+    Channels (3d): ``−μ_lo``, ``μ_hi`` and ``σ_up`` of every output (so one range *maximum* gives
+    the mean's interval and the std's bound over a box), from the direct enclosure of each cell.
+    """
+    from shieldkit.safety.gp_enclosure import _enclose
 
     et = np.linspace(theta_range[0], theta_range[1], int(n_theta) + 1)
     ed = np.linspace(theta_dot_range[0], theta_dot_range[1], int(n_theta_dot) + 1)
     I, J = np.meshgrid(np.arange(n_theta), np.arange(n_theta_dot), indexing="ij")
     I, J = I.ravel(), J.ravel()
     m = I.size
-    T = np.empty((len(forces), 3, n_theta, n_theta_dot, band.n_outputs))
+    d = band.n_outputs
+    T = np.empty((len(forces), 3, n_theta, n_theta_dot, 3 * d))
     for f, u in enumerate(forces):
         for s, xd in enumerate((-1.0, 0.0, 1.0)):  # ẋ of sign s: the only way ẋ enters the band
             lo = np.column_stack([np.zeros(m), np.full(m, xd), et[I], ed[J]])
             hi = np.column_stack([np.zeros(m), np.full(m, xd), et[I + 1], ed[J + 1]])
-            T[f, s] = band_upper(band, lo, hi, float(u), table=False).reshape(n_theta, n_theta_dot, -1)
+            with threadpool_limits(1):
+                (ml, mh), _, su = _enclose(band, lo, hi, float(u), None, 32, 1024)
+            T[f, s] = np.concatenate([-ml, mh, su], axis=1).reshape(n_theta, n_theta_dot, 3 * d)
     return BandTable(forces, et, ed, T, max_cells, force_free)
 
 
@@ -140,7 +150,9 @@ def _auto_table(band: GPBand, widen: float = 0.5) -> BandTable | None:
         fi = list(band.feature_index)
         raw = band.x_train * band.x_scale + band.x_mean  # the training features, raw units
         cols = {f: raw[:, k] for k, f in enumerate(fi)}
-        u = np.unique(cols[4]) if 4 in cols else np.array([0.0])
+        # the discrete forces (±10 N after the round trip); any tabulated value is sound, since a
+        # query is served only at a force exactly equal to one
+        u = np.unique(np.round(cols[4], 9)) if 4 in cols else np.array([0.0])
         if u.size <= 4 and 2 in cols and 3 in cols:
             rng = []
             for f in (2, 3):
@@ -152,16 +164,42 @@ def _auto_table(band: GPBand, widen: float = 0.5) -> BandTable | None:
     return table
 
 
-def tabulated_band_upper(band: GPBand, lo, hi, force) -> np.ndarray | None:
-    """``band_upper`` through the band's table for a scalar point force (None: no table applies)."""
+def _tabulated(band: GPBand, lo, hi, force):
+    """(μ_lo, μ_hi, σ_up) (n, d) each over the boxes via the table, or None (no table applies)."""
     table = _auto_table(band)
     if table is None or np.ndim(force) != 0:
         return None
     out, ok = table.lookup(lo, hi, float(force))
+    d = band.n_outputs
     if not ok.all():
-        from shieldkit.safety.gp_enclosure import band_upper
+        from shieldkit.safety.gp_enclosure import _enclose
 
         rest = np.flatnonzero(~ok)
-        out[rest] = band_upper(band, lo[rest], hi[rest], float(force), table=False)
+        with threadpool_limits(1):
+            (ml, mh), _, su = _enclose(band, lo[rest], hi[rest], float(force), None, 32, 1024)
+        out[rest] = np.concatenate([-ml, mh, su], axis=1)
+    return -out[:, :d], out[:, d:2 * d], out[:, 2 * d:]
+
+
+def tabulated_band_upper(band: GPBand, lo, hi, force) -> np.ndarray | None:
+    """``band_upper`` through the band's table for a scalar point force (None: no table applies)."""
+    t = _tabulated(band, lo, hi, force)
+    if t is None:
+        return None
+    ml, mh, su = t
+    out = _up(np.maximum(-ml, mh) + _up(band.beta * su))  # |μ| <= max(−μ_lo, μ_hi) as μ_lo <= μ_hi
+    out[:, band.exact_zero] = 0.0
     return out
 
+
+def tabulated_band_interval(band: GPBand, lo, hi, force) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(g_lo, g_hi)`` (n, d): ``μ_lo − βσ_up <= g <= μ_hi + βσ_up`` over each box, via the table."""
+    t = _tabulated(band, lo, hi, force)
+    if t is None:
+        return None
+    ml, mh, su = t
+    bs = _up(band.beta * su)
+    g_lo, g_hi = _dn(ml - bs), _up(mh + bs)
+    g_lo[:, band.exact_zero] = 0.0
+    g_hi[:, band.exact_zero] = 0.0
+    return g_lo, g_hi

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shieldkit.safety.gp import fit_gp_band
-from shieldkit.safety.gp_enclosure import band_upper
+from shieldkit.safety.gp_enclosure import band_interval, band_upper
 from shieldkit.safety.gp_features import SIGN_X_DOT
 from shieldkit.safety.gp_table import BandTable, _auto_table, build_table
 from shieldkit.synthesis import plant
@@ -100,8 +100,33 @@ def test_sparse_range_max_equals_brute_force():
 
 
 def test_build_table_entries_are_the_direct_bounds(band):
+    from shieldkit.safety.gp_enclosure import mean_enclosure, std_upper
+
     t = build_table(band, (-0.1, 0.1), (-1.0, 1.0), [10.0], n_theta=4, n_theta_dot=4)
     lo = np.array([[0.0, 0.0, t.e_theta[1], t.e_theta_dot[2]]])
     hi = np.array([[0.0, 0.0, t.e_theta[2], t.e_theta_dot[3]]])
+    ml, mh = mean_enclosure(band, lo, hi, 10.0)
     # equal up to the GEMM's batch-dependent rounding (both are rigorous bounds)
-    np.testing.assert_allclose(t.T[0, 1, 1, 2], band_upper(band, lo, hi, 10.0, table=False)[0], rtol=1e-9)
+    np.testing.assert_allclose(t.T[0, 1, 1, 2], np.concatenate([-ml[0], mh[0], std_upper(band, lo, hi, 10.0)[0]]),
+                               rtol=1e-9, atol=1e-300)
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_band_interval_contains_the_band_at_dense_samples(band, table):
+    rng = np.random.default_rng(6)
+    c = rng.uniform(-SPAN, SPAN, (40, 4))
+    c[:15, 1] = rng.uniform(-0.02, 0.02, 15)
+    w = rng.uniform(0, 1, (40, 4)) * np.array([0.3, 0.1, 0.03, 0.2])
+    lo, hi = c - w / 2, c + w / 2
+    g_lo, g_hi = band_interval(band, lo, hi, 10.0, table=table)
+    U = band_upper(band, lo, hi, 10.0, table=table)
+    assert np.all(np.maximum(-g_lo, g_hi) <= U * (1 + 1e-12)) and np.all(g_lo[:, [0, 2]] == 0)
+    for i in range(40):
+        S = np.vstack([rng.uniform(lo[i], hi[i], (200, 4)), lo[i], hi[i]])
+        S[:30, 1] = np.where(lo[i, 1] <= 0 <= hi[i, 1], 0.0, S[:30, 1])
+        mu, sd = band.predict(np.column_stack([S, np.full(len(S), 10.0)]))
+        assert np.all(g_lo[i] <= mu - band.beta * sd) and np.all(mu + band.beta * sd <= g_hi[i])
+    # boxes of one sign: the interval's half width is far below |mu| + beta sigma (the drift is known)
+    one = (lo[:, 1] > 0) | (hi[:, 1] < 0)
+    half = (g_hi - g_lo)[one][:, [1, 3]] / 2
+    assert np.median(half / U[one][:, [1, 3]]) < 0.5
