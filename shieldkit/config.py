@@ -231,11 +231,20 @@ class CertifyConfig(_Section):
     plan_levels: tuple[float, ...] = Field((0.8, 0.7, 0.6), description="levels tried, x the constraint level")
     plan_split: int = Field(5, ge=0, le=6, description="start-set splitting rounds for cells without a plan")
     decrease_epsilon: float = Field(
-        0.05, ge=0, lt=1, description="k-step decrease V(x_k) <= (1 - epsilon) V(x_0) that the plans certify "
+        0.02, ge=0, lt=1, description="k-step decrease V(x_k) <= (1 - epsilon) V(x_0) that the plans certify "
         "outside the inner level c_0 (the smallest c_0 that holds is searched and reported)")
     decrease_c0: float | None = Field(
         None, ge=0, le=1, description="plan search: look deeper / split finer for cells whose plan needs "
         "c_0 above this fraction of c_n (None: every cell keeps its first returning plan)")
+    decrease_levels: tuple[float, ...] = Field(
+        (0.9, 0.85, 0.8, 0.75, 0.7), description="decrease phase after invariance: descending targets for c_0 (fractions of c_n); only "
+        "the cells above a target are searched again; stops at the first target some cell misses (): no phase")
+    decrease_search_split: int = Field(
+        3, ge=0, le=6, description="decrease phase: finer start-set splits its plan search also tries")
+    decrease_split: int = Field(
+        2, ge=0, le=6, description="decrease phase: finer splits on which a plan's decrease figures are recomputed")
+    decrease_horizon: int | None = Field(
+        8, ge=1, le=10, description="decrease phase: depth of its plan search (>= plan_horizon; None: plan_horizon)")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
@@ -246,6 +255,13 @@ class CertifyConfig(_Section):
     # 32768: the (chunk, samples, 4) float64 temporaries stay below malloc's mmap threshold
     # (bench/results/certify.json: 2.7x more cells per CPU-second than 65536)
     chunk_size: int = Field(32768, ge=256)
+
+    @field_validator("decrease_levels")
+    @classmethod
+    def _decrease_levels(cls, v):
+        if any(not 0 <= f <= 1 for f in v) or list(v) != sorted(v, reverse=True):
+            raise ValueError(f"need descending fractions of c_n in [0, 1], got {list(v)}")
+        return v
 
     @field_validator("plan_levels")
     @classmethod

@@ -51,6 +51,8 @@ def certify_plans(cfg: RunConfig, report: Reporter, lmi_arrays: dict, common: di
             noise=common["noise"], horizon=cc.plan_horizon, level_fractions=cc.plan_levels,
             backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, max_split=cc.plan_split,
             model_error=common["model_error"], decrease_epsilon=cc.decrease_epsilon, decrease_c0=cc.decrease_c0,
+            decrease_levels=cc.decrease_levels, decrease_split=cc.decrease_split,
+            decrease_search_split=cc.decrease_search_split, decrease_horizon=cc.decrease_horizon,
             progress=lambda e: report.note(f"    {json.dumps(e, default=float)}"))
     summ = res.summary()
     meta = {

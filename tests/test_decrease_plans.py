@@ -116,3 +116,107 @@ def test_preferring_decreasing_plans_lowers_c0_and_reports_the_tradeoff(certs):
         assert list(t) == ["0.0", "0.01", "0.02", "0.05", "0.1", "0.2"]
         vals = list(t.values())
         assert all(a <= b for a, b in zip(vals, vals[1:], strict=False))  # a larger ε needs a larger c_0
+
+
+# ----------------------------------------------------------------- the exact ε-increment, by hand
+
+
+def _lin_ctx(G, eps):
+    from shieldkit.safety.grid import Grid
+    from shieldkit.safety.plan_bounds import _PlanCtx
+
+    grid = Grid(lo=-np.ones(4), hi=np.ones(4), shape=(4, 4, 4, 4))
+    return _PlanCtx(P=np.eye(4), absP=np.eye(4), c=10.0, grid=grid, Tinv=np.eye(4), G=G,
+                    forces=np.array([-10.0, 10.0]), params=NOMINAL, S=np.array([[0.1, 0.5, 1.0, 1.0]]),
+                    pidx=np.zeros(0, int), rp=np.zeros(0), H1=np.zeros((2, 2)), H3=np.zeros((2, 2)),
+                    bound=np.full(4, np.inf), valid=np.full(4, np.inf), sb=np.full(4, 10.0), horizon=3,
+                    decrease_eps=eps)
+
+
+@pytest.mark.parametrize("a", [0.9, 0.97, 0.99, 1.02])
+def test_the_epsilon_increment_of_a_linear_map_matches_the_hand_computation(a):
+    """x ↦ a x, V = |x|², start box x_c + diag(g) d: V(x_k) − (1 − ε) V(x_0) = κ |x_0|² with
+    κ = a² − 1 + ε.  κ > 0: the sup is κ Σ (|x_c,i| + g_i)² (a vertex), exactly; κ < 0: the bound
+    is κ (|x_c|² − 2 Σ |x_c,i| g_i) (linear part by its ℓ1 norm, the negative quadratic by 0)."""
+    from shieldkit.safety.plan_bounds import _node_checks
+
+    eps = 0.05
+    g = np.array([0.01, 0.02, 0.005, 0.01])
+    xc = np.array([0.3, -0.2, 0.1, 0.4])
+    ctx = _lin_ctx(np.diag(g), eps)
+    z = (a * xc)[None, None]
+    MG = (a * np.diag(g))[None, None]
+    v = _node_checks(ctx, xc[None], z, MG, np.zeros((1, 1, 4)), np.array([10.0]))
+    kappa = a * a - 1 + eps
+    hand = kappa * np.sum((np.abs(xc) + g) ** 2) if kappa > 0 else kappa * (xc @ xc - 2 * np.abs(xc) @ g)
+    assert v.increment_eps[0] == pytest.approx(hand, rel=1e-12, abs=1e-15)
+    # the decrease holds for every start exactly when a² ≤ 1 − ε (here: a = 0.9, 0.97)
+    holds = a * a <= 1 - eps
+    need = decrease_requirement(v.increment, v.next_v, np.array([10.0]), np.array([0.0]), eps, 10.0,
+                                v.increment_eps)
+    assert bool(need[0] == 0.0) is holds
+    if not holds:  # and a simulated vertex start shows the claim would be false
+        x0 = xc + np.sign(xc) * g
+        assert (a * x0) @ (a * x0) > (1 - eps) * (x0 @ x0)
+
+
+def test_the_epsilon_form_certifies_where_increment_plus_eps_vmax_cannot():
+    """A thick start set: V(x_0) from ~0.05 to ~0.2; x ↦ 0.95 x decreases every start by
+    1 − 0.9025 ≈ 9.75 %, so ε = 0.05 holds pointwise.  The exact ε form proves it; the test
+    inc + ε·V_max ≤ 0 does not (ε·V_max > |inc| near the small starts)."""
+    from shieldkit.safety.plan_bounds import _node_checks
+
+    eps, a = 0.05, 0.95
+    g = np.array([0.05, 0.05, 0.05, 0.05])
+    xc = np.array([0.2, 0.2, 0.1, 0.1])
+    ctx = _lin_ctx(np.diag(g), eps)
+    v = _node_checks(ctx, xc[None], (a * xc)[None, None], (a * np.diag(g))[None, None], np.zeros((1, 1, 4)),
+                     np.array([10.0]))
+    vmax = np.sum((np.abs(xc) + g) ** 2)
+    assert v.increment[0] + eps * vmax > 0  # test (a) fails
+    assert v.increment_eps[0] <= -SLACK * ctx.c  # test (a') holds
+    assert decrease_requirement(v.increment, v.next_v, np.array([vmax]), np.array([0.0]), eps, 10.0)[0] > 0
+    assert decrease_requirement(v.increment, v.next_v, np.array([vmax]), np.array([0.0]), eps, 10.0,
+                                v.increment_eps)[0] == 0.0
+
+
+# ------------------------------------------------------------------------ the decrease phase
+
+
+# a grid that certifies in a second: no sensor noise, no reset box, the pole-mass box
+KW2 = dict(cells=12, horizon=5, param_box=BOX, noise=np.zeros(4), level_fractions=(0.5,), n_workers=1, max_split=1,
+           reset_box=0.0, decrease_epsilon=0.02)
+
+
+@pytest.fixture(scope="module")
+def phased():
+    first = certify_backup_plans(PLAN_P, **KW2)
+    return first, certify_backup_plans(PLAN_P, decrease_levels=(0.9, 0.7, 0.5, 0.4, 0.3), decrease_split=2,
+                                       decrease_search_split=2, **KW2)
+
+
+def test_the_decrease_phase_states_a_decrease_that_simulation_confirms(phased):
+    first, cert = phased
+    assert first.certified and not first.decrease_certified  # first returning plans: no decrease
+    assert cert.certified and cert.c == first.c  # invariance: the same set
+    assert np.array_equal(cert.needed, first.needed)
+    assert cert.decrease_certified and cert.c_0 < 0.9 * cert.c
+    log = cert.levels_tried[-1]["decrease_phase"]
+    assert log[0]["n_above"] == 0 and log[-1]["c_0"] == cert.c_0
+    v0, vk, cell = _run_plans(cert, 40_000, seed=21)
+    # every plan still returns (invariance unchanged by the phase) ...
+    assert np.all(vk <= cert.c)
+    # ... and every start beyond c_0 decreases by ε at its plan's end
+    claimed = (v0 > cert.c_0) & (v0 <= cert.c)
+    assert claimed.sum() > 1000
+    assert np.all(vk[claimed] <= (1 - cert.decrease_epsilon) * v0[claimed])
+    # the figures are not vacuous: a larger ε is refuted by the same simulation
+    assert np.any(vk[claimed] > (1 - 0.2) * v0[claimed])
+
+
+def test_decrease_phase_arguments_are_checked():
+    for kw, field in (({"decrease_levels": (0.3, 0.5)}, "decrease_levels"),
+                      ({"decrease_horizon": 3, "horizon": 4}, "decrease_horizon"),
+                      ({"decrease_split": 9}, "decrease_split")):
+        with pytest.raises(ConfigError, match=field):
+            certify_backup_plans(PLAN_P, cells=4, **kw)
