@@ -10,7 +10,9 @@ share caches. Each child fits the same GP band (300 transitions of a 0.11 kg pol
 nominal model, β = 2) and runs ``certify_discrete`` with the parameter box (intervals) ⊕ the
 band's rigorous enclosure over each cell (``model_error = partial(band_upper, band)``,
 :mod:`shieldkit.safety.gp_enclosure`), refinement off so every grid size does the same work per
-cell. "Points" are cells; ``cell_action_evals`` counts cell × action.
+cell. "Points" are cells; ``cell_action_evals`` counts cell × action. A cell whose V_min lies above
+the level cap is decided by the cheap V-range test alone (``n_cells_above_cap``; no level the
+search can return reaches it); the others get every bound (``n_cells_bounds_evaluated``).
 ``cells_per_cpu_s`` divides by the CPU seconds of the child and its pool workers, which is
 what the code does per core while other processes load the machine. One row without the
 band on the Ray grid shows what the band costs.
@@ -101,6 +103,10 @@ def child(spec: dict) -> dict:
             "cell_action_evals_per_s_cells_phase": r.n_cells * k / cs, "timing": r.timing,
             "c_n": r.c_n, "ray_init_s": ray_started, "cpu_s_self_and_pool": cpu,
             "cells_per_cpu_s": r.n_cells / cpu,
+            # cells with V_min above the level cap are decided by the cheap V-range test alone
+            # (they hold no state of any level the search can return); the rest get every bound
+            "n_cells_above_cap": int(r.info.get("n_cells_above_cap", 0)),
+            "n_cells_bounds_evaluated": int(r.n_cells - r.info.get("n_cells_above_cap", 0)),
             "peak_rss_MB_self": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "peak_rss_MB_workers": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
             "upper_next_v_sha256": hashlib.sha256(np.ascontiguousarray(r.upper_next_v).tobytes()).hexdigest()}

@@ -1,6 +1,8 @@
 """P4: IT2 sub-FOU LMI synthesis + numpy re-check on the cart-pole (Clarabel vs SCS).
 
-Run: ``.venv/bin/python -m bench.bench_lmi`` (writes ``bench/results/lmi.json``).
+Run: ``.venv/bin/python -m bench.bench_lmi [--quick]`` (writes ``bench/results/lmi.json``; about
+2 minutes on 2 idle cores; ``--quick``: the timing table at τ ∈ {0, 3} and the default design only,
+written to ``lmi_quick.json``).
 
 Sections of the result:
 
@@ -22,7 +24,6 @@ Sections of the result:
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from pathlib import Path
@@ -64,14 +65,14 @@ def _run(model, ctrl, tau, solver, **kw):
             "failed_checks": [k for k, v in r.recheck.checks.items() if not v]}
 
 
-def timing() -> list[dict]:
+def timing(taus=TAUS, rules_list=(2, 3), repeats=REPEATS) -> list[dict]:
     rows = []
     ctrl = default_cartpole_controller(THETA_MAX, 2)
     _run(_model(), ctrl, 3, "CLARABEL")  # warm-up: imports, first compile
-    for rules in (2, 3):
+    for rules in rules_list:
         model = _model(rules=rules)
-        for tau in TAUS:
-            cl = [_run(model, ctrl, tau, "CLARABEL") for _ in range(REPEATS)]
+        for tau in taus:
+            cl = [_run(model, ctrl, tau, "CLARABEL") for _ in range(repeats)]
             c = dict(cl[-1])
             for k in ("solve", "recheck", "total"):
                 if all(k in x for x in cl):
@@ -181,30 +182,27 @@ def default_design() -> dict:
     }
 
 
-def _write(payload: dict) -> Path:
-    try:
-        from bench.common import write_result
-    except ImportError:  # pragma: no cover - fallback while bench.common is missing
-        path = Path(__file__).resolve().parent / "results" / "lmi.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(payload, indent=2, default=lambda o: np.asarray(o).tolist()))
-        return path
-    return write_result("lmi", payload)
+def main(argv=None) -> Path:
+    import argparse
 
+    from bench.common import write_result
 
-def main() -> Path:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="timing at tau 0 and 3 (2 rules, 1 repeat) and the default design")
+    args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    payload: dict = {"target": "tau=3 cart-pole synth + re-check <= 2 s (Clarabel)"}
-    payload["timing"] = timing()
+    payload: dict = {"target": "tau=3 cart-pole synth + re-check <= 2 s (Clarabel)", "quick": args.quick}
+    payload["timing"] = timing((0, 3), (2,), 1) if args.quick else timing()
     tau3 = [r for r in payload["timing"] if r["tau"] == 3 and r["rules"] == 2][0]
     payload["tau3_total_s"] = tau3["clarabel"]["total"]
     payload["tau3_meets_target"] = bool(tau3["clarabel"]["total"] <= 2.0 and tau3["clarabel"].get("certified"))
     payload["default"] = default_design()
-    payload["feasible_masspole"] = feasible_masspole(THETA_MAX) + feasible_masspole(1.35)
-    payload["feasible_theta_max"] = feasible_theta_max()
-    payload["textbook"] = textbook()
+    if not args.quick:
+        payload["feasible_masspole"] = feasible_masspole(THETA_MAX) + feasible_masspole(1.35)
+        payload["feasible_theta_max"] = feasible_theta_max()
+        payload["textbook"] = textbook()
     payload["wall_s"] = time.perf_counter() - t0
-    path = _write(payload)
+    path = write_result("lmi_quick" if args.quick else "lmi", payload)
     print(f"wrote {path} in {payload['wall_s']:.1f}s")
     return path
 

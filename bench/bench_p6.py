@@ -1,9 +1,10 @@
 """P6: episodes and env steps until the learned policy alone reaches 100 % and stays there.
 
-Run: ``.venv/bin/python -m bench.bench_p6 [--part ours|sb3_dqn|sb3_ppo|merge|all] [--quick]``.
+Run: ``.venv/bin/python -m bench.bench_p6 [--part ours|sb3_dqn|sb3_ppo|merge|all] [--workers 2] [--quick]``.
 Each part writes ``bench/results/p6_<part>.json``; ``merge`` (run last by ``all``) writes
 ``bench/results/p6.json`` and the figure ``bench/results/p6_curves.png``. Parts can run in
-separate processes (one per core) and be merged afterwards.
+separate processes (one per core) and be merged afterwards; within one call the (part, seed)
+runs go ``--workers`` at a time to spawned processes.
 
 One protocol for every side: :func:`shieldkit.agents.evaluation.evaluate_greedy` — 20 episodes
 of Gymnasium's own CartPole-v1, eval seeds 100000+seed+i, greedy, no teacher, no shield;
@@ -104,27 +105,62 @@ def _stats(runs: list[dict], key: str) -> dict:
                                  if vals else None)}
 
 
-def part(name: str, args) -> dict:
-    seeds = args.seeds if name == "ours" else args.peer_seeds
-    runs = []
-    for seed in seeds:
-        if name == "ours":
-            r = run_ours(seed, args.ours_episodes, ensure_artifact(args.artifact))
-        elif name == "sb3_dqn":
-            r = run_sb3("dqn", seed, args.dqn_steps, args.dqn_every)
-        else:
-            r = run_sb3("ppo", seed, args.ppo_steps, args.ppo_every)
-        runs.append(r)
-        print(f"  {name} seed {seed}: first 100 % at episode {r['first_100_episode']} / "
-              f"{r['first_100_env_steps']} steps; stable from episode {r['convergence_episode']} / "
-              f"{r['convergence_env_steps']} steps; {r['wall_s']:.0f} s", flush=True)
-        out = {"part": name, "seeds": [x["seed"] for x in runs], "seeds_planned": list(seeds), "runs": runs,
-               "quick": args.quick, "load_avg_end": os.getloadavg(),
-               **{k: _stats(runs, k) for k in ("first_100_episode", "first_100_env_steps",
-                                               "convergence_episode", "convergence_env_steps")}}
-        # written after every seed: a part cut short keeps the seeds it finished
-        tag = f"_{args.tag}" if args.tag else ""
-        write_result(f"p6_{name}{tag}{'_quick' if args.quick else ''}", out)
+def run_one(name: str, seed: int, args) -> dict:
+    """One seed of one part (the unit of work of the worker pool)."""
+    import torch
+
+    torch.set_num_threads(1)
+    if name == "ours":
+        return run_ours(seed, args.ours_episodes, ensure_artifact(args.artifact))
+    if name == "sb3_dqn":
+        return run_sb3("dqn", seed, args.dqn_steps, args.dqn_every)
+    return run_sb3("ppo", seed, args.ppo_steps, args.ppo_every)
+
+
+def _write_part(name: str, seeds, runs: list[dict], args) -> dict:
+    runs = sorted(runs, key=lambda r: list(seeds).index(r["seed"]))
+    out = {"part": name, "seeds": [x["seed"] for x in runs], "seeds_planned": list(seeds), "runs": runs,
+           "quick": args.quick, "load_avg_end": os.getloadavg(),
+           **{k: _stats(runs, k) for k in ("first_100_episode", "first_100_env_steps",
+                                           "convergence_episode", "convergence_env_steps")}}
+    # written after every seed: a part cut short keeps the seeds it finished
+    tag = f"_{args.tag}" if args.tag else ""
+    write_result(f"p6_{name}{tag}{'_quick' if args.quick else ''}", out)
+    return out
+
+
+def _report(name: str, r: dict) -> None:
+    print(f"  {name} seed {r['seed']}: first 100 % at episode {r['first_100_episode']} / "
+          f"{r['first_100_env_steps']} steps; stable from episode {r['convergence_episode']} / "
+          f"{r['convergence_env_steps']} steps; {r['wall_s']:.0f} s", flush=True)
+
+
+def run_parts(names, args) -> dict:
+    """Every (part, seed) run, ``args.workers`` at a time in spawned processes (1 torch thread
+    each; the counts do not depend on it, wall times do); each part's file is rewritten as its
+    seeds finish.  ``workers`` 1 runs them in this process, in order."""
+    jobs = [(n, s) for n in names for s in (args.seeds if n == "ours" else args.peer_seeds)]
+    done: dict = {n: [] for n in names}
+    out: dict = {}
+
+    def finish(name, r):
+        _report(name, r)
+        done[name].append(r)
+        out[name] = _write_part(name, args.seeds if name == "ours" else args.peer_seeds, done[name], args)
+
+    if args.workers <= 1:
+        for n, s in jobs:
+            finish(n, run_one(n, s, args))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    if "ours" in names:
+        ensure_artifact(args.artifact)  # once, before the workers need it
+    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(run_one, n, s, args): n for n, s in jobs}
+        for f in as_completed(futs):
+            finish(futs[f], f.result())
     return out
 
 
@@ -243,6 +279,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--ppo-every", type=int, default=1024, help="env steps between SB3 PPO evals")
     ap.add_argument("--artifact", type=Path, default=DEFAULT_ARTIFACT)
     ap.add_argument("--tag", default="", help="suffix of the part's result file (one process per seed group)")
+    ap.add_argument("--workers", type=int, default=2, help="runs in parallel processes (one per core)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny budgets")
     args = ap.parse_args(argv)
     if args.quick:
@@ -253,10 +290,7 @@ def main(argv=None) -> dict:
 
     torch.set_num_threads(1)
     names = ("ours", "sb3_dqn", "sb3_ppo") if args.part == "all" else (args.part,)
-    out = {}
-    for name in names:
-        if name != "merge":
-            out[name] = part(name, args)
+    out = run_parts([n for n in names if n != "merge"], args)
     if args.part in ("merge", "all"):
         out["merge"] = merge(args.quick, args.ours_episodes)
         print(json.dumps(out["merge"]["env_step_ratio_peer_over_ours"]), flush=True)

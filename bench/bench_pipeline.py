@@ -1,12 +1,14 @@
 """P5b and P7: the shipped discrete certificate end to end, and the main job's wall time.
 
-Run: ``.venv/bin/python -m bench.bench_pipeline [--part p5b|p5b_1e6|p7|all] [--quick]``.
+Run: ``.venv/bin/python -m bench.bench_pipeline [--part p5b|p5b_all|p5b_1e6|p7|all] [--quick]``.
 Writes ``bench/results/pipeline.json`` (parts measured in earlier calls are kept).
 
 * ``p5b``: ``shieldkit synthesize`` on the default config with the continuous certificate
   switched off (so only the discrete one is built): wall time, CPU time of the command and
   its pool workers, and the per-stage times the stages record (``stages/*.json``, time_s).
-* ``p5b_1e6``: the same with every discrete grid at 32⁴ = 1.05·10⁶ cells.
+* ``p5b_all``: the whole default ``shieldkit synthesize`` (both certificates: discrete plans and
+  the continuous saturated law), as shipped.
+* ``p5b_1e6``: the discrete one with every discrete grid at 32⁴ = 1.05·10⁶ cells.
 * ``p7``: ``shieldkit run`` on the default config (``make run`` after set-up), in a fresh
   working directory so nothing in the tree is touched; which stages it ran is read off
   its output.
@@ -57,11 +59,11 @@ def dump_toml(data: dict, prefix: str = "") -> str:
     return "\n".join(lines)
 
 
-def derived_config(path: Path, cells: int | None, quick: bool) -> Path:
-    """The default config, continuous certificate off; discrete grids at ``cells``⁴ if given."""
+def derived_config(path: Path, cells: int | None, quick: bool, continuous: bool = False) -> Path:
+    """The default config, continuous certificate off (unless ``continuous``); discrete grids at ``cells``⁴ if given."""
     cfg = tomllib.loads(CONFIG.read_text())
     cert = cfg.setdefault("certify", {})
-    cert["continuous"] = False
+    cert["continuous"] = bool(continuous)
     if quick:
         cells = cells or 8
         cert["plan_split"] = 0
@@ -90,10 +92,10 @@ def _run(cmd: list[str], cwd: Path, timeout: float) -> dict:
             "output_tail": text.strip().splitlines()[-25:]}
 
 
-def synth(cells: int | None, quick: bool, timeout: float) -> dict:
+def synth(cells: int | None, quick: bool, timeout: float, continuous: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cfg = derived_config(tmp / "config.toml", cells, quick)
+        cfg = derived_config(tmp / "config.toml", cells, quick, continuous)
         row = _run([str(SHIELDKIT), "synthesize", "--config", str(cfg), "--out", str(tmp / "art")], tmp, timeout)
         stages = {}
         for f in sorted((tmp / "art" / "stages").glob("*.json")):
@@ -105,6 +107,7 @@ def synth(cells: int | None, quick: bool, timeout: float) -> dict:
             if (tmp / "art" / "stages" / "certify.json").exists() else {}
         row["certificate_meta_keys"] = sorted(cert.get("meta", {}))
     row["cells_per_dim"] = cells
+    row["continuous_certificate"] = bool(continuous)
     return row
 
 
@@ -123,17 +126,19 @@ def p7(quick: bool, timeout: float) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", choices=("p5b", "p5b_1e6", "p7", "all"), default="all")
+    ap.add_argument("--part", choices=("p5b", "p5b_all", "p5b_1e6", "p7", "all"), default="all")
     ap.add_argument("--quick", action="store_true", help="8⁴-cell grids, no splitting (smoke run)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per command")
     args = ap.parse_args(argv)
     name = "pipeline_quick" if args.quick else "pipeline"
     prev = RESULTS_DIR / f"{name}.json"
     payload = json.loads(prev.read_text())["results"] if prev.exists() else {}
-    parts = ("p5b", "p5b_1e6", "p7") if args.part == "all" else (args.part,)
+    parts = ("p5b", "p5b_all", "p5b_1e6", "p7") if args.part == "all" else (args.part,)
     for part in parts:
         if part == "p5b":
             payload["p5b"] = synth(None, args.quick, args.timeout)
+        elif part == "p5b_all":
+            payload["p5b_all"] = synth(None, args.quick, args.timeout, continuous=True)
         elif part == "p5b_1e6":
             payload["p5b_1e6"] = synth(None if args.quick else 32, args.quick, args.timeout)
         else:
@@ -141,9 +146,9 @@ def main(argv=None) -> dict:
         r = payload[part]
         print(f"  {part}: rc {r['returncode']}, wall {r['wall_s']:.1f} s, CPU {r['cpu_s']:.1f} s, "
               f"load {r['load_avg_before'][0]:.1f}; stages {r.get('stage_time_s')}", flush=True)
-    payload["targets"] = {"p5b_s": 30, "p5b_1e6_s": 300, "p7_s": 600}
+    payload["targets"] = {"p5b_s": 30, "p5b_all_s": 30, "p5b_1e6_s": 300, "p7_s": 600}
     payload["met_wall"] = {k: (payload[k]["returncode"] == 0 and payload[k]["wall_s"] <= payload["targets"][f"{k}_s"])
-                           for k in ("p5b", "p5b_1e6", "p7") if k in payload}
+                           for k in ("p5b", "p5b_all", "p5b_1e6", "p7") if k in payload}
     print(write_result(name, payload))
     return payload
 

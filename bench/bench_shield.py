@@ -294,7 +294,7 @@ def main(argv=None):
     try:
         from bench.common import write_result
 
-        out = write_result("shield", payload)
+        out = write_result("shield_quick" if args.quick else "shield", {**payload, "quick": args.quick})
     except ImportError:  # pragma: no cover
         import json
 

@@ -75,6 +75,8 @@ def _p5b_p7(doc) -> list[str]:
     r = doc["results"]
     out = []
     for key, label, target, what in (("p5b", "P5b", 30, "discrete certificate, default config, end to end"),
+                                     ("p5b_all", "P5b (whole)", 30, "the whole default `shieldkit synthesize` "
+                                      "(plans + continuous certificate)"),
                                      ("p5b_1e6", "P5b (10⁶)", 300, "the same at 32⁴ = 1.05·10⁶ cells"),
                                      ("p7", "P7", 600, "`make run` after set-up")):
         x = r.get(key)
