@@ -231,7 +231,7 @@ def all_plans(n_actions: int, max_len: int) -> np.ndarray:
 
 
 def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_limit: float = 2.4,
-                              params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None):
+                              params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None, starts=None):
     """Successors of plans from every (ẋ, θ, θ̇) cell, with the cart position x kept exact.
 
     For :mod:`shieldkit.safety.cells_fibered`: the cart position never enters the dynamics, so a
@@ -246,6 +246,10 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     with the measurement bound δ (plus float32 rounding) these are the successors of every true
     state that can be *measured* in the cell.
 
+    ``starts``: three (lo, hi) arrays, explicit start intervals per z axis (ẋ, θ, θ̇) instead
+    of the cells (the start sets are their products, ``inflate`` unused; the result is over
+    their (n_ẋ, n_θ, n_θ̇) product in C order; the index boxes still count ``zgrid``'s cells).
+
     Returns:
         dict of arrays over (z cells, P): ``zlo``/``zhi`` (…, 3) int16, ``valid`` (pole within
         θ limits and the end box inside the z-grid), ``s_lo``/``s_hi``, ``c_lo``/``c_hi``.
@@ -254,12 +258,25 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
         raise ConfigError(f"fiber grid: need a 3-d (x_dot, theta, theta_dot) grid, got {zgrid.dim}")
     g4 = Grid(np.r_[-x_limit, zgrid.lo], np.r_[x_limit, zgrid.hi], np.r_[1, zgrid.shape])
     infl = np.zeros(4) if inflate is None else np.r_[0.0, np.asarray(inflate, float)]
-    t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset)
+    if starts is None:
+        t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset)
+        nv, nt, nw = (int(s) for s in zgrid.shape)
+        vl, vh = start_intervals(g4, 1, infl)
+    else:
+        from shieldkit.safety.intervals import param_dict
+
+        (vl, vh), (tl, th), (wl, wh) = ((_down(np.asarray(a, float)), _up(np.asarray(b, float))) for a, b in starts)
+        pa = np.atleast_2d(np.asarray(plans, np.int64))
+        TL, WL = np.meshgrid(tl, wl, indexing="ij")
+        TH, WH = np.meshgrid(th, wh, indexing="ij")
+        flat = pole_plan_boxes(TL.ravel(), TH.ravel(), WL.ravel(), WH.ravel(), pa, np.asarray(forces, float),
+                               param_dict(params, param_box), params.tau, (g4.lo[2], g4.hi[2]))
+        t = {k: v.reshape((tl.size, wl.size) + v.shape[1:]) for k, v in flat.items()}
+        t["length"] = (pa >= 0).sum(axis=1)
+        nv, nt, nw = vl.size, tl.size, wl.size
     tau = params.tau
     L = t["length"]
     P = L.size
-    nv, nt, nw = (int(s) for s in zgrid.shape)
-    vl, vh = start_intervals(g4, 1, infl)
     shape = (nv, nt, nw, P)
     out = {k: np.empty(shape + (3,), np.int16) for k in ("zlo", "zhi")}
     for k in ("s_lo", "s_hi", "c_lo", "c_hi"):

@@ -342,6 +342,13 @@ def fiber_set_from_arrays(arrays, noise, fiber_axis: int, radius, fiber_eps: flo
         if np.any(L < 1) or np.any(inside & (pl >= n_actions)) or np.any(~inside & (pl != -1)):
             raise error(f"array 'cells_plans': each row is 1..{pl.shape[1]} actions in 0..{n_actions - 1}, then -1")
         k = pl.shape[0]
+    if "cells_anchor_width" in arrays:  # decisions per anchored measurement class (cells_anchored.py)
+        from shieldkit.safety.cells_anchored import anchored_set_from_arrays
+
+        fl, fh = np.asarray(arrays["cells_fiber_lo"]), np.asarray(arrays["cells_fiber_hi"])
+        if np.any((fl <= fh) & ((fl < -x_limit) | (fh > x_limit))):
+            raise error(f"array 'cells_fiber_lo': a fiber leaves the limits ±{x_limit}")
+        return anchored_set_from_arrays(arrays, noise, radius, fiber_eps, k, g, error)
     for name, want in (("cells_fiber_lo", (Z,)), ("cells_fiber_hi", (Z,)),
                        ("cells_admissible_lo", (Z, k)), ("cells_admissible_hi", (Z, k))):
         a = arrays[name]

@@ -80,6 +80,52 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     return CellCertificate(fs, plans, stats)
 
 
+def certify_cartpole_anchored(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_max: float = 2.2,
+                              plan_lengths=(1, 5), noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12),
+                              x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
+                              face=None, quantum: float = 1e-3, progress=None) -> CellCertificate:
+    """The class-indexed fibered set (:mod:`shieldkit.safety.cells_anchored`) of CartPole-v1.
+
+    ``face`` (3,) bool per z axis (ẋ, θ, θ̇): face classes, else anchored windows (default:
+    face classes wherever 2δ'' < w, i.e. where a cell has an interior class).
+    """
+    from shieldkit.safety.cells_anchored import (
+        anchor_width,
+        anchored_fixed_point,
+        enclosure_starts,
+        runtime_delta,
+    )
+
+    t0 = time.perf_counter()
+    zg = Grid([-xdot_max, -theta_limit, -thetadot_max], [xdot_max, theta_limit, thetadot_max], shape)
+    g4 = Grid(np.r_[-x_limit, zg.lo], np.r_[x_limit, zg.hi], np.r_[1, zg.shape])
+    d = observation_noise(noise, g4)
+    dz = runtime_delta(d[1:])
+    fa = (2 * dz < zg.spacing) if face is None else np.asarray(face, bool)
+    if np.any(fa & (2 * dz >= zg.spacing)):
+        raise ValueError(f"face: face classes need 2δ'' < w, got δ'' = {dz.tolist()}, w = {zg.spacing.tolist()}")
+    m = np.where(fa, 1, anchor_width(dz, zg.spacing))
+    plans = plan_family(plan_lengths)
+    succ = cartpole_fiber_successors(zg, plans, forces, {"masspole": tuple(masspole)}, x_limit=x_limit,
+                                     starts=enclosure_starts(zg, fa, dz))
+    t1 = time.perf_counter()
+    fs = anchored_fixed_point(zg, succ, m, fa, x_limit=x_limit, x_eps=float(d[0]), quantum=quantum, delta=dz,
+                              progress=progress)
+    del succ
+    R = REFERENCE_BOX
+    stats = {
+        "rule": "classes", "grid_shape": [int(s) for s in zg.shape], "z_cells": int(zg.n_cells),
+        "classes": int(fs.stats["classes"]), "anchor_width": m.tolist(), "face": fa.tolist(),
+        "nonempty_cells": int((fs.a <= fs.b).sum()), "volume_fraction_R": fs.volume_fraction(-R, R),
+        "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
+        "noise": list(map(float, noise)), "iterations": fs.stats["iterations"], "converged": fs.stats["converged"],
+        "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
+        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    return CellCertificate(fs, plans, stats)
+
+
 def write_cell_artifact(cert: CellCertificate, base, out) -> Path:
     """The discrete artifact ``base`` (its ellipsoid, tables and plans stay, for comparison) with
     the cell set as its safe set (``safe_set.kind = "cells"``), written to ``out``."""
@@ -89,7 +135,14 @@ def write_cell_artifact(cert: CellCertificate, base, out) -> Path:
     art = read_artifact(base)
     plans = None if (cert.plans[:, 1:] < 0).all() and len(cert.plans) == art.n_actions else cert.plans
     arrays = {k: np.asarray(v) for k, v in art.arrays.items() if not k.startswith("cells_")}
-    arrays.update(fiber_arrays(cert.cells, plans))
+    if getattr(cert.cells, "width", None) is not None:  # anchored classes (cells_anchored.py)
+        from shieldkit.safety.cells_anchored import anchored_arrays
+
+        if not cert.stats.get("converged", False):
+            raise ValueError("write_cell_artifact: the anchored fixed point did not converge (tables unsound)")
+        arrays.update(anchored_arrays(cert.cells, plans))
+    else:
+        arrays.update(fiber_arrays(cert.cells, plans))
     fields = art.manifest.model_dump(mode="python", exclude={"arrays", "integrity", "created", "grid", "safe_set",
                                                              "schema_version", "toolkit_version"})
     # δ of the whole artifact: the cell set's (tables certified for a larger δ hold for it too)
