@@ -45,8 +45,12 @@ FP_GAMMA = FP_CHAIN * U64 / (1 - FP_CHAIN * U64)
 #: increment, err, cap) is ≤ FP_TERMS · (aᵀ|P|a + bᵀ|P|b + cap) with a = |z| + |MG|1 + e and
 #: b = |x_c| + |G|1 (each monomial p_ij u_i v_j with |u| ≤ a or b appears in ≤ 8 of the sums)
 FP_TERMS = 8.0
-#: absolute + relative floor added to the error e_j each step for the float computation of
-#: z_j, J_j and M_j and for the env's own float64 step (≤ ~3e-13 for magnitudes ≤ 10²)
+#: absolute + relative floor added to the error e_j each step, FP_FLOOR·(1 + |z| + |z⁺| +
+#: |J|(|MG|1 + e)), for the float computation of z_j, J_j and M_j and for the env's own float64
+#: step.  The two step roundings (the center's and the env's) are bounded rigorously over the
+#: region by :func:`step_rounding_bound` (running error analysis, ~1e-15), and the certificate
+#: refuses to run unless twice that is ≤ FP_FLOOR; M_j = fl(J M) errs by ≤ γ_4 |J||M| ≪ the
+#: relative term; the float J entries are stated (tested against the interval Jacobian)
 FP_FLOOR = 1e-12
 #: float32 observations: |fl32(v) − v| ≤ 2⁻²⁴|v|, twice (env cast, then the noise wrapper's)
 F32_REL = 2.0**-23
@@ -84,6 +88,23 @@ class _PlanCtx:
     model_error: ModelError | None = None  # additive per-step error set (None: the parameter box only)
     decrease_eps: float = 0.0  # ε of the k-step decrease the search prefers
     decrease_target: float = np.inf  # the search looks further for cells whose c_0 need exceeds this
+
+
+def step_rounding_bound(theta, theta_dot, forces, params, param_box, blocks: int = 16) -> float:
+    """Rigorous bound of |float64 step − exact step| in the velocity rows (ẋ⁺, θ̇⁺), over
+    |θ| ≤ theta, |θ̇| ≤ theta_dot, every force and the parameter box, at x = ẋ = 0: the
+    accelerations do not depend on x, ẋ, and the remaining Euler additions (x + τẋ, ẋ + τẍ, …)
+    round by ≤ 2u relative to their operands, inside FP_FLOOR's relative term.
+    (:func:`shieldkit.safety.intervals.cartpole_rounding_bound`, 16 × 16 blocks.)"""
+    from shieldkit.safety.intervals import cartpole_rounding_bound, param_dict
+
+    th = np.linspace(-theta, theta, blocks + 1)
+    thd = np.linspace(-theta_dot, theta_dot, blocks + 1)
+    A, B = np.meshgrid(np.arange(blocks), np.arange(blocks), indexing="ij")
+    lo = np.column_stack([np.zeros(A.size), np.zeros(A.size), th[A.ravel()], thd[B.ravel()]])
+    hi = np.column_stack([np.zeros(A.size), np.zeros(A.size), th[A.ravel() + 1], thd[B.ravel() + 1]])
+    pd = param_dict(params, param_box)
+    return float(max(cartpole_rounding_bound(lo, hi, float(f), pd)[:, [1, 3]].max() for f in forces))
 
 
 def _quad(P, x):

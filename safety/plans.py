@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -103,14 +103,10 @@ from shieldkit.safety.plan_bounds import (  # noqa: F401
     _quad,
     _start_generators,
     _step_node,
+    step_rounding_bound,
 )
-from shieldkit.safety.plan_search import (
-    _needed_cells,
-    _plan_chunk,
-    _plan_decrease_need,
-    _split_schedule,
-    sequences,
-)
+from shieldkit.safety.plan_decrease import _decrease_phase
+from shieldkit.safety.plan_search import _needed_cells, _plan_chunk, _split_schedule, sequences
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plan_lyapunov import PLAN_P  # noqa: F401  (re-exported: the plan certificate's default P)
 from shieldkit.synthesis.plant import CartPoleParams
@@ -265,65 +261,6 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
     return out
 
 
-def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n_workers, ray_address, progress):
-    """Lower c_0 after invariance: a descending search over target levels t (fractions of c).
-
-    For each t, only the cells whose chosen plan needs c_0 > t are worked on, with three levers
-    in order of cost: (1) a plan search (depth ``horizon``, ≥ H) that keeps looking below the
-    first returning plan until one needs ≤ t, at the coarse split and then at ``search_split``
-    finer start-set splits; (2) the decrease figures of the cell's plan recomputed on
-    ``split`` finer splits along that one plan (:func:`_plan_decrease_need`).  Every plan
-    taken returns (the search only records returning plans), so invariance is unchanged.
-    The search stops at the first t some cell cannot meet; c_0 is then the largest need.
-    Works in place on ``r`` (plan, length, ratio, need); returns the levels tried."""
-    c = ctx.c
-    plan, length, need, ratio = r["plan"], r["length"], r["need"], r["ratio"]
-    ctx_d = replace(ctx, horizon=int(opts["horizon"]))
-    sched = _split_schedule(ctx.P, ctx.G, max(int(opts["split"]), int(opts["search_split"])))
-    log = []
-
-    for frac in opts["levels"]:
-        t = float(frac) * c
-        ctx_t = replace(ctx_d, decrease_target=t)
-        t1 = time.perf_counter()
-        has = needed & (length > 0)
-        for lev in range(int(opts["search_split"]) + 1):
-            todo = np.flatnonzero(has & (need > t))
-            if todo.size == 0:
-                break
-            split = sched[lev]
-            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
-            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
-            parts = map_chunks(_plan_chunk, ctx_t, [(ch, split) for ch in per_chunks], backend, n_workers, ray_address)
-            for ch, p in zip(per_chunks, parts, strict=True):
-                got = (p.length > 0) & (p.c0_need < need[ch])
-                g = ch[got]
-                plan[g] = -1
-                plan[g, : p.plan.shape[1]] = p.plan[got]
-                length[g], ratio[g], need[g] = p.length[got], p.ratio[got], p.c0_need[got]
-                r["need_grid"][g] = p.c0_grid[got]  # the trade-off figures of the new plan
-        for lev in range(1, int(opts["split"]) + 1):
-            todo = np.flatnonzero(has & (need > t))
-            if todo.size == 0:
-                break
-            split = sched[lev]
-            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
-            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
-            parts = map_chunks(_plan_decrease_need, ctx_t, [(ch, split, plan[ch], length[ch]) for ch in per_chunks],
-                               backend, n_workers, ray_address)
-            for ch, nf in zip(per_chunks, parts, strict=True):
-                need[ch] = np.minimum(need[ch], nf)
-        left = int((has & (need > t)).sum())
-        entry = {"decrease_target": t / c, "n_above": left, "c_0": float(min(c, need[has].max())) if has.any() else 0.0,
-                 "seconds": time.perf_counter() - t1}
-        log.append(entry)
-        if progress is not None:
-            progress(entry)
-        if left:
-            break
-    return log
-
-
 def certify_backup_plans(
     P, c=None, cells=16, forces=(-10.0, 10.0), plant=CartPoleParams, param_box=None, noise=None,
     horizon: int = 6, level_fractions=(0.95, 0.9, 0.85, 0.8, 0.7, 0.6, 0.5), transform="cholesky",
@@ -417,6 +354,11 @@ def certify_backup_plans(
     S, pidx, rp = _param_subboxes(params, param_box, n_param)
     deriv = global_derivative_bound((-th_valid, th_valid), (-thd_max, thd_max), forces, params, param_box)
     H1, H3 = hessian_enclosure(deriv.dE, pidx)
+    # the float floor must cover the two step roundings (center and env), bounded rigorously
+    step_round = step_rounding_bound(th_valid, thd_max, forces, params, param_box)
+    if not 2 * step_round <= FP_FLOOR:
+        raise CertificationError(f"float floor: the step's rounding {step_round:.3g} over the region exceeds half of "
+                                 f"FP_FLOOR = {FP_FLOOR:g}; the per-step floor would not cover it")
     bound = np.full(4, np.inf)
     for i, b in sbounds.items():
         bound[i] = b
@@ -426,7 +368,8 @@ def certify_backup_plans(
     timing = {"bounds_s": time.perf_counter() - t0}
     # numbers only (stored as floats); the Hessian is an interval enclosure, no safety factor
     region = {"theta_max": th_max, "theta_valid": th_valid, "theta_dot_max": thd_max,
-              "param_subboxes": int(n_param), "obs_rounding_max": float(rounding.max()), "slack": SLACK}
+              "param_subboxes": int(n_param), "obs_rounding_max": float(rounding.max()), "slack": SLACK,
+              "step_rounding": step_round}
     tried = []
     result = None
     for lev in levels:

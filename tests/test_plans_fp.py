@@ -29,6 +29,7 @@ from shieldkit.safety.plans import PLAN_P
 from shieldkit.synthesis.plant import NOMINAL
 
 P = np.array(PLAN_P)
+FP_FLOOR_ = 1e-12  # the floor of plan_bounds (imported below to check they agree)
 
 
 def _ctx(G, c=0.28, eps=0.0):
@@ -126,3 +127,43 @@ def test_the_stated_bound_covers_the_float_error_of_the_increment_form(seed):
     assert err <= Fraction(FP_TERMS * FP_GAMMA * mag)
     # the bound is not vacuous: it is many orders above the error seen, and below the slack
     assert FP_TERMS * FP_GAMMA * mag <= 0.5 * SLACK * 1.0
+
+
+def test_the_certificate_refuses_a_float_floor_below_the_step_rounding(monkeypatch):
+    """The two step roundings are bounded rigorously over the region (running error analysis);
+    a floor below twice that bound is refused, naming it."""
+    import shieldkit.safety.plans as plans
+    from shieldkit.synthesis.errors import CertificationError
+
+    monkeypatch.setattr(plans, "FP_FLOOR", 1e-16)
+    with pytest.raises(CertificationError, match="float floor"):
+        plans.certify_backup_plans(P, cells=4, horizon=1, n_workers=1)
+
+
+def test_the_float_jacobian_entries_are_within_the_floor_of_the_exact_jacobian():
+    """J_j of the center step (float) against the interval enclosure of the exact ∂step/∂x at the
+    same point and pole mass: |J_float − J| ≤ FP_FLOOR · |J| (the floor's relative term)."""
+    from shieldkit.safety.intervals import cartpole_step_jacobian, param_dict
+    from shieldkit.safety.lipschitz import _eval_point_entries
+
+    rng = np.random.default_rng(5)
+    n = 400
+    th, thd = rng.uniform(-0.24, 0.24, n), rng.uniform(-2.8, 2.8, n)
+    m = rng.uniform(0.08, 0.12, n)
+    for u in (-10.0, 10.0):
+        V7 = np.column_stack([th, thd, np.full(n, u), m, np.full(n, 0.5), np.full(n, 1.0), np.ones(n)])
+        ent = _eval_point_entries(NOMINAL.tau, NOMINAL.gravity, V7)
+        Jf = np.stack([ent[:, 0], ent[:, 1], ent[:, 2], 1.0 + ent[:, 3]], -1)
+        for i in range(n):
+            X = np.array([[0.0, 0.0, th[i], thd[i]]])
+            lo, hi = cartpole_step_jacobian(X, X, u, param_dict(NOMINAL, {"masspole": (m[i], m[i])}))
+            ex_lo = np.array([lo[0, 1, 2], lo[0, 1, 3], lo[0, 3, 2], lo[0, 3, 3]])
+            ex_hi = np.array([hi[0, 1, 2], hi[0, 1, 3], hi[0, 3, 2], hi[0, 3, 3]])
+            dev = np.maximum(ex_lo - Jf[i], Jf[i] - ex_hi).clip(0)
+            assert np.all(dev <= FP_FLOOR_ * np.abs(Jf[i])), (i, dev)
+
+
+def test_the_floor_constant_is_the_one_the_kernel_uses():
+    from shieldkit.safety.plan_bounds import FP_FLOOR
+
+    assert FP_FLOOR == FP_FLOOR_
