@@ -6,6 +6,7 @@ several grid sizes, with and without sensor noise; slices beside the ellipsoid V
     .venv/bin/python -m bench.bench_cells --plot-only          # redraw from bench/results/cells_*.npz
     .venv/bin/python -m bench.bench_cells --attractor coarse,fine --artifact DIR   # the core-seeded attractor
     .venv/bin/python -m bench.bench_cells --sliding-core --artifact DIR            # V(c_n) swept along x
+    .venv/bin/python -m bench.bench_cells --classes --sizes 60,40,40 --noise 0.01 --artifact DIR  # face classes
 
 Writes bench/results/cells.json (one row per run), bench/results/cells_<grid>_<noise>.npz (the
 fibers) and bench/results/cells_slices.png.  ``--attractor`` (safety/cells_attractor.py, seeded
@@ -27,8 +28,10 @@ from shieldkit.safety.artifact import read_artifact
 from shieldkit.safety.cells_fibered import FiberSet
 from shieldkit.safety.cells_stage import (
     REFERENCE_BOX,
+    certify_cartpole_anchored,
     certify_cartpole_cells,
     falsify_cells,
+    falsify_cells_shield,
     write_cell_artifact,
 )
 from shieldkit.safety.grid import Grid
@@ -204,6 +207,9 @@ def main(argv=None) -> None:
     ap.add_argument("--attractor", default=None, help=f"comma-separated attractor grids ({', '.join(ATTRACTOR_GRIDS)}); needs --artifact")
     ap.add_argument("--horizon", type=int, default=5, help="attractor: longest plan H")
     ap.add_argument("--sliding-core", action="store_true", help="volume of V(c_n) swept along x (needs --artifact)")
+    ap.add_argument("--classes", action="store_true", help="the class-indexed rule (safety/cells_anchored.py): "
+                    "face classes / anchored windows; writes cells_classes.json")
+    ap.add_argument("--gym-starts", type=int, default=300, help="--classes: starts of the Gymnasium-env check")
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
     if args.sliding_core:
@@ -222,31 +228,36 @@ def main(argv=None) -> None:
     for size in ([] if args.plot_only else args.sizes):
         for d in args.noise:
             shape = tuple(int(s) for s in size.split(","))
-            cert = certify_cartpole_cells(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")),
-                                          noise=(0.0, 0.0, d, d))
+            certify = certify_cartpole_anchored if args.classes else certify_cartpole_cells
+            cert = certify(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")), noise=(0.0, 0.0, d, d))
             row = dict(cert.stats)
             if not cert.empty and args.artifact:
                 # the real shield on a real cells artifact (the --artifact base plus this set)
                 with tempfile.TemporaryDirectory() as tmp:
                     art = read_artifact(write_cell_artifact(cert, args.artifact, Path(tmp) / "cells"))
                     row["decision_cost"] = decision_cost(art)
-                    if args.falsify:
+                    agents = ("random", "wrong-sign", "adversarial")
+                    if args.falsify and args.classes:  # batched real shield on the plant step (= Gymnasium's)
+                        row["falsification"] = [falsify_cells_shield(art, ag, n_starts=args.falsify) for ag in agents]
+                        row["gymnasium"] = [falsify_cells(art, ag, n_starts=args.gym_starts, noise=(0.0, 0.0, d, d))
+                                            for ag in agents]
+                    elif args.falsify:
                         row["falsification"] = [falsify_cells(art, ag, n_starts=args.falsify,
-                                                              noise=(0.0, 0.0, d, d))
-                                                for ag in ("random", "wrong-sign", "adversarial")]
+                                                              noise=(0.0, 0.0, d, d)) for ag in agents]
             rows.append(row)
             print(json.dumps({k: row[k] for k in ("grid_shape", "noise", "volume_fraction_R", "iterations",
                                                   "seconds", "peak_rss_mb")}), flush=True)
-            _save(cert.cells, RESULTS / f"cells_{size.replace(',', 'x')}_{d:g}.npz")
+            _save(cert.cells, RESULTS / f"cells_{'classes_' if args.classes else ''}{size.replace(',', 'x')}_{d:g}.npz")
             if best is None or row["volume_fraction_R"] > best[0]:
                 best = (row["volume_fraction_R"], size, d)
     if rows:
-        (RESULTS / "cells.json").write_text(json.dumps(rows, indent=2) + "\n")
-    files = sorted(RESULTS.glob("cells_*.npz"))
+        name = "cells_classes.json" if args.classes else "cells.json"
+        (RESULTS / name).write_text(json.dumps(rows, indent=2, default=float) + "\n")
+    files = sorted(f for f in RESULTS.glob("cells_*.npz") if f.name.startswith("cells_classes_") == args.classes)
     if files:
         fs_best = max(((f, _load(f)) for f in files), key=lambda t: t[1].volume_fraction(-REFERENCE_BOX, REFERENCE_BOX))
         frac = fs_best[1].volume_fraction(-REFERENCE_BOX, REFERENCE_BOX)
-        plot(fs_best[1], RESULTS / "cells_slices.png", f"{fs_best[0].stem}: {100 * frac:.1f} % of R", args.artifact)
+        plot(fs_best[1], RESULTS / ("cells_classes_slices.png" if args.classes else "cells_slices.png"), f"{fs_best[0].stem}: {100 * frac:.1f} % of R", args.artifact)
 
 
 if __name__ == "__main__":

@@ -252,6 +252,56 @@ def _to_cells(vc, m, face, fn):
     return out
 
 
+def _pieces(ha, hb, L, H, bad, hull_empty):
+    """The forbidden x pieces [p, q] (closed; NaN: none) of each enclosure cell for one choice:
+    below I_u = [L, H] within the hull [ha, hb], above it, or all of the hull where u is bad."""
+    ok = ~hull_empty & ~bad
+    nan = np.full_like(ha, np.nan)
+    lower = (np.where(ok & (L > ha), ha, nan), np.where(ok & (L > ha), np.nextafter(L, -np.inf), nan))
+    upper = (np.where(ok & (H < hb), np.nextafter(H, np.inf), nan), np.where(ok & (H < hb), hb, nan))
+    whole = (np.where(bad, ha, nan), np.where(bad, hb, nan))
+    return lower, upper, whole
+
+
+def _admitted(ha, hb, L, H, bad, hull_empty, es, cs, m, ref, ca, cb, x_eps):
+    """[P, Q] per class for one choice: one x̂ interval that avoids every forbidden piece (grown
+    by ε) of every enclosure cell of the class.  Two sound candidates, the one covering more
+    of the class hull [ca, cb] kept: the *typed* one (every lower piece below P, every upper
+    piece above Q) and the gap around the hull's midpoint ``ref`` (a piece below ``ref`` bounds
+    P, one above bounds Q, one across it leaves nothing) — the latter keeps a cell whose whole
+    fiber lies far from the others' from cutting their x range."""
+    pieces = _pieces(ha, hb, L, H, bad, hull_empty)
+    Pt = np.full(cs, -np.inf)
+    Qt = np.full(cs, np.inf)
+    Pr = np.full(cs, -np.inf)
+    Qr = np.full(cs, np.inf)
+    block = np.zeros(cs, bool)
+    offsets = itertools.product(*[range(int(mk)) for mk in m])
+    for off in offsets:  # enclosure cell E = c − off of class c (anchored axes; 0 on face axes)
+        sl = tuple(slice(o, o + n) for o, n in zip(off, es, strict=True))
+        for kind, (p, q) in enumerate(pieces):
+            pc = np.full(cs, np.nan)
+            qc = np.full(cs, np.nan)
+            pc[sl], qc[sl] = p.reshape(es), q.reshape(es)
+            has = ~np.isnan(pc)
+            if kind != 1:  # lower or whole piece: bounds P from above its top (typed rule)
+                Pt = np.where(has, np.maximum(Pt, np.nextafter(qc, np.inf)), Pt)
+            if kind != 0:  # upper or whole piece: bounds Q below its bottom
+                Qt = np.where(has, np.minimum(Qt, np.nextafter(pc, -np.inf)), Qt)
+            below, above = has & (qc < ref), has & (pc > ref)
+            Pr = np.where(below, np.maximum(Pr, np.nextafter(qc, np.inf)), Pr)
+            Qr = np.where(above, np.minimum(Qr, np.nextafter(pc, -np.inf)), Qr)
+            block |= has & ~below & ~above
+    Pr, Qr = np.where(block, np.inf, Pr), np.where(block, -np.inf, Qr)
+    a3, b3 = ca.reshape(cs), cb.reshape(cs)
+    cover_t = np.minimum(Qt, b3) - np.maximum(Pt, a3)
+    cover_r = np.minimum(Qr, b3) - np.maximum(Pr, a3)
+    use_r = cover_r > cover_t
+    P = np.where(use_r, Pr, Pt).ravel() + x_eps
+    Q = np.where(use_r, Qr, Qt).ravel() - x_eps
+    return P, Q
+
+
 def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, False), x_limit: float = 2.4,
                          x_eps: float = 0.0, quantum: float = 1e-3, delta=None, max_iter: int = 20_000,
                          progress=None) -> AnchoredSet:
@@ -304,20 +354,17 @@ def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, Fal
         nc = int(np.prod(cs))
         P = np.empty((nc, U))
         Q = np.empty((nc, U))
+        ca = grow(ha.reshape(es), m, np.minimum, np.inf).ravel()
+        cb = grow(hb.reshape(es), m, np.maximum, -np.inf).ravel()
+        ref = np.where(np.isfinite(ca) & np.isfinite(cb), 0.5 * (ca + cb), 0.0).reshape(cs)
         for u in range(U):
             A = fiber_values(np.take(Ta.ravel(), gidx[u]).max(axis=0), quantum, x_limit)
             B = fiber_values(np.take(Tb.ravel(), gidx[u]).min(axis=0), quantum, x_limit)
             with np.errstate(invalid="ignore"):
                 L = np.maximum(_up(A - succ["s_lo"][:, u]), succ["c_lo"][:, u])
                 H = np.minimum(_down(B - succ["s_hi"][:, u]), succ["c_hi"][:, u])
-            bad = ~valid[:, u] | ~(L <= H) | ~(np.maximum(L, ha) <= np.minimum(H, hb))
-            # forbidden pieces [ha, L) and (H, hb]; all of the hull where u is bad
-            low_end = np.where(hull_empty, -np.inf, np.where(bad, hb, np.where(L > ha, L, -np.inf)))
-            high_start = np.where(hull_empty, np.inf, np.where(bad, ha, np.where(H < hb, H, np.inf)))
-            P[:, u] = grow(low_end.reshape(es), m, np.maximum, -np.inf).ravel() + x_eps
-            Q[:, u] = grow(high_start.reshape(es), m, np.minimum, np.inf).ravel() - x_eps
-        ca = grow(ha.reshape(es), m, np.minimum, np.inf).ravel()
-        cb = grow(hb.reshape(es), m, np.maximum, -np.inf).ravel()
+            bad = ~hull_empty & (~valid[:, u] | ~(L <= H) | ~(np.maximum(L, ha) <= np.minimum(H, hb)))
+            P[:, u], Q[:, u] = _admitted(ha, hb, L, H, bad, hull_empty, es, cs, m, ref, ca, cb, x_eps)
         lo_m, hi_m = _one_interval(P, Q, ca, cb)
         lo_m, hi_m = lo_m + x_eps, hi_m - x_eps
         # every class a true cell can be measured in must admit its x

@@ -98,7 +98,7 @@ def _brute(shape, succ, m, face, x_limit, x_eps, q):
         return np.inf if k >= EMPTY else -np.inf if k <= -EMPTY else min(max(k * q, -x_limit), x_limit)
 
     for _ in range(500):
-        low, high, hull = {}, {}, {}
+        pieces, hull = {}, {}
         for i, E in enumerate(encl):
             near = list(itertools.product(*[_met(e, n, f) for e, n, f in zip(E, shape, face, strict=True)]))
             ha, hb = min(val(ka[c]) for c in near), max(val(kb[c]) for c in near)
@@ -110,12 +110,9 @@ def _brute(shape, succ, m, face, x_limit, x_eps, q):
                 L = max(A - succ["s_lo"][i, u], succ["c_lo"][i, u])
                 H = min(B - succ["s_hi"][i, u], succ["c_hi"][i, u])
                 bad = not succ["valid"][i, u] or not L <= H or not max(L, ha) <= min(H, hb)
-                if not ha <= hb:
-                    low[E, u], high[E, u] = -np.inf, np.inf
-                elif bad:
-                    low[E, u], high[E, u] = hb, ha
-                else:
-                    low[E, u], high[E, u] = (L if L > ha else -np.inf), (H if H < hb else np.inf)
+                up, dn = (lambda v: np.nextafter(v, np.inf)), (lambda v: np.nextafter(v, -np.inf))
+                pieces[E, u] = ([] if not ha <= hb else [("whole", ha, hb)] if bad else
+                                [("lower", ha, dn(L))] * int(L > ha) + [("upper", up(H), hb)] * int(H < hb))
         P = np.full((len(classes), U), -np.inf)
         Q = np.full((len(classes), U), np.inf)
         ca, cb = np.full(len(classes), np.inf), np.full(len(classes), -np.inf)
@@ -123,11 +120,24 @@ def _brute(shape, succ, m, face, x_limit, x_eps, q):
         for j, c in enumerate(classes):
             win = [E for E in itertools.product(*[[ck] if f else range(ck - mk + 1, ck + 1)
                                                   for ck, mk, f in zip(c, m, face, strict=True)]) if E in eset]
-            for u in range(U):
-                P[j, u] = max([low[E, u] for E in win], default=-np.inf) + x_eps
-                Q[j, u] = min([high[E, u] for E in win], default=np.inf) - x_eps
             for E in win:
                 ca[j], cb[j] = min(ca[j], hull[E][0]), max(cb[j], hull[E][1])
+            ref = 0.5 * (ca[j] + cb[j]) if np.isfinite(ca[j]) and np.isfinite(cb[j]) else 0.0
+            for u in range(U):
+                ps = [pc for E in win for pc in pieces[E, u]]
+                # typed: every lower/whole piece below P, every upper/whole piece above Q
+                Pt = max([np.nextafter(q_, np.inf) for k, _, q_ in ps if k != "upper"], default=-np.inf)
+                Qt = min([np.nextafter(p_, -np.inf) for k, p_, _ in ps if k != "lower"], default=np.inf)
+                # the gap around ref
+                if any(p_ <= ref <= q_ for _, p_, q_ in ps):
+                    Pr, Qr = np.inf, -np.inf
+                else:
+                    Pr = max([np.nextafter(q_, np.inf) for _, _, q_ in ps if q_ < ref], default=-np.inf)
+                    Qr = min([np.nextafter(p_, -np.inf) for _, p_, _ in ps if p_ > ref], default=np.inf)
+                cov_t = min(Qt, cb[j]) - max(Pt, ca[j])
+                cov_r = min(Qr, cb[j]) - max(Pr, ca[j])
+                P[j, u], Q[j, u] = ((Pr, Qr) if cov_r > cov_t else (Pt, Qt))
+                P[j, u], Q[j, u] = P[j, u] + x_eps, Q[j, u] - x_eps
         lo_m, hi_m = _one_interval(P, Q, ca, cb)
         cidx = {c: j for j, c in enumerate(classes)}
         changed = 0
