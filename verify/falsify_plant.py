@@ -32,7 +32,7 @@ from shieldkit.safety.friction import DEFAULT_FRICTION, check_friction, friction
 from shieldkit.safety.reasons import BAK, PLAN
 from shieldkit.synthesis.plant import CartPoleParams, step
 
-__all__ = ["BandCheck", "DecreaseCheck", "PlantUnderTest", "artifact_band", "plant_from_option"]
+__all__ = ["BandCheck", "DecreaseCheck", "PlantUnderTest", "artifact_band", "falsify_plan_decrease", "plant_from_option"]
 
 PER_START = ("masspole", "length", "masscart")  # the per-start parameters the step takes as arrays
 
@@ -182,3 +182,66 @@ class DecreaseCheck:
     def summary(self) -> dict:
         return {"c_0": self.c_0, "c_n": self.c_n, "epsilon": self.eps, "n_plan_starts": self.n_starts,
                 "n_checked": self.n_checked, "n_violations": self.n_violations, "worst_ratio": self.worst}
+
+
+def falsify_plan_decrease(art, n_starts: int = 10_000, seed: int = 0, noise_mode: str = "uniform",
+                          plant: PlantUnderTest | None = None, param_box: Mapping | None = None) -> dict:
+    """Direct test of the stated k-step decrease, one plan per start (:class:`DecreaseCheck` only sees
+    the plans the shield happens to start, a few hundred per 10⁴ episodes).
+
+    ``n_starts`` true states uniform in the annulus c_0 < V ≤ c_n (rejection from the ellipsoid),
+    measured as Gymnasium does (float32 of x + n, |n_i| ≤ δ_i: ``uniform`` or ``vertex`` noise),
+    each runs its measured cell's plan open loop on the true plant at a parameter vector drawn
+    from the box.  Counted: mid-plan terminations, plan ends outside V(c_n), and plan ends with
+    V(x_k) > (1 − ε) V(x_0); ``worst_ratio`` is max V(x_k) / ((1 − ε) V(x_0)) (≤ 1 when the claim
+    holds).  Returns a summary dict; ``sound`` is False on any of the three.
+    """
+    from shieldkit.synthesis.errors import ConfigError
+    from shieldkit.synthesis.plant import is_terminal
+    from shieldkit.verify.falsify import sample_ellipsoid
+    from shieldkit.verify.falsify_shield import artifact_decrease, plant_params, sample_params
+
+    dec = artifact_decrease(art)
+    if dec is None:
+        raise ConfigError("falsify: the artifact states no k-step decrease (decrease_epsilon = null or c_0 = c_n)")
+    if noise_mode not in ("uniform", "vertex"):
+        raise ConfigError(f"noise_mode: expected 'uniform' or 'vertex', got {noise_mode!r}")
+    c_0, eps = dec
+    rng = np.random.default_rng(seed)
+    P, c_n, noise = art.P, float(art.c_n), np.asarray(art.noise_bound, float)
+    params = plant_params(art)
+    box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()} if param_box is None else param_box
+    plant = PlantUnderTest() if plant is None else plant
+    X0 = np.zeros((0, 4))
+    while X0.shape[0] < n_starts:  # the annulus holds 1 − (c_0/c_n)² of the ellipsoid's volume
+        X = sample_ellipsoid(P, c_n, 4 * n_starts, rng)
+        v = np.einsum("ni,ij,nj->n", X, P, X)
+        X0 = np.concatenate([X0, X[(v > c_0) & (v <= c_n)]])
+    X0 = X0[:n_starts]
+    nz = rng.uniform(-1, 1, X0.shape) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], X0.shape)
+    M = (X0 + nz * noise).astype(np.float32).astype(float)
+    cell = art.cell_index(M)
+    ok = cell >= 0
+    L = np.where(ok, np.asarray(art.cell_plan_length)[np.maximum(cell, 0)], 0).astype(int)
+    plan = np.asarray(art.cell_plan)[np.maximum(cell, 0)]
+    pv = sample_params(params, box, n_starts, rng)
+    X = X0.copy()
+    term = np.zeros(n_starts, bool)
+    for j in range(int(L.max(initial=0))):
+        run = (L > j) & ~term
+        f = art.forces[np.maximum(plan[:, j], 0)] * pv["force_gain"]
+        X = np.where(run[:, None], plant.step(X, f, params, pv), X)
+        term |= run & is_terminal(X, params)
+    v0 = np.einsum("ni,ij,nj->n", X0, P, X0)
+    vk = np.einsum("ni,ij,nj->n", X, P, X)
+    has = L > 0
+    bound = (1.0 - eps) * v0
+    viol = has & ~term & (vk > bound)
+    out = has & ~term & (vk > c_n)
+    return {"c_0": c_0, "c_n": c_n, "epsilon": eps, "n_starts": int(n_starts), "noise_mode": noise_mode,
+            "plant": plant.describe(), "n_without_plan": int((~has).sum()), "n_terminated": int(term.sum()),
+            "n_outside_set": int(out.sum()), "n_violations": int(viol.sum()),
+            "worst_ratio": float(np.max(np.where(has, vk / bound, 0.0))),
+            "mean_ratio_vk_v0": float(np.mean((vk / v0)[has])) if has.any() else float("nan"),
+            "plan_lengths": {str(k): int((L == k).sum()) for k in range(1, int(L.max(initial=0)) + 1) if (L == k).any()},
+            "sound": bool(has.all() and not term.any() and not out.any() and not viol.any())}
