@@ -127,3 +127,45 @@ def test_split_jobs():
     assert split_jobs(1000, 100, 2) == 100
     assert split_jobs(1, 100, 2) == 100  # one item: one job
     assert split_jobs(0, 0, 2) == 1
+
+
+def _shift_reduce_product(arr, shape, radius, op, fill):
+    """The neighbourhood reduction as a product over every offset (the reference form)."""
+    import itertools
+
+    a = arr.reshape(tuple(shape) + arr.shape[1:])
+    out = np.full(a.shape, fill, dtype=a.dtype)
+    for off in itertools.product(*[range(-r, r + 1) for r in radius]):
+        dst = tuple(slice(max(0, -o), n - max(0, o)) for o, n in zip(off, shape, strict=True))
+        src = tuple(slice(max(0, o), n - max(0, -o)) for o, n in zip(off, shape, strict=True))
+        out[dst] = op(out[dst], a[src])
+    return out.reshape(arr.shape)
+
+
+@pytest.mark.parametrize("radius", [(0, 0, 1, 1), (1, 0, 2, 2), (2, 1, 0, 3)])
+def test_separable_shift_reduce_equals_the_product_form(radius):
+    from shieldkit.safety.certify.levels import shift_reduce
+
+    rng = np.random.default_rng(5)
+    shape = (5, 4, 6, 7)
+    n = int(np.prod(shape))
+    x = rng.normal(size=(n, 2))
+    x[rng.random(x.shape) < 0.1] = np.inf
+    x[rng.random(x.shape) < 0.1] = -np.inf
+    b = rng.random((n, 3)) < 0.5
+    cases = [(x, np.maximum, -np.inf), (x, np.minimum, np.inf), (x[:, 0], np.minimum, np.inf),
+             (b, np.logical_or, False), (b, np.logical_and, True),
+             (x, np.maximum, 0.0)]  # a fill that is not the identity: the product form is kept
+    for arr, op, fill in cases:
+        got = shift_reduce(arr, shape, radius, op, fill)
+        want = _shift_reduce_product(arr, shape, radius, op, fill)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+
+
+def test_shift_reduce_radius_beyond_the_grid_covers_the_axis():
+    from shieldkit.safety.certify.levels import shift_reduce
+
+    x = np.arange(6.0)
+    out = shift_reduce(x, (1, 1, 2, 3), (0, 0, 5, 5), np.maximum, -np.inf)
+    np.testing.assert_array_equal(out, np.full(6, 5.0))

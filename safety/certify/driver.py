@@ -140,7 +140,8 @@ def run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address
         # the refined requirement bounds the next V where it is positive; a sub-cell with req 0
         # does not increase V (next V <= its V_max <= the parent's V_max): so max(r_new, V_max)
         U[ti, ai] = np.where(better, np.minimum(U[ti, ai], np.maximum(r_new, vmax_t[ti])), U[ti, ai])
-        lv = LevelSearch(grid.shape, radius, vmin_t, req, action_sets)
+        # lv holds req by reference (updated in place above) and vmin_t is unchanged, so its
+        # neighbour minima and their sort stay valid: no new LevelSearch
         return lv.search(cap), True
 
     # saturated law: first refine only the cells that block the cap level (inner cells whose

@@ -11,6 +11,14 @@ import itertools
 
 import numpy as np
 
+#: (op, fill) pairs where fill is op's identity: the box neighbourhood then factors into one
+#: pass per axis (Σ (2 r_k + 1) shifted ops instead of Π (2 r_k + 1); same values)
+_IDENTITY = ((np.maximum, -np.inf), (np.minimum, np.inf), (np.logical_or, False), (np.logical_and, True))
+
+
+def _is_identity(op, fill) -> bool:
+    return any(op is o and fill == f for o, f in _IDENTITY)
+
 
 def shift_reduce(arr, shape, radius, op, fill):
     """out[m] = op over neighbours t with |t_k - m_k| <= radius_k of arr[t] (out-of-grid ignored)."""
@@ -19,6 +27,8 @@ def shift_reduce(arr, shape, radius, op, fill):
     a = arr.reshape(shape + extra)
     if not np.any(np.asarray(radius) > 0):
         return arr.copy()
+    if _is_identity(op, fill):
+        return _separable(a, shape, radius, op).reshape(arr.shape)
     out = np.full(a.shape, fill, dtype=a.dtype)
     for off in itertools.product(*[range(-r, r + 1) for r in radius]):
         dst, src = [], []
@@ -30,14 +40,34 @@ def shift_reduce(arr, shape, radius, op, fill):
     return out.reshape(arr.shape)
 
 
-def sortsearch(g, vmin_m, c_cap):
-    """Largest c <= c_cap with g[m] <= c for every m with vmin_m[m] <= c (g fixed). 0.0 if none."""
+def _separable(a, shape, radius, op):
+    """The box neighbourhood reduction axis by axis (op associative, commutative, idempotent)."""
+    for ax, r in enumerate(radius):
+        n = shape[ax]
+        if r <= 0 or n < 2:
+            continue
+        out = a.copy()
+        for o in range(1, min(int(r), n - 1) + 1):
+            lo = [slice(None)] * a.ndim
+            hi = [slice(None)] * a.ndim
+            lo[ax], hi[ax] = slice(0, n - o), slice(o, n)
+            lo, hi = tuple(lo), tuple(hi)
+            out[lo] = op(out[lo], a[hi])  # neighbour at +o
+            out[hi] = op(out[hi], a[lo])  # neighbour at -o
+        a = out
+    return a
+
+
+def sortsearch(g, vmin_m, c_cap, order=None):
+    """Largest c <= c_cap with g[m] <= c for every m with vmin_m[m] <= c (g fixed). 0.0 if none.
+
+    ``order``: optional (o, vs, nxt) of :func:`_vmin_order` (vmin_m's stable sort, reused by
+    :class:`LevelSearch` across its iterations; the same floats as sorting again).
+    """
     if not c_cap > 0:
         return 0.0
-    o = np.argsort(vmin_m, kind="stable")
-    vs = vmin_m[o]
+    o, vs, nxt = _vmin_order(vmin_m) if order is None else order
     G = np.maximum.accumulate(g[o])
-    nxt = np.append(vs[1:], np.inf)
     upper = np.minimum(c_cap, np.nextafter(nxt, -np.inf))
     lower = np.maximum(G, vs)
     valid = (lower <= upper) & np.isfinite(lower)
@@ -46,6 +76,13 @@ def sortsearch(g, vmin_m, c_cap):
     if not valid.any():
         return 0.0
     return float(upper[valid].max())
+
+
+def _vmin_order(vmin_m):
+    """(stable argsort o, sorted values vs, the next sorted value or inf) of vmin_m."""
+    o = np.argsort(vmin_m, kind="stable")
+    vs = vmin_m[o]
+    return o, vs, np.append(vs[1:], np.inf)
 
 
 class LevelSearch:
@@ -57,6 +94,14 @@ class LevelSearch:
         self.req = req
         self.sets = action_sets  # None = table mode (min over actions), else (cells, k) bool
         self.vmin_m = shift_reduce(vmin_t, shape, radius, np.minimum, np.inf)
+        self._order = None
+
+    @property
+    def order(self):
+        """vmin_m's sort (computed once: the search calls :func:`sortsearch` up to 12 times)."""
+        if self._order is None:
+            self._order = _vmin_order(self.vmin_m)
+        return self._order
 
     def R(self, c):
         masked = np.where((self.vmin_t <= c)[:, None], self.req, -np.inf)
@@ -77,7 +122,7 @@ class LevelSearch:
     def search(self, c_cap, max_iter=12):
         best, c = 0.0, c_cap
         for _ in range(max_iter):
-            cn = sortsearch(self.g(self.R(c)), self.vmin_m, c_cap)
+            cn = sortsearch(self.g(self.R(c)), self.vmin_m, c_cap, self.order)
             if cn <= c:
                 verified = True
             else:
