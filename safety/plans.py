@@ -170,6 +170,7 @@ class PlanCertificate:
     c0_need: np.ndarray | None = None
     decrease_tradeoff: dict = field(default_factory=dict)
     model_error: bool = False
+    invariance_horizon: int = 0  # the invariance search's H (``horizon`` is the widest plan, ≥ it)
 
     @property
     def decrease_certified(self) -> bool:
@@ -218,6 +219,7 @@ class PlanCertificate:
                 "worst_return_ratio": self.worst_return_ratio, "plan_lengths": self.length_histogram(),
                 "one_step_fraction": float(self.one_step[self.needed].any(axis=1).mean()) if self.n_needed else 0.0,
                 "levels_tried": self.levels_tried, "region": self.region, "timing": self.timing,
+                "invariance_horizon": self.invariance_horizon,
                 "reset_box": self.reset_box, "reset_covered": self.reset_covered,
                 "c_0": self.c_0, "decrease_epsilon": self.decrease_epsilon,
                 "decrease_certified": self.decrease_certified, "decrease_tradeoff": self.decrease_tradeoff,
@@ -431,7 +433,8 @@ def certify_backup_plans(
             "increase the horizon or the grid, or reduce the noise/uncertainty")
     return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(result["plan"].shape[1]), region=region,
                            levels_tried=tried, timing=timing, param_box={k: list(v) for k, v in (param_box or {}).items()},
-                           decrease_epsilon=eps, model_error=model_error is not None, **result)
+                           decrease_epsilon=eps, model_error=model_error is not None, invariance_horizon=int(horizon),
+                           **result)
 
 
 __all__ = ["PLAN_P", "PlanCertificate", "certify_backup_plans", "sequences"]
