@@ -144,7 +144,10 @@ def _plan_inputs(art) -> dict:
     return dict(P=np.asarray(art.arrays["P"], float), cells=list(m.grid.shape),
                 forces=tuple(float(amap[k]) for k in sorted(amap, key=int)),
                 plant=CartPoleParams(**m.plant.parameters), param_box={k: tuple(v) for k, v in m.uncertainty.items()},
-                noise=np.asarray(m.noise_bound, float), horizon=int(m.backup.plan_horizon),
+                noise=np.asarray(m.noise_bound, float),
+                # the invariance search's H: plan_horizon is the widest plan, which a decrease
+                # phase may make longer (older artifacts store no invariance_horizon)
+                horizon=int(plans.get("invariance_horizon", m.backup.plan_horizon)),
                 reset_box=float(m.reset_box or plans.get("reset_box", 0.0)))
 
 
@@ -201,8 +204,10 @@ def recertify(art, z: np.ndarray, xn: np.ndarray, cfg: RecertifyConfig, out_dir:
             "n_failing": res.n_failed, "plans": {k: v for k, v in summ.items() if k != "region"},
             "recertified": {"model": cfg.model, "param_box": cfg.param_box if band else "artifact",
                             "n_transitions": n, "levels": list(cfg.levels), "from_c_n": c_old}}
+    # no decrease phase is re-run: the new artifact states none (c_0 = c_n), whatever the old one did
     fields.update(c_n=res.c, c_0=res.c, certificate=cert, uncertainty={k: list(v) for k, v in box.items()},
-                  reset_box=inp["reset_box"])
+                  reset_box=inp["reset_box"], decrease_epsilon=None, decrease_margin=None,
+                  backup={**fields["backup"], "plan_horizon": inp["horizon"]})
     arrays = {**res.to_arrays(), "K": np.asarray(art.arrays["K"], float)}
     if band is not None:
         fields.update(beta=float(band.beta), confidence=cfg.confidence,
