@@ -243,8 +243,9 @@ class CertifyConfig(_Section):
         3, ge=0, le=6, description="decrease phase: finer start-set splits its plan search also tries")
     decrease_split: int = Field(
         2, ge=0, le=6, description="decrease phase: finer splits on which a plan's decrease figures are recomputed")
+    # 8 gave the same c_0 on the default config at +33 % CPU (report_H3.md): plan_horizon by default
     decrease_horizon: int | None = Field(
-        8, ge=1, le=10, description="decrease phase: depth of its plan search (>= plan_horizon; None: plan_horizon)")
+        None, ge=1, le=10, description="decrease phase: depth of its plan search (>= plan_horizon; None: plan_horizon)")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
