@@ -100,6 +100,7 @@ def run_certification(ctx, grid, radius, refine, backend, n_workers, ray_address
     dec = np.concatenate([p[3] for p in parts])
     vmin_t = np.concatenate([p[4] for p in parts])
     vmax_t = np.concatenate([p[5] for p in parts])
+    del parts, jobs  # the chunk copies: ~80 B per cell that would stay alive through the level search
     timing["cells_s"] = time.perf_counter() - t0
     n_evals = grid.n_cells * k
 
@@ -185,10 +186,13 @@ def finish(ctx, grid, lv, c_n, c_cap, U, D, dec, vmax_t, radius, action_sets, n_
     R = lv.R(c_n)
     need_m = lv.vmin_m <= c_n
     admissible = (R <= c_n) & need_m[:, None]
+    g_n = lv.g(R)
+    del R  # (cells, k) temporaries are freed as soon as they are used: peak memory at 10^7 cells
     # next-V bound on true cells restricted to V(c_n): min(U, min(c_n, Vmax) + D), and <= c_n when req <= c_n
     Ueff = np.minimum(U, np.minimum(c_n, vmax_t)[:, None] + D)
     Ueff = np.where(lv.req <= c_n, np.minimum(Ueff, c_n), Ueff)
     upper = shift_reduce(np.where(need_t[:, None], Ueff, -np.inf), shape, radius, np.maximum, -np.inf)
+    del Ueff
     upper = np.where(need_m[:, None], upper, np.inf)
     if action_sets is None:
         cand = np.where(admissible, upper, np.inf)
@@ -212,7 +216,6 @@ def finish(ctx, grid, lv, c_n, c_cap, U, D, dec, vmax_t, radius, action_sets, n_
     dec_m = shift_reduce(np.where(need_t[:, None], dec_ok_t, True), shape, radius, np.logical_and, True)
     admissible_dec = admissible & dec_m
     # margins and failures
-    g_n = lv.g(R)
     worst_margin = float((g_n[need_m] - c_n).max()) if need_m.any() else float("nan")
     Rcap = lv.R(c_cap)
     g_cap = lv.g(Rcap)
