@@ -129,9 +129,12 @@ class GPConfig(_Section):
     that take a model error (the plans and the one-step table).
     """
 
-    # off by default: with the friction band (~0.006 m/s, 0.009 rad/s per step) 67 % of the
-    # default grid's cells had no plan at 0.8 c_box (1/20 subsample; robust: 2 %, report_G2.md);
-    # true = the GP-based certificate on the friction plant
+    # off by default (measured, report_H2.md): with sgn(x_dot) the band is 0.0025 m/s, 0.0045 rad/s
+    # per step, almost all of it |mu| (the friction itself), ~1.7x the pole-mass box's own spread;
+    # as the symmetric error |mu| + beta sigma 30 % of the needed cells have no plan after the first
+    # round at 0.8 c_box (robust: 2 %); as drift + half width (band_interval, needs the plan
+    # certificate to take a signed interval, CONTRACTS.md) 5 %, and 10 cells of 86 956 stay without
+    # a plan after the 5 split rounds; true = the GP-based certificate on the friction plant
     enabled: bool = False
     plant: Literal["friction", "nominal"] = Field(
         "friction", description="true-plant variant the data comes from: friction = CartPole-v1 with cart "
