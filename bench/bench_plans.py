@@ -1,7 +1,7 @@
 """Backup-plan certification (safety/plans.py): throughput, peak memory, pool speedup.
 
-Run: ``.venv/bin/python -m bench.bench_plans [--quick]``  (about 6–8 minutes on 2 cores; ``--quick``:
-first pass at 8⁴ and 10⁴, the full certificate at 10⁴, the pool at 10⁴; ``plans_quick.json``).
+Run: ``.venv/bin/python -m bench.bench_plans [--quick] [--skip-full]``  (about 6–8 minutes on 2 cores; ``--quick``:
+first pass at 6⁴ and 8⁴, the full certificate and the pool at 8⁴; ``plans_quick.json``).
 
 * first pass only (no start-set splitting, ``max_split=0``) at three grid sizes, so every
   size does the same work per cell: needed cells/s, (cell × parameter sample × tree node)
@@ -34,8 +34,8 @@ def _run(cells, **kw):
     return r, time.perf_counter() - t
 
 
-def main(quick: bool = False) -> dict:
-    sizes, full_n, pool_n = ((8, 10), 10, 10) if quick else ((10, 14, 18), 20, 16)
+def main(quick: bool = False, skip_full: bool = False) -> dict:
+    sizes, full_n, pool_n = ((6, 8), 8, 8) if quick else ((10, 14, 18), 20, 16)
     rows = []
     for n in sizes:  # default: 1.0e4, 3.8e4, 1.05e5 cells
         tracemalloc.start()
@@ -45,15 +45,18 @@ def main(quick: bool = False) -> dict:
         rows.append({"cells": int(r.grid.n_cells), "needed": r.n_needed, "left_without_plan": r.n_failed,
                      "seconds": dt, "needed_cells_per_s": r.n_needed / dt, "peak_mb": peak / 2**20})
         print(rows[-1], flush=True)
-    full, dt_full = _run(full_n, horizon=7, max_split=5, n_workers=2)
-    full_row = {"cells": int(full.grid.n_cells), "needed": full.n_needed, "certified": full.certified,
-                "n_failed": full.n_failed, "seconds": dt_full, "plan_lengths": full.length_histogram()}
+    if skip_full:  # bench_pipeline's p5b runs the same certificate through shieldkit synthesize
+        full_row = {"skipped": "--skip-full (see bench/results/pipeline.json, p5b)"}
+    else:
+        full, dt_full = _run(full_n, horizon=7, max_split=5, n_workers=2)
+        full_row = {"cells": int(full.grid.n_cells), "needed": full.n_needed, "certified": full.certified,
+                    "n_failed": full.n_failed, "seconds": dt_full, "plan_lengths": full.length_histogram()}
     print(full_row, flush=True)
     _, t1 = _run(pool_n, horizon=7, max_split=0, n_workers=1)
     _, t2 = _run(pool_n, horizon=7, max_split=0, n_workers=2)
     pool = {"cells": pool_n**4, "one_worker_s": t1, "two_workers_s": t2, "speedup": t1 / t2}
     print(pool, flush=True)
-    return {"first_pass": rows, "full_default" if not quick else "full_10^4": full_row, "pool": pool,
+    return {"first_pass": rows, "full_default" if not quick else "full_quick": full_row, "pool": pool,
             "quick": quick}
 
 
@@ -64,5 +67,6 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small grids (smoke run)")
-    q = ap.parse_args().quick
-    print(write_result("plans_quick" if q else "plans", main(q)))
+    ap.add_argument("--skip-full", action="store_true", help="no full default certificate (make bench's default run)")
+    a = ap.parse_args()
+    print(write_result("plans_quick" if a.quick else "plans", main(a.quick, a.skip_full)))

@@ -35,6 +35,7 @@ BENCHMARKS = ("bench_fuzzy", "bench_lmi", "bench_shield", "bench_certify", "benc
 
 #: the default run's arguments (``--full`` drops them: each benchmark's own, longer defaults)
 STANDARD = {
+    "bench_plans": ["--skip-full"],  # the full default plan certificate is bench_pipeline's p5b
     "bench_train": ["--repeats", "2"],
     "bench_ppo": ["--seeds", "42", "123", "--episodes", "150", "--sb3", "--sb3-steps", "50000"],
     "bench_p6": ["--peer-seeds", "42", "123", "456", "--workers", "2"],
