@@ -53,6 +53,16 @@ class BandTable:
         self.e_theta, self.e_theta_dot = np.asarray(e_theta, float), np.asarray(e_theta_dot, float)
         self.T = np.asarray(T, float)
         self.max_cells = int(max_cells)
+        self._build_sparse()
+
+    def __getstate__(self):  # the sparse table is 16x T: rebuilt after unpickling (worker processes)
+        return {k: v for k, v in self.__dict__.items() if k != "S"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._build_sparse()
+
+    def _build_sparse(self) -> None:
         levels = int(np.floor(np.log2(max(self.max_cells, 1)))) + 1
         self.S = []
         rows = [self.T]

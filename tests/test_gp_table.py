@@ -130,3 +130,16 @@ def test_band_interval_contains_the_band_at_dense_samples(band, table):
     one = (lo[:, 1] > 0) | (hi[:, 1] < 0)
     half = (g_hi - g_lo)[one][:, [1, 3]] / 2
     assert np.median(half / U[one][:, [1, 3]]) < 0.5
+
+
+def test_a_pickled_table_rebuilds_its_sparse_levels(band):
+    import pickle
+
+    t = _auto_table(band)
+    blob = pickle.dumps(t)
+    assert len(blob) < 1.2 * t.T.nbytes  # the sparse levels do not travel
+    t2 = pickle.loads(blob)
+    lo = np.array([[0.0, -0.05, -0.05, -0.4], [0.0, 0.1, 0.0, 0.0]])
+    hi = np.array([[0.0, 0.05, 0.06, 0.5], [0.0, 0.2, 0.01, 0.1]])
+    for a, b in zip(t.lookup(lo, hi, 10.0), t2.lookup(lo, hi, 10.0), strict=True):
+        np.testing.assert_array_equal(a, b)
