@@ -36,8 +36,8 @@ def falsify_artifact(
     """
     from shieldkit.safety.artifact import read_artifact
     from shieldkit.verify import falsify as fz
-    from shieldkit.verify.falsify_plant import plant_from_option
-    from shieldkit.verify.falsify_shield import falsify_shield
+    from shieldkit.verify.falsify_plant import falsify_plan_decrease, plant_from_option
+    from shieldkit.verify.falsify_shield import artifact_decrease, falsify_shield
 
     console = console or Console()
     report = ConsoleReporter(console)
@@ -82,6 +82,18 @@ def falsify_artifact(
                                  noise_mode=noise_mode, plant=pl, n_band=n_band)
         res[key] = rep.summary()
         flags += falsify_flags(agent, rep)
+    if not continuous and artifact_decrease(art) is not None:
+        # the stated k-step decrease, tested directly: one plan per true start in the annulus
+        # c_0 < V <= c_n (the shield runs above start only a few hundred plans there per 10^4 episodes)
+        for mode, sd in (("uniform", seed + 3), ("vertex", seed + 4)):
+            with report.step(f"k-step decrease: {n_starts:,} plan ends from the annulus, {mode} noise"):
+                dec = falsify_plan_decrease(art, n_starts=n_starts, seed=sd, noise_mode=mode, plant=pl,
+                                            param_box=box)
+            res[f"plan_decrease_{mode}"] = dec
+            if not dec["sound"]:
+                flags.append(f"k-step decrease ({mode} noise): {dec['n_violations']} of {dec['n_starts']} plan ends "
+                             f"above (1 - eps) V(x_0), {dec['n_terminated']} terminations, {dec['n_outside_set']} ends "
+                             f"outside V(c_n), {dec['n_without_plan']} starts without a plan: the stated decrease fails")
     res["flags"] = flags
     for f in flags:
         console.print(f"[bold red]{f}[/]", highlight=False)
@@ -89,7 +101,10 @@ def falsify_artifact(
         console.print_json(json.dumps(res, default=float))
     else:  # the main job: one line per run, the whole result goes to run_summary.json
         for key, r in res.items():
-            if isinstance(r, dict) and "n_terminated" in r:
+            if isinstance(r, dict) and key.startswith("plan_decrease"):
+                console.print(f"  {key}: {r['n_violations']} decrease violations in {r['n_starts']:,} plan ends",
+                              highlight=False)
+            elif isinstance(r, dict) and "n_terminated" in r:
                 console.print(f"  {key}: {r['n_terminated']} terminations in {r.get('n_starts', '?'):,} starts",
                               highlight=False)
     if out is not None:

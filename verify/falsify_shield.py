@@ -183,7 +183,8 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
             break
         v = np.einsum("ni,ij,nj->n", X, P, X) / c
         nz = rng.uniform(-1, 1, X.shape) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], X.shape)
-        M = X + nz * noise
+        # Gymnasium's CartPole returns float32 observations: the shield sees the rounded measurement
+        M = (X + nz * noise).astype(np.float32).astype(np.float64)
         ex, rec = shield.filter_batch(M, _proposals(agent, art, M, params, rng))
         code = rec["reason_code"]
         if decr is not None:
