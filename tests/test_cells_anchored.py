@@ -296,3 +296,48 @@ def test_anchor_lookup_covers_every_true_cell():
     assert np.all(face | ((ci - (m - 1) <= t) & (t <= ci)))
     fpos = g.lo + (ci // 2) * g.spacing
     assert np.all(~face | np.where(ci % 2 == 1, ci // 2 == t, np.abs(z - fpos) <= 2 * d))
+
+
+def test_face_box_enclosures_contain_sampled_successors():
+    """Plans from the face boxes and cells of :func:`enclosure_starts` (starts=): dense sampled
+    true successors (pole mass across the box, the plant step tested equal to Gymnasium's) end
+    in the z index box and at x + s, s ∈ [s_lo, s_hi], and stay within |x| ≤ 2.4 from x in
+    [c_lo, c_hi]."""
+    from shieldkit.safety.cell_enclosures import cartpole_fiber_successors
+    from shieldkit.safety.cells_anchored import enclosure_starts
+    from shieldkit.safety.cells_stage import plan_family
+    from shieldkit.synthesis.plant import NOMINAL, step
+
+    zg = Grid([-2.2, -0.2095, -2.2], [2.2, 0.2095, 2.2], (7, 6, 8))
+    face = np.array([True, False, True])
+    d = runtime_delta([1.3e-7, 0.01, 0.01])
+    starts = enclosure_starts(zg, face, d)
+    plans = plan_family((1, 3))
+    succ = cartpole_fiber_successors(zg, plans, (-10.0, 10.0), {"masspole": (0.08, 0.12)}, starts=starts)
+    es = [len(s[0]) for s in starts]
+    assert succ["valid"].shape == (int(np.prod(es)), len(plans)) and succ["valid"].any()
+    rng = np.random.default_rng(5)
+    E = np.stack(np.unravel_index(np.arange(int(np.prod(es))), es), -1)
+    lo = np.stack([starts[k][0][E[:, k]] for k in range(3)], 1)
+    hi = np.stack([starts[k][1][E[:, k]] for k in range(3)], 1)
+    n_checked = 0
+    for p in range(len(plans)):
+        ok = np.flatnonzero(succ["valid"][:, p])
+        e = np.repeat(ok, 12)
+        z = lo[e] + rng.choice([0.0, 1.0, 0.5, 0.1, 0.9], (e.size, 3)) * (hi[e] - lo[e])
+        x0 = rng.uniform(succ["c_lo"][e, p], np.maximum(succ["c_hi"][e, p], succ["c_lo"][e, p]))
+        m = rng.choice([0.08, 0.12, 0.1], e.size)
+        X = np.c_[x0, z]
+        path_ok = np.ones(e.size, bool)
+        for a in plans[p][plans[p] >= 0]:
+            X = step(X, np.full(e.size, (-10.0, 10.0)[a]), NOMINAL, masspole=m)
+            path_ok &= np.abs(X[:, 0]) <= 2.4
+        inside = succ["c_lo"][e, p] <= succ["c_hi"][e, p]
+        assert path_ok[inside].all()
+        s_ = X[:, 0] - x0
+        assert np.all(s_ >= succ["s_lo"][e, p] - 1e-12) and np.all(s_ <= succ["s_hi"][e, p] + 1e-12)
+        idx = zg.unravel(zg.cell_index(X[:, 1:]))
+        assert np.all(zg.cell_index(X[:, 1:]) >= 0)
+        assert np.all(idx >= succ["zlo"][e, p]) and np.all(idx <= succ["zhi"][e, p])
+        n_checked += e.size
+    assert n_checked > 5000
