@@ -304,7 +304,7 @@ def _admitted(ha, hb, L, H, bad, hull_empty, es, cs, m, ref, ca, cb, x_eps):
 
 def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, False), x_limit: float = 2.4,
                          x_eps: float = 0.0, quantum: float = 1e-3, delta=None, max_iter: int = 20_000,
-                         progress=None) -> AnchoredSet:
+                         progress=None, snapshot=None) -> AnchoredSet:
     """Greatest fixed point of the class-indexed fibered abstraction (module docstring).
 
     Args:
@@ -315,6 +315,9 @@ def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, Fal
         width: (3,) int m_k ≥ 1 (1 on face axes); face: (3,) bool.
         x_eps: bound on |x̂ − x|; quantum: lattice step of the fiber ends (m);
         delta: (3,) δ'' of the runtime lookup (stored in the result).
+        progress: optional ``progress(iteration, nonempty_cells, changed_cells)``;
+        snapshot: optional ``snapshot(iteration, ka, kb)`` with the int16 fiber lattice indices
+            (to see where a collapse starts).
     """
     t0 = time.perf_counter()
     m = np.asarray(width, np.int64)
@@ -385,6 +388,8 @@ def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, Fal
         history.append(int((ka <= kb).sum()))
         if progress is not None:
             progress(it, history[-1], changed)
+        if snapshot is not None:
+            snapshot(it, ka, kb)
         if changed == 0:
             break
     a, b = fiber_values(ka, quantum, x_limit), fiber_values(kb, quantum, x_limit)
