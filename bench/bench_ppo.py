@@ -104,7 +104,7 @@ def main(argv=None) -> dict:
         write_result("ppo_throughput", {"seed": args.seeds[0], "reward": args.reward, **thr,
                                         "load_average_1_5_15": os.getloadavg()})
         return thr
-    name = "ppo_quick" if args.quick else "ppo"  # a smoke run never overwrites the measured file
+    result_name = "ppo_quick" if args.quick else "ppo"  # a smoke run never overwrites the measured file
     if args.quick:
         args.seeds, args.episodes, args.sb3_steps, args.sb3_every = args.seeds[:2], 60, 10_000, 512
     torch.set_num_threads(1)
@@ -128,11 +128,11 @@ def main(argv=None) -> dict:
                 rows.append(f.result())
                 print(f"{name}:", rows[-1], flush=True)
                 out[name] = {"runs": rows, **{k: _median(rows, k) for k in KEYS}}
-                write_result(name, {**out, "load_average_1_5_15_now": os.getloadavg()})
+                write_result(result_name, {**out, "load_average_1_5_15_now": os.getloadavg()})
         out["ours"]["throughput"] = ours_throughput(args.seeds[0], args.throughput_steps, args.reward,
                                                     Path(tmp) / "thr", ppo)
         print("ours throughput:", out["ours"]["throughput"], flush=True)
-    path = write_result(name, {**out, "load_average_1_5_15_now": os.getloadavg()})
+    path = write_result(result_name, {**out, "load_average_1_5_15_now": os.getloadavg()})
     print(f"wrote {path}")
     return out
 
