@@ -50,7 +50,7 @@ def test_direct_clarabel_matches_cvxpy(lam):
         assert np.linalg.eigvalsh(a[0]).min() >= 1e-6 * (1 - 1e-6)
         for c, bnd in cons:
             assert c @ np.linalg.solve(a[0], c) <= bnd**2 * (1 + 1e-6)
-        for J, bb in zip(Js, bs, strict=True):
+        for J in Js:
             M = J.T @ a[0] @ J - lam * a[0]  # the leading block of the 5x5 LMI (ν enters only the corner)
             assert np.linalg.eigvalsh(M).max() <= 1e-6 * np.abs(a[0]).max()
 
