@@ -48,7 +48,8 @@ def main(quick: bool = False, skip_full: bool = False) -> dict:
     if skip_full:  # bench_pipeline's p5b runs the same certificate through shieldkit synthesize
         full_row = {"skipped": "--skip-full (see bench/results/pipeline.json, p5b)"}
     else:
-        full, dt_full = _run(full_n, horizon=7, max_split=5, n_workers=2)
+        # quick: one splitting round (a coarse 8^4 grid needs many rounds: > 100 CPU-s at 5)
+        full, dt_full = _run(full_n, horizon=7, max_split=1 if quick else 5, n_workers=2)
         full_row = {"cells": int(full.grid.n_cells), "needed": full.n_needed, "certified": full.certified,
                     "n_failed": full.n_failed, "seconds": dt_full, "plan_lengths": full.length_histogram()}
     print(full_row, flush=True)
