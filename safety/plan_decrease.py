@@ -42,8 +42,7 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
             if todo.size == 0:
                 break
             split = sched[lev]
-            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
-            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
+            per_chunks = _chunks(todo, chunk_size, split)
             parts = map_chunks(_plan_chunk, ctx_t, [(ch, split) for ch in per_chunks], backend, n_workers, ray_address)
             for ch, p in zip(per_chunks, parts, strict=True):
                 got = (p.length > 0) & (p.c0_need < need[ch])
@@ -57,8 +56,7 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
             if todo.size == 0:
                 break
             split = sched[lev]
-            chunk_size_s = max(1, chunk_size // int(np.prod(split)))
-            per_chunks = [todo[s : s + chunk_size_s] for s in range(0, todo.size, chunk_size_s)]
+            per_chunks = _chunks(todo, chunk_size, split)
             parts = map_chunks(_plan_decrease_need, ctx_t, [(ch, split, plan[ch], length[ch]) for ch in per_chunks],
                                backend, n_workers, ray_address)
             for ch, nf in zip(per_chunks, parts, strict=True):
@@ -72,3 +70,9 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
         if left:
             break
     return log
+
+
+def _chunks(todo: np.ndarray, chunk_size: int, split) -> list[np.ndarray]:
+    """``todo`` in chunks whose sub-start count (cells × prod(split)) stays near ``chunk_size``."""
+    size = max(1, chunk_size // int(np.prod(split)))
+    return [todo[s : s + size] for s in range(0, todo.size, size)]
