@@ -84,16 +84,22 @@ def _point_function(tau: float, gravity: float) -> ca.Function:
     return ca.Function("E14", [v], [e])
 
 
+@lru_cache(maxsize=256)
+def _mapped(kind: str, tau: float, gravity: float, n: int) -> ca.Function:
+    """The casadi function mapped over n points, built once per (kind, n): the plan search calls
+    with the same few point counts thousands of times, and ``Function.map`` rebuilds each call."""
+    fn = (_point_function if kind == "point" else _jac_function)(tau, gravity)
+    return fn.map(n)
+
+
 def _eval_point_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
     """(N, 7) points → (N, 14) entries E (exact derivatives at the points, float)."""
-    fn = _point_function(float(tau), float(gravity))
-    return np.array(fn.map(V.shape[0])(V.T), float).T
+    return np.asarray(_mapped("point", float(tau), float(gravity), V.shape[0])(V.T).full(), float).T
 
 
 def _eval_jac_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
     """(N, 7) points → (N, 4) variable entries of the step Jacobian minus I."""
-    fn = _jac_function(float(tau), float(gravity))
-    return np.array(fn.map(V.shape[0])(V.T), float).T
+    return np.asarray(_mapped("jac", float(tau), float(gravity), V.shape[0])(V.T).full(), float).T
 
 
 def _eval_entries(tau: float, gravity: float, V: np.ndarray, chunk: int = 200_000):
