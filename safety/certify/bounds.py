@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from shieldkit.safety.certify.eigbound import gamma, lambda_max_upper
 from shieldkit.safety.certify.fp import SLACK
 from shieldkit.safety.lipschitz import hessian_bounds
+
+#: γ_4 (Higham): the roundings of the symmetrization and the products by h in box_quad_sup
+_GAMMA4 = gamma(4)
 
 
 def _dot(a, b):
@@ -143,15 +147,24 @@ def box_quad_sup(M, h):
     """Sound upper bound of sup_{|d| <= h} dᵀMd for symmetric M (…, d, d), h (d,): ≥ 0.
 
     min of (i) Σ_i max(M_ii, 0) h_i² + Σ_{i≠j} |M_ij| h_i h_j and
-    (ii) max(λ_max(H M H), 0) · d with H = diag(h) (|e|² ≤ d for |e_i| ≤ 1); 0 when M ⪯ 0.
+    (ii) max(λ_max(H M_s H), 0) · d with H = diag(h), M_s = (M + Mᵀ)/2 (dᵀMd = dᵀM_s d,
+    |e|² ≤ d for |e_i| ≤ 1); 0 when M ⪯ 0.  λ_max is the proven bound of
+    :func:`.eigbound.lambda_max_upper` on the float matrix fl(H M_s H), plus ‖Δ‖_F for its
+    rounding |Δ| ≤ γ_4 |fl(H M_s H)| (the symmetrization and the two products by h), so (ii)
+    holds for the exact M — no stated solver constant.
     """
     dd = M.shape[-1]
     eye = np.eye(dd, dtype=bool)
     Mt = np.where(eye, np.maximum(M, 0.0), np.abs(M))
     b1 = np.einsum("...ij,i,j->...", Mt, h, h)
-    HMH = M * np.outer(h, h)
-    lam = np.linalg.eigvalsh(HMH)[..., -1]
-    b2 = np.maximum(lam, 0.0) * dd
+    HMH = 0.5 * (M + np.swapaxes(M, -1, -2)) * np.outer(h, h)
+    # the proof costs ~4 eigvalsh: run it only where the float eigenvalue says (ii) would win
+    use = np.maximum(np.linalg.eigvalsh(HMH)[..., -1], 0.0) * dd < b1
+    b2 = np.full(b1.shape, np.inf)
+    if use.any():
+        H = HMH[use]
+        rnd = _GAMMA4 * np.sqrt((H * H).sum(axis=(-2, -1)))
+        b2[use] = (lambda_max_upper(H) + rnd * (1 + _GAMMA4)) * (dd * (1 + _GAMMA4))
     return np.minimum(b1, b2)
 
 
