@@ -19,8 +19,8 @@ from typing import NamedTuple
 import numpy as np
 
 from shieldkit.safety.certify.bounds import box_quad_sup as _box_quad_sup
+from shieldkit.safety.float_partials import point_entries
 from shieldkit.safety.grid import Grid
-from shieldkit.safety.lipschitz import _eval_point_entries
 from shieldkit.synthesis.errors import ConfigError
 from shieldkit.synthesis.plant import CartPoleParams, step
 from shieldkit.synthesis.validate import param_intervals as _param_intervals
@@ -50,7 +50,7 @@ FP_TERMS = 8.0
 #: step.  The two step roundings (the center's and the env's) are bounded rigorously over the
 #: region by :func:`step_rounding_bound` (running error analysis, ~1e-15), and the certificate
 #: refuses to run unless twice that is ≤ FP_FLOOR; M_j = fl(J M) errs by ≤ γ_4 |J||M| ≪ the
-#: relative term; the float J entries are stated (tested against the interval Jacobian)
+#: relative term; the float J and ∂F/∂p entries' rounding is bounded separately (``_entry_error``)
 FP_FLOOR = 1e-12
 #: float32 observations: |fl32(v) − v| ≤ 2⁻²⁴|v|, twice (env cast, then the noise wrapper's)
 F32_REL = 2.0**-23
@@ -88,6 +88,26 @@ class _PlanCtx:
     model_error: ModelError | None = None  # additive per-step error set (None: the parameter box only)
     decrease_eps: float = 0.0  # ε of the k-step decrease the search prefers
     decrease_target: float = np.inf  # the search looks further for cells whose c_0 need exceeds this
+    #: (14,) proven bound of the float point entries' rounding over the region ``valid`` × forces ×
+    #: the parameter box (:func:`shieldkit.safety.float_partials.entry_rounding_bound`); computed
+    #: once when None (``dataclasses.replace`` copies it)
+    entry_round: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.entry_round is None:
+            from shieldkit.safety.float_partials import entry_rounding_bound
+
+            p = self.params
+            nominal = np.array([p.masspole, p.length, p.masscart, 1.0])
+            lo, hi = nominal.copy(), nominal.copy()
+            lo[self.pidx] = self.S[:, self.pidx].min(0) - self.rp
+            hi[self.pidx] = self.S[:, self.pidx].max(0) + self.rp
+            lo, hi = np.minimum(lo, self.S.min(0)), np.maximum(hi, self.S.max(0))
+            th, thd = float(self.valid[2]), float(self.valid[3])
+            # no region, no bound: the entries' rounding is then unbounded and nothing certifies
+            r = (entry_rounding_bound(th, thd, self.forces, lo, hi, p.tau, p.gravity)
+                 if np.isfinite(th) and np.isfinite(thd) else np.full(14, np.inf))
+            object.__setattr__(self, "entry_round", r)
 
 
 def step_rounding_bound(theta, theta_dot, forces, params, param_box, blocks: int = 16) -> float:
@@ -135,6 +155,17 @@ def _model_error(ctx, lo, hi, u: float) -> np.ndarray:
     return w.reshape(n, ns, 4)
 
 
+def _entry_error(ctx, delta) -> np.ndarray:
+    """(n, s, 4) the float entries' share of the error: the propagation uses the float J and ∂F/∂p,
+    the exact step has J* and ∂F*/∂p with |J − J*| ≤ r (``ctx.entry_round``), so
+    |(J* − J)(x − z)| ≤ r_J δ and the parameter directions err by ≤ r_p · rp (|d_p| ≤ 1)."""
+    r = ctx.entry_round
+    out = np.zeros_like(delta)
+    out[..., 1] = r[0] * delta[..., 2] + r[1] * delta[..., 3] + float(r[4 + ctx.pidx] @ ctx.rp)
+    out[..., 3] = r[2] * delta[..., 2] + r[3] * delta[..., 3] + float(r[8 + ctx.pidx] @ ctx.rp)
+    return out
+
+
 def _step_node(ctx, z, MG, e, a):
     """Advance (z (n, s, 4), MG (n, s, 4, q + r), e (n, s, 4)) by action a at every parameter sub-box.
 
@@ -147,7 +178,7 @@ def _step_node(ctx, z, MG, e, a):
         z[..., 2].ravel(), z[..., 3].ravel(), np.full(n * ns, u),
         np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
     ])
-    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 14)
+    ent = point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 14)
     tau = ctx.params.tau
     J = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
     J[..., 0, 1] = tau
@@ -165,7 +196,7 @@ def _step_node(ctx, z, MG, e, a):
     z1 = step(z, u * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
     absJ = np.abs(J)
     fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
-    e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp
+    e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp + _entry_error(ctx, delta)
     if ctx.model_error is not None:
         # x_j = F(x_{j−1}, u; p) + g with |g| ≤ w(enclosure of x_{j−1}): w joins e_j, so it
         # propagates through |J| and into the next step's Lagrange remainder (Δ = |MG|1 + e)

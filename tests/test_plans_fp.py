@@ -36,8 +36,8 @@ def _ctx(G, c=0.28, eps=0.0):
     grid = Grid(lo=-np.ones(4), hi=np.ones(4), shape=(4, 4, 4, 4))
     return _PlanCtx(P=P, absP=np.abs(P), c=c, grid=grid, Tinv=np.eye(4), G=G, forces=np.array([-10.0, 10.0]),
                     params=NOMINAL, S=np.array([[0.1, 0.5, 1.0, 1.0]]), pidx=np.zeros(0, int), rp=np.zeros(0),
-                    H1=np.zeros((2, 2)), H3=np.zeros((2, 2)), bound=np.full(4, np.inf), valid=np.full(4, np.inf),
-                    sb=np.full(4, np.inf), horizon=7, decrease_eps=eps)
+                    H1=np.zeros((2, 2)), H3=np.zeros((2, 2)), bound=np.full(4, np.inf),
+                    valid=np.array([np.inf, np.inf, 1.0, 10.0]), sb=np.full(4, np.inf), horizon=7, decrease_eps=eps)
 
 
 def test_the_stated_constants():
@@ -140,19 +140,23 @@ def test_the_certificate_refuses_a_float_floor_below_the_step_rounding(monkeypat
         plans.certify_backup_plans(P, cells=4, horizon=1, n_workers=1)
 
 
-def test_the_float_jacobian_entries_are_within_the_floor_of_the_exact_jacobian():
-    """J_j of the center step (float) against the interval enclosure of the exact ∂step/∂x at the
-    same point and pole mass: |J_float − J| ≤ FP_FLOOR · |J| (the floor's relative term)."""
+def test_the_float_jacobian_entries_are_within_their_proven_rounding_bound():
+    """J_j of the center step (float, safety/float_partials.py) against the interval enclosure of
+    the exact ∂step/∂x at the same point and pole mass: |J_float − J| ≤ the entry rounding bound
+    the certificate adds (_entry_error), computed over the region the points lie in."""
+    from shieldkit.safety.float_partials import entry_rounding_bound, point_entries
     from shieldkit.safety.intervals import cartpole_step_jacobian, param_dict
-    from shieldkit.safety.lipschitz import _eval_point_entries
 
     rng = np.random.default_rng(5)
     n = 400
     th, thd = rng.uniform(-0.24, 0.24, n), rng.uniform(-2.8, 2.8, n)
     m = rng.uniform(0.08, 0.12, n)
+    r = entry_rounding_bound(0.24, 2.8, [-10.0, 10.0], [0.08, 0.5, 1.0, 1.0], [0.12, 0.5, 1.0, 1.0],
+                             NOMINAL.tau, NOMINAL.gravity)
+    assert np.all(r[:4] < 1e-14)
     for u in (-10.0, 10.0):
         V7 = np.column_stack([th, thd, np.full(n, u), m, np.full(n, 0.5), np.full(n, 1.0), np.ones(n)])
-        ent = _eval_point_entries(NOMINAL.tau, NOMINAL.gravity, V7)
+        ent = point_entries(NOMINAL.tau, NOMINAL.gravity, V7)
         Jf = np.stack([ent[:, 0], ent[:, 1], ent[:, 2], 1.0 + ent[:, 3]], -1)
         for i in range(n):
             X = np.array([[0.0, 0.0, th[i], thd[i]]])
@@ -160,7 +164,8 @@ def test_the_float_jacobian_entries_are_within_the_floor_of_the_exact_jacobian()
             ex_lo = np.array([lo[0, 1, 2], lo[0, 1, 3], lo[0, 3, 2], lo[0, 3, 3]])
             ex_hi = np.array([hi[0, 1, 2], hi[0, 1, 3], hi[0, 3, 2], hi[0, 3, 3]])
             dev = np.maximum(ex_lo - Jf[i], Jf[i] - ex_hi).clip(0)
-            assert np.all(dev <= FP_FLOOR_ * np.abs(Jf[i])), (i, dev)
+            # J[3, 3] = 1 + entry 3: the addition of 1 rounds by ≤ u, inside FP_FLOOR's relative term
+            assert np.all(dev <= r[:4] + np.array([0, 0, 0, 2.0**-52])), (i, dev)
 
 
 def test_the_floor_constant_is_the_one_the_kernel_uses():
