@@ -42,6 +42,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from shieldkit.safety.eigbound import gamma, lambda_max_upper
 from shieldkit.safety.intervals import Interval, cartpole_derivative_enclosure, param_dict
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, accelerations
 from shieldkit.synthesis.validate import param_intervals
@@ -288,8 +289,12 @@ def lipschitz_constants(P: np.ndarray, c_n: float, J_bar: np.ndarray, half_width
     P = np.asarray(P, float)
     Jb = np.asarray(J_bar, float).reshape(-1, P.shape[0], P.shape[0])
     Jmax = Jb.max(axis=0)
-    L_v = 2.0 * float(np.sqrt(max(np.linalg.eigvalsh(P).max(), 0.0) * max(c_n, 0.0)))
-    L_f = float(np.linalg.norm(Jmax, 2))
+    # proven upper bounds (eigbound), not LAPACK's float eigenvalue / singular value
+    L_v = float(np.nextafter(2.0 * np.sqrt(float(lambda_max_upper(P)) * max(c_n, 0.0) * (1 + 2**-50)), np.inf))
+    JtJ = Jmax.T @ Jmax
+    aJ = np.abs(Jmax)
+    rnd = gamma(Jmax.shape[0] + 2) * float(np.sqrt(((aJ.T @ aJ) ** 2).sum()))  # ‖fl(JᵀJ) − JᵀJ‖_F
+    L_f = float(np.nextafter(np.sqrt((float(lambda_max_upper(JtJ)) + rnd) * (1 + 2**-50)), np.inf))
     L_dv = L_v * L_f * (L_pi + 1.0) + L_v
     tau = float(2.0 * np.linalg.norm(np.asarray(half_widths, float)))
     return {"L_v": L_v, "L_f": L_f, "L_pi": float(L_pi), "L_dv": L_dv, "tau": tau,

@@ -32,11 +32,10 @@ from shieldkit.synthesis.validate import param_intervals as _param_intervals
 SLACK = 1e-9
 #: unit roundoff of IEEE double (round to nearest)
 U64 = 2.0**-53
-#: stated bound on the roundings along any path of a compared quantity's computation: matmuls
-#: and quadratic forms over ≤ 4 states × ≤ 16 generators, the ℓ1 sums, the box sup's ≤ 16²
-#: terms (a few hundred), and the eigenvalue bound (LAPACK's symmetric eigensolver is
-#: backward stable: |λ̂ − λ| ≤ p(q) u ‖Q‖₂, ‖Q‖₂ ≤ Σ|Q_ij|; times q in box_quad_sup; stated:
-#: q·p(q) ≤ 1000 for q ≤ 16)
+#: bound on the roundings along any path of a compared quantity's computation: matmuls and
+#: quadratic forms over ≤ 4 states × ≤ 16 generators, the ℓ1 sums, the box sup's ≤ 16² terms (a
+#: few hundred; the box sup's eigenvalue part is itself a proven upper bound,
+#: :mod:`shieldkit.safety.eigbound`, so it needs no solver constant)
 FP_CHAIN = 1000
 #: γ_N = N u / (1 − N u) (Higham, Accuracy and Stability, Lemma 3.1): a computed polynomial
 #: expression whose every path has ≤ N roundings errs by ≤ γ_N · Σ|terms|

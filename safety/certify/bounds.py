@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from shieldkit.safety.certify.eigbound import gamma, lambda_max_upper
 from shieldkit.safety.certify.fp import SLACK
+from shieldkit.safety.eigbound import gamma, lambda_max_upper
 from shieldkit.safety.lipschitz import hessian_bounds
 
 #: γ_4 (Higham): the roundings of the symmetrization and the products by h in box_quad_sup
@@ -149,7 +149,7 @@ def box_quad_sup(M, h):
     min of (i) Σ_i max(M_ii, 0) h_i² + Σ_{i≠j} |M_ij| h_i h_j and
     (ii) max(λ_max(H M_s H), 0) · d with H = diag(h), M_s = (M + Mᵀ)/2 (dᵀMd = dᵀM_s d,
     |e|² ≤ d for |e_i| ≤ 1); 0 when M ⪯ 0.  λ_max is the proven bound of
-    :func:`.eigbound.lambda_max_upper` on the float matrix fl(H M_s H), plus ‖Δ‖_F for its
+    :func:`shieldkit.safety.eigbound.lambda_max_upper` on the float matrix fl(H M_s H), plus ‖Δ‖_F for its
     rounding |Δ| ≤ γ_4 |fl(H M_s H)| (the symmetrization and the two products by h), so (ii)
     holds for the exact M — no stated solver constant.
     """

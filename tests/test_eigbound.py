@@ -1,4 +1,4 @@
-"""The proven λ_max bound (safety/certify/eigbound.py) and box_quad_sup built on it."""
+"""The proven λ_max bound (safety/eigbound.py) and box_quad_sup built on it."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shieldkit.safety.certify.bounds import box_quad_sup
-from shieldkit.safety.certify.eigbound import lambda_max_upper
+from shieldkit.safety.eigbound import lambda_max_upper
 
 
 def _arb_lambda_max_hi(A) -> float:
