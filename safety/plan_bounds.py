@@ -226,16 +226,22 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
     box_ok = _box_ok(ctx, xc, z, MG, e, absG1)
     P, aP = ctx.P, ctx.absP
+    # the terms several bounds share are computed once (the same operations: the same floats)
     Pz = z @ P
+    vz = _quad(P, z)
+    vxc = _quad(P, xc)
+    xPG = xc @ P @ G
+    GPG = G.T @ P @ G
     PMG = np.matmul(P, MG)
     MGt = np.swapaxes(MG, -1, -2)
-    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - (xc @ P @ G)[:, None, :])
+    MtPz = np.matmul(MGt, Pz[..., None])[..., 0]
+    w = 2 * (MtPz - xPG[:, None, :])
     MPM = np.matmul(MGt, PMG)
-    Q = MPM - (G.T @ P @ G)[None, None]
+    Q = MPM - GPG[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
     q = G.shape[1]
     err = 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e)
-    base = _quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + err
+    base = vz - vxc[:, None] + np.abs(w).sum(-1) + err
     cap = vmax0[:, None]  # V(x_0) ≤ cap for every start (min(c, V_max) for starts in S)
     # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
     # where it decides (both are sound; _box_quad_sup takes their minimum)
@@ -250,16 +256,17 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     if undecided.any():
         quad_b[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
     nxt_inc = cap + base + quad_b
-    nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
+    nz = np.sqrt(np.maximum(vz, 0.0))
     nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
     # direct form: V(z + MG d + ε) with the exact linear term and the box sup of the quadratic
     # (tighter than the increment form on cells inside S, where V(x_0) is well below c)
-    lin = 2 * np.abs(np.matmul(MGt, Pz[..., None])[..., 0]).sum(-1)
+    lin = 2 * np.abs(MtPz).sum(-1)
     q_b = np.abs(MPM).sum(axis=(-1, -2))
-    nxt_q = _quad(P, z) + lin + q_b + err
-    undecided = (nxt_q > ctx.c) & (_quad(P, z) + lin + err <= ctx.c)
+    nxt_q = vz + lin + q_b + err
+    dlin = vz + lin + err
+    undecided = (nxt_q > ctx.c) & (dlin <= ctx.c)
     if undecided.any():
-        nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
+        nxt_q[undecided] = dlin[undecided] + _box_quad_sup(
             (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
     # the float error of every V-type bound below is ≤ ½ SLACK·c where fp_covered holds (the
     # magnitudes a = |z| + |MG|1 + e, b = |x_c| + |G|1); elsewhere the node proves nothing
@@ -271,11 +278,11 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     dec = inc < -SLACK * ctx.c  # V(x_j) < V(x_0) for every start (stability, mode decrease)
     inc_eps = inc
     if ctx.decrease_eps > 0:
-        inc_eps = np.where(fp_ok.all(axis=1), _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q), np.inf)
+        inc_eps = np.where(fp_ok.all(axis=1), _increment_eps(ctx, vz, vxc, MtPz, xPG, GPG, MPM, err, q), np.inf)
     return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
 
 
-def _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q) -> np.ndarray:
+def _increment_eps(ctx, vz, vxc, MtPz, xPG, GPG, MPM, err, q) -> np.ndarray:
     """(n,) bound of sup_d V(x_j) − (1 − ε) V(x_0) over the start zonotope x_0 = x_c + G d.
 
     x_j = z + M G d + ε_j, so V(x_j) − (1 − ε)V(x_0) = V(z) − (1 − ε)V(x_c)
@@ -283,13 +290,14 @@ def _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q) -> np.ndarray:
     linear part is bounded by its ℓ1 norm, the quadratic part by the box sup (the cheap
     elementwise bound, the eigenvalue bound where it decides the sign test).  Exact in d, so it
     is the tight k-step decrease test on thick start sets where vmax − vmin is large.
+    The shared terms come from :func:`_node_checks`: vz = V(z), vxc = V(x_c), MtPz = GᵀMᵀPz,
+    xPG = x_cᵀPG, GPG = GᵀPG, MPM = GᵀMᵀPMG.
     """
     a = 1.0 - ctx.decrease_eps
-    G = ctx.G
-    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - a * (xc @ ctx.P @ G)[:, None, :])
-    Q = MPM - a * (G.T @ ctx.P @ G)[None, None]
+    w = 2 * (MtPz - a * xPG[:, None, :])
+    Q = MPM - a * GPG[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
-    base = _quad(ctx.P, z) - a * _quad(ctx.P, xc)[:, None] + np.abs(w).sum(-1) + err
+    base = vz - a * vxc[:, None] + np.abs(w).sum(-1) + err
     eye = np.eye(q, dtype=bool)
     qb = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
     undecided = (base + qb > -SLACK * ctx.c) & (base <= -SLACK * ctx.c)
