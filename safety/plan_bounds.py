@@ -111,6 +111,18 @@ def _quad(P, x):
     return np.einsum("...i,ij,...j->...", x, P, x)
 
 
+def _row_matmul(x, *mats) -> np.ndarray:
+    """``x (n, d) @ mats[0] @ mats[1] …`` with every row computed as in an n ≥ 2 product.
+
+    numpy sends a one-row product to BLAS gemv, whose rounding differs from gemm's in the last
+    bit; a single row is padded to two, so a row's value does not depend on how many rows share
+    the call (which cells share a chunk, which sub-starts are still alive at a node)."""
+    out = np.concatenate([x, x]) if x.shape[0] == 1 else x
+    for m in mats:
+        out = out @ m
+    return out[:1] if x.shape[0] == 1 else out
+
+
 def fp_covered(mag, level) -> np.ndarray:
     """True where the float error of a compared quantity with Σ|terms| ≤ FP_TERMS · ``mag`` is at
     most ½ SLACK · ``level``, so ``computed ≤ level (1 − SLACK)`` proves ``exact ≤ level``
@@ -230,7 +242,7 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     Pz = z @ P
     vz = _quad(P, z)
     vxc = _quad(P, xc)
-    xPG = xc @ P @ G
+    xPG = _row_matmul(xc, P, G)
     GPG = G.T @ P @ G
     PMG = np.matmul(P, MG)
     MGt = np.swapaxes(MG, -1, -2)

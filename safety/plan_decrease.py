@@ -12,7 +12,12 @@ import numpy as np
 
 from shieldkit.safety.backends import map_chunks
 from shieldkit.safety.plan_bounds import _PlanCtx
-from shieldkit.safety.plan_search import _plan_chunk, _plan_decrease_need, _split_schedule
+from shieldkit.safety.plan_search import (
+    _cell_chunks,
+    _plan_chunk,
+    _plan_decrease_need,
+    _split_schedule,
+)
 
 
 def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n_workers, ray_address, progress):
@@ -42,7 +47,7 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
             if todo.size == 0:
                 break
             split = sched[lev]
-            per_chunks = _chunks(todo, chunk_size, split)
+            per_chunks = _cell_chunks(todo, chunk_size, split, n_workers)
             parts = map_chunks(_plan_chunk, ctx_t, [(ch, split) for ch in per_chunks], backend, n_workers, ray_address)
             for ch, p in zip(per_chunks, parts, strict=True):
                 got = (p.length > 0) & (p.c0_need < need[ch])
@@ -56,7 +61,7 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
             if todo.size == 0:
                 break
             split = sched[lev]
-            per_chunks = _chunks(todo, chunk_size, split)
+            per_chunks = _cell_chunks(todo, chunk_size, split, n_workers)
             parts = map_chunks(_plan_decrease_need, ctx_t, [(ch, split, plan[ch], length[ch]) for ch in per_chunks],
                                backend, n_workers, ray_address)
             for ch, nf in zip(per_chunks, parts, strict=True):
@@ -70,9 +75,3 @@ def _decrease_phase(ctx: _PlanCtx, needed, r, opts: dict, chunk_size, backend, n
         if left:
             break
     return log
-
-
-def _chunks(todo: np.ndarray, chunk_size: int, split) -> list[np.ndarray]:
-    """``todo`` in chunks whose sub-start count (cells × prod(split)) stays near ``chunk_size``."""
-    size = max(1, chunk_size // int(np.prod(split)))
-    return [todo[s : s + size] for s in range(0, todo.size, size)]

@@ -18,6 +18,7 @@ from shieldkit.safety.plan_bounds import (
     _node_checks,
     _PlanCtx,
     _quad,
+    _row_matmul,
     _step_node,
     decrease_requirement,
     fp_covered,
@@ -75,7 +76,7 @@ def _sub_starts(ctx: _PlanCtx, idx, split) -> _Starts:
     G = ctx.G / split
     q = G.shape[1]
     offs = np.array(list(itertools.product(*[np.arange(s) * 2 - (s - 1) for s in split])), float)  # (m, q)
-    xc_cell = ctx.grid.centers(idx) @ ctx.Tinv.T
+    xc_cell = _row_matmul(ctx.grid.centers(idx), ctx.Tinv.T)
     X = (xc_cell[:, None, :] + (offs @ G.T)[None]).reshape(-1, 4)
     owner = np.repeat(np.arange(n), offs.shape[0])
     GPG = G.T @ ctx.P @ G
@@ -90,7 +91,7 @@ def _sub_starts(ctx: _PlanCtx, idx, split) -> _Starts:
                 & np.all(np.abs(X) <= ctx.valid, axis=1))
     vmax = (nz + r0) ** 2 * (1 + SLACK)
     vmin = np.maximum(nz - r0, 0.0) ** 2 * (1 - SLACK)
-    lin = 2 * np.abs(X @ ctx.P @ G).sum(-1)
+    lin = 2 * np.abs(_row_matmul(X, ctx.P, G)).sum(-1)
     qsup = float(_box_quad_sup(GPG, np.ones(q)))
     vmaxd = np.minimum(vmax, (v_c + lin + qsup) * (1 + SLACK))
     vmind = np.maximum(vmin, (v_c - lin) * (1 - SLACK))
@@ -274,6 +275,28 @@ def _split_schedule(P, G, levels):
     top[np.argsort(-size)[:3]] = 1
     return [1 + (lev + top) // 2 for lev in range(levels + 1)]
 
+
+
+def _cell_chunks(todo: np.ndarray, chunk_size: int, split, n_workers: int = 1) -> list[np.ndarray]:
+    """``todo`` in chunks for :func:`_plan_chunk` over ``n_workers`` processes: each chunk's
+    sub-start count (cells × prod(split)) stays near ``chunk_size``, and a round is never left to
+    one process while another idles.
+
+    The chunk count is rounded up to a multiple of ``n_workers`` (the last wave is full) and the
+    cells are dealt out evenly: in contiguous blocks when there are many chunks per worker (the
+    pool balances them dynamically, and neighbouring cells share their search tree), round-robin
+    when there are few (neighbouring cells cost alike, so blocks would not balance).  Which
+    cells share a chunk does not change any cell's result: each cell's plan, one-step bits and
+    figures come from its own sub-starts' rows (the search prunes per cell)."""
+    size = max(1, chunk_size // int(np.prod(split)))
+    w = max(1, int(n_workers))
+    n = -(-todo.size // size)
+    n = min(todo.size, -(-max(n, w) // w) * w)
+    if n <= 1:
+        return [todo] if todo.size else []
+    if n <= 2 * w:
+        return [todo[i::n] for i in range(n)]
+    return np.array_split(todo, n)
 
 
 def _needed_cells(P, grid, Tinv, G, c, reset=0.0, chunk=262_144):

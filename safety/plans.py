@@ -106,7 +106,13 @@ from shieldkit.safety.plan_bounds import (  # noqa: F401
     step_rounding_bound,
 )
 from shieldkit.safety.plan_decrease import _decrease_phase
-from shieldkit.safety.plan_search import _needed_cells, _plan_chunk, _split_schedule, sequences
+from shieldkit.safety.plan_search import (
+    _cell_chunks,
+    _needed_cells,
+    _plan_chunk,
+    _split_schedule,
+    sequences,
+)
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plan_lyapunov import PLAN_P  # noqa: F401  (re-exported: the plan certificate's default P)
 from shieldkit.synthesis.plant import CartPoleParams
@@ -240,8 +246,7 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
     for split in _split_schedule(ctx.P, ctx.G, max_split):
         if todo.size == 0:
             break
-        per = max(1, chunk_size // int(np.prod(split)))
-        chunks = [todo[s : s + per] for s in range(0, todo.size, per)]
+        chunks = _cell_chunks(todo, chunk_size, split, n_workers)
         parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
         for ch, r in zip(chunks, parts, strict=True):
             out["upper"][ch] = np.minimum(out["upper"][ch], r.upper_next_v)
