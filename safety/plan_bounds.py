@@ -231,9 +231,10 @@ def _box_ok(ctx, xc, z, MG, e, absG1=None) -> np.ndarray:
     return fp_ok & np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
 
 
-def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
+def _node_checks(ctx, xc, z, MG, e, vmax0, eps_if_returning: bool = False) -> NodeVerdict:
     """The verdicts of the node (z, MG, e) (n, s, ·) whose starts have centers xc (n, 4) and
-    V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`)."""
+    V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`).  ``eps_if_returning``: increment_eps only
+    where return_ok (inf elsewhere; the search reads it for returning cells alone)."""
     G = ctx.G
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
     box_ok = _box_ok(ctx, xc, z, MG, e, absG1)
@@ -288,10 +289,15 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     nxt = np.where(fp_ok, np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q), np.inf).max(axis=1)
     inc = np.where(fp_ok, base + quad_b, np.inf).max(axis=1)
     dec = inc < -SLACK * ctx.c  # V(x_j) < V(x_0) for every start (stability, mode decrease)
+    ret = box_ok & (nxt <= ctx.c * (1 - SLACK))
     inc_eps = inc
     if ctx.decrease_eps > 0:
-        inc_eps = np.where(fp_ok.all(axis=1), _increment_eps(ctx, vz, vxc, MtPz, xPG, GPG, MPM, err, q), np.inf)
-    return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
+        # row by row, so only the rows that need it (the same values as over all rows)
+        r = np.flatnonzero(fp_ok.all(axis=1) & ret) if eps_if_returning else np.flatnonzero(fp_ok.all(axis=1))
+        inc_eps = np.full(inc.shape, np.inf)
+        if r.size:
+            inc_eps[r] = _increment_eps(ctx, vz[r], vxc[r], MtPz[r], xPG[r], GPG, MPM[r], err[r], q)
+    return NodeVerdict(box_ok, ret, nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
 
 
 def _increment_eps(ctx, vz, vxc, MtPz, xPG, GPG, MPM, err, q) -> np.ndarray:

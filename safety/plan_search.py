@@ -174,7 +174,7 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
         here = np.unique(own)
         for a in range(k):
             z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
-            v = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel])
+            v = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel], eps_if_returning=True)
             ret_c = cell_all(v.return_ok, own)
             rr_c = cell_max(v.ratio, own)
             seq = prefix + (a,)
