@@ -189,6 +189,48 @@ def _step_node(ctx, z, MG, e, a):
     return z1, MG1, e1
 
 
+def _step_node_all(ctx, z, MG, e):
+    """:func:`_step_node` for every action at once: (z1, MG1, e1) with the k actions stacked
+    action-major along the first axis (k n, s, ·), the same floats as k calls (every operation
+    is row by row; the remainder ρ, which does not depend on the action, is computed once).
+    With a model error, the k calls themselves (its block lives in :func:`_step_node`)."""
+    k = ctx.forces.size
+    if ctx.model_error is not None or k == 1:
+        return tuple(np.concatenate(part) for part in zip(*(_step_node(ctx, z, MG, e, a) for a in range(k)),
+                                                            strict=True))
+    n, ns = z.shape[:2]
+    S = ctx.S
+    u = np.repeat(ctx.forces.astype(float), n * ns)  # (k n ns,) action-major
+    zk = np.concatenate([z] * k)
+    V7 = np.column_stack([
+        zk[..., 2].ravel(), zk[..., 3].ravel(), u,
+        np.tile(S[:, 0], k * n), np.tile(S[:, 1], k * n), np.tile(S[:, 2], k * n), np.tile(S[:, 3], k * n),
+    ])
+    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(k * n, ns, 14)
+    tau = ctx.params.tau
+    J = np.broadcast_to(np.eye(4), (k * n, ns, 4, 4)).copy()
+    J[..., 0, 1] = tau
+    J[..., 2, 3] = tau
+    J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
+    J[..., 3, 3] = 1.0 + ent[..., 3]
+    q = MG.shape[-1] - ctx.pidx.size
+    absMG1 = np.abs(MG).sum(-1)
+    delta = absMG1 + e
+    D = np.concatenate([delta[..., 2:4], np.broadcast_to(ctx.rp, (n, ns, ctx.rp.size))], axis=-1)
+    rho = np.zeros_like(e)
+    rho[..., 1] = 0.5 * _quad(ctx.H1, D)
+    rho[..., 3] = 0.5 * _quad(ctx.H3, D)
+    z1 = step(zk, u.reshape(k * n, ns) * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1],
+              masscart=S[None, :, 2])
+    absJ = np.abs(J)
+    fp = FP_FLOOR * (1.0 + np.abs(zk) + np.abs(z1) + np.matmul(absJ, np.concatenate([delta] * k)[..., None])[..., 0])
+    e1 = np.matmul(absJ, np.concatenate([e] * k)[..., None])[..., 0] + np.concatenate([rho] * k) + fp
+    MG1 = np.matmul(J, np.concatenate([MG] * k))
+    MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
+    MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
+    return z1, MG1, e1
+
+
 class NodeVerdict(NamedTuple):
     """What one node certifies, per start (sub-)zonotope, worst case over the parameter sub-boxes.
 

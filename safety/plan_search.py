@@ -14,12 +14,14 @@ from shieldkit.safety.certify.bounds import box_quad_sup as _box_quad_sup
 from shieldkit.safety.plan_bounds import (
     EPS_GRID,
     SLACK,
+    NodeVerdict,
     _box_ok,
     _node_checks,
     _PlanCtx,
     _quad,
     _row_matmul,
     _step_node,
+    _step_node_all,
     decrease_requirement,
     fp_covered,
 )
@@ -172,9 +174,15 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
         kids = []
         own = owner[sel]
         here = np.unique(own)
+        # both children in one call (row by row: the same floats as one call per action)
+        m = sel.size
+        zs, MGs, es = _step_node_all(ctx_sub, z, MG, e)
+        vs = _node_checks(ctx_sub, np.concatenate([X[sel]] * k), zs, MGs, es, np.concatenate([vmax0[sel]] * k),
+                          eps_if_returning=True)
         for a in range(k):
-            z1, MG1, e1 = _step_node(ctx_sub, z, MG, e, a)
-            v = _node_checks(ctx_sub, X[sel], z1, MG1, e1, vmax0[sel], eps_if_returning=True)
+            rows = slice(a * m, (a + 1) * m)
+            z1, MG1, e1 = zs[rows], MGs[rows], es[rows]
+            v = NodeVerdict(*(f[rows] for f in vs))
             ret_c = cell_all(v.return_ok, own)
             rr_c = cell_max(v.ratio, own)
             seq = prefix + (a,)

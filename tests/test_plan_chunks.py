@@ -54,3 +54,49 @@ def test_chunk_size_does_not_change_the_certificate():
     for k, v in a.to_arrays().items():
         assert np.array_equal(v, b.to_arrays()[k]), k
     assert np.array_equal(a.plan_ratio, b.plan_ratio) and np.array_equal(a.c0_need, b.c0_need)
+
+
+def test_step_node_all_equals_one_call_per_action():
+    from shieldkit.safety.plan_bounds import _step_node, _step_node_all
+    from shieldkit.safety.plan_search import _node0, _sub_starts
+
+    ctx = _small_ctx()
+    st = _sub_starts(ctx, np.arange(ctx.grid.n_cells)[::7], (2, 1, 1, 1, 2, 1))
+    sel = np.arange(st.X.shape[0])
+    z, MG, e = _node0(st, sel, ctx.S.shape[0])
+    for _ in range(3):  # a few steps deep, so e and the parameter columns are non-zero
+        zs, MGs, es = _step_node_all(st.ctx_sub, z, MG, e)
+        m = sel.size
+        for a in range(ctx.forces.size):
+            ref = _step_node(st.ctx_sub, z, MG, e, a)
+            for got, want in zip((zs, MGs, es), ref, strict=True):
+                assert np.array_equal(got[a * m : (a + 1) * m], want)
+        z, MG, e = zs[:m], MGs[:m], es[:m]
+
+
+def _small_ctx():
+    """A plan context as certify_backup_plans builds it (6⁴ cells, two pole-mass sub-boxes)."""
+    from shieldkit.safety.certify.geometry import (
+        cartpole_state_bounds,
+        certification_grid,
+        constraint_level,
+        resolve_transform,
+    )
+    from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
+    from shieldkit.safety.plan_bounds import _param_subboxes, _PlanCtx, _start_generators
+    from shieldkit.synthesis.plant import NOMINAL
+
+    P = np.array(PLAN_P)
+    T = resolve_transform("cholesky", P)
+    Tinv, Pinv = np.linalg.inv(T), np.linalg.inv(P)
+    c = 0.8 * constraint_level(P, cartpole_state_bounds(NOMINAL))
+    rounding = np.full(4, 1e-7)
+    grid = certification_grid(P, NOISE + rounding, cells=6, c_max=c, params=NOMINAL, transform=T)
+    S, pidx, rp = _param_subboxes(NOMINAL, BOX, 2)
+    deriv = global_derivative_bound((-0.24, 0.24), (-2.8, 2.8), np.array([-10.0, 10.0]), NOMINAL, BOX)
+    H1, H3 = hessian_enclosure(deriv.dE, pidx)
+    bound = np.array([2.4, np.inf, NOMINAL.theta_threshold, 2.8])
+    return _PlanCtx(P=P, absP=np.abs(P), c=c, grid=grid, Tinv=Tinv, G=_start_generators(Tinv, T, grid.half_widths,
+                    NOISE, rounding), forces=np.array([-10.0, 10.0]), params=NOMINAL, S=S, pidx=pidx, rp=rp, H1=H1,
+                    H3=H3, bound=bound, valid=np.array([np.inf, np.inf, 0.24, 2.8]),
+                    sb=np.sqrt(c * np.diag(Pinv)), horizon=4)
