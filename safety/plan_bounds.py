@@ -130,6 +130,18 @@ def _quad(P, x):
     return np.einsum("...i,ij,...j->...", x, P, x)
 
 
+def _row_matmul(x, *mats) -> np.ndarray:
+    """``x (n, d) @ mats[0] @ mats[1] …`` with every row computed as in an n ≥ 2 product.
+
+    numpy sends a one-row product to BLAS gemv, whose rounding differs from gemm's in the last
+    bit; a single row is padded to two, so a row's value does not depend on how many rows share
+    the call (which cells share a chunk, which sub-starts are still alive at a node)."""
+    out = np.concatenate([x, x]) if x.shape[0] == 1 else x
+    for m in mats:
+        out = out @ m
+    return out[:1] if x.shape[0] == 1 else out
+
+
 def fp_covered(mag, level) -> np.ndarray:
     """True where the float error of a compared quantity with Σ|terms| ≤ FP_TERMS · ``mag`` is at
     most ½ SLACK · ``level``, so ``computed ≤ level (1 − SLACK)`` proves ``exact ≤ level``
@@ -207,6 +219,48 @@ def _step_node(ctx, z, MG, e, a):
     return z1, MG1, e1
 
 
+def _step_node_all(ctx, z, MG, e):
+    """:func:`_step_node` for every action at once: (z1, MG1, e1) with the k actions stacked
+    action-major along the first axis (k n, s, ·), the same floats as k calls (every operation
+    is row by row; the remainder ρ, which does not depend on the action, is computed once).
+    With a model error, the k calls themselves (its block lives in :func:`_step_node`)."""
+    k = ctx.forces.size
+    if ctx.model_error is not None or k == 1:
+        return tuple(np.concatenate(part) for part in zip(*(_step_node(ctx, z, MG, e, a) for a in range(k)),
+                                                            strict=True))
+    n, ns = z.shape[:2]
+    S = ctx.S
+    u = np.repeat(ctx.forces.astype(float), n * ns)  # (k n ns,) action-major
+    zk = np.concatenate([z] * k)
+    V7 = np.column_stack([
+        zk[..., 2].ravel(), zk[..., 3].ravel(), u,
+        np.tile(S[:, 0], k * n), np.tile(S[:, 1], k * n), np.tile(S[:, 2], k * n), np.tile(S[:, 3], k * n),
+    ])
+    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(k * n, ns, 14)
+    tau = ctx.params.tau
+    J = np.broadcast_to(np.eye(4), (k * n, ns, 4, 4)).copy()
+    J[..., 0, 1] = tau
+    J[..., 2, 3] = tau
+    J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
+    J[..., 3, 3] = 1.0 + ent[..., 3]
+    q = MG.shape[-1] - ctx.pidx.size
+    absMG1 = np.abs(MG).sum(-1)
+    delta = absMG1 + e
+    D = np.concatenate([delta[..., 2:4], np.broadcast_to(ctx.rp, (n, ns, ctx.rp.size))], axis=-1)
+    rho = np.zeros_like(e)
+    rho[..., 1] = 0.5 * _quad(ctx.H1, D)
+    rho[..., 3] = 0.5 * _quad(ctx.H3, D)
+    z1 = step(zk, u.reshape(k * n, ns) * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1],
+              masscart=S[None, :, 2])
+    absJ = np.abs(J)
+    fp = FP_FLOOR * (1.0 + np.abs(zk) + np.abs(z1) + np.matmul(absJ, np.concatenate([delta] * k)[..., None])[..., 0])
+    e1 = np.matmul(absJ, np.concatenate([e] * k)[..., None])[..., 0] + np.concatenate([rho] * k) + fp
+    MG1 = np.matmul(J, np.concatenate([MG] * k))
+    MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
+    MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
+    return z1, MG1, e1
+
+
 class NodeVerdict(NamedTuple):
     """What one node certifies, per start (sub-)zonotope, worst case over the parameter sub-boxes.
 
@@ -249,23 +303,30 @@ def _box_ok(ctx, xc, z, MG, e, absG1=None) -> np.ndarray:
     return fp_ok & np.all(ub <= ctx.bound * (1 - SLACK), axis=(1, 2)) & np.all(np.abs(z) <= ctx.valid, axis=(1, 2))
 
 
-def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
+def _node_checks(ctx, xc, z, MG, e, vmax0, eps_if_returning: bool = False) -> NodeVerdict:
     """The verdicts of the node (z, MG, e) (n, s, ·) whose starts have centers xc (n, 4) and
-    V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`)."""
+    V(x_0) ≤ vmax0 (n,) (:class:`NodeVerdict`).  ``eps_if_returning``: increment_eps only
+    where return_ok (inf elsewhere; the search reads it for returning cells alone)."""
     G = ctx.G
     absG1 = np.abs(MG).sum(-1)  # (n, s, 4)
     box_ok = _box_ok(ctx, xc, z, MG, e, absG1)
     P, aP = ctx.P, ctx.absP
+    # the terms several bounds share are computed once (the same operations: the same floats)
     Pz = z @ P
+    vz = _quad(P, z)
+    vxc = _quad(P, xc)
+    xPG = _row_matmul(xc, P, G)
+    GPG = G.T @ P @ G
     PMG = np.matmul(P, MG)
     MGt = np.swapaxes(MG, -1, -2)
-    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - (xc @ P @ G)[:, None, :])
+    MtPz = np.matmul(MGt, Pz[..., None])[..., 0]
+    w = 2 * (MtPz - xPG[:, None, :])
     MPM = np.matmul(MGt, PMG)
-    Q = MPM - (G.T @ P @ G)[None, None]
+    Q = MPM - GPG[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
     q = G.shape[1]
     err = 2 * np.sum(np.abs(Pz) * e, -1) + 2 * np.sum((absG1 @ aP) * e, -1) + _quad(aP, e)
-    base = _quad(P, z) - _quad(P, xc)[:, None] + np.abs(w).sum(-1) + err
+    base = vz - vxc[:, None] + np.abs(w).sum(-1) + err
     cap = vmax0[:, None]  # V(x_0) ≤ cap for every start (min(c, V_max) for starts in S)
     # sup of the quadratic part: the cheap elementwise bound first, the eigenvalue bound only
     # where it decides (both are sound; _box_quad_sup takes their minimum)
@@ -280,16 +341,17 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     if undecided.any():
         quad_b[undecided] = _box_quad_sup(Q[undecided], np.ones(q))
     nxt_inc = cap + base + quad_b
-    nz = np.sqrt(np.maximum(_quad(P, z), 0.0))
+    nz = np.sqrt(np.maximum(vz, 0.0))
     nxt_abs = (nz + np.sqrt(_quad(aP, absG1 + e))) ** 2
     # direct form: V(z + MG d + ε) with the exact linear term and the box sup of the quadratic
     # (tighter than the increment form on cells inside S, where V(x_0) is well below c)
-    lin = 2 * np.abs(np.matmul(MGt, Pz[..., None])[..., 0]).sum(-1)
+    lin = 2 * np.abs(MtPz).sum(-1)
     q_b = np.abs(MPM).sum(axis=(-1, -2))
-    nxt_q = _quad(P, z) + lin + q_b + err
-    undecided = (nxt_q > ctx.c) & (_quad(P, z) + lin + err <= ctx.c)
+    nxt_q = vz + lin + q_b + err
+    dlin = vz + lin + err
+    undecided = (nxt_q > ctx.c) & (dlin <= ctx.c)
     if undecided.any():
-        nxt_q[undecided] = (_quad(P, z) + lin + err)[undecided] + _box_quad_sup(
+        nxt_q[undecided] = dlin[undecided] + _box_quad_sup(
             (MPM[undecided] + np.swapaxes(MPM[undecided], -1, -2)) / 2, np.ones(q))
     # the float error of every V-type bound below is ≤ ½ SLACK·c where fp_covered holds (the
     # magnitudes a = |z| + |MG|1 + e, b = |x_c| + |G|1); elsewhere the node proves nothing
@@ -299,13 +361,18 @@ def _node_checks(ctx, xc, z, MG, e, vmax0) -> NodeVerdict:
     nxt = np.where(fp_ok, np.minimum(np.minimum(nxt_inc, nxt_abs), nxt_q), np.inf).max(axis=1)
     inc = np.where(fp_ok, base + quad_b, np.inf).max(axis=1)
     dec = inc < -SLACK * ctx.c  # V(x_j) < V(x_0) for every start (stability, mode decrease)
+    ret = box_ok & (nxt <= ctx.c * (1 - SLACK))
     inc_eps = inc
     if ctx.decrease_eps > 0:
-        inc_eps = np.where(fp_ok.all(axis=1), _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q), np.inf)
-    return NodeVerdict(box_ok, box_ok & (nxt <= ctx.c * (1 - SLACK)), nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
+        # row by row, so only the rows that need it (the same values as over all rows)
+        r = np.flatnonzero(fp_ok.all(axis=1) & ret) if eps_if_returning else np.flatnonzero(fp_ok.all(axis=1))
+        inc_eps = np.full(inc.shape, np.inf)
+        if r.size:
+            inc_eps[r] = _increment_eps(ctx, vz[r], vxc[r], MtPz[r], xPG[r], GPG, MPM[r], err[r], q)
+    return NodeVerdict(box_ok, ret, nxt / ctx.c, box_ok & dec, inc, nxt, inc_eps)
 
 
-def _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q) -> np.ndarray:
+def _increment_eps(ctx, vz, vxc, MtPz, xPG, GPG, MPM, err, q) -> np.ndarray:
     """(n,) bound of sup_d V(x_j) − (1 − ε) V(x_0) over the start zonotope x_0 = x_c + G d.
 
     x_j = z + M G d + ε_j, so V(x_j) − (1 − ε)V(x_0) = V(z) − (1 − ε)V(x_c)
@@ -313,13 +380,14 @@ def _increment_eps(ctx, xc, z, MGt, MPM, Pz, err, q) -> np.ndarray:
     linear part is bounded by its ℓ1 norm, the quadratic part by the box sup (the cheap
     elementwise bound, the eigenvalue bound where it decides the sign test).  Exact in d, so it
     is the tight k-step decrease test on thick start sets where vmax − vmin is large.
+    The shared terms come from :func:`_node_checks`: vz = V(z), vxc = V(x_c), MtPz = GᵀMᵀPz,
+    xPG = x_cᵀPG, GPG = GᵀPG, MPM = GᵀMᵀPMG.
     """
     a = 1.0 - ctx.decrease_eps
-    G = ctx.G
-    w = 2 * (np.matmul(MGt, Pz[..., None])[..., 0] - a * (xc @ ctx.P @ G)[:, None, :])
-    Q = MPM - a * (G.T @ ctx.P @ G)[None, None]
+    w = 2 * (MtPz - a * xPG[:, None, :])
+    Q = MPM - a * GPG[None, None]
     Q = (Q + np.swapaxes(Q, -1, -2)) / 2
-    base = _quad(ctx.P, z) - a * _quad(ctx.P, xc)[:, None] + np.abs(w).sum(-1) + err
+    base = vz - a * vxc[:, None] + np.abs(w).sum(-1) + err
     eye = np.eye(q, dtype=bool)
     qb = np.where(eye, np.maximum(Q, 0.0), np.abs(Q)).sum(axis=(-1, -2))
     undecided = (base + qb > -SLACK * ctx.c) & (base <= -SLACK * ctx.c)
