@@ -44,7 +44,6 @@ import numpy as np
 
 from shieldkit.safety.eigbound import gamma, lambda_max_upper
 from shieldkit.safety.intervals import Interval, cartpole_derivative_enclosure, param_dict
-from shieldkit.safety.sx_numpy import SXProgram
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams, accelerations
 from shieldkit.synthesis.validate import param_intervals
 
@@ -94,26 +93,11 @@ def _mapped(kind: str, tau: float, gravity: float, n: int) -> ca.Function:
     return fn.map(n)
 
 
-#: point count from which the numpy program beats the mapped casadi function (measured crossover ~50)
-_NUMPY_MIN_POINTS = 64
-
-
-@lru_cache(maxsize=8)
-def _point_program(tau: float, gravity: float) -> SXProgram:
-    """E (14,) at points as a numpy program (casadi's instructions, bit-identical results)."""
-    return SXProgram(_point_function(tau, gravity))
-
-
 def _eval_point_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:
-    """(N, 7) points → (N, 14) entries E (exact derivatives at the points, float).
-
-    numpy runs casadi's instruction list over all points at once (:mod:`shieldkit.safety.
-    sx_numpy`): the same values as the mapped casadi function, ~10× faster at 10³ points; below
-    ``_NUMPY_MIN_POINTS`` casadi's per-point loop is the cheaper of the two (numpy's fixed cost is
-    ~180 ufunc calls)."""
-    if V.shape[0] < _NUMPY_MIN_POINTS:
-        return np.asarray(_mapped("point", float(tau), float(gravity), V.shape[0])(V.T).full(), float).T
-    return _point_program(float(tau), float(gravity))(V)
+    """(N, 7) points → (N, 14) entries E (exact derivatives at the points, float), by casadi: the
+    tests' independent reference for :func:`shieldkit.safety.float_partials.point_entries`, which
+    the plan certificate uses (its rounding is bounded)."""
+    return np.asarray(_mapped("point", float(tau), float(gravity), V.shape[0])(V.T).full(), float).T
 
 
 def _eval_jac_entries(tau: float, gravity: float, V: np.ndarray) -> np.ndarray:

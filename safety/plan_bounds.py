@@ -177,21 +177,25 @@ def _entry_error(ctx, delta) -> np.ndarray:
     return out
 
 
-def _step_node(ctx, z, MG, e, a):
-    """Advance (z (n, s, 4), MG (n, s, 4, q + r), e (n, s, 4)) by action a at every parameter sub-box.
+def _step_core(ctx, z, MG, e, forces):
+    """The step without the model error, for each force in ``forces`` (k,): (z1, MG1, e1)
+    stacked action-major along the first axis (k n, s, ·), and δ = |MG|1 + e (n, s, 4).
 
-    The last r columns of MG are the parameter directions: p = p_s + diag(rp) d_p.
+    Every operation is row by row, so one force gives the same floats as one row block of k;
+    the remainder ρ, which does not depend on the action, is computed once.
     """
+    k = forces.size
     n, ns = z.shape[:2]
     S = ctx.S
-    u = float(ctx.forces[a])
+    u = np.repeat(forces.astype(float), n * ns)  # (k n ns,) action-major
+    zk = np.concatenate([z] * k) if k > 1 else z
     V7 = np.column_stack([
-        z[..., 2].ravel(), z[..., 3].ravel(), np.full(n * ns, u),
-        np.tile(S[:, 0], n), np.tile(S[:, 1], n), np.tile(S[:, 2], n), np.tile(S[:, 3], n),
+        zk[..., 2].ravel(), zk[..., 3].ravel(), u,
+        np.tile(S[:, 0], k * n), np.tile(S[:, 1], k * n), np.tile(S[:, 2], k * n), np.tile(S[:, 3], k * n),
     ])
-    ent = point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(n, ns, 14)
+    ent = point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(k * n, ns, 14)
     tau = ctx.params.tau
-    J = np.broadcast_to(np.eye(4), (n, ns, 4, 4)).copy()
+    J = np.broadcast_to(np.eye(4), (k * n, ns, 4, 4)).copy()
     J[..., 0, 1] = tau
     J[..., 2, 3] = tau
     J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
@@ -204,61 +208,43 @@ def _step_node(ctx, z, MG, e, a):
     rho = np.zeros_like(e)
     rho[..., 1] = 0.5 * _quad(ctx.H1, D)
     rho[..., 3] = 0.5 * _quad(ctx.H3, D)
-    z1 = step(z, u * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2])
+    # the float entries' rounding (proven, ctx.entry_round) does not depend on the action either
+    rho = rho + _entry_error(ctx, delta)
+    z1 = step(zk, u.reshape(k * n, ns) * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1],
+              masscart=S[None, :, 2])
     absJ = np.abs(J)
-    fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
-    e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp + _entry_error(ctx, delta)
-    if ctx.model_error is not None:
-        # x_j = F(x_{j−1}, u; p) + g with |g| ≤ w(enclosure of x_{j−1}): w joins e_j, so it
-        # propagates through |J| and into the next step's Lagrange remainder (Δ = |MG|1 + e)
-        e1 = e1 + _model_error(ctx, z - delta, z + delta, u)
-    MG1 = np.matmul(J, MG)
+    tile = (lambda a: np.concatenate([a] * k)) if k > 1 else (lambda a: a)
+    fp = FP_FLOOR * (1.0 + np.abs(zk) + np.abs(z1) + np.matmul(absJ, tile(delta)[..., None])[..., 0])
+    e1 = np.matmul(absJ, tile(e)[..., None])[..., 0] + tile(rho) + fp
+    MG1 = np.matmul(J, tile(MG))
     # first-order parameter directions: ∂F/∂p (rows 1, 3) times the sub-box half widths
     MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
     MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
+    return z1, MG1, e1, delta
+
+
+def _step_node(ctx, z, MG, e, a):
+    """Advance (z (n, s, 4), MG (n, s, 4, q + r), e (n, s, 4)) by action a at every parameter sub-box.
+
+    The last r columns of MG are the parameter directions: p = p_s + diag(rp) d_p.
+    """
+    z1, MG1, e1, delta = _step_core(ctx, z, MG, e, ctx.forces[a : a + 1])
+    if ctx.model_error is not None:
+        # x_j = F(x_{j−1}, u; p) + g with |g| ≤ w(enclosure of x_{j−1}): w joins e_j, so it
+        # propagates through |J| and into the next step's Lagrange remainder (Δ = |MG|1 + e)
+        e1 = e1 + _model_error(ctx, z - delta, z + delta, float(ctx.forces[a]))
     return z1, MG1, e1
 
 
 def _step_node_all(ctx, z, MG, e):
     """:func:`_step_node` for every action at once: (z1, MG1, e1) with the k actions stacked
-    action-major along the first axis (k n, s, ·), the same floats as k calls (every operation
-    is row by row; the remainder ρ, which does not depend on the action, is computed once).
-    With a model error, the k calls themselves (its block lives in :func:`_step_node`)."""
-    k = ctx.forces.size
-    if ctx.model_error is not None or k == 1:
+    action-major along the first axis (k n, s, ·), the same floats as k calls.  With a model
+    error, the k calls themselves (its block lives in :func:`_step_node`)."""
+    if ctx.model_error is not None:
+        k = ctx.forces.size
         return tuple(np.concatenate(part) for part in zip(*(_step_node(ctx, z, MG, e, a) for a in range(k)),
                                                             strict=True))
-    n, ns = z.shape[:2]
-    S = ctx.S
-    u = np.repeat(ctx.forces.astype(float), n * ns)  # (k n ns,) action-major
-    zk = np.concatenate([z] * k)
-    V7 = np.column_stack([
-        zk[..., 2].ravel(), zk[..., 3].ravel(), u,
-        np.tile(S[:, 0], k * n), np.tile(S[:, 1], k * n), np.tile(S[:, 2], k * n), np.tile(S[:, 3], k * n),
-    ])
-    ent = _eval_point_entries(ctx.params.tau, ctx.params.gravity, V7).reshape(k * n, ns, 14)
-    tau = ctx.params.tau
-    J = np.broadcast_to(np.eye(4), (k * n, ns, 4, 4)).copy()
-    J[..., 0, 1] = tau
-    J[..., 2, 3] = tau
-    J[..., 1, 2], J[..., 1, 3], J[..., 3, 2] = ent[..., 0], ent[..., 1], ent[..., 2]
-    J[..., 3, 3] = 1.0 + ent[..., 3]
-    q = MG.shape[-1] - ctx.pidx.size
-    absMG1 = np.abs(MG).sum(-1)
-    delta = absMG1 + e
-    D = np.concatenate([delta[..., 2:4], np.broadcast_to(ctx.rp, (n, ns, ctx.rp.size))], axis=-1)
-    rho = np.zeros_like(e)
-    rho[..., 1] = 0.5 * _quad(ctx.H1, D)
-    rho[..., 3] = 0.5 * _quad(ctx.H3, D)
-    z1 = step(zk, u.reshape(k * n, ns) * S[None, :, 3], ctx.params, masspole=S[None, :, 0], length=S[None, :, 1],
-              masscart=S[None, :, 2])
-    absJ = np.abs(J)
-    fp = FP_FLOOR * (1.0 + np.abs(zk) + np.abs(z1) + np.matmul(absJ, np.concatenate([delta] * k)[..., None])[..., 0])
-    e1 = np.matmul(absJ, np.concatenate([e] * k)[..., None])[..., 0] + np.concatenate([rho] * k) + fp
-    MG1 = np.matmul(J, np.concatenate([MG] * k))
-    MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp
-    MG1[..., 3, q:] += ent[..., 8 + ctx.pidx] * ctx.rp
-    return z1, MG1, e1
+    return _step_core(ctx, z, MG, e, ctx.forces)[:3]
 
 
 class NodeVerdict(NamedTuple):
