@@ -58,10 +58,16 @@ F32_REL = 2.0**-23
 #: plans the search chose)
 EPS_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
 
-#: the additive one-step model error: ``w(lo (n, 4), hi (n, 4), force) -> (n, 4)``, an upper
-#: bound of |x⁺ − F(x, u; p)| componentwise for every x in [lo, hi] (force: the commanded
-#: action force, N); e.g. the GP band |μ| + βσ enclosed over the box (docs/soundness.md)
-ModelError = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
+#: the additive one-step model error ``w(lo (n, 4), hi (n, 4), force)`` (force: the commanded
+#: action force, N), one of two forms, each an enclosure of g = x⁺ − F(x, u; p) for every x in
+#: [lo, hi]:
+#:   * symmetric: an (n, 4) array U ≥ 0 with |g| ≤ U componentwise; U joins e_j;
+#:   * signed: a pair (g_lo, g_hi) of (n, 4) arrays, g_lo ≤ g ≤ g_hi; the centre z_j moves by
+#:     the computed midpoint m and e_j takes the half width r ≥ max(g_hi − m, m − g_lo) plus the
+#:     shift's rounding U64·|z_j| (:func:`_apply_model_error`).
+#: e.g. the GP band enclosed over the box: |μ| + βσ (``gp_enclosure.band_upper``) or the signed
+#: μ ∓ βσ interval (``gp_enclosure.band_interval``; docs/soundness.md)
+ModelError = Callable[[np.ndarray, np.ndarray, float], "np.ndarray | tuple[np.ndarray, np.ndarray]"]
 
 
 @dataclass(frozen=True)
@@ -119,20 +125,52 @@ def fp_covered(mag, level) -> np.ndarray:
     return FP_TERMS * FP_GAMMA * np.asarray(mag, float) <= 0.5 * SLACK * np.asarray(level, float)
 
 
-def _model_error(ctx, lo, hi, u: float) -> np.ndarray:
-    """w(enclosure of x_{j−1}) (n, s, 4), the box clipped to |x_i| ≤ bound_i: the true states
-    of every node that is advanced satisfy it (the start region check for x_0, the parent's
-    box check for later states)."""
+def _model_error(ctx, lo, hi, u: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """The model error over the enclosure [lo, hi] of x_{j−1} (n, s, 4), the box clipped to
+    |x_i| ≤ bound_i: the true states of every node that is advanced satisfy it (the start region
+    check for x_0, the parent's box check for later states).
+
+    Returns ``(m, r)`` (n, s, 4) with m − r ≤ g ≤ m + r: a symmetric bound gives m = None (no
+    shift) and r = U; a signed pair gives the computed midpoint m ≈ (g_lo + g_hi) / 2 (any float
+    m is sound) and r = next_up(max(fl(g_hi − m), fl(m − g_lo))): each difference is rounded
+    once, by ≤ ½ ulp, so the exact differences are < r."""
     b = ctx.bound
     lo = np.clip(lo, -b, b)
     hi = np.clip(hi, -b, b)
     n, ns = lo.shape[:2]
-    w = np.asarray(ctx.model_error(lo.reshape(-1, 4), hi.reshape(-1, 4), u), float)
-    if w.shape != (n * ns, 4):
-        raise ConfigError(f"model_error: must return ({n * ns}, 4) for {n * ns} boxes, got {w.shape}")
-    if not np.all(np.isfinite(w) & (w >= 0)):
-        raise ConfigError("model_error: must return finite bounds >= 0")
-    return w.reshape(n, ns, 4)
+    out = ctx.model_error(lo.reshape(-1, 4), hi.reshape(-1, 4), u)
+    pair = isinstance(out, tuple)
+    parts = [np.asarray(v, float) for v in (out if pair else (out,))]
+    if len(parts) not in (1, 2) or any(v.shape != (n * ns, 4) for v in parts):
+        raise ConfigError(f"model_error: must return ({n * ns}, 4) or a (lo, hi) pair of them for {n * ns} boxes, "
+                          f"got {[v.shape for v in parts]}")
+    if not all(np.all(np.isfinite(v)) for v in parts):
+        raise ConfigError("model_error: must return finite bounds >= 0 (or a finite pair lo <= hi)")
+    if not pair:
+        if not np.all(parts[0] >= 0):
+            raise ConfigError("model_error: must return finite bounds >= 0 (or a finite pair lo <= hi)")
+        return None, parts[0].reshape(n, ns, 4)
+    g_lo, g_hi = parts
+    if not np.all(g_lo <= g_hi):
+        raise ConfigError("model_error: a (lo, hi) pair must have lo <= hi")
+    m = 0.5 * g_lo + 0.5 * g_hi  # only r has to be a bound, m is whatever float this gives
+    r = np.nextafter(np.maximum(g_hi - m, m - g_lo), np.inf)
+    return m.reshape(n, ns, 4), r.reshape(n, ns, 4)
+
+
+def _apply_model_error(ctx, z, delta, u: float, z1, e1):
+    """(z_j, e_j) with the model error of the box z ± delta of x_{j−1} (:func:`_model_error`).
+
+    x_j = F(x_{j−1}) + g and g = m + (g − m), |g − m| ≤ r: the centre takes m, e_j takes r.
+    The shift's own rounding: ẑ = fl(z_j + m) = (z_j + m) / (1 + θ) with |θ| ≤ U64 (round to
+    nearest, Higham (2.5)), so |ẑ − (z_j + m)| ≤ U64·|ẑ|, added to e_j (U64 is a power of two: the product is exact).  The roundings of the sums into
+    e_j are ≤ a few U64·e_j, inside η_j's absolute floor FP_FLOOR as for e_j's other terms.  A
+    symmetric bound leaves z_j as it is (bit for bit)."""
+    m, r = _model_error(ctx, z - delta, z + delta, u)
+    if m is None:
+        return z1, e1 + r
+    z1 = z1 + m
+    return z1, e1 + r + U64 * np.abs(z1)
 
 
 def _step_node(ctx, z, MG, e, a):
@@ -167,9 +205,10 @@ def _step_node(ctx, z, MG, e, a):
     fp = FP_FLOOR * (1.0 + np.abs(z) + np.abs(z1) + np.matmul(absJ, (absMG1 + e)[..., None])[..., 0])
     e1 = np.matmul(absJ, e[..., None])[..., 0] + rho + fp
     if ctx.model_error is not None:
-        # x_j = F(x_{j−1}, u; p) + g with |g| ≤ w(enclosure of x_{j−1}): w joins e_j, so it
-        # propagates through |J| and into the next step's Lagrange remainder (Δ = |MG|1 + e)
-        e1 = e1 + _model_error(ctx, z - delta, z + delta, u)
+        # x_j = F(x_{j−1}, u; p) + g, g enclosed over the box of x_{j−1}: its half width joins e_j
+        # (propagated through |J| and the next Lagrange remainder, Δ = |MG|1 + e), a signed
+        # enclosure's midpoint moves z_j (so every later check sees the shifted centre)
+        z1, e1 = _apply_model_error(ctx, z, delta, u, z1, e1)
     MG1 = np.matmul(J, MG)
     # first-order parameter directions: ∂F/∂p (rows 1, 3) times the sub-box half widths
     MG1[..., 1, q:] += ent[..., 4 + ctx.pidx] * ctx.rp

@@ -19,7 +19,9 @@ start x_0 ∈ S whose measurement lies in m, every true parameter vector in the 
     x_k ∈ S                    (back in the safe set when the plan ends).
 
 **Model error** (``model_error``, issue 8 §3): the true step may be F(x, u; p) + g with
-|g| ≤ w(box of x), e.g. the GP band |μ| + βσ of a friction plant enclosed over the box.  Then
+|g| ≤ w(box of x), or g_lo ≤ g ≤ g_hi over the box (the signed form: the centre trajectory
+takes the midpoint, e_j the half width), e.g. the GP band μ ∓ βσ of a friction plant enclosed
+over the box.  Then
 the claim holds under w's own assumption (for the GP: with its confidence, under the GP
 model); the parameter box, the noise, the float32 rounding and the float floor stay worst
 case.  None: the parameter box is the whole model error (the robust certificate).
@@ -48,7 +50,8 @@ where ρ_j is the Lagrange remainder (rows 1 and 3: ½ Δᵀ H̄ Δ with Δ = (|
 e_{j−1} in θ, θ̇; r_p) and H̄ the interval enclosure of the Hessian in (θ, θ̇, p) over the
 region |θ| ≤ θ_max + m, |θ̇| ≤ θ̇_max, p in the box (:mod:`shieldkit.safety.lipschitz`)) and
 η_j the stated floating-point floor, w_j = model_error of the box z_{j−1} ± (|M_{j−1}|1 + e_{j−1})
-(every generator column, parameter directions included; 0 without a model error).  The remainder needs the segment from (z_{j−1}, p_s) to
+(every generator column, parameter directions included; 0 without a model error; for a
+signed (g_lo, g_hi) its half width plus the rounding of z_j += the midpoint).  The remainder needs the segment from (z_{j−1}, p_s) to
 (x_{j−1}, p) in that region: the box check keeps the true states in it, and every z_j and
 every start center is required to lie in it too.  Then
 
@@ -293,10 +296,12 @@ def certify_backup_plans(
             extra start set: cells that a reset state can be measured in get plans and
             one-step bits valid for every start in (cell ⊕ δ) ∩ (S ∪ R), so every episode
             starts covered even where R leaves S.  0 disables it.
-        model_error: the additive per-step model-error set ``w(lo (n, 4), hi (n, 4), force)
-            -> (n, 4)`` ≥ |x⁺ − F(x, u; p)| on the box (e.g. the GP band, shieldkit.safety.
-            gp_enclosure.band_upper); evaluated each step on the enclosure of x_{j−1} and added
-            to e_j.  None: the parameter box is the whole model error (the robust certificate).
+        model_error: the additive per-step model-error set ``w(lo (n, 4), hi (n, 4), force)``
+            evaluated each step on the enclosure of x_{j−1}: an (n, 4) bound ≥ |x⁺ − F(x, u; p)|
+            on the box, added to e_j (e.g. shieldkit.safety.gp_enclosure.band_upper), or a
+            pair (g_lo, g_hi) enclosing x⁺ − F(x, u; p): the centre z_j moves by the midpoint
+            and e_j takes the half width (gp_enclosure.band_interval; plan_bounds.ModelError).
+            None: the parameter box is the whole model error (the robust certificate).
         decrease_epsilon: ε of the k-step decrease V(x_k) ≤ (1 − ε) V(x_0); the certificate
             reports the smallest c_0 the chosen plans allow (and the trade-off over EPS_GRID).
         decrease_c0: None: each cell takes its first returning plan (no preference).  A
@@ -337,7 +342,8 @@ def certify_backup_plans(
         if not 0 <= int(v) <= 6:
             raise ConfigError(f"{name}: splitting rounds must be in 0..6, got {v}")
     if model_error is not None and not callable(model_error):
-        raise ConfigError(f"model_error: must be a callable (lo, hi, force) -> (n, 4) or None, got {model_error!r}")
+        raise ConfigError(f"model_error: must be a callable (lo, hi, force) -> (n, 4) or (lo, hi), or None, "
+                          f"got {model_error!r}")
     T = resolve_transform(transform, P)
     Tm = np.eye(4) if T is None else T
     Tinv = np.linalg.inv(Tm)

@@ -214,22 +214,26 @@ def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
     return StageResult("gp", meta, band.to_arrays(prefix="gp_"))
 
 
-def band_model_error(band):
-    """The certificates' additive per-step model error from a GP band: ``w(lo, hi, force)``
-    = |μ| + βσ enclosed over the state box (shieldkit.safety.gp_enclosure.band_upper; a
-    partial, so it pickles to the workers).  None for no band (the robust certificate)."""
+def band_model_error(band, signed: bool = True):
+    """The certificates' additive per-step model error from a GP band (a partial, so it pickles
+    to the workers); None for no band (the robust certificate).
+
+    signed (the plan certificate): ``(g_lo, g_hi) = w(lo, hi, force)``, μ ∓ βσ enclosed over the
+    state box (shieldkit.safety.gp_enclosure.band_interval): the plans' centre trajectory takes
+    the drift, e_j the half width (safety/plan_bounds.py, ModelError).  Not signed (the one-step
+    table, which takes a symmetric bound only): |μ| + βσ (band_upper)."""
     if band is None:
         return None
     from functools import partial
 
-    from shieldkit.safety.gp_enclosure import band_upper
+    from shieldkit.safety.gp_enclosure import band_interval, band_upper
 
-    return partial(band_upper, band)
+    return partial(band_interval if signed else band_upper, band)
 
 
-def _certify_common(cfg: RunConfig, band) -> dict:
+def _certify_common(cfg: RunConfig, band, signed: bool = True) -> dict:
     cc = cfg.certify
-    return dict(plant=plant_params(cfg), param_box=param_box(cfg), model_error=band_model_error(band),
+    return dict(plant=plant_params(cfg), param_box=param_box(cfg), model_error=band_model_error(band, signed),
                 noise=np.asarray(cfg.uncertainty.noise, float),
                 backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address, chunk_size=cc.chunk_size)
 
@@ -246,7 +250,7 @@ def run_certify(cfg: RunConfig, inp: StageInputs) -> StageResult:
         meta, arrays = certify_plans(cfg, inp.report, lmi_arrays, _certify_common(cfg, band))
         return StageResult("certify", meta, arrays)
     P, K, how = choose_lyapunov(cfg, lmi_arrays)
-    common = _certify_common(cfg, band)
+    common = _certify_common(cfg, band, signed=False)
     params, cc = common["plant"], cfg.certify
     # one spare cell on each side so the level search is never limited by the grid edge
     grid = certification_grid(P, common["noise"], cells=cc.cells, params=params, margin_cells=1)

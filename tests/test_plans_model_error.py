@@ -139,3 +139,142 @@ def test_certificate_with_zero_band_is_the_robust_one_and_a_band_only_loosens_it
     assert np.all(banded.upper_next_v[both] >= robust.upper_next_v[both])
     assert np.any(banded.upper_next_v[both] > robust.upper_next_v[both])
     assert banded.one_step[both].sum() <= robust.one_step[both].sum()
+
+
+# --------------------------------------------------------------------------- the signed (lo, hi) form
+
+#: a drift and half width with exact binary sums, so the computed midpoint is D and r = next_up(HW)
+D = np.array([2.0**-12, -(2.0**-10), 2.0**-14, 2.0**-9])
+HW = np.array([2.0**-16, 2.0**-15, 2.0**-18, 2.0**-14])
+
+
+def _pair(drift, half):
+    return lambda lo, hi, force: (np.broadcast_to(drift - half, lo.shape).copy(),
+                                  np.broadcast_to(drift + half, lo.shape).copy())
+
+
+def test_a_constant_signed_drift_shifts_the_centre_by_exactly_the_drift():
+    """z_j = fl(F(z_{j−1}) + D) at every step (the plant's own step plus the drift, recomputed
+    here), M_j is the robust recursion's at those centres, and e_1 gets exactly next_up(HW) + U64|z_1|."""
+    from shieldkit.safety.plan_bounds import U64
+
+    sub, z, MG, e = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    signed = replace(sub, model_error=_pair(D, HW))
+    S = sub.S
+    expect = z.copy()
+    zrob, Mrob, erob = z, MG, e  # the robust trajectory, for the size of the shift
+    for j, a in enumerate((1, 0, 0, 1, 0)):
+        zr, Mr, er = _step_node(sub, z, MG, e, a)  # the robust step from the same node
+        z1, M1, e1 = _step_node(signed, z, MG, e, a)
+        u = FORCES[a] * S[None, :, 3]
+        expect = step(expect, u, NOMINAL, masspole=S[None, :, 0], length=S[None, :, 1], masscart=S[None, :, 2]) + D
+        assert np.array_equal(z1, expect), j
+        assert np.array_equal(z1, zr + D) and np.array_equal(M1, Mr)
+        assert np.array_equal(e1, er + np.nextafter(HW, np.inf) + U64 * np.abs(z1))
+        z, MG, e = z1, M1, e1
+        zrob, Mrob, erob = _step_node(sub, zrob, Mrob, erob, a)
+    # the drift really moved the centre: 5 steps of D, carried by the dynamics, not a rounding
+    assert np.all(np.abs(z - zrob) > 1e-4)
+
+
+def test_a_point_pair_is_the_symmetric_bound_on_a_moved_centre():
+    """(−U, U) has midpoint 0: the centre stays and e gets next_up(U) (vs U for the array form)."""
+    sub, z, MG, e = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    z_a, M_a, e_a = _step_node(replace(sub, model_error=_const(W)), z, MG, e, 1)
+    z_p, M_p, e_p = _step_node(replace(sub, model_error=_pair(np.zeros(4), W)), z, MG, e, 1)
+    assert np.array_equal(z_a, z_p) and np.array_equal(M_a, M_p)
+    assert np.all(e_p >= e_a) and np.all(e_p - e_a <= 4 * np.spacing(e_a) + 1e-300 + 2.0**-53 * np.abs(z_p))
+
+
+@pytest.mark.parametrize("bad,match", [
+    (lambda lo, hi, f: (np.ones(lo.shape), np.zeros(lo.shape)), "lo <= hi"),
+    (lambda lo, hi, f: (np.zeros((1, 4)), np.zeros((1, 4))), "must return"),
+    (lambda lo, hi, f: (np.zeros(lo.shape), np.full(lo.shape, np.inf)), "finite"),
+    (lambda lo, hi, f: (np.zeros(lo.shape),) * 3, "must return"),
+])
+def test_a_bad_signed_model_error_is_refused_naming_it(bad, match):
+    sub, z, MG, e = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    with pytest.raises(ConfigError, match=f"model_error.*{match}"):
+        _step_node(replace(sub, model_error=bad), np.repeat(z, 3, 0), np.repeat(MG, 3, 0), np.repeat(e, 3, 0), 0)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.tuples(st.floats(-0.3, 0.3), st.floats(-1.0, 1.0), st.floats(-0.15, 0.15), st.floats(-1.0, 1.0)),
+       st.floats(1e-4, 0.01), st.lists(st.integers(0, 1), min_size=1, max_size=6), st.integers(0, 2**31 - 1),
+       st.sampled_from([BOX, GAIN_BOX]))
+def test_signed_disturbance_trajectories_stay_inside_the_shifted_zonotope(xc, h, seq, seed, box):
+    """True plant = parametric step + g(x) with g = d0 + A x + s ⊙ hw, |s| ≤ 1 (vertices included),
+    and the model error is g's exact range over the box it is given, as a (lo, hi) pair: dense
+    true trajectories satisfy |x_j − z_j − M_j[d; d_p]| ≤ e_j about the *shifted* centre, and
+    every box handed to the model error contains the true x_{j−1}."""
+    rng = np.random.default_rng(seed)
+    G = np.diag([h, 2 * h, h / 2, 2 * h]) @ rng.uniform(0.5, 1.0, (4, 4))
+    ctx = _ctx(G, box=box)
+    d0 = rng.uniform(-1, 1, 4) * np.array([2e-4, 2e-3, 1e-4, 4e-3])
+    A = rng.uniform(-1, 1, 4) * np.array([1e-3, 5e-3, 1e-3, 1e-2])  # diagonal: the range over a box is exact
+    hw = np.array([1e-6, 2e-5, 1e-6, 4e-5])
+    boxes = []
+
+    def model_error(lo, hi, force):
+        boxes.append((lo.copy(), hi.copy()))
+        a, b = A * lo, A * hi
+        # outward by one relative ulp-scale step: the float products and sums round
+        g_lo = np.nextafter(d0 + np.minimum(a, b) - hw, -np.inf) - 1e-15
+        g_hi = np.nextafter(d0 + np.maximum(a, b) + hw, np.inf) + 1e-15
+        return g_lo, g_hi
+
+    sub = replace(ctx, G=_aug(ctx), model_error=model_error)
+    s = rng.integers(ctx.S.shape[0])
+    sub = replace(sub, S=ctx.S[s : s + 1])
+    n = 48
+    d = rng.uniform(-1, 1, (n, G.shape[1]))
+    d[:12] = np.sign(d[:12])
+    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
+    dp[::4] = 1.0
+    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
+    p[:, ctx.pidx] += dp * ctx.rp
+    x = np.array(xc)[None] + d @ G.T
+    z, MG, e = np.array(xc)[None, None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
+    daug = np.column_stack([d, dp])
+    moved = 0.0
+    for a in seq:
+        if np.any(np.abs(z[0, 0]) > ctx.valid) or np.any(np.abs(x) > ctx.bound) or np.abs(x[:, 2]).max() > THV:
+            break  # outside the region: the certificate refuses such nodes
+        z_r = _step_node(replace(sub, model_error=None), z, MG, e, a)[0]
+        z, MG, e = _step_node(sub, z, MG, e, a)
+        moved = max(moved, float(np.abs(z - z_r).max()))
+        lo, hi = boxes[-1]
+        assert np.all((lo[0] <= x) & (x <= hi[0])), "the model error was asked about a box that misses x_{j-1}"
+        sgn = rng.uniform(-1, 1, x.shape)
+        sgn[::3] = np.sign(sgn[::3])
+        g = d0 + A * x + sgn * hw
+        x = step(x, FORCES[a] * p[:, 3], NOMINAL, masspole=p[:, 0]) + g
+        pred = z[0, 0] + daug @ MG[0, 0].T
+        assert np.all(np.abs(x - pred) <= e[0, 0]), (np.abs(x - pred).max(0), e[0, 0])
+    assert moved > 0 or len(boxes) == 0  # the centre did move (d0 ≠ 0): the test is about the shift
+
+
+KW_DRIFT = dict(cells=12, horizon=5, param_box=BOX, noise=np.zeros(4), level_fractions=(0.5,), n_workers=1,
+                max_split=1, reset_box=0.0, decrease_epsilon=0.02)
+
+
+def test_a_signed_drift_certifies_where_its_symmetric_bound_does_not():
+    """A constant drift D ± 1e-5: as |D| + 1e-5 about the unmoved centre some cells lose their
+    plan (the error accumulates in e_j in every direction); as a moved centre every cell keeps
+    one.  (Measured: 30 of 11 584 cells fail symmetric, 0 signed.)"""
+    drift = 5e-4 * np.array([0.1, 1.0, 0.05, 1.0])
+    half = np.full(4, 1e-5)
+    sym = certify_backup_plans(PLAN_P, model_error=_const(np.abs(drift) + half), **KW_DRIFT)
+    sig = certify_backup_plans(PLAN_P, model_error=_pair(drift, half), **KW_DRIFT)
+    assert not sym.certified and sym.n_failed > 0
+    assert sig.certified and sig.n_failed == 0 and sig.model_error
+
+
+def test_the_pipeline_passes_the_signed_band_to_plans_and_the_symmetric_one_to_the_table():
+    from shieldkit.offline import band_model_error
+    from shieldkit.safety.gp_enclosure import band_interval, band_upper
+
+    band = object()
+    assert band_model_error(None) is None
+    assert band_model_error(band).func is band_interval and band_model_error(band).args == (band,)
+    assert band_model_error(band, signed=False).func is band_upper
