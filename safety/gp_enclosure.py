@@ -70,7 +70,7 @@ up, by < e⁻⁶⁰⁰ Σ|β|, also added).  Final combinations are rounded up w
 from __future__ import annotations
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from shieldkit.safety.gp_band import GPBand
 from shieldkit.safety.gp_features import feature_boxes
@@ -83,6 +83,19 @@ __all__ = ["band_interval", "band_upper", "band_upper_global", "band_violations"
 _U = 2.0**-53
 _G_PEAK = 2.0 * np.exp(-1.5) * (1 + 1e-15)  # max_u g(u), at u = 3
 _EXP_REL = 8 * _U  # 4 ulps of libm exp, as a relative bound
+_POOLS: ThreadpoolController | None = None
+
+
+def one_thread():
+    """A context that runs BLAS on one thread (many small GEMMs: no spinning on a shared machine).
+
+    The controller that finds the loaded BLAS libraries is built once per process (a fresh
+    ``threadpool_limits(1)`` re-scans them: 3.9 ms a call measured, vs 0.02 ms for ``limit``); a
+    forked worker inherits it."""
+    global _POOLS
+    if _POOLS is None:
+        _POOLS = ThreadpoolController()
+    return _POOLS.limit(limits=1)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -394,11 +407,11 @@ def band_upper(band: GPBand, lo, hi, force, force_hi=None, rank: int | None = 32
         from shieldkit.safety.gp_table import tabulated_band_upper
 
         lo_, hi_, _, _ = _state_boxes(lo, hi, force, None)
-        with threadpool_limits(1):
+        with one_thread():
             out = tabulated_band_upper(band, lo_, hi_, float(force))
         if out is not None:
             return out
-    with threadpool_limits(1):  # many small GEMMs: one thread, no spinning on a shared machine
+    with one_thread():  # many small GEMMs: one thread, no spinning on a shared machine
         _, mu_abs, s_up = _enclose(band, lo, hi, force, force_hi, rank, chunk, max_halfwidth, max_parts)
     out = _up(mu_abs + _up(band.beta * s_up))
     out[:, band.exact_zero] = 0.0  # μ = σ = 0 by the model's definition (not one ulp above)
@@ -419,7 +432,7 @@ def band_interval(band: GPBand, lo, hi, force, force_hi=None, table: bool = True
         out = tabulated_band_interval(band, lo_, hi_, float(force))
         if out is not None:
             return out
-    with threadpool_limits(1):
+    with one_thread():
         (ml, mh), _, su = _enclose(band, lo, hi, force, force_hi, 32, 1024)
     bs = _up(band.beta * su)
     g_lo, g_hi = _dn(ml - bs), _up(mh + bs)

@@ -104,6 +104,11 @@ def band_fields_from_arrays(arrays: Mapping[str, np.ndarray], prefix: str = "gp_
         if not np.all(np.isfinite(arr)):
             raise ArtifactError(f"GP band: array '{p}{n}' has non-finite values")
         a[n] = arr
+    for n in ("version", "input_dim", "beta", "confidence", "beta_fixed", "jitter"):
+        # scalars: 0-d in the stage files, (1,) in an artifact (both accepted; numpy 2 refuses int((1,)))
+        if a[n].size != 1:
+            raise ArtifactError(f"GP band: array '{p}{n}' must hold one value, got shape {a[n].shape}")
+        a[n] = a[n].reshape(())
     if int(a["version"]) != FORMAT_VERSION:
         raise ArtifactError(f"GP band: '{p}version' is {a['version']}, expected {FORMAT_VERSION}")
     fi = a["feature_index"]
@@ -130,7 +135,10 @@ def _mode_of(arrays, p, beta_fixed) -> str:
     """β mode from the optional code array (older bands: the fixed flag only)."""
     if f"{p}beta_mode_code" not in arrays:
         return "fixed" if beta_fixed > 0.5 else "bonferroni"
-    code = float(np.asarray(arrays[f"{p}beta_mode_code"]))
+    code = np.asarray(arrays[f"{p}beta_mode_code"], float)
+    if code.size != 1:
+        raise ArtifactError(f"GP band: '{p}beta_mode_code' must hold one value, got shape {code.shape}")
+    code = float(code.reshape(()))
     if code not in range(len(BETA_MODES)):
         raise ArtifactError(f"GP band: '{p}beta_mode_code' is {code}, expected 0..{len(BETA_MODES) - 1}")
     return BETA_MODES[int(code)]

@@ -27,7 +27,6 @@ range widened by ``widen`` and the distinct training forces (when there are at m
 from __future__ import annotations
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from shieldkit.safety.gp_band import GPBand
 from shieldkit.safety.gp_features import SIGN_X_DOT
@@ -132,7 +131,7 @@ def build_table(band: GPBand, theta_range, theta_dot_range, forces, n_theta: int
     Channels (3d): ``−μ_lo``, ``μ_hi`` and ``σ_up`` of every output (so one range *maximum* gives
     the mean's interval and the std's bound over a box), from the direct enclosure of each cell.
     """
-    from shieldkit.safety.gp_enclosure import _enclose
+    from shieldkit.safety.gp_enclosure import _enclose, one_thread
 
     et = np.linspace(theta_range[0], theta_range[1], int(n_theta) + 1)
     ed = np.linspace(theta_dot_range[0], theta_dot_range[1], int(n_theta_dot) + 1)
@@ -145,7 +144,7 @@ def build_table(band: GPBand, theta_range, theta_dot_range, forces, n_theta: int
         for s, xd in enumerate((-1.0, 0.0, 1.0)):  # ẋ of sign s: the only way ẋ enters the band
             lo = np.column_stack([np.zeros(m), np.full(m, xd), et[I], ed[J]])
             hi = np.column_stack([np.zeros(m), np.full(m, xd), et[I + 1], ed[J + 1]])
-            with threadpool_limits(1):
+            with one_thread():
                 (ml, mh), _, su = _enclose(band, lo, hi, float(u), None, 32, 1024)
             T[f, s] = np.concatenate([-ml, mh, su], axis=1).reshape(n_theta, n_theta_dot, 3 * d)
     return BandTable(forces, et, ed, T, max_cells, force_free)
@@ -182,10 +181,10 @@ def _tabulated(band: GPBand, lo, hi, force):
     out, ok = table.lookup(lo, hi, float(force))
     d = band.n_outputs
     if not ok.all():
-        from shieldkit.safety.gp_enclosure import _enclose
+        from shieldkit.safety.gp_enclosure import _enclose, one_thread
 
         rest = np.flatnonzero(~ok)
-        with threadpool_limits(1):
+        with one_thread():
             (ml, mh), _, su = _enclose(band, lo[rest], hi[rest], float(force), None, 32, 1024)
         out[rest] = np.concatenate([-ml, mh, su], axis=1)
     return -out[:, :d], out[:, d:2 * d], out[:, 2 * d:]

@@ -1,8 +1,9 @@
 """Under which assumption a certificate holds: the manifest's ``assumption`` and ``plant_variant``.
 
 The model error of every certificate is the parametric box (worst case) ⊕, when the GP stage
-is consumed, the GP band |μ| + βσ (probabilistic, under the GP model with the band's
-confidence); sensor noise, float32 observation rounding, the float floor and the comparison
+is consumed, the GP band μ ∓ βσ (probabilistic, under the GP model with the band's
+confidence; the plans shift their centre trajectory by its midpoint, the one-step table takes
+|μ| + βσ); sensor noise, float32 observation rounding, the float floor and the comparison
 slack are worst case.  docs/soundness.md gives the argument; this module only words it.
 """
 
@@ -75,7 +76,8 @@ def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrea
         statement = (f"{certificate} with probability >= {conf:g} under the GP model of the {what} "
                      f"(beta = {beta:.4g}, {gp_meta.get('beta_mode', 'band')}), for every {tail}")
         prob = [f"GP band: |g - mu| <= beta sigma for the one-step model error g = x+ - F(x, u; p) of the "
-                f"{cfg.gp.plant} plant, enclosed as |mu| + beta sigma over each step's reachable box; "
+                f"{cfg.gp.plant} plant, enclosed as the interval mu -/+ beta sigma over each step's reachable box "
+                f"(plans: its midpoint moves the centre trajectory, its half width joins the error); "
                 f"{gp_meta.get('assumption', '')}".rstrip("; ")]
         prob += _gp_details(gp_meta)
         out = {"kind": "gp", "statement": statement, "worst_case": worst, "probabilistic": prob,

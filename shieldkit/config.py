@@ -125,16 +125,16 @@ class GPConfig(_Section):
     """GP model-error band (DESIGN §6): data on the true-plant variant, fitted residual, β.
 
     ``enabled = false`` is the purely robust certificate (the parameter box is the whole
-    model error); ``enabled = true`` adds the band |μ| + βσ to every step of the certificates
-    that take a model error (the plans and the one-step table).
+    model error, the default); ``enabled = true`` adds the band to every step of the
+    certificates that take a model error: the plans the signed μ ∓ βσ (drift + half width), the
+    one-step table |μ| + βσ.
     """
 
-    # off by default (measured, report_H2.md): with sgn(x_dot) the band is 0.0025 m/s, 0.0045 rad/s
-    # per step, almost all of it |mu| (the friction itself), ~1.7x the pole-mass box's own spread;
-    # as the symmetric error |mu| + beta sigma 30 % of the needed cells have no plan after the first
-    # round at 0.8 c_box (robust: 2 %); as drift + half width (band_interval, needs the plan
-    # certificate to take a signed interval, CONTRACTS.md) 5 %, and 10 cells of 86 956 stay without
-    # a plan after the 5 split rounds; true = the GP-based certificate on the friction plant
+    # off by default (measured, report_GP.md): with the signed band (band_interval: drift + half
+    # width) the plans certify every needed cell at 0.8 c_box after 7 split rounds (rounds 6 and 7
+    # on 10 and 2 cells at the x-extremes of S with x_dot ~ 0, whose boxes straddle x_dot = 0 and
+    # take both friction signs), but no k-step decrease (c_0 = c_n; robust 0.846 c_n), at ~4x the
+    # CPU of the robust certificate; true = the GP-based certificate on the friction plant
     enabled: bool = False
     plant: Literal["friction", "nominal"] = Field(
         "friction", description="true-plant variant the data comes from: friction = CartPole-v1 with cart "
@@ -232,7 +232,7 @@ class CertifyConfig(_Section):
     plan_horizon: int = Field(7, ge=1, le=10, description="longest backup plan (steps)")
     plan_cells: tuple[int, int, int, int] = (20, 20, 20, 20)
     plan_levels: tuple[float, ...] = Field((0.8, 0.7, 0.6), description="levels tried, x the constraint level")
-    plan_split: int = Field(5, ge=0, le=6, description="start-set splitting rounds for cells without a plan")
+    plan_split: int = Field(7, ge=0, le=8, description="start-set splitting rounds for cells without a plan (each round splits finer, on the cells still without one)")
     decrease_epsilon: float = Field(
         0.02, ge=0, lt=1, description="k-step decrease V(x_k) <= (1 - epsilon) V(x_0) that the plans certify "
         "outside the inner level c_0 (the smallest c_0 that holds is searched and reported)")

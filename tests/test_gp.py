@@ -201,6 +201,21 @@ def test_arrays_round_trip_gives_identical_predictions(band, mismatch_data, tmp_
         GPBand.from_arrays(arrays)
 
 
+def test_scalars_stored_as_one_element_arrays_read_back_and_others_are_refused(band, mismatch_data):
+    """An artifact stores the band's scalars as (1,) arrays (the stage files as 0-d): both read back
+    to the same band; a scalar with two values is refused, named."""
+    _, _, Zh, _, _ = mismatch_data
+    arrays = band.to_arrays(prefix="gp_")
+    one = {k: (v.reshape(1) if v.ndim == 0 else v) for k, v in arrays.items()}
+    assert any(arrays[k].ndim == 0 for k in arrays)
+    b1 = GPBand.from_arrays(one, prefix="gp_")
+    np.testing.assert_array_equal(b1.predict(Zh)[1], band.predict(Zh)[1])
+    assert (b1.beta, b1.beta_mode, b1.input_dim) == (band.beta, band.beta_mode, band.input_dim)
+    two = dict(one, gp_beta=np.array([band.beta, band.beta]))
+    with pytest.raises(ArtifactError, match="gp_beta.*one value"):
+        GPBand.from_arrays(two, prefix="gp_")
+
+
 def test_held_out_coverage_meets_stated_confidence(band, mismatch_data):
     _, _, Zh, Gh, _ = mismatch_data
     mu, bound = band.predictive_bound(Zh)

@@ -220,3 +220,18 @@ def test_split_parts_cover_the_box_exactly():
     assert np.bincount(owner).tolist() == [12, 6]
     big = Interval(np.zeros((1, 3)), np.full((1, 3), 10.0))
     assert _split(big, np.ones(3), 0.5, 32)[0].shape[0] <= 32  # 20 × 20 × 20 wanted, capped
+
+
+def test_one_thread_limits_blas_to_one_thread_with_one_controller_per_process():
+    from threadpoolctl import threadpool_info
+
+    import shieldkit.safety.gp_enclosure as enc
+
+    with enc.one_thread():
+        blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
+        assert blas and all(p["num_threads"] == 1 for p in blas)
+    first = enc._POOLS
+    assert first is not None
+    with enc.one_thread():
+        pass
+    assert enc._POOLS is first
