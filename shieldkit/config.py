@@ -133,7 +133,7 @@ class GPConfig(_Section):
     # off by default (measured, report_GP.md): with the signed band (band_interval: drift + half
     # width) the plans certify every needed cell at 0.8 c_box after 7 split rounds (rounds 6 and 7
     # on 10 and 2 cells at the x-extremes of S with x_dot ~ 0, whose boxes straddle x_dot = 0 and
-    # take both friction signs), but no k-step decrease (c_0 = c_n; robust 0.846 c_n), at ~4x the
+    # take both friction signs), but no k-step decrease (c_0 = c_n; robust 0.846 c_n), at ~6x the
     # CPU of the robust certificate; true = the GP-based certificate on the friction plant
     enabled: bool = False
     plant: Literal["friction", "nominal"] = Field(
