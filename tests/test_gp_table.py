@@ -70,9 +70,11 @@ def test_uncovered_boxes_and_other_forces_take_the_direct_path(band):
     lo = np.array([[0.0, 0.1, 0.5, 0.0], [0.0, 0.1, 0.0, 0.0], [0.0, -0.1, -0.01, -2.0]])
     hi = np.array([[0.0, 0.2, 0.6, 0.1], [0.0, 0.2, 0.01, 0.1], [0.0, 0.1, 0.01, 2.0]])
     # row 0: θ outside the region; row 2: wider than max_cells in θ̇
-    direct = band_upper(band, lo, hi, 10.0, table=False)
+    # the direct path on exactly the uncovered rows (a BLAS product's last bit may depend on how
+    # many rows share the call, so the reference is computed on the same rows)
+    direct = band_upper(band, lo[[0, 2]], hi[[0, 2]], 10.0, table=False)
     tab = band_upper(band, lo, hi, 10.0)
-    np.testing.assert_array_equal(tab[[0, 2]], direct[[0, 2]])
+    np.testing.assert_array_equal(tab[[0, 2]], direct)
     np.testing.assert_array_equal(band_upper(band, lo, hi, 3.0), band_upper(band, lo, hi, 3.0, table=False))
     np.testing.assert_array_equal(band_upper(band, lo, hi, 10.0, force_hi=10.0),
                                   band_upper(band, lo, hi, 10.0, force_hi=10.0, table=False))
