@@ -13,7 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shieldkit.agents.gate import TeacherGate
-from shieldkit.agents.ppo import PPOConfig
+from shieldkit.agents.ppo_config import PPOConfig
 from shieldkit.agents.recertify import RecertifyConfig
 from shieldkit.agents.shaping import ShapingConfig
 from shieldkit.synthesis.errors import ConfigError
