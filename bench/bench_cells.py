@@ -31,6 +31,7 @@ from shieldkit.safety.cells_stage import (
     certify_cartpole_anchored,
     certify_cartpole_cells,
     falsify_cells,
+    falsify_cells_gym_vector,
     falsify_cells_shield,
     write_cell_artifact,
 )
@@ -186,14 +187,15 @@ def sliding_core(artifact: str, s_values=(0.0, 1.0, 1.5, 1.9), n: int = 2_000_00
 
 
 def _save(fs: FiberSet, path: Path) -> None:
+    extra = {} if fs.zmap is None else {"zmap": fs.zmap}
     np.savez(path, lo=fs.zgrid.lo, hi=fs.zgrid.hi, shape=fs.zgrid.shape, a=fs.a, b=fs.b,
-             adm_lo=fs.adm_lo, adm_hi=fs.adm_hi, radius=fs.radius, x_eps=fs.x_eps)
+             adm_lo=fs.adm_lo, adm_hi=fs.adm_hi, radius=fs.radius, x_eps=fs.x_eps, **extra)
 
 
 def _load(path: Path) -> FiberSet:
     with np.load(path, allow_pickle=False) as z:
         return FiberSet(Grid(z["lo"], z["hi"], z["shape"]), z["a"], z["b"], z["adm_lo"], z["adm_hi"], z["radius"],
-                        float(z["x_eps"]))
+                        float(z["x_eps"]), zmap=z["zmap"] if "zmap" in z.files else None)
 
 
 def main(argv=None) -> None:
@@ -210,6 +212,10 @@ def main(argv=None) -> None:
     ap.add_argument("--classes", action="store_true", help="the class-indexed rule (safety/cells_anchored.py): "
                     "face classes / anchored windows; writes cells_classes.json")
     ap.add_argument("--gym-starts", type=int, default=300, help="--classes: starts of the Gymnasium-env check")
+    ap.add_argument("--coords", choices=("xdot", "q"), default="xdot", help="z grid over (ẋ, θ, θ̇) or (q, θ, θ̇), "
+                    "q = ẋ + (4l/3) θ̇ (safety/cells_qcoord.py)")
+    ap.add_argument("--split", default="", help="cut the measured cells ⊕ δ into parts per true cell along "
+                    "'v' (ẋ or q) and/or 'w' (θ̇), e.g. --split w (θ always)")
     args = ap.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
     if args.sliding_core:
@@ -228,8 +234,11 @@ def main(argv=None) -> None:
     for size in ([] if args.plot_only else args.sizes):
         for d in args.noise:
             shape = tuple(int(s) for s in size.split(","))
+            kw = {} if args.classes else {"coords": args.coords, "split_v": "v" in args.split,
+                                          "split_w": "w" in args.split}
             certify = certify_cartpole_anchored if args.classes else certify_cartpole_cells
-            cert = certify(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")), noise=(0.0, 0.0, d, d))
+            cert = certify(shape, plan_lengths=tuple(int(p) for p in args.plans.split(",")), noise=(0.0, 0.0, d, d),
+                           **kw)
             row = dict(cert.stats)
             if not cert.empty and args.artifact:
                 # the real shield on a real cells artifact (the --artifact base plus this set)
@@ -241,13 +250,14 @@ def main(argv=None) -> None:
                         row["falsification"] = [falsify_cells_shield(art, ag, n_starts=args.falsify) for ag in agents]
                         row["gymnasium"] = [falsify_cells(art, ag, n_starts=args.gym_starts, noise=(0.0, 0.0, d, d))
                                             for ag in agents]
-                    elif args.falsify:
-                        row["falsification"] = [falsify_cells(art, ag, n_starts=args.falsify,
-                                                              noise=(0.0, 0.0, d, d)) for ag in agents]
+                    elif args.falsify:  # Gymnasium's own batched CartPole (per-env pole mass), the real shield
+                        row["falsification"] = [falsify_cells_gym_vector(art, ag, n_starts=args.falsify)
+                                                for ag in agents]
             rows.append(row)
             print(json.dumps({k: row[k] for k in ("grid_shape", "noise", "volume_fraction_R", "iterations",
                                                   "seconds", "peak_rss_mb")}), flush=True)
-            _save(cert.cells, RESULTS / f"cells_{'classes_' if args.classes else ''}{size.replace(',', 'x')}_{d:g}.npz")
+            tag = "" if args.coords == "xdot" and not args.split else f"_{args.coords}{args.split}"
+            _save(cert.cells, RESULTS / f"cells_{'classes_' if args.classes else ''}{size.replace(',', 'x')}_{d:g}{tag}.npz")
             if best is None or row["volume_fraction_R"] > best[0]:
                 best = (row["volume_fraction_R"], size, d)
     if rows:

@@ -56,6 +56,18 @@ def start_intervals(grid: Grid, k: int, noise: np.ndarray) -> tuple[np.ndarray, 
     return _down(lo), _up(hi)
 
 
+def offset_part(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray, o: int):
+    """The part of each start interval [lo, hi] (n_k,) of axis k inside the cell i + o (cell i's
+    own interval and its neighbour o's): (lo, hi, void), void where there is no such part (the
+    interval is then returned unchanged and must never be used)."""
+    e = grid.lo[k] + np.arange(grid.shape[k] + 1) * grid.spacing[k]
+    i = np.arange(grid.shape[k]) + o
+    ic = np.clip(i, 0, grid.shape[k] - 1)
+    lo_o, hi_o = np.maximum(lo, _down(e[ic])), np.minimum(hi, _up(e[ic + 1]))
+    void = (i < 0) | (i >= grid.shape[k]) | (lo_o > hi_o)
+    return np.where(void, lo, lo_o), np.where(void, hi, hi_o), void
+
+
 def axis_index(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray):
     """Inclusive cell-index bounds along axis k of intervals [lo, hi]; inside = within the grid."""
     rl = (lo - grid.lo[k]) / grid.spacing[k]
@@ -66,13 +78,19 @@ def axis_index(grid: Grid, k: int, lo: np.ndarray, hi: np.ndarray):
     return il, ih, inside
 
 
-def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_range) -> dict:
+def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_range, q_gain=None,
+                    v_max: float = 0.0) -> dict:
     """The loop of :func:`pole_plan_tables` on m arbitrary (θ, θ̇) start boxes [tl, th] × [wl, wh].
 
     Returns arrays over (m, P): ``pole_lo``/``pole_hi`` (…, 2), ``theta_ok``, ``dv_lo/hi`` and
     ``dx_lo/hi`` (…, K + 1) (see :func:`pole_plan_tables`).
+
+    ``q_gain`` k (the q = ẋ + k θ̇ coordinates of :mod:`shieldkit.safety.cells_qcoord`): ``dv``
+    is then D_q(j) = q_j − q_0 and ``dx`` is x_j − x_0 − jτq_0 = τ Σ_{i<j} (D_q(i) − k θ̇_i);
+    ``v_max`` bounds |ẋ| (for the float64 rounding of ẋ⁺).
     """
-    from shieldkit.safety.intervals import cartpole_step_centered
+    from shieldkit.safety.cells_qcoord import q_step_increment
+    from shieldkit.safety.intervals import Interval, cartpole_step_centered
 
     plans = np.atleast_2d(np.asarray(plans, np.int64))
     P, K = plans.shape
@@ -92,11 +110,22 @@ def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_r
         out["dx_lo"][:, p, 0] = out["dx_hi"][:, p, 0] = 0.0
         ok = np.ones(m, bool)
         for j in range(K):
-            if j < length[p]:
+            if j < length[p] and q_gain is not None:
+                # x_{j+1} − x_j − τq_0 = τ (D_q(j) − k θ̇_j);  D_q(j+1) = D_q(j) + (q_{j+1} − q_j)
+                step_x = (Interval(dv[0], dv[1]) - Interval(lo[:, 3], hi[:, 3]) * q_gain) * tau
+                nx = Interval(dx[0], dx[1]) + step_x
+                dx = [nx.lo, nx.hi]
+                f = forces[plans[p, j]] * np.ones(m)
+                ql, qh = q_step_increment(lo[:, 2], hi[:, 2], lo[:, 3], hi[:, 3], f, pd, q_gain, v_max)
+                nq = Interval(dv[0], dv[1]) + Interval(ql, qh)
+                dv = [nq.lo, nq.hi]
+                nlo, nhi = cartpole_step_centered(lo, hi, f, pd)
+            elif j < length[p]:
                 # x_{j+1} − x_j − τẋ_0 = τ D_v(j);  D_v(j+1) = D_v(j) + τẍ_j
                 dx = [_down(dx[0] + _down(tau * dv[0])), _up(dx[1] + _up(tau * dv[1]))]
                 nlo, nhi = cartpole_step_centered(lo, hi, forces[plans[p, j]] * np.ones(m), pd)
                 dv = [_down(dv[0] + nlo[:, 1]), _up(dv[1] + nhi[:, 1])]  # ẋ-box was [0, 0]
+            if j < length[p]:
                 lo = np.stack([zeros, zeros, nlo[:, 2], nlo[:, 3]], -1)
                 hi = np.stack([zeros, zeros, nhi[:, 2], nhi[:, 3]], -1)
                 ok &= (nlo[:, 2] >= theta_range[0]) & (nhi[:, 2] <= theta_range[1]) & np.isfinite(nlo).all(1) & np.isfinite(nhi).all(1)
@@ -109,7 +138,8 @@ def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_r
 
 
 def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL,
-                     inflate=None, theta_offset: int | None = None):
+                     inflate=None, theta_offset: int | None = None, q_gain=None, v_max: float = 0.0,
+                     w_offset: int | None = None):
     """Pole boxes and cart increments of open-loop plans from every (θ, θ̇) cell.
 
     The pole part (θ, θ̇) of the Euler step is autonomous given the forces, so its k-step
@@ -127,6 +157,8 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
         param_box: intervals for :func:`shieldkit.safety.intervals.param_dict`.
         inflate: (4,) start-box inflation (measured cells: C ⊕ δ, clipped to the grid); None: 0.
         theta_offset: o: the start θ interval is (C ⊕ δ) ∩ θ cell (k + o) (empty: never valid).
+        q_gain, v_max: the q = ẋ + k θ̇ increments instead (:func:`pole_plan_boxes`).
+        w_offset: as ``theta_offset``, on θ̇ (``theta_ok`` then also says the part exists).
 
     Returns:
         dict of arrays over (nθ, nθ̇, P): ``pole_lo``/``pole_hi`` (…, 2) final (θ, θ̇) box,
@@ -145,19 +177,19 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
     infl = np.zeros(4) if inflate is None else np.asarray(inflate, float)
     (tl, th), (wl, wh) = (start_intervals(grid, k, infl) for k in (2, 3))
     if theta_offset is not None:  # the part of C ⊕ δ inside the true θ cell k + o
-        e = grid.lo[2] + np.arange(grid.shape[2] + 1) * grid.spacing[2]
-        k = np.arange(grid.shape[2]) + theta_offset
-        kc = np.clip(k, 0, grid.shape[2] - 1)
-        lo_o, hi_o = np.maximum(tl, _down(e[kc])), np.minimum(th, _up(e[kc + 1]))
-        void = (k < 0) | (k >= grid.shape[2]) | (lo_o > hi_o)  # no such part: never valid
-        tl, th = np.where(void, tl, lo_o), np.where(void, th, hi_o)
+        tl, th, void = offset_part(grid, 2, tl, th, theta_offset)
+    wvoid = None
+    if w_offset is not None:  # likewise on θ̇
+        wl, wh, wvoid = offset_part(grid, 3, wl, wh, w_offset)
     TL, WL = np.meshgrid(tl, wl, indexing="ij")
     TH, WH = np.meshgrid(th, wh, indexing="ij")
     flat = pole_plan_boxes(TL.ravel(), TH.ravel(), WL.ravel(), WH.ravel(), plans, forces, pd, tau,
-                           (grid.lo[2], grid.hi[2]))
+                           (grid.lo[2], grid.hi[2]), q_gain=q_gain, v_max=v_max)
     out = {k: v.reshape((nt, nw) + v.shape[1:]) for k, v in flat.items()}
     if theta_offset is not None:
         out["theta_ok"] &= ~void[:, None, None]
+    if wvoid is not None:
+        out["theta_ok"] &= ~wvoid[None, :, None]
     out["length"] = length
     return out
 
@@ -231,7 +263,8 @@ def all_plans(n_actions: int, max_len: int) -> np.ndarray:
 
 
 def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_limit: float = 2.4,
-                              params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None, starts=None):
+                              params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None, starts=None,
+                              q_gain=None, v_offset=None, w_offset=None):
     """Successors of plans from every (ẋ, θ, θ̇) cell, with the cart position x kept exact.
 
     For :mod:`shieldkit.safety.cells_fibered`: the cart position never enters the dynamics, so a
@@ -250,6 +283,12 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     of the cells (the start sets are their products, ``inflate`` unused; the result is over
     their (n_ẋ, n_θ, n_θ̇) product in C order; the index boxes still count ``zgrid``'s cells).
 
+    ``v_offset``, ``w_offset``: likewise, only the part in the true ẋ (or q) cell i + o, θ̇ cell
+    j + o (``starts`` unused).
+
+    ``q_gain`` k: ``zgrid`` is over (q, θ, θ̇), q = ẋ + k θ̇ (:mod:`shieldkit.safety.cells_qcoord`;
+    the cart rows of the tables are then q's and x's increments, the same index arithmetic).
+
     Returns:
         dict of arrays over (z cells, P): ``zlo``/``zhi`` (…, 3) int16, ``valid`` (pole within
         θ limits and the end box inside the z-grid), ``s_lo``/``s_hi``, ``c_lo``/``c_hi``.
@@ -258,10 +297,14 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
         raise ConfigError(f"fiber grid: need a 3-d (x_dot, theta, theta_dot) grid, got {zgrid.dim}")
     g4 = Grid(np.r_[-x_limit, zgrid.lo], np.r_[x_limit, zgrid.hi], np.r_[1, zgrid.shape])
     infl = np.zeros(4) if inflate is None else np.r_[0.0, np.asarray(inflate, float)]
+    v_max = 0.0 if q_gain is None else float(zgrid.hi[0] - zgrid.lo[0] + abs(q_gain) * (zgrid.hi[2] - zgrid.lo[2]))
     if starts is None:
-        t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset)
+        t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset,
+                             q_gain=q_gain, v_max=v_max, w_offset=w_offset)
         nv, nt, nw = (int(s) for s in zgrid.shape)
         vl, vh = start_intervals(g4, 1, infl)
+        if v_offset is not None:  # the part of C ⊕ δ inside the true ẋ (q) cell i + o
+            vl, vh, vvoid = offset_part(g4, 1, vl, vh, v_offset)
     else:
         from shieldkit.safety.intervals import param_dict
 
@@ -270,7 +313,8 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
         TL, WL = np.meshgrid(tl, wl, indexing="ij")
         TH, WH = np.meshgrid(th, wh, indexing="ij")
         flat = pole_plan_boxes(TL.ravel(), TH.ravel(), WL.ravel(), WH.ravel(), pa, np.asarray(forces, float),
-                               param_dict(params, param_box), params.tau, (g4.lo[2], g4.hi[2]))
+                               param_dict(params, param_box), params.tau, (g4.lo[2], g4.hi[2]), q_gain=q_gain,
+                               v_max=v_max)
         t = {k: v.reshape((tl.size, wl.size) + v.shape[1:]) for k, v in flat.items()}
         t["length"] = (pa >= 0).sum(axis=1)
         nv, nt, nw = vl.size, tl.size, wl.size
@@ -282,6 +326,8 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     for k in ("s_lo", "s_hi", "c_lo", "c_hi"):
         out[k] = np.empty(shape)
     valid = np.broadcast_to(t["theta_ok"][None], shape).copy()
+    if starts is None and v_offset is not None:
+        valid &= ~vvoid[:, None, None, None]
     for p in range(P):
         Lp = int(L[p])
         # x_j − x ∈ [jτẋ_lo + D_x(j)_lo, jτẋ_hi + D_x(j)_hi]

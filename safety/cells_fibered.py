@@ -47,6 +47,9 @@ class FiberSet:
         a, b: (Z,) x-interval of S per z-cell (a > b: empty).
         adm_lo, adm_hi: (Z, U) measured cell M admits u for x̂ ∈ [adm_lo, adm_hi].
         radius: (3,) measurement radius in z cells; x_eps: x measurement error bound.
+        zmap: (3, 3) or None: the grid's coordinates are z = zmap @ (ẋ, θ, θ̇) (None: identity;
+            :func:`shieldkit.safety.cells_qcoord.q_map`: q = ẋ + k θ̇).  ``radius`` counts cells
+            of the mapped measurement error.
     """
 
     zgrid: Grid
@@ -57,26 +60,36 @@ class FiberSet:
     radius: np.ndarray
     x_eps: float
     stats: dict = field(default_factory=dict)
+    zmap: np.ndarray | None = None
+
+    def zcoords(self, states: np.ndarray) -> np.ndarray:
+        """(N, 3) grid coordinates of states (N, 4)."""
+        s = np.atleast_2d(np.asarray(states, float))
+        return s[:, 1:] if self.zmap is None else s[:, 1:] @ np.asarray(self.zmap, float).T
 
     def contains(self, states: np.ndarray) -> np.ndarray:
         """(N,) bool: true states (N, 4) in S."""
         s = np.atleast_2d(np.asarray(states, float))
-        z = self.zgrid.cell_index(s[:, 1:])
+        z = self.zgrid.cell_index(self.zcoords(s))
         zc = np.maximum(z, 0)
         return (z >= 0) & (self.a[zc] <= s[:, 0]) & (s[:, 0] <= self.b[zc])
 
     def admissible(self, measured: np.ndarray) -> np.ndarray:
         """(N, U) bool: actions admissible at measured states (N, 4)."""
         s = np.atleast_2d(np.asarray(measured, float))
-        z = self.zgrid.cell_index(s[:, 1:])
+        with np.errstate(invalid="ignore", over="ignore"):
+            z = self.zgrid.cell_index(self.zcoords(s))
         zc = np.maximum(z, 0)
         x = s[:, :1]
         fin = np.isfinite(s).all(axis=1)
         return ((z >= 0) & fin)[:, None] & (self.adm_lo[zc] <= x) & (x <= self.adm_hi[zc])
 
     def volume_fraction(self, box_lo, box_hi) -> float:
-        """Volume of S ∩ box / volume of box, box (4,) in state units."""
+        """Volume of S ∩ box / volume of box, box (4,) in state units (exact: per cell, the x
+        fiber's length × the area of the cell's (ẋ, θ̇) or (q, θ̇) face inside the box × θ)."""
         g = self.zgrid
+        if self.zmap is not None:
+            return self._volume_q(box_lo, box_hi)
         w = np.ones(tuple(g.shape))
         for k in range(3):
             e = g.lo[k] + np.arange(g.shape[k] + 1) * g.spacing[k]
@@ -84,6 +97,27 @@ class FiberSet:
             w = w * frac.reshape([-1 if j == k else 1 for j in range(3)])
         length = np.clip(np.minimum(self.b, box_hi[0]) - np.maximum(self.a, box_lo[0]), 0, None)
         return float((w.ravel() * length).sum() / np.prod(np.asarray(box_hi) - np.asarray(box_lo)))
+
+    def _volume_q(self, box_lo, box_hi) -> float:
+        """volume_fraction for zmap = q_map(k): the face {q ∈ [q0, q1], w ∈ [w0, w1],
+        ẋ = q − k w ∈ [v_lo, v_hi]} has a q-length piecewise linear in w: trapezoid sums over its
+        breakpoints are exact."""
+        g, A = self.zgrid, np.asarray(self.zmap, float)
+        k = float(A[0, 2])
+        if not np.allclose(A, [[1, 0, k], [0, 1, 0], [0, 0, 1]], rtol=0, atol=0) or k == 0:
+            raise ValueError("volume_fraction: only the q = ẋ + k θ̇ map is supported")
+        vlo, vhi = float(box_lo[1]), float(box_hi[1])
+        e = [g.lo[j] + np.arange(g.shape[j] + 1) * g.spacing[j] for j in range(3)]
+        we = np.clip(e[2], box_lo[3], box_hi[3])
+        q0, q1, w0, w1 = np.broadcast_arrays(e[0][:-1, None], e[0][1:, None], we[None, :-1], we[None, 1:])
+        bp = [w0, w1] + [np.clip((q - v) / k, w0, w1) for q in (q0, q1) for v in (vlo, vhi)]
+        W = np.sort(np.stack(bp), axis=0)
+        L = np.clip(np.minimum(q1, vhi + k * W) - np.maximum(q0, vlo + k * W), 0, None)
+        area = (0.5 * (L[1:] + L[:-1]) * np.diff(W, axis=0)).sum(axis=0)  # (nq, nw)
+        th = np.clip(e[1][1:], box_lo[2], box_hi[2]) - np.clip(e[1][:-1], box_lo[2], box_hi[2])
+        wcell = area[:, None, :] * th[None, :, None]
+        length = np.clip(np.minimum(self.b, box_hi[0]) - np.maximum(self.a, box_lo[0]), 0, None)
+        return float((wcell.ravel() * length).sum() / np.prod(np.asarray(box_hi) - np.asarray(box_lo)))
 
     def extents(self) -> list[tuple[float, float]]:
         ne = self.a <= self.b
@@ -134,7 +168,7 @@ def _box_query(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, reach) -> n
 
 def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
                         quantum: float = 1e-3, max_iter: int = 20_000, progress=None,
-                        measured: dict | list | None = None) -> FiberSet:
+                        measured: dict | list | None = None, zmap=None) -> FiberSet:
     """Greatest fixed point of the fibered abstraction (module docstring).
 
     Args:
@@ -149,6 +183,7 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             but for the reach; ``radius`` still says which M a true cell can be seen in.  A list
             of parts (``theta_offset`` o each: the true states of M ⊕ δ in θ cell k + o) is the
             tighter form: a part whose true cells hold no state of S is skipped.
+        zmap: the grid's coordinate map (:class:`FiberSet`), stored on the result.
     """
     t0 = time.perf_counter()
     shape = tuple(int(s) for s in zgrid.shape)
@@ -212,7 +247,7 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
         if changed == 0:
             break
     stats = {"reach": list(reach), "iterations": it, "seconds": time.perf_counter() - t0, "nonempty_history": history[-5:]}
-    return FiberSet(zgrid, a, b, Plo, Qhi, np.asarray(radius, np.int64), float(x_eps), stats)
+    return FiberSet(zgrid, a, b, Plo, Qhi, np.asarray(radius, np.int64), float(x_eps), stats, zmap)
 
 
 def _shift3(v: np.ndarray, off, fill: float) -> np.ndarray:
@@ -231,17 +266,25 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
 
     A true state of S measured in M lies in a nonempty true cell T' = M + (dv, o, dw) (within
     ``radius``), and its part of M ⊕ δ lies in the start box of part o of the measured cell
-    M' = M + (dv, 0, dw) (same ẋ and θ̇ cells as T', θ inside cell k + o).  So M admits u for
+    M' = M + (dv, 0, dw) (same ẋ and θ̇ cells as T', θ inside cell k + o).  A part with a
+    ``v_offset`` ov (its start box also cut to the true ẋ cell i + ov) serves T' = M + (ov, o, dw)
+    from M' = M + (0, 0, dw): T' ∩ (M ⊕ δ) lies in it, and M ⊕ δ's sliver outside S is not used
+    (``w_offset`` likewise on the θ̇ axis).  So M admits u for
     x̂ in the intersection, over the nonempty T', of the ranges that part (M', o) guarantees.
     """
     n = a.size
     P = np.full((n, U), -np.inf)
     Q = np.full((n, U), np.inf)
     full = (~empty).reshape(shape)
+    tables = {}  # window tables per reach (parts of equal reach share them)
     for part, (mv, ml, mh, mr) in zip(parts, mtabs, strict=True):
         o = int(part.get("theta_offset", 0))
-        Wa = window_extremes(a, shape, mr, np.maximum, np.inf)
-        Wb = window_extremes(b, shape, mr, np.minimum, -np.inf)
+        ov = part.get("v_offset")  # a part of the true ẋ (q) cell i + ov only: T' = M + (ov, o, ·)
+        ow = part.get("w_offset")  # a part of the true θ̇ cell j + ow only: T' = M + (·, o, ow)
+        if mr not in tables:
+            tables[mr] = (window_extremes(a, shape, mr, np.maximum, np.inf),
+                          window_extremes(b, shape, mr, np.minimum, -np.inf))
+        Wa, Wb = tables[mr]
         for u in range(U):
             A = _box_query(Wa, ml[:, u], mh[:, u], shape, mr)
             B = _box_query(Wb, ml[:, u], mh[:, u], shape, mr)
@@ -250,13 +293,15 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
             dead_u = ~mv[:, u] | (p_ > q_)
             p_[dead_u], q_[dead_u] = np.inf, -np.inf
             p3, q3 = p_.reshape(shape), q_.reshape(shape)
-            for dv in range(-int(radius[0]), int(radius[0]) + 1):
-                for dw in range(-int(radius[2]), int(radius[2]) + 1):
+            for dv in (range(-int(radius[0]), int(radius[0]) + 1) if ov is None else (int(ov),)):
+                sv = dv if ov is None else 0  # the measured cell whose part holds T' ∩ (M ⊕ δ)
+                for dw in (range(-int(radius[2]), int(radius[2]) + 1) if ow is None else (int(ow),)):
+                    sw = dw if ow is None else 0
                     occ = _shift3(full, (dv, o, dw), False).ravel()
                     if not occ.any():
                         continue
-                    pp = _shift3(p3, (dv, 0, dw), np.inf).ravel()
-                    qq = _shift3(q3, (dv, 0, dw), -np.inf).ravel()
+                    pp = _shift3(p3, (sv, 0, sw), np.inf).ravel()
+                    qq = _shift3(q3, (sv, 0, sw), -np.inf).ravel()
                     P[occ, u] = np.maximum(P[occ, u], pp[occ])
                     Q[occ, u] = np.minimum(Q[occ, u], qq[occ])
     return P, Q
@@ -292,6 +337,8 @@ def fiber_arrays(fs: FiberSet, plans: np.ndarray | None = None) -> dict[str, np.
     ``plans`` (U, H): choice u is that open-loop plan (absent: choice u is action u)."""
     empty = ~(fs.a <= fs.b)
     extra = {} if plans is None else {"cells_plans": np.asarray(plans, np.int8)}
+    if fs.zmap is not None:
+        extra["cells_grid_map"] = np.asarray(fs.zmap, float)
     return {**extra, "cells_grid_lo": fs.zgrid.lo, "cells_grid_hi": fs.zgrid.hi,
             "cells_grid_shape": fs.zgrid.shape.astype(np.int64),
             "cells_fiber_lo": np.where(empty, np.inf, fs.a), "cells_fiber_hi": np.where(empty, -np.inf, fs.b),
@@ -363,7 +410,16 @@ def fiber_set_from_arrays(arrays, noise, fiber_axis: int, radius, fiber_eps: flo
     if np.any(ne & ((lo < -x_limit) | (hi > x_limit))):
         raise error(f"array 'cells_fiber_lo': a fiber leaves the limits ±{x_limit}")
     radius = np.asarray(radius, np.int64)
-    need = np.ceil(np.asarray(noise, float)[1:] / g.spacing - 1e-9).clip(0)
+    zmap = None
+    dz = np.asarray(noise, float)[1:]
+    if "cells_grid_map" in arrays:  # z = map @ (ẋ, θ, θ̇): the noise maps by |map|
+        zmap = np.asarray(arrays["cells_grid_map"])
+        if zmap.shape != (g.dim, g.dim) or zmap.dtype.kind != "f" or not np.all(np.isfinite(zmap)):
+            raise error(f"array 'cells_grid_map': need a finite float ({g.dim}, {g.dim}) matrix")
+        if abs(np.linalg.det(zmap)) < 1e-9:
+            raise error("array 'cells_grid_map': singular")
+        dz = np.abs(zmap) @ dz
+    need = np.ceil(dz / g.spacing - 1e-9).clip(0)
     if radius.shape != (g.dim,) or np.any(radius < need):
         raise error(f"manifest.safe_set.radius: {radius.tolist()} is smaller than the noise needs ({need.astype(int).tolist()})")
     P, Q = arrays["cells_admissible_lo"], arrays["cells_admissible_hi"]
@@ -381,4 +437,4 @@ def fiber_set_from_arrays(arrays, noise, fiber_axis: int, radius, fiber_eps: flo
             raise error(f"array 'cells_admissible_lo': inconsistent cell set: states of S in cell {bad} can be "
                         f"measured in cell {int(mf[np.flatnonzero(~ok)[0]])}, which admits no action for them")
     return FiberSet(g, np.where(ne, lo, np.inf), np.where(ne, hi, -np.inf), P.copy(), Q.copy(), radius,
-                    float(fiber_eps))
+                    float(fiber_eps), zmap=None if zmap is None else zmap.copy())

@@ -45,28 +45,50 @@ class CellCertificate:
 def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_max: float = 2.2,
                            plan_lengths=(1, 5), noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12),
                            x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
-                           progress=None) -> CellCertificate:
+                           progress=None, coords: str = "xdot", q_max: float = 3.0,
+                           split_v: bool = False, split_w: bool = False) -> CellCertificate:
     """Certify the fibered cell set of CartPole-v1 (±10 N) under noise ``noise`` and the mass box.
 
     Measured cells are split by the true θ cell they can hide (``theta_offset`` parts), the other
     axes are inflated by δ (+ float32 rounding).  Returns the set and figures: volume fraction
     of :data:`REFERENCE_BOX`, extents, cells, iterations, seconds, peak memory.
+
+    ``coords``: "xdot" (the z grid over (ẋ, θ, θ̇), |ẋ| ≤ ``xdot_max``) or "q" (over
+    (q, θ, θ̇), q = ẋ + k θ̇, |q| ≤ ``q_max``, :mod:`shieldkit.safety.cells_qcoord`; the noise
+    in q is δẋ + k δθ̇).  ``split_v``: the measured cells are also split by the true ẋ (q) cell
+    (parts of M ⊕ δ in the neighbouring cells serve only those cells' states); ``split_w``:
+    likewise by the true θ̇ cell.
     """
+    from shieldkit.safety.cells_qcoord import action_gain, q_map, q_noise
+
     t0 = time.perf_counter()
-    zg = Grid([-xdot_max, -theta_limit, -thetadot_max], [xdot_max, theta_limit, thetadot_max], shape)
-    g4 = Grid(np.r_[-x_limit, zg.lo], np.r_[x_limit, zg.hi], np.r_[1, zg.shape])
+    if coords not in ("xdot", "q"):
+        raise ValueError(f"coords: 'xdot' or 'q', got {coords!r}")
+    k = action_gain() if coords == "q" else None
+    vmax = xdot_max if k is None else q_max + k * thetadot_max  # |ẋ| on the grid (float32 rounding)
+    zg = Grid([-(xdot_max if k is None else q_max), -theta_limit, -thetadot_max],
+              [xdot_max if k is None else q_max, theta_limit, thetadot_max], shape)
+    g4 = Grid([-x_limit, -vmax, -theta_limit, -thetadot_max], [x_limit, vmax, theta_limit, thetadot_max],
+              np.r_[1, zg.shape])
     d = observation_noise(noise, g4)
-    r = noise_radius_cells(zg, d[1:])
+    dz = d[1:] if k is None else q_noise(d, k)
+    r = noise_radius_cells(zg, dz)
     plans = plan_family(plan_lengths)
     box = {"masspole": tuple(masspole)}
     parts = []
-    for o in range(-int(r[1]), int(r[1]) + 1):
-        p = cartpole_fiber_successors(zg, plans, forces, box, x_limit=x_limit, inflate=d[1:], theta_offset=o)
-        p["theta_offset"] = o
-        parts.append(p)
+    offs = [range(-int(r[j]), int(r[j]) + 1) if sp else (None,) for j, sp in ((0, split_v), (2, split_w))]
+    for ov, ow in itertools.product(*offs):
+        for o in range(-int(r[1]), int(r[1]) + 1):
+            p = cartpole_fiber_successors(zg, plans, forces, box, x_limit=x_limit, inflate=dz, theta_offset=o,
+                                          q_gain=k, v_offset=ov, w_offset=ow)
+            p["theta_offset"] = o
+            p.update({key: val for key, val in (("v_offset", ov), ("w_offset", ow)) if val is not None})
+            parts.append(p)
+    centre = [i for i, p in enumerate(parts) if p["theta_offset"] == 0 and p.get("v_offset", 0) == 0
+              and p.get("w_offset", 0) == 0][0]
     t1 = time.perf_counter()
-    fs = fibered_fixed_point(zg, parts[len(parts) // 2], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
-                             progress=progress)
+    fs = fibered_fixed_point(zg, parts[centre], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
+                             progress=progress, zmap=None if k is None else q_map(k))
     R = REFERENCE_BOX
     stats = {
         "grid_shape": [int(s) for s in zg.shape], "z_cells": int(zg.n_cells),
@@ -74,9 +96,11 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
         "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
         "noise": list(map(float, noise)), "radius": r.tolist(), "iterations": fs.stats["iterations"],
         "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
-        "seconds": time.perf_counter() - t0,
+        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+    if k is not None:
+        stats["q_gain"] = k
     return CellCertificate(fs, plans, stats)
 
 
@@ -275,3 +299,66 @@ def falsify_cells(art, agent: str, n_starts: int = 10_000, horizon: int = 500, s
                 out["terminations"] += 1
                 break
     return out
+
+
+def falsify_cells_gym_vector(art, agent: str = "random", n_starts: int = 10_000, horizon: int = 500,
+                             seed: int = 0, K=(2.0, 4.0, 50.0, 10.0)) -> dict:
+    """:func:`falsify_cells_shield` on Gymnasium's own batched cart-pole
+    (``gymnasium.envs.classic_control.cartpole.CartPoleVectorEnv``, the CartPole-v1 formula and
+    Euler step, one pole mass per env as an (N,) parameter array): starts uniform in S, noise
+    uniform in ±δ (``"adversarial"``: δ-box vertices) on the float32 observation the env returns
+    (the env's float64 state + noise, cast), the real batched shield, 0 terminations and 0
+    decisions outside S wanted.  An env is no longer counted after its first termination."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    from shieldkit.safety.shield import REASON_CODE, ShieldFilter
+
+    rng = np.random.default_rng(seed)
+    shield = ShieldFilter(art)
+    fs = art.cell_set
+    box = np.array([1.0, 1.1, 1.0, 1.1]) * REFERENCE_BOX
+    X = np.empty((0, 4))
+    while len(X) < n_starts:
+        Y = rng.uniform(-box, box, (20 * n_starts, 4))
+        X = np.r_[X, Y[fs.contains(Y)]][:n_starts]
+    lo, hi = art.manifest.uncertainty.get("masspole", (0.1, 0.1))
+    m = rng.uniform(lo, hi, n_starts)
+    m[: n_starts // 3] = lo
+    m[n_starts // 3: 2 * n_starts // 3] = hi
+    env = CartPoleVectorEnv(num_envs=n_starts, max_episode_steps=horizon + 1)
+    env.reset(seed=seed)
+    env.masspole = m
+    env.total_mass = m + env.masscart
+    env.polemass_length = m * env.length
+    env.state = X.T.copy()
+    noise = np.asarray(art.noise_bound, float)
+    Kv = np.asarray(K, float)
+    alive = np.ones(n_starts, bool)
+    plan_code = REASON_CODE["backup_plan"]
+    res = {"agent": agent, "env": "gymnasium CartPoleVectorEnv", "starts": n_starts, "horizon": horizon,
+           "terminations": 0, "decisions_outside_S": 0, "decisions": 0, "interventions": 0, "steps": 0}
+    t0 = time.perf_counter()
+    shield.reset_batch()
+    for _ in range(horizon):
+        if not alive.any():
+            break
+        Xt = np.asarray(env.state, float).T.copy()
+        e = rng.choice([-1.0, 1.0], Xt.shape) if agent == "adversarial" else rng.uniform(-1, 1, Xt.shape)
+        M = (Xt + e * noise).astype(np.float32).astype(float)
+        if agent == "random":
+            a = rng.integers(0, 2, n_starts)
+        elif agent == "wrong-sign":
+            a = (M @ Kv < 0).astype(int)
+        else:
+            a = (M[:, 0] + 0.5 * M[:, 1] > 0).astype(int)
+        ex, rec = shield.filter_batch(M, a)
+        dec = alive & (rec["reason_code"] != plan_code)
+        res["decisions"] += int(dec.sum())
+        res["decisions_outside_S"] += int((dec & ~fs.contains(Xt)).sum())
+        res["interventions"] += int((alive & rec["intervened"]).sum())
+        res["steps"] += int(alive.sum())
+        _, _, term, _, _ = env.step(np.asarray(ex, np.int64))
+        res["terminations"] += int((alive & term).sum())
+        alive &= ~term
+    res["seconds"] = time.perf_counter() - t0
+    return res

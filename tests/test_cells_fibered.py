@@ -13,10 +13,17 @@ from shieldkit.safety.grid import Grid
 TAU, ACC = 0.1, 5.0  # x⁺ = x + τv, v⁺ = v + τ·ACC·u, u ∈ {−1, +1}; |x| ≤ 1, |v| ≤ 1
 
 
-def _succ(g: Grid, inflate: float = 0.0) -> dict:
-    """Successors of every v cell (⊕ inflate) as cartpole_fiber_successors returns them (z = (v, ·, ·))."""
+def _succ(g: Grid, inflate: float = 0.0, v_offset: int | None = None) -> dict:
+    """Successors of every v cell (⊕ inflate) as cartpole_fiber_successors returns them (z = (v, ·, ·));
+    ``v_offset`` o: only the part of the start interval inside the true cell i + o."""
     e = g.lo[0] + np.arange(g.shape[0] + 1) * g.spacing[0]
     vl, vh = np.maximum(e[:-1] - inflate, g.lo[0]), np.minimum(e[1:] + inflate, g.hi[0])
+    void = np.zeros(g.shape[0], bool)
+    if v_offset is not None:
+        i = np.arange(g.shape[0]) + v_offset
+        ic = np.clip(i, 0, g.shape[0] - 1)
+        void = (i < 0) | (i >= g.shape[0])
+        vl, vh = np.where(void, vl, np.maximum(vl, e[ic])), np.where(void, vh, np.minimum(vh, e[ic + 1]))
     Z, U = g.n_cells, 2
     out = {k: np.zeros((Z, U, 3), np.int16) for k in ("zlo", "zhi")}
     out["valid"] = np.zeros((Z, U), bool)
@@ -24,7 +31,7 @@ def _succ(g: Grid, inflate: float = 0.0) -> dict:
         lo, hi = vl + TAU * ACC * f, vh + TAU * ACC * f
         out["zlo"][:, u, 0] = np.clip(np.floor((lo - g.lo[0]) / g.spacing[0] - 1e-9), 0, g.shape[0] - 1)
         out["zhi"][:, u, 0] = np.clip(np.floor((hi - g.lo[0]) / g.spacing[0] + 1e-9), 0, g.shape[0] - 1)
-        out["valid"][:, u] = (lo >= g.lo[0] - 1e-12) & (hi <= g.hi[0] + 1e-12)
+        out["valid"][:, u] = (lo >= g.lo[0] - 1e-12) & (hi <= g.hi[0] + 1e-12) & ~void
     out["s_lo"] = np.repeat((TAU * vl)[:, None], U, 1) - 1e-12
     out["s_hi"] = np.repeat((TAU * vh)[:, None], U, 1) + 1e-12
     out["c_lo"], out["c_hi"] = -1.0 - out["s_lo"], 1.0 - out["s_hi"]
@@ -39,12 +46,15 @@ def _braking(v):
     return TAU * np.where(terms > 0, terms, 0).sum(axis=1)
 
 
-def _solve(nv, noise=0.0):
+def _solve(nv, noise=0.0, split=False):
     g = Grid([-1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [nv, 1, 1])
     r = noise_radius_cells(g, [noise, 0.0, 0.0])
     succ = _succ(g)
     kw = {}
-    if noise > 0:
+    if noise > 0 and split:  # one part per true v cell within the radius
+        kw["measured"] = [dict(_succ(g, inflate=noise, v_offset=o), theta_offset=0, v_offset=o)
+                          for o in range(-int(r[0]), int(r[0]) + 1)]
+    elif noise > 0:
         m = _succ(g, inflate=noise)
         m["theta_offset"] = 0
         kw["measured"] = [m]
@@ -68,9 +78,10 @@ def test_inside_the_hand_computed_set_and_converging(nv):
     assert area >= _exact_area() * {20: 0.97, 80: 0.99, 320: 0.998}[nv]  # measured 0.991, 0.998, 0.9995
 
 
-def test_closed_loop_stays_in_the_set_under_noise():
+@pytest.mark.parametrize("split", [False, True])
+def test_closed_loop_stays_in_the_set_under_noise(split):
     g, clean = _solve(80)
-    _, noisy = _solve(80, noise=0.02)
+    _, noisy = _solve(80, noise=0.02, split=split)
     assert np.all((noisy.a >= clean.a) | (noisy.a > noisy.b)) and np.all((noisy.b <= clean.b) | (noisy.a > noisy.b))
     assert (noisy.a <= noisy.b).sum() > 0
     rng = np.random.default_rng(0)
@@ -85,3 +96,19 @@ def test_closed_loop_stays_in_the_set_under_noise():
         u = np.where(adm[:, 1], 1.0, -1.0)  # the agent pushes +1 whenever that is admitted
         X = np.c_[X[:, 0] + TAU * X[:, 1], X[:, 1] + TAU * ACC * u, X[:, 2:]]
         assert noisy.contains(X).all()
+
+
+def test_split_parts_keep_more_than_the_inflated_cell():
+    """Cutting M ⊕ δ into its parts in the true cells near M never loses states (each part's
+    start set is inside M ⊕ δ) and gains where M ⊕ δ reaches out of S."""
+    _, clean = _solve(80)
+    _, whole = _solve(80, noise=0.02)
+    _, split = _solve(80, noise=0.02, split=True)
+    ne_w, ne_s = whole.a <= whole.b, split.a <= split.b
+    assert np.all(~ne_w | (ne_s & (split.a <= whole.a) & (split.b >= whole.b)))
+    assert np.all(~ne_s | ((split.a >= clean.a) & (split.b <= clean.b)))
+
+    def area(fs):
+        return float(np.where(fs.a <= fs.b, fs.b - fs.a, 0.0).sum())
+
+    assert area(split) > area(whole)
