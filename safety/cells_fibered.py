@@ -168,7 +168,7 @@ def _box_query(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, reach) -> n
 
 def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
                         quantum: float = 1e-3, max_iter: int = 20_000, progress=None,
-                        measured: dict | list | None = None, zmap=None) -> FiberSet:
+                        measured: dict | list | None = None, zmap=None, init=None) -> FiberSet:
     """Greatest fixed point of the fibered abstraction (module docstring).
 
     Args:
@@ -184,13 +184,15 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             of parts (``theta_offset`` o each: the true states of M ⊕ δ in θ cell k + o) is the
             tighter form: a part whose true cells hold no state of S is skipped.
         zmap: the grid's coordinate map (:class:`FiberSet`), stored on the result.
+        init: optional (a, b) start fibers (an outer bound of the fixed point, e.g. for one
+            diagnostic step from another set); default: the whole x range in every cell.
     """
     t0 = time.perf_counter()
     shape = tuple(int(s) for s in zgrid.shape)
     n = int(np.prod(shape))
     U = succ["valid"].shape[1]
-    a = np.full(n, -x_limit)
-    b = np.full(n, x_limit)
+    a = np.full(n, -x_limit) if init is None else np.asarray(init[0], float).copy()
+    b = np.full(n, x_limit) if init is None else np.asarray(init[1], float).copy()
     valid = succ["valid"]
     zlo = succ["zlo"].astype(np.int64)
     zhi = np.where(valid[..., None], succ["zhi"], succ["zlo"]).astype(np.int64)  # invalid: never used

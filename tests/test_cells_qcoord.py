@@ -119,3 +119,36 @@ def test_sheared_volume_is_exact_and_membership_uses_q():
     assert fs.contains(X).mean() == pytest.approx(want, abs=0.004)
     # ẋ = 2, θ̇ = 1.5: q = 3 exactly on the edge (inside); θ̇ = 1.6 pushes q out
     assert fs.contains(np.array([[0.0, 2.0, 0.0, 1.5], [0.0, 2.0, 0.0, 1.6]])).tolist() == [True, False]
+
+
+def test_artifact_arrays_keep_the_map_and_check_the_mapped_noise():
+    from shieldkit.safety.cells_fibered import fiber_arrays, fiber_set_from_arrays
+
+    zg = Grid([-3.0, -0.2095, -2.2], [3.0, 0.2095, 2.2], [300, 4, 4])  # q cells of 0.02 m/s
+    n = zg.n_cells
+    fs = FiberSet(zg, np.full(n, -1.0), np.full(n, 1.0), np.full((n, 2), -2.0), np.full((n, 2), 2.0),
+                  np.array([1, 1, 1]), 0.0, zmap=q_map(K))
+    arr = fiber_arrays(fs)
+    assert np.array_equal(arr["cells_grid_map"], q_map(K))
+    noise = [0.0, 0.0, 0.01, 0.01]
+
+    class Refused(Exception):
+        pass
+
+    with pytest.raises(Refused, match="off the cell grid"):  # consistent otherwise: the edge cells are full
+        fiber_set_from_arrays(arr, noise, 0, [1, 1, 1], 0.0, 2, 2.4, Refused)
+    # δq = k·0.01 = 0.0067 < 0.02: radius 1 suffices along q; a map scaling q by 4 needs radius 2
+    arr4 = dict(arr, cells_grid_map=np.diag([4.0, 1.0, 1.0]) @ q_map(K))
+    with pytest.raises(Refused, match=r"smaller than the noise needs \(\[2, 1, 1\]\)"):
+        fiber_set_from_arrays(arr4, noise, 0, [1, 1, 1], 0.0, 2, 2.4, Refused)
+    a = fs.a.copy()
+    b = fs.b.copy()
+    edge = np.zeros(zg.shape, bool)
+    edge[1:-1, 1:-1, 1:-1] = True
+    a[~edge.ravel()], b[~edge.ravel()] = np.inf, -np.inf
+    arr_in = dict(arr, cells_fiber_lo=a, cells_fiber_hi=b)
+    got = fiber_set_from_arrays(arr_in, noise, 0, [1, 1, 1], 0.0, 2, 2.4, Refused)
+    assert np.array_equal(got.zmap, q_map(K))
+    # a state with ẋ = 1, θ̇ = 0.3 is at q = 1.2: inside; its ẋ-grid reading would differ
+    x = np.array([[0.0, 1.0, 0.0, 0.3]])
+    assert got.contains(x)[0] and got.zgrid.cell_index(got.zcoords(x))[0] == zg.cell_index(np.array([[1.2, 0.0, 0.3]]))[0]
