@@ -264,7 +264,7 @@ def all_plans(n_actions: int, max_len: int) -> np.ndarray:
 
 def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_limit: float = 2.4,
                               params: CartPoleParams = NOMINAL, inflate=None, theta_offset=None, starts=None,
-                              q_gain=None, v_offset=None, w_offset=None):
+                              q_gain=None, v_offset=None, w_offset=None, tables=None):
     """Successors of plans from every (ẋ, θ, θ̇) cell, with the cart position x kept exact.
 
     For :mod:`shieldkit.safety.cells_fibered`: the cart position never enters the dynamics, so a
@@ -283,6 +283,9 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     of the cells (the start sets are their products, ``inflate`` unused; the result is over
     their (n_ẋ, n_θ, n_θ̇) product in C order; the index boxes still count ``zgrid``'s cells).
 
+    ``tables``: the :func:`pole_plan_tables` of these arguments, computed once and reused across
+    ``v_offset`` values (they do not depend on it).
+
     ``v_offset``, ``w_offset``: likewise, only the part in the true ẋ (or q) cell i + o, θ̇ cell
     j + o (``starts`` unused).
 
@@ -299,8 +302,9 @@ def cartpole_fiber_successors(zgrid: Grid, plans, forces, param_box: dict, x_lim
     infl = np.zeros(4) if inflate is None else np.r_[0.0, np.asarray(inflate, float)]
     v_max = 0.0 if q_gain is None else float(zgrid.hi[0] - zgrid.lo[0] + abs(q_gain) * (zgrid.hi[2] - zgrid.lo[2]))
     if starts is None:
-        t = pole_plan_tables(g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset,
-                             q_gain=q_gain, v_max=v_max, w_offset=w_offset)
+        t = tables if tables is not None else pole_plan_tables(
+            g4, plans, forces, param_box, params, inflate=infl, theta_offset=theta_offset, q_gain=q_gain,
+            v_max=v_max, w_offset=w_offset)
         nv, nt, nw = (int(s) for s in zgrid.shape)
         vl, vh = start_intervals(g4, 1, infl)
         if v_offset is not None:  # the part of C ⊕ δ inside the true ẋ (q) cell i + o

@@ -168,7 +168,8 @@ def _box_query(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, reach) -> n
 
 def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
                         quantum: float = 1e-3, max_iter: int = 20_000, progress=None,
-                        measured: dict | list | None = None, zmap=None, init=None) -> FiberSet:
+                        measured: dict | list | None = None, zmap=None, init=None,
+                        fiber_aware: bool = False) -> FiberSet:
     """Greatest fixed point of the fibered abstraction (module docstring).
 
     Args:
@@ -184,6 +185,8 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             of parts (``theta_offset`` o each: the true states of M ⊕ δ in θ cell k + o) is the
             tighter form: a part whose true cells hold no state of S is skipped.
         zmap: the grid's coordinate map (:class:`FiberSet`), stored on the result.
+        fiber_aware: with ``measured``: a true cell near M forbids only x̂ near its own fiber
+            (:func:`_measured_ranges`).
         init: optional (a, b) start fibers (an outer bound of the fixed point, e.g. for one
             diagnostic step from another set); default: the whole x range in every cell.
     """
@@ -228,7 +231,8 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             Qhi[:, u] = ndimage.minimum_filter(high_start.reshape(shape), size=foot, mode="constant",
                                                cval=np.inf).ravel() - x_eps
         if measured is not None:
-            Plo[:], Qhi[:] = _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U)
+            Plo[:], Qhi[:] = _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U,
+                                              fiber_aware)
         # the true cell keeps the x every measured neighbour allows (one interval per M)
         lo_m, hi_m = _one_interval(Plo, Qhi, a, b)
         lo_m, hi_m = lo_m + x_eps, hi_m - x_eps  # every x̂ within ε of a kept x is admitted
@@ -263,7 +267,7 @@ def _shift3(v: np.ndarray, off, fill: float) -> np.ndarray:
     return out
 
 
-def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
+def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U, fiber_aware=False):
     """Admitted x̂ range [P, Q] (Z, U) of every measured cell M.
 
     A true state of S measured in M lies in a nonempty true cell T' = M + (dv, o, dw) (within
@@ -271,8 +275,12 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
     M' = M + (dv, 0, dw) (same ẋ and θ̇ cells as T', θ inside cell k + o).  A part with a
     ``v_offset`` ov (its start box also cut to the true ẋ cell i + ov) serves T' = M + (ov, o, dw)
     from M' = M + (0, 0, dw): T' ∩ (M ⊕ δ) lies in it, and M ⊕ δ's sliver outside S is not used
-    (``w_offset`` likewise on the θ̇ axis).  So M admits u for
-    x̂ in the intersection, over the nonempty T', of the ranges that part (M', o) guarantees.
+    (``w_offset`` likewise on the θ̇ axis).  So M admits u for x̂ in the intersection, over the
+    nonempty T', of the ranges that part (M', o) guarantees.
+
+    ``fiber_aware``: a true cell T' holds states only at x ∈ [a', b'], measured within ε: its
+    part forbids x̂ ∈ [a' − ε, b' + ε] minus [p, q] only (below the admitted interval, above it,
+    or all of it when [p, q] misses it), as the true-cell rule does; else all x̂ outside [p, q].
     """
     n = a.size
     P = np.full((n, U), -np.inf)
@@ -304,6 +312,12 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U):
                         continue
                     pp = _shift3(p3, (sv, 0, sw), np.inf).ravel()
                     qq = _shift3(q3, (sv, 0, sw), -np.inf).ravel()
+                    if fiber_aware:  # T' forbids only [a' − ε, b' + ε] \ [p, q] (its own fiber)
+                        at = _shift3(a.reshape(shape), (dv, o, dw), np.inf).ravel() - x_eps
+                        bt = _shift3(b.reshape(shape), (dv, o, dw), -np.inf).ravel() + x_eps
+                        bad = (pp > qq) | (pp > bt) | (qq < at)
+                        pp = np.where(bad, np.nextafter(bt, np.inf), np.where(pp > at, pp, -np.inf))
+                        qq = np.where(bad, np.nextafter(at, -np.inf), np.where(qq < bt, qq, np.inf))
                     P[occ, u] = np.maximum(P[occ, u], pp[occ])
                     Q[occ, u] = np.minimum(Q[occ, u], qq[occ])
     return P, Q

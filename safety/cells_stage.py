@@ -13,7 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from shieldkit.safety.cell_enclosures import cartpole_fiber_successors, observation_noise
+from shieldkit.safety.cell_enclosures import (
+    cartpole_fiber_successors,
+    observation_noise,
+    pole_plan_tables,
+)
 from shieldkit.safety.cells import noise_radius_cells
 from shieldkit.safety.cells_fibered import FiberSet, fibered_fixed_point
 from shieldkit.safety.grid import Grid
@@ -46,7 +50,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
                            plan_lengths=(1, 5), noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12),
                            x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
                            progress=None, coords: str = "xdot", q_max: float = 3.0,
-                           split_v: bool = False, split_w: bool = False) -> CellCertificate:
+                           split_v: bool = False, split_w: bool = False, fiber_aware: bool = False) -> CellCertificate:
     """Certify the fibered cell set of CartPole-v1 (±10 N) under noise ``noise`` and the mass box.
 
     Measured cells are split by the true θ cell they can hide (``theta_offset`` parts), the other
@@ -57,7 +61,8 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     (q, θ, θ̇), q = ẋ + k θ̇, |q| ≤ ``q_max``, :mod:`shieldkit.safety.cells_qcoord`; the noise
     in q is δẋ + k δθ̇).  ``split_v``: the measured cells are also split by the true ẋ (q) cell
     (parts of M ⊕ δ in the neighbouring cells serve only those cells' states); ``split_w``:
-    likewise by the true θ̇ cell.
+    likewise by the true θ̇ cell; ``fiber_aware``: a true cell near M constrains M's decision only
+    near its own fiber (:func:`shieldkit.safety.cells_fibered.fibered_fixed_point`).
     """
     from shieldkit.safety.cells_qcoord import action_gain, q_map, q_noise
 
@@ -76,11 +81,15 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     plans = plan_family(plan_lengths)
     box = {"masspole": tuple(masspole)}
     parts = []
-    offs = [range(-int(r[j]), int(r[j]) + 1) if sp else (None,) for j, sp in ((0, split_v), (2, split_w))]
-    for ov, ow in itertools.product(*offs):
-        for o in range(-int(r[1]), int(r[1]) + 1):
+    offs = [range(-int(r[j]), int(r[j]) + 1) if sp else (None,) for j, sp in ((2, split_w), (0, split_v))]
+    for ow, o in itertools.product(offs[0], range(-int(r[1]), int(r[1]) + 1)):
+        g4z = Grid(np.r_[-x_limit, zg.lo], np.r_[x_limit, zg.hi], np.r_[1, zg.shape])
+        vm = 0.0 if k is None else float(zg.hi[0] - zg.lo[0] + k * (zg.hi[2] - zg.lo[2]))
+        t = pole_plan_tables(g4z, plans, forces, box, inflate=np.r_[0.0, dz], theta_offset=o, q_gain=k, v_max=vm,
+                             w_offset=ow)  # shared by the v_offset parts
+        for ov in offs[1]:
             p = cartpole_fiber_successors(zg, plans, forces, box, x_limit=x_limit, inflate=dz, theta_offset=o,
-                                          q_gain=k, v_offset=ov, w_offset=ow)
+                                          q_gain=k, v_offset=ov, w_offset=ow, tables=t)
             p["theta_offset"] = o
             p.update({key: val for key, val in (("v_offset", ov), ("w_offset", ow)) if val is not None})
             parts.append(p)
@@ -88,7 +97,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
               and p.get("w_offset", 0) == 0][0]
     t1 = time.perf_counter()
     fs = fibered_fixed_point(zg, parts[centre], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
-                             progress=progress, zmap=None if k is None else q_map(k))
+                             progress=progress, zmap=None if k is None else q_map(k), fiber_aware=fiber_aware)
     R = REFERENCE_BOX
     stats = {
         "grid_shape": [int(s) for s in zg.shape], "z_cells": int(zg.n_cells),
@@ -96,7 +105,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
         "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
         "noise": list(map(float, noise)), "radius": r.tolist(), "iterations": fs.stats["iterations"],
         "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
-        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w,
+        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w, "fiber_aware": fiber_aware,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     if k is not None:
