@@ -139,7 +139,7 @@ def pole_plan_boxes(tl, th, wl, wh, plans, forces, pd: dict, tau: float, theta_r
 
 def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPoleParams = NOMINAL,
                      inflate=None, theta_offset: int | None = None, q_gain=None, v_max: float = 0.0,
-                     w_offset: int | None = None):
+                     w_offset: int | None = None, theta_range=None):
     """Pole boxes and cart increments of open-loop plans from every (θ, θ̇) cell.
 
     The pole part (θ, θ̇) of the Euler step is autonomous given the forces, so its k-step
@@ -159,6 +159,7 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
         theta_offset: o: the start θ interval is (C ⊕ δ) ∩ θ cell (k + o) (empty: never valid).
         q_gain, v_max: the q = ẋ + k θ̇ increments instead (:func:`pole_plan_boxes`).
         w_offset: as ``theta_offset``, on θ̇ (``theta_ok`` then also says the part exists).
+        theta_range: (lo, hi) the θ constraint (default: the grid's θ range).
 
     Returns:
         dict of arrays over (nθ, nθ̇, P): ``pole_lo``/``pole_hi`` (…, 2) final (θ, θ̇) box,
@@ -184,7 +185,8 @@ def pole_plan_tables(grid: Grid, plans, forces, param_box: dict, params: CartPol
     TL, WL = np.meshgrid(tl, wl, indexing="ij")
     TH, WH = np.meshgrid(th, wh, indexing="ij")
     flat = pole_plan_boxes(TL.ravel(), TH.ravel(), WL.ravel(), WH.ravel(), plans, forces, pd, tau,
-                           (grid.lo[2], grid.hi[2]), q_gain=q_gain, v_max=v_max)
+                           (grid.lo[2], grid.hi[2]) if theta_range is None else theta_range, q_gain=q_gain,
+                           v_max=v_max)
     out = {k: v.reshape((nt, nw) + v.shape[1:]) for k, v in flat.items()}
     if theta_offset is not None:
         out["theta_ok"] &= ~void[:, None, None]

@@ -50,7 +50,8 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
                            plan_lengths=(1, 5), noise=(0.0, 0.0, 0.01, 0.01), masspole=(0.08, 0.12),
                            x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
                            progress=None, coords: str = "xdot", q_max: float = 3.0,
-                           split_v: bool = False, split_w: bool = False, fiber_aware: bool = False) -> CellCertificate:
+                           split_v: bool = False, split_w: bool = False, fiber_aware: bool = False,
+                           pad: bool = False) -> CellCertificate:
     """Certify the fibered cell set of CartPole-v1 (±10 N) under noise ``noise`` and the mass box.
 
     Measured cells are split by the true θ cell they can hide (``theta_offset`` parts), the other
@@ -62,7 +63,10 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     in q is δẋ + k δθ̇).  ``split_v``: the measured cells are also split by the true ẋ (q) cell
     (parts of M ⊕ δ in the neighbouring cells serve only those cells' states); ``split_w``:
     likewise by the true θ̇ cell; ``fiber_aware``: a true cell near M constrains M's decision only
-    near its own fiber (:func:`shieldkit.safety.cells_fibered.fibered_fixed_point`).
+    near its own fiber (:func:`shieldkit.safety.cells_fibered.fibered_fixed_point`); ``pad``: one
+    ring of cells beyond the box on every z axis, never in S, where measured states of the border
+    cells still find a decision (without it a state of a border cell measurable off the grid has
+    none); θ's constraint stays ±``theta_limit``.
     """
     from shieldkit.safety.cells_qcoord import action_gain, q_map, q_noise
 
@@ -73,6 +77,12 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
     vmax = xdot_max if k is None else q_max + k * thetadot_max  # |ẋ| on the grid (float32 rounding)
     zg = Grid([-(xdot_max if k is None else q_max), -theta_limit, -thetadot_max],
               [xdot_max if k is None else q_max, theta_limit, thetadot_max], shape)
+    ring = None
+    if pad:  # the same cells, one more on each side of each axis
+        zg = Grid(zg.lo - zg.spacing, zg.hi + zg.spacing, zg.shape + 2)
+        inner = np.zeros(tuple(zg.shape), bool)
+        inner[1:-1, 1:-1, 1:-1] = True
+        ring = ~inner.ravel()
     g4 = Grid([-x_limit, -vmax, -theta_limit, -thetadot_max], [x_limit, vmax, theta_limit, thetadot_max],
               np.r_[1, zg.shape])
     d = observation_noise(noise, g4)
@@ -86,7 +96,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
         g4z = Grid(np.r_[-x_limit, zg.lo], np.r_[x_limit, zg.hi], np.r_[1, zg.shape])
         vm = 0.0 if k is None else float(zg.hi[0] - zg.lo[0] + k * (zg.hi[2] - zg.lo[2]))
         t = pole_plan_tables(g4z, plans, forces, box, inflate=np.r_[0.0, dz], theta_offset=o, q_gain=k, v_max=vm,
-                             w_offset=ow)  # shared by the v_offset parts
+                             w_offset=ow, theta_range=(-theta_limit, theta_limit))  # shared by the v_offset parts
         for ov in offs[1]:
             p = cartpole_fiber_successors(zg, plans, forces, box, x_limit=x_limit, inflate=dz, theta_offset=o,
                                           q_gain=k, v_offset=ov, w_offset=ow, tables=t)
@@ -97,7 +107,9 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
               and p.get("w_offset", 0) == 0][0]
     t1 = time.perf_counter()
     fs = fibered_fixed_point(zg, parts[centre], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
-                             progress=progress, zmap=None if k is None else q_map(k), fiber_aware=fiber_aware)
+                             progress=progress, zmap=None if k is None else q_map(k), fiber_aware=fiber_aware,
+                             init=None if ring is None else (np.where(ring, np.inf, -x_limit),
+                                                             np.where(ring, -np.inf, x_limit)))
     R = REFERENCE_BOX
     stats = {
         "grid_shape": [int(s) for s in zg.shape], "z_cells": int(zg.n_cells),
@@ -105,7 +117,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
         "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
         "noise": list(map(float, noise)), "radius": r.tolist(), "iterations": fs.stats["iterations"],
         "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
-        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w, "fiber_aware": fiber_aware,
+        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w, "fiber_aware": fiber_aware, "pad": pad,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     if k is not None:

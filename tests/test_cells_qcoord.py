@@ -152,3 +152,20 @@ def test_artifact_arrays_keep_the_map_and_check_the_mapped_noise():
     # a state with ẋ = 1, θ̇ = 0.3 is at q = 1.2: inside; its ẋ-grid reading would differ
     x = np.array([[0.0, 1.0, 0.0, 0.3]])
     assert got.contains(x)[0] and got.zgrid.cell_index(got.zcoords(x))[0] == zg.cell_index(np.array([[1.2, 0.0, 0.3]]))[0]
+
+
+def test_theta_range_decouples_the_constraint_from_a_padded_grid():
+    from shieldkit.safety.cell_enclosures import pole_plan_tables
+
+    g = Grid([-2.4, -2.0, -0.2095, -2.0], [2.4, 2.0, 0.2095, 2.0], [1, 4, 6, 5])
+    gp = Grid(g.lo - g.spacing, g.hi + g.spacing, g.shape + 2)  # one ring of cells more
+    plans = np.array([[0, 0, -1], [1, 0, 1]])
+    t = pole_plan_tables(g, plans, [-10.0, 10.0], BOX)
+    tp = pole_plan_tables(gp, plans, [-10.0, 10.0], BOX, theta_range=(-0.2095, 0.2095))
+    tw = pole_plan_tables(gp, plans, [-10.0, 10.0], BOX)  # the padded grid's own θ range: looser
+    inner = (slice(1, -1), slice(1, -1))
+    assert np.array_equal(tp["theta_ok"][inner], t["theta_ok"])
+    # the same cells (their edges agree to rounding: the padded grid counts them from another corner)
+    assert np.allclose(tp["pole_lo"][inner], t["pole_lo"], rtol=0, atol=1e-12)
+    assert np.allclose(tp["dv_hi"][inner], t["dv_hi"], rtol=0, atol=1e-12)
+    assert (tw["theta_ok"][inner] & ~t["theta_ok"]).any()
