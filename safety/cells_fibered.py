@@ -169,7 +169,7 @@ def _box_query(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, shape, reach) -> n
 def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x_eps: float = 0.0,
                         quantum: float = 1e-3, max_iter: int = 20_000, progress=None,
                         measured: dict | list | None = None, zmap=None, init=None,
-                        fiber_aware: bool = False) -> FiberSet:
+                        fiber_aware: bool = False, prune: bool = False) -> FiberSet:
     """Greatest fixed point of the fibered abstraction (module docstring).
 
     Args:
@@ -187,6 +187,11 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
         zmap: the grid's coordinate map (:class:`FiberSet`), stored on the result.
         fiber_aware: with ``measured``: a true cell near M forbids only x̂ near its own fiber
             (:func:`_measured_ranges`).
+        prune: with ``measured``: the measured rule is not monotone (a true cell T' about to
+            die still makes the measured cells near it serve it, and so kills its neighbours).
+            Phase 1 counts as occupied only the x each T' keeps by its own part (M = T', the
+            part of offset 0) for some u; phase 2 then runs the unpruned rule from phase 1's
+            set to its fixed point, so the result is a fixed point of the sound rule.
         init: optional (a, b) start fibers (an outer bound of the fixed point, e.g. for one
             diagnostic step from another set); default: the whole x range in every cell.
     """
@@ -210,6 +215,10 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             mh = np.where(mv[..., None], part["zhi"], part["zlo"]).astype(np.int64)
             mtabs.append((mv, ml, mh, tuple(int(r) for r in (mh - ml).max(axis=(0, 1)) + 1)))
     history = []
+    phase = 1 if (prune and measured is not None) else 2
+    if phase == 1:
+        own = [i for i, p in enumerate(parts) if int(p.get("theta_offset", 0)) == 0
+               and p.get("v_offset", 0) == 0 and p.get("w_offset", 0) == 0][0]
     for it in range(1, max_iter + 1):
         empty = a > b
         Wa = window_extremes(a, shape, reach, np.maximum, np.inf)
@@ -231,8 +240,16 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
             Qhi[:, u] = ndimage.minimum_filter(high_start.reshape(shape), size=foot, mode="constant",
                                                cval=np.inf).ravel() - x_eps
         if measured is not None:
+            oa, ob = a, b
+            if phase == 1:  # occupancy: what each true cell keeps by its own part
+                op, oq = _measured_ranges([parts[own]], [mtabs[own]], a, b, empty, shape, reach,
+                                          np.zeros(3, np.int64), x_eps, U, fiber_aware)
+                lo_o, hi_o = _one_interval(op, oq, a, b)
+                oa, ob = np.maximum(a, lo_o - x_eps), np.minimum(b, hi_o + x_eps)
+                dead_o = oa > ob
+                oa, ob = np.where(dead_o, np.inf, oa), np.where(dead_o, -np.inf, ob)
             Plo[:], Qhi[:] = _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U,
-                                              fiber_aware)
+                                              fiber_aware, occ=(oa, ob))
         # the true cell keeps the x every measured neighbour allows (one interval per M)
         lo_m, hi_m = _one_interval(Plo, Qhi, a, b)
         lo_m, hi_m = lo_m + x_eps, hi_m - x_eps  # every x̂ within ε of a kept x is admitted
@@ -250,6 +267,9 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
         history.append(int((a <= b).sum()))
         if progress is not None:
             progress(it, history[-1], changed)
+        if changed == 0 and phase == 1:
+            phase = 2  # the unpruned (sound) rule from here to its own fixed point
+            continue
         if changed == 0:
             break
     stats = {"reach": list(reach), "iterations": it, "seconds": time.perf_counter() - t0, "nonempty_history": history[-5:]}
@@ -267,7 +287,7 @@ def _shift3(v: np.ndarray, off, fill: float) -> np.ndarray:
     return out
 
 
-def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U, fiber_aware=False):
+def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U, fiber_aware=False, occ=None):
     """Admitted x̂ range [P, Q] (Z, U) of every measured cell M.
 
     A true state of S measured in M lies in a nonempty true cell T' = M + (dv, o, dw) (within
@@ -281,11 +301,13 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U, 
     ``fiber_aware``: a true cell T' holds states only at x ∈ [a', b'], measured within ε: its
     part forbids x̂ ∈ [a' − ε, b' + ε] minus [p, q] only (below the admitted interval, above it,
     or all of it when [p, q] misses it), as the true-cell rule does; else all x̂ outside [p, q].
+    ``occ``: (a, b) of the true cells to serve, when not the targets' own fibers.
     """
     n = a.size
     P = np.full((n, U), -np.inf)
     Q = np.full((n, U), np.inf)
-    full = (~empty).reshape(shape)
+    oa, ob = (a, b) if occ is None else occ  # the fibers that must be served (targets: a, b)
+    full = (oa <= ob).reshape(shape)
     tables = {}  # window tables per reach (parts of equal reach share them)
     for part, (mv, ml, mh, mr) in zip(parts, mtabs, strict=True):
         o = int(part.get("theta_offset", 0))
@@ -313,8 +335,8 @@ def _measured_ranges(parts, mtabs, a, b, empty, shape, reach, radius, x_eps, U, 
                     pp = _shift3(p3, (sv, 0, sw), np.inf).ravel()
                     qq = _shift3(q3, (sv, 0, sw), -np.inf).ravel()
                     if fiber_aware:  # T' forbids only [a' − ε, b' + ε] \ [p, q] (its own fiber)
-                        at = _shift3(a.reshape(shape), (dv, o, dw), np.inf).ravel() - x_eps
-                        bt = _shift3(b.reshape(shape), (dv, o, dw), -np.inf).ravel() + x_eps
+                        at = _shift3(oa.reshape(shape), (dv, o, dw), np.inf).ravel() - x_eps
+                        bt = _shift3(ob.reshape(shape), (dv, o, dw), -np.inf).ravel() + x_eps
                         bad = (pp > qq) | (pp > bt) | (qq < at)
                         pp = np.where(bad, np.nextafter(bt, np.inf), np.where(pp > at, pp, -np.inf))
                         qq = np.where(bad, np.nextafter(at, -np.inf), np.where(qq < bt, qq, np.inf))

@@ -51,7 +51,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
                            x_limit: float = 2.4, theta_limit: float = 0.2095, forces=(-10.0, 10.0),
                            progress=None, coords: str = "xdot", q_max: float = 3.0,
                            split_v: bool = False, split_w: bool = False, fiber_aware: bool = False,
-                           pad: bool = False) -> CellCertificate:
+                           pad: bool = False, prune: bool = False) -> CellCertificate:
     """Certify the fibered cell set of CartPole-v1 (±10 N) under noise ``noise`` and the mass box.
 
     Measured cells are split by the true θ cell they can hide (``theta_offset`` parts), the other
@@ -107,7 +107,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
               and p.get("w_offset", 0) == 0][0]
     t1 = time.perf_counter()
     fs = fibered_fixed_point(zg, parts[centre], r, x_limit=x_limit, x_eps=float(d[0]), measured=parts,
-                             progress=progress, zmap=None if k is None else q_map(k), fiber_aware=fiber_aware,
+                             progress=progress, zmap=None if k is None else q_map(k), fiber_aware=fiber_aware, prune=prune,
                              init=None if ring is None else (np.where(ring, np.inf, -x_limit),
                                                              np.where(ring, -np.inf, x_limit)))
     R = REFERENCE_BOX
@@ -117,7 +117,7 @@ def certify_cartpole_cells(shape=(60, 40, 40), xdot_max: float = 2.2, thetadot_m
         "extents": fs.extents(), "plans": int(len(plans)), "plan_lengths": list(plan_lengths),
         "noise": list(map(float, noise)), "radius": r.tolist(), "iterations": fs.stats["iterations"],
         "seconds_successors": t1 - t0, "seconds_fixed_point": fs.stats["seconds"],
-        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w, "fiber_aware": fiber_aware, "pad": pad,
+        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time(), "coords": coords, "split_v": split_v, "split_w": split_w, "fiber_aware": fiber_aware, "pad": pad, "prune": prune,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     if k is not None:

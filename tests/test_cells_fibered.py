@@ -46,7 +46,7 @@ def _braking(v):
     return TAU * np.where(terms > 0, terms, 0).sum(axis=1)
 
 
-def _solve(nv, noise=0.0, split=False, fiber_aware=False):
+def _solve(nv, noise=0.0, split=False, fiber_aware=False, prune=False):
     g = Grid([-1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [nv, 1, 1])
     r = noise_radius_cells(g, [noise, 0.0, 0.0])
     succ = _succ(g)
@@ -58,7 +58,8 @@ def _solve(nv, noise=0.0, split=False, fiber_aware=False):
         m = _succ(g, inflate=noise)
         m["theta_offset"] = 0
         kw["measured"] = [m]
-    return g, fibered_fixed_point(g, succ, r, x_limit=1.0, quantum=1e-4, fiber_aware=fiber_aware, **kw)
+    return g, fibered_fixed_point(g, succ, r, x_limit=1.0, quantum=1e-4, fiber_aware=fiber_aware, prune=prune,
+                                  **kw)
 
 
 def _exact_area():
@@ -78,10 +79,11 @@ def test_inside_the_hand_computed_set_and_converging(nv):
     assert area >= _exact_area() * {20: 0.97, 80: 0.99, 320: 0.998}[nv]  # measured 0.991, 0.998, 0.9995
 
 
-@pytest.mark.parametrize(("split", "fiber_aware"), [(False, False), (True, False), (True, True)])
-def test_closed_loop_stays_in_the_set_under_noise(split, fiber_aware):
+@pytest.mark.parametrize(("split", "fiber_aware", "prune"),
+                         [(False, False, False), (True, False, False), (True, True, False), (True, True, True)])
+def test_closed_loop_stays_in_the_set_under_noise(split, fiber_aware, prune):
     g, clean = _solve(80)
-    _, noisy = _solve(80, noise=0.02, split=split, fiber_aware=fiber_aware)
+    _, noisy = _solve(80, noise=0.02, split=split, fiber_aware=fiber_aware, prune=prune)
     assert np.all((noisy.a >= clean.a) | (noisy.a > noisy.b)) and np.all((noisy.b <= clean.b) | (noisy.a > noisy.b))
     assert (noisy.a <= noisy.b).sum() > 0
     rng = np.random.default_rng(0)
