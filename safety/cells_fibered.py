@@ -260,6 +260,9 @@ def fibered_fixed_point(zgrid: Grid, succ: dict, radius, x_limit: float = 2.4, x
         nb = np.minimum(b, np.floor(np.minimum(hi_t, 1e9) / quantum) * quantum)
         na = np.where(na > a, na, a)
         nb = np.where(nb < b, nb, b)
+        if measured is not None and phase == 1:  # a true cell keeps at most what its own part keeps
+            na = np.maximum(na, np.ceil(np.maximum(oa, -1e9) / quantum) * quantum)
+            nb = np.minimum(nb, np.floor(np.minimum(ob, 1e9) / quantum) * quantum)
         dead = na > nb
         na[dead], nb[dead] = np.inf, -np.inf
         changed = int(((na != a) | (nb != b)).sum())
