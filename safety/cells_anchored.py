@@ -163,7 +163,7 @@ def collapse_faces(vc: np.ndarray, axis: int, fn) -> np.ndarray:
 # --------------------------------------------------------------------------- the set
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)  # its fields by name: a new FiberSet field cannot shift them
 class AnchoredSet(FiberSet):
     """A fibered cell set whose decision table is indexed by measurement classes.
 
@@ -397,7 +397,7 @@ def anchored_fixed_point(zgrid: Grid, succ: dict, width, face=(False, False, Fal
     stats = {"converged": changed == 0, "reach": list(reach), "iterations": it, "seconds": time.perf_counter() - t0,
              "nonempty_history": history[-5:], "classes": nc, "enclosure_cells": int(np.prod(es))}
     d = np.zeros(3) if delta is None else np.asarray(delta, float)
-    return AnchoredSet(zgrid, a, b, P, Q, np.zeros(3, np.int64), float(x_eps), stats, m, d, face)
+    return AnchoredSet(zgrid, a, b, P, Q, np.zeros(3, np.int64), float(x_eps), stats, width=m, delta=d, face=face)
 
 
 def _up(v):
@@ -469,4 +469,5 @@ def anchored_set_from_arrays(arrays, noise, radius, fiber_eps: float, k: int, g:
             raise error(f"array 'cells_admissible_lo': inconsistent cell set: states of S in cell "
                         f"{int(np.flatnonzero(ne)[i])} can be measured in class {int(cf[i])}, which admits none")
     return AnchoredSet(g, np.where(ne, lo, np.inf), np.where(ne, hi, -np.inf), Pa.copy(), Qa.copy(),
-                       np.zeros(g.dim, np.int64), float(fiber_eps), {}, m.astype(np.int64), d.copy(), face)
+                       np.zeros(g.dim, np.int64), float(fiber_eps), {}, width=m.astype(np.int64), delta=d.copy(),
+                       face=face)

@@ -280,7 +280,7 @@ def test_anchor_lookup_covers_every_true_cell():
     from shieldkit.safety.cells_anchored import AnchoredSet
 
     s = AnchoredSet(g, np.zeros(g.n_cells), np.zeros(g.n_cells), np.zeros((1, 1)), np.zeros((1, 1)),
-                    np.zeros(3, np.int64), 0.0, {}, m, d, face)
+                    np.zeros(3, np.int64), 0.0, {}, width=m, delta=d, face=face)
     assert face.tolist() == [True, False, True]
     rng = np.random.default_rng(3)
     faces = g.lo + rng.integers(0, g.shape + 1, (200_000, 3)) * g.spacing  # states at and near cell faces

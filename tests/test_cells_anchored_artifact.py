@@ -30,7 +30,7 @@ def _anchored(zg: Grid, a, b):
     nc = int(np.prod(class_shape(zg.shape, m, face)))
     lo = np.tile([-1.5, -2.4], (nc, 1))
     hi = np.tile([0.2, 1.5], (nc, 1))  # the union covers [−1.5, 1.5] ⊇ every fiber ± ε
-    return AnchoredSet(zg, a, b, lo, hi, np.zeros(3, np.int64), 1e-6, {}, m, d, face)
+    return AnchoredSet(zg, a, b, lo, hi, np.zeros(3, np.int64), 1e-6, {}, width=m, delta=d, face=face)
 
 
 def _write(tmp_path, mutate=None):
