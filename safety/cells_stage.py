@@ -206,6 +206,23 @@ def json_safe(d: dict) -> dict:
     return json.loads(json.dumps(d, default=float))
 
 
+def _starts_in_set(art, n_starts: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 4) true starts uniform in the artifact's cell set S and (n,) pole masses in its box,
+    a third at each end of the box (where the model error is largest)."""
+    from shieldkit.synthesis.plant import NOMINAL
+
+    box = np.array([1.0, 1.1, 1.0, 1.1]) * REFERENCE_BOX
+    X = np.empty((0, 4))
+    while len(X) < n_starts:
+        Y = rng.uniform(-box, box, (20 * n_starts, 4))
+        X = np.r_[X, Y[art.cell_set.contains(Y)]][:n_starts]
+    lo, hi = art.manifest.uncertainty.get("masspole", (NOMINAL.masspole, NOMINAL.masspole))
+    m = rng.uniform(lo, hi, n_starts)
+    m[: n_starts // 3] = lo
+    m[n_starts // 3: 2 * n_starts // 3] = hi
+    return X, m
+
+
 def falsify_cells_shield(art, agent: str = "random", n_starts: int = 10_000, horizon: int = 500, seed: int = 0,
                          noise_mode: str = "uniform", K=(2.0, 4.0, 50.0, 10.0)) -> dict:
     """The real :class:`~shieldkit.safety.shield.ShieldFilter` on a cells artifact, on the true plant.
@@ -224,15 +241,7 @@ def falsify_cells_shield(art, agent: str = "random", n_starts: int = 10_000, hor
     rng = np.random.default_rng(seed)
     shield = ShieldFilter(art)
     fs = art.cell_set
-    box = np.array([1.0, 1.1, 1.0, 1.1]) * REFERENCE_BOX
-    X = np.empty((0, 4))
-    while len(X) < n_starts:
-        Y = rng.uniform(-box, box, (20 * n_starts, 4))
-        X = np.r_[X, Y[fs.contains(Y)]][:n_starts]
-    lo, hi = art.manifest.uncertainty.get("masspole", (NOMINAL.masspole, NOMINAL.masspole))
-    m = rng.uniform(lo, hi, n_starts)
-    m[: n_starts // 3] = lo  # the ends of the box, where the model error is largest
-    m[n_starts // 3: 2 * n_starts // 3] = hi
+    X, m = _starts_in_set(art, n_starts, rng)
     alive = np.ones(n_starts, bool)
     noise = art.noise_bound
     Kv = np.asarray(K, float)
@@ -337,15 +346,7 @@ def falsify_cells_gym_vector(art, agent: str = "random", n_starts: int = 10_000,
     rng = np.random.default_rng(seed)
     shield = ShieldFilter(art)
     fs = art.cell_set
-    box = np.array([1.0, 1.1, 1.0, 1.1]) * REFERENCE_BOX
-    X = np.empty((0, 4))
-    while len(X) < n_starts:
-        Y = rng.uniform(-box, box, (20 * n_starts, 4))
-        X = np.r_[X, Y[fs.contains(Y)]][:n_starts]
-    lo, hi = art.manifest.uncertainty.get("masspole", (0.1, 0.1))
-    m = rng.uniform(lo, hi, n_starts)
-    m[: n_starts // 3] = lo
-    m[n_starts // 3: 2 * n_starts // 3] = hi
+    X, m = _starts_in_set(art, n_starts, rng)
     env = CartPoleVectorEnv(num_envs=n_starts, max_episode_steps=horizon + 1)
     env.reset(seed=seed)
     env.masspole = m

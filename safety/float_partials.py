@@ -103,22 +103,12 @@ class _Dual:
         return _Dual(self.clib.cos(self.v), [None if a is None else (-s) * a for a in self.g], self.clib)
 
 
-class _DualLib:
-    @staticmethod
-    def sin(x):
-        return x.sin()
-
-    @staticmethod
-    def cos(x):
-        return x.cos()
-
-
 def _entries(vals, tau: float, gravity: float, clib) -> list:
     """The 14 entries from the 7 inputs ``vals`` (components of the number type)."""
     var = [_Dual(x, [None] * i + [1.0] + [None] * (NVAR - 1 - i), clib) for i, x in enumerate(vals)]
     th, thd, u, mp, ln, mc, gain = var
     xacc, thacc = accelerations(th, thd, gain * u, gravity=gravity, masscart=mc, masspole=mp, length=ln,
-                                lib=_DualLib)
+                                lib=_Lib)  # _Lib dispatches to the number's own sin/cos
     f1, f3 = xacc * tau, thacc * tau
     order = [(f1, 0), (f1, 1), (f3, 0), (f3, 1)] + [(f1, i) for i in range(3, 7)] + \
         [(f3, i) for i in range(3, 7)] + [(f1, 2), (f3, 2)]

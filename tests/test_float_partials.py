@@ -6,22 +6,13 @@ import flint
 import numpy as np
 
 from shieldkit.safety.float_partials import _entries, entry_rounding_bound, point_entries
+from shieldkit.safety.interval_core import _Lib
 from shieldkit.safety.lipschitz import _eval_point_entries
 from shieldkit.synthesis.plant import NOMINAL
 
 TAU, G = NOMINAL.tau, NOMINAL.gravity
 PLO = np.array([0.08, 0.45, 0.9, 0.95])
 PHI = np.array([0.12, 0.55, 1.1, 1.05])
-
-
-class _ArbLib:
-    @staticmethod
-    def sin(x):
-        return x.sin()
-
-    @staticmethod
-    def cos(x):
-        return x.cos()
 
 
 def _points(n, rng, theta=0.3, theta_dot=3.0):
@@ -46,7 +37,7 @@ def test_the_rounding_bound_contains_arbs_exact_entries():
     flint.ctx.prec = 200
     try:
         for row, x in zip(fl, V, strict=True):
-            ex = _entries([flint.arb(float(v)) for v in x], TAU, G, _ArbLib)
+            ex = _entries([flint.arb(float(v)) for v in x], TAU, G, _Lib)
             for k, e in enumerate(ex):
                 err = abs(flint.arb(float(row[k])) - e)
                 assert float(err.upper()) <= bound[k], (k, float(err.upper()), bound[k])

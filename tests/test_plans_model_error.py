@@ -22,6 +22,23 @@ def _const(w):
     return lambda lo, hi, force: np.broadcast_to(w, lo.shape).copy()
 
 
+def _sampled_start(ctx, G, xc, rng, model_error, n: int = 48):
+    """One parameter sub-box of ``ctx`` with ``model_error``, n true starts in the zonotope
+    x_c + G d (12 of them vertices, a quarter at the parameter box's end) and the start node."""
+    sub = replace(ctx, G=_aug(ctx), model_error=model_error)
+    s = rng.integers(ctx.S.shape[0])
+    sub = replace(sub, S=ctx.S[s : s + 1])
+    d = rng.uniform(-1, 1, (n, G.shape[1]))
+    d[:12] = np.sign(d[:12])
+    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
+    dp[::4] = 1.0
+    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
+    p[:, ctx.pidx] += dp * ctx.rp
+    x = np.array(xc)[None] + d @ G.T
+    z, MG, e = np.array(xc)[None, None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
+    return sub, p, x, z, MG, e, np.column_stack([d, dp])
+
+
 def _node0(ctx, xc=(0.05, -0.1, 0.02, 0.1)):
     ns = ctx.S.shape[0]
     G = _aug(ctx)
@@ -73,19 +90,7 @@ def test_disturbed_true_trajectories_stay_inside_the_propagated_zonotope(xc, h, 
         boxes.append((lo.copy(), hi.copy()))
         return a_rel * np.maximum(np.abs(lo), np.abs(hi)) + b_abs
 
-    sub = replace(ctx, G=_aug(ctx), model_error=model_error)
-    s = rng.integers(ctx.S.shape[0])
-    sub = replace(sub, S=ctx.S[s : s + 1])
-    n = 48
-    d = rng.uniform(-1, 1, (n, G.shape[1]))
-    d[:12] = np.sign(d[:12])
-    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
-    dp[::4] = 1.0
-    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
-    p[:, ctx.pidx] += dp * ctx.rp
-    x = np.array(xc)[None] + d @ G.T
-    z, MG, e = np.array(xc)[None, None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
-    daug = np.column_stack([d, dp])
+    sub, p, x, z, MG, e, daug = _sampled_start(ctx, G, xc, rng, model_error)
     for a in seq:
         if np.any(np.abs(z[0, 0]) > ctx.valid) or np.any(np.abs(x) > ctx.bound) or np.abs(x[:, 2]).max() > THV:
             break  # outside the region: the certificate refuses such nodes
@@ -223,19 +228,7 @@ def test_signed_disturbance_trajectories_stay_inside_the_shifted_zonotope(xc, h,
         g_hi = np.nextafter(d0 + np.maximum(a, b) + hw, np.inf) + 1e-15
         return g_lo, g_hi
 
-    sub = replace(ctx, G=_aug(ctx), model_error=model_error)
-    s = rng.integers(ctx.S.shape[0])
-    sub = replace(sub, S=ctx.S[s : s + 1])
-    n = 48
-    d = rng.uniform(-1, 1, (n, G.shape[1]))
-    d[:12] = np.sign(d[:12])
-    dp = rng.uniform(-1, 1, (n, ctx.pidx.size))
-    dp[::4] = 1.0
-    p = np.broadcast_to(ctx.S[s], (n, 4)).copy()
-    p[:, ctx.pidx] += dp * ctx.rp
-    x = np.array(xc)[None] + d @ G.T
-    z, MG, e = np.array(xc)[None, None].copy(), sub.G[None, None].copy(), np.zeros((1, 1, 4))
-    daug = np.column_stack([d, dp])
+    sub, p, x, z, MG, e, daug = _sampled_start(ctx, G, xc, rng, model_error)
     moved = 0.0
     for a in seq:
         if np.any(np.abs(z[0, 0]) > ctx.valid) or np.any(np.abs(x) > ctx.bound) or np.abs(x[:, 2]).max() > THV:
