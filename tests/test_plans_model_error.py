@@ -271,3 +271,23 @@ def test_the_pipeline_passes_the_signed_band_to_plans_and_the_symmetric_one_to_t
     assert band_model_error(None) is None
     assert band_model_error(band).func is band_interval and band_model_error(band).args == (band,)
     assert band_model_error(band, signed=False).func is band_upper
+
+
+def test_the_float_entries_rounding_joins_e_exactly():
+    """_step_node adds ctx.entry_round's share r_J δ + r_p · rp to e_j (rows ẋ, θ̇ only), the same
+    for every action; with a zero bound it is the bare kernel."""
+    sub, z0, MG0, e0 = _node0(_ctx(np.diag([0.01, 0.02, 0.005, 0.02])))
+    assert np.all(np.isfinite(sub.entry_round)) and np.all(sub.entry_round > 0)
+    r = np.arange(1.0, 15.0) * 1e-3
+    base = replace(sub, entry_round=np.zeros(14))
+    big = replace(sub, entry_round=r)
+    e0 = e0 + 1e-3
+    delta = np.abs(MG0).sum(-1) + e0
+    add = np.zeros_like(delta)
+    add[..., 1] = r[0] * delta[..., 2] + r[1] * delta[..., 3] + r[4 + sub.pidx] @ sub.rp
+    add[..., 3] = r[2] * delta[..., 2] + r[3] * delta[..., 3] + r[8 + sub.pidx] @ sub.rp
+    for a in (0, 1):
+        z_b, M_b, e_b = _step_node(base, z0, MG0, e0, a)
+        z_r, M_r, e_r = _step_node(big, z0, MG0, e0, a)
+        assert np.array_equal(z_b, z_r) and np.array_equal(M_b, M_r)
+        np.testing.assert_allclose(e_r - e_b, add, rtol=1e-12, atol=1e-18)
