@@ -40,7 +40,7 @@ falsify: $(STAMP)
 	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/continuous --n-starts 100000 --horizon 500 \
 		--plant friction --out $(FALSIFY_OUT)/continuous_friction.json
 	$(BIN)/shieldkit falsify --artifact artifacts/cartpole/discrete --n-starts 10000 --horizon 500 \
-		--plant friction --friction-cart 0.1 --friction-pole 0.005 --out $(FALSIFY_OUT)/discrete_friction_10x.json
+		--plant friction --friction-cart 0.005 --friction-pole 0.00002 --out $(FALSIFY_OUT)/discrete_friction_10x.json
 
 # The paper's experiment (all methods x seeds, ablations, reward sensitivity) and its report.
 # PROFILE: tiny | quick (<= 15 min on 2 cores) | paper (<= 90 min) | full (the paper's budgets)

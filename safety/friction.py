@@ -34,7 +34,12 @@ floating-point operation is Gymnasium's own, in its order (the friction terms en
 (tested).  ``ẍ`` is written as ``temp − m_p l θ̈ cosθ / M − μ_c N_c s / M`` with Gymnasium's
 ``temp = (F + m_p l θ̇² sinθ) / M``, which equals Florian's ẍ.
 
-**Default size** (:data:`DEFAULT_FRICTION`): ``μ_c = 0.01``, ``μ_p = 0.0005`` N·m·s.  The cart
+**Sizes.**  The shipped config (``[gp]``) certifies Barto, Sutton & Anderson's (1983) constants
+``μ_c = 5e-4``, ``μ_p = 2e-6`` N·m·s: per-step model error max |g_ẋ| ≈ 1.1e-4 m/s, max |g_θ̇| ≈
+1.7e-4 rad/s, where the plans certify invariance and a k-step decrease.  The env's own default
+(:data:`DEFAULT_FRICTION`, used when neither a config nor a certificate names the friction, e.g.
+``falsify --plant friction`` on a robust artifact) is 20× larger: ``μ_c = 0.01``,
+``μ_p = 0.0005`` N·m·s, where the GP plans certify invariance only.  The cart
 friction force is ``μ_c N_c ≈ 0.01 × 10.8 N = 0.108 N``, 1.1 % of the 10 N push; the pole
 torque at |θ̇| = 1 rad/s is 5e-4 N·m (0.5 % of the gravity torque ``m_p g l sin θ`` at
 θ = 0.2 rad).  Measured per-step model error against the frictionless nominal step at each

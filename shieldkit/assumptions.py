@@ -2,8 +2,8 @@
 
 The model error of every certificate is the parametric box (worst case) ⊕, when the GP stage
 is consumed, the GP band μ ∓ βσ (probabilistic, under the GP model with the band's
-confidence; the plans shift their centre trajectory by its midpoint, the one-step table takes
-|μ| + βσ); sensor noise, float32 observation rounding, the float floor and the comparison
+confidence; the plans shift their centre trajectory by its midpoint, the one-step table and the
+continuous certificate take |μ| + βσ); sensor noise, float32 observation rounding, the float floor and the comparison
 slack are worst case.  docs/soundness.md gives the argument; this module only words it.
 """
 
@@ -16,13 +16,17 @@ def _interval(v) -> str:
     return f"[{float(v[0]):.4g}, {float(v[1]):.4g}]"
 
 
-def plant_variant(cfg: RunConfig, gp_used: bool) -> dict:
-    """The true-plant variant whose residual the certificate covers ({} = the nominal model)."""
+def plant_variant(cfg: RunConfig, gp_used: bool, continuous: bool = False) -> dict:
+    """The true-plant variant whose residual the certificate covers ({} = the nominal model);
+    ``continuous``: the env id of the continuous-force variant (the band is the same)."""
     if not gp_used:
         return {}
     v = cfg.gp.variant(cfg.uncertainty.masspole, cfg.uncertainty.noise)
-    return {"name": cfg.gp.plant, **v, "env_id": "shieldkit/CartPoleFriction-v0" if cfg.gp.plant == "friction"
-            else "CartPole-v1"}
+    if cfg.gp.plant == "friction":
+        env_id = "shieldkit/CartPoleContinuousFriction-v0" if continuous else "shieldkit/CartPoleFriction-v0"
+    else:
+        env_id = "shieldkit/CartPoleContinuous-v0" if continuous else "CartPole-v1"
+    return {"name": cfg.gp.plant, **v, "env_id": env_id}
 
 
 def _gp_details(gp_meta: dict) -> list[str]:
@@ -77,7 +81,8 @@ def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrea
                      f"(beta = {beta:.4g}, {gp_meta.get('beta_mode', 'band')}), for every {tail}")
         prob = [f"GP band: |g - mu| <= beta sigma for the one-step model error g = x+ - F(x, u; p) of the "
                 f"{cfg.gp.plant} plant, enclosed as the interval mu -/+ beta sigma over each step's reachable box "
-                f"(plans: its midpoint moves the centre trajectory, its half width joins the error); "
+                f"(plans: its midpoint moves the centre trajectory, its half width joins the error; the "
+                f"continuous certificate: |mu| + beta sigma over each cell's box and force interval); "
                 f"{gp_meta.get('assumption', '')}".rstrip("; ")]
         prob += _gp_details(gp_meta)
         out = {"kind": "gp", "statement": statement, "worst_case": worst, "probabilistic": prob,

@@ -130,19 +130,23 @@ class GPConfig(_Section):
     one-step table |μ| + βσ.
     """
 
-    # off by default (measured, report_GP.md): with the signed band (band_interval: drift + half
-    # width) the plans certify every needed cell at 0.8 c_box after 7 split rounds (rounds 6 and 7
-    # on 10 and 2 cells at the x-extremes of S with x_dot ~ 0, whose boxes straddle x_dot = 0 and
-    # take both friction signs), but no k-step decrease (c_0 = c_n; robust 0.846 c_n), at ~6x the
-    # CPU of the robust certificate; true = the GP-based certificate on the friction plant
-    enabled: bool = False
+    # on by default: the shipped certificates cover the friction plant's residual with the band.
+    # The friction is Barto, Sutton & Anderson's (1983) mu_c = 5e-4, mu_p = 2e-6: there the plans
+    # certify invariance and a k-step decrease (c_0 = 0.858 c_n) in ~50 s.  Measured with larger
+    # friction (README, GP section): mu_c = 0.01 / 0.002 / 5e-4 with mu_p = 5e-4 certify invariance
+    # only (c_0 = c_n; boxes that straddle x_dot = 0 take both friction signs)
+    enabled: bool = True
     plant: Literal["friction", "nominal"] = Field(
         "friction", description="true-plant variant the data comes from: friction = CartPole-v1 with cart "
         "(Coulomb) and pole (viscous) friction, Florian 2007 (shieldkit/CartPoleFriction-v0); nominal = "
         "CartPole-v1 itself")
-    friction_cart: float = Field(0.01, ge=0, le=0.1, description="cart friction coefficient mu_c (plant = friction)")
-    friction_pole: float = Field(0.0005, ge=0, le=0.01, description="pole friction mu_p in N m s (plant = friction)")
+    friction_cart: float = Field(5e-4, ge=0, le=0.1, description="cart (Coulomb) friction coefficient mu_c (plant = friction; Barto et al. 1983)")
+    friction_pole: float = Field(2e-6, ge=0, le=0.01, description="pole (viscous) friction mu_p in N m s (plant = friction; Barto et al. 1983)")
     n_transitions: int = Field(3000, ge=50)
+    continuous_transitions: int = Field(
+        1000, ge=0, description="extra transitions on the continuous-force variant of the plant (forces "
+        "clip(K x) + uniform noise over the whole force range), so the band has data at every force the "
+        "continuous certificate's saturated law applies; collected only when certify.continuous (0 = none)")
     max_points: int = Field(400, ge=20)
     exploration: float = Field(0.2, ge=0, le=1, description="probability of the other action")
     zero_velocity_probes: float = Field(

@@ -204,10 +204,20 @@ def run_gp(cfg: RunConfig, inp: StageInputs) -> StageResult:
     with inp.report.step(f"safe data: {gc.n_transitions} transitions on the {gc.plant} plant"):
         Z, _, G, info = collect_model_errors(variant, K, gc.n_transitions, (P, c_box), seed=cfg.seed,
                                              nominal_params=params, **gc.collect_kwargs())
+    n_cont = gc.continuous_transitions if cfg.certify.continuous else 0
+    if n_cont:
+        # the continuous certificate's law applies every force in [-F, F]: data there too, from the
+        # same starts, with force noise over the whole range (exploration 1, then clipped)
+        with inp.report.step(f"safe data: {n_cont} continuous-force transitions on the {gc.plant} plant"):
+            Zc, _, Gc, info_c = collect_model_errors({**variant, "continuous": True}, K, n_cont, (P, c_box),
+                                                     exploration=1.0, seed=cfg.seed + 1, nominal_params=params)
+        Z, G = np.vstack([Z, Zc]), np.vstack([G, Gc])
+        info = {**info, "n_episodes": int(info["n_episodes"]) + int(info_c["n_episodes"])}
     t1 = time.perf_counter()
     with inp.report.step(f"GP model-error band ({min(gc.max_points, len(Z))} points x 4 outputs)"):
         band = fit_gp_band(Z, G, seed=cfg.seed, **gc.fit_kwargs())
-    meta = {"enabled": True, "n_transitions": int(len(Z)), "n_episodes": int(info["n_episodes"]),
+    meta = {"enabled": True, "n_transitions": int(len(Z)), "n_continuous_transitions": int(n_cont),
+            "n_episodes": int(info["n_episodes"]),
             "plant_variant": {k: v for k, v in variant.items() if k != "noise_seed"},
             "max_abs_error": [float(v) for v in np.abs(G).max(axis=0)],
             "time_s": {"data": t1 - t0, "fit": time.perf_counter() - t1}, **band.hyperparameters()}
@@ -299,7 +309,9 @@ def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
     The continuous-time LMI's P is not one-step invariant under measurement noise (the
     noise acts as an input disturbance K n), so P is re-designed for the sampled loop with
     the same K by a discrete-time invariant-ellipsoid LMI; only the grid certificate decides.
-    The model error is the robust worst case over the parameter box (no GP band here).
+    The model error is the parameter box (worst case) ⊕, with ``gp.enabled``, the GP band
+    |μ| + βσ enclosed over each cell's state box × the law's force interval on it (symmetric:
+    this certificate takes a symmetric additive bound only).
     """
     from shieldkit.safety.certify import certification_grid, certify_saturated_linear
     from shieldkit.synthesis.sampled_lyapunov import noise_invariant_lyapunov
@@ -308,7 +320,8 @@ def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
     lmi_arrays = lmi.arrays
     if not lmi.meta["lmi"]["certified"]:
         return StageResult("certify_continuous", {"skipped": "the LMI controller was not certified by the re-check"}, {})
-    common = _certify_common(cfg, None)
+    band = load_gp(inp.get("gp")) if gp_consumed(cfg) else None
+    common = _certify_common(cfg, band, signed=False)
     cc = cfg.certify
     params = common["plant"]
     noise = common["noise"]
@@ -318,14 +331,16 @@ def run_certify_continuous(cfg: RunConfig, inp: StageInputs) -> StageResult:
                                        param_box=common["param_box"])
     P = des["P"]
     grid = certification_grid(P, noise, cells=cc.continuous_cells, params=params, transform="cholesky")
-    kw = {**common, "model_error": None}
+    kw = common
     with inp.report.step(f"continuous certificate ({grid.n_cells:,} cells, u = clip(K x))"):
         t0 = time.perf_counter()
         res = certify_saturated_linear(P, K, params.force_mag, grid, refine=max(cc.refine, 2),
                                        transform="cholesky", **kw)
         how = {"source": "noise-invariant-lmi", "K": "IT2 LMI gains at theta = 0",
                "lmi_decay": cfg.lmi.decay, "lam": float(des["lam"]), "mu": float(des["mu"]),
-               "u_max": params.force_mag, "model_error": "robust over the parameter box"}
+               "u_max": params.force_mag,
+               "model_error": "robust over the parameter box" if band is None else
+               "parameter box + GP band |mu| + beta sigma over each cell's state box and force interval"}
         meta = _certificate_meta(res, how, float(res.c_cap), time.perf_counter() - t0)
     return StageResult("certify_continuous", meta, _certificate_arrays(res, P, K))
 
@@ -422,12 +437,13 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
         cc = inp.get("certify_continuous")
         cmeta, carrays = cc.meta, cc.arrays
         if cmeta["c_n"] > 0:
-            # this certificate covers the model error by the robust parameter-box worst case,
-            # so the GP band is not part of its contract
-            arrays = {"noise_bound": noise, **carrays}
-            fields = _common_fields(cfg, lmi_meta, {}, cmeta)
+            # the GP arrays travel with it when its model error took the band (gp.enabled)
+            arrays = {"noise_bound": noise, **carrays, **gp_arrays}
+            fields = _common_fields(cfg, lmi_meta, gp_meta, cmeta)
             fields.update(
-                assumption=assumption(cfg, None, certificate="V(c_n) is invariant under u = clip(K x)"),
+                assumption=assumption(cfg, gp_meta if used_gp else None,
+                                      certificate="V(c_n) is invariant under u = clip(K x)"),
+                plant_variant=plant_variant(cfg, used_gp, continuous=True),
                 backup={"kind": "lqr", "gain": "K", "design": {
                     **cmeta["lyapunov"], "law": "u = clip(K x, -u_max, u_max), K = IT2 gains at theta = 0"}},
                 action_space={"kind": "continuous", "low": [-fm], "high": [fm]},

@@ -1,8 +1,8 @@
 """Session fixtures shared by every test file: the real artifacts, built once per session.
 
 The real discrete certificate (backup plans, ±10 N, pole mass 0.08–0.12, δθ = δθ̇ = 0.01)
-and the real continuous-force certificate come from the pipeline's default stages (GP off,
-so the build stays within a few minutes). xdist workers share the base temp's parent: the
+and the real continuous-force certificate come from the pipeline's default stages (the
+shipped config: both certificates take the GP band of the friction plant; about a minute). xdist workers share the base temp's parent: the
 first worker builds under a file lock, the other waits and reuses the files. Nothing is
 skipped when a file is missing — the fixture builds it, on a bare machine too (CI).
 
@@ -28,7 +28,7 @@ def _build(out: Path) -> Path:
     with FileLock(str(out) + ".lock"):
         if not ((out / "discrete" / "manifest.json").is_file()
                 and (out / "continuous" / "manifest.json").is_file()):
-            cfg = parse_config({"gp": {"enabled": False}})
+            cfg = parse_config({})
             synthesize(cfg, out, "all", Console(quiet=True))
     return out
 

@@ -54,7 +54,8 @@ def test_the_gp_plant_variant_and_the_robust_switch():
     cfg = RunConfig()
     assert cfg.gp.plant == "friction"
     assert cfg.gp.variant((0.08, 0.12), (0, 0, 0.01, 0.01)) == {
-        "masspole": [0.08, 0.12], "noise": [0.0, 0.0, 0.01, 0.01], "friction_cart": 0.01, "friction_pole": 0.0005}
+        "masspole": [0.08, 0.12], "noise": [0.0, 0.0, 0.01, 0.01], "friction_cart": 5e-4, "friction_pole": 2e-6}
     nominal = parse_config({"gp": {"plant": "nominal"}}).gp
     assert "friction_cart" not in nominal.variant((0.08, 0.12), (0, 0, 0, 0))
-    assert parse_config({"gp": {"enabled": True}}).gp.enabled is True  # the GP-based certificate, one switch
+    assert cfg.gp.enabled is True  # the shipped certificates take the GP band
+    assert parse_config({"gp": {"enabled": False}}).gp.enabled is False  # the robust certificate, one switch

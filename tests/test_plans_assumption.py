@@ -26,7 +26,10 @@ def test_gp_statement_names_the_confidence_the_variant_and_the_decrease():
     assert len(a["probabilistic"]) == 1 and "g is a sample of the fitted GP" in a["probabilistic"][0]
     assert not any("GP" in w for w in a["worst_case"])
     v = plant_variant(cfg, gp_used=True)
-    assert v["name"] == "friction" and v["friction_cart"] == 0.01 and v["env_id"] == "shieldkit/CartPoleFriction-v0"
+    assert v["name"] == "friction" and v["friction_cart"] == 5e-4 and v["env_id"] == "shieldkit/CartPoleFriction-v0"
+    vc = plant_variant(cfg, gp_used=True, continuous=True)
+    assert vc["env_id"] == "shieldkit/CartPoleContinuousFriction-v0" and vc["friction_pole"] == 2e-6
+    assert "continuous certificate: |mu| + beta sigma" in a["probabilistic"][0]
 
 
 def test_uncertain_length_and_gain_are_listed():
