@@ -441,6 +441,19 @@ def band_interval(band: GPBand, lo, hi, force, force_hi=None, table: bool = True
     return g_lo, g_hi
 
 
+def band_interval_or_nominal(band: GPBand, lo, hi, force, force_hi=None, table: bool = True):
+    """``(min(g_lo, 0), max(g_hi, 0))``: the hull of :func:`band_interval` and 0.
+
+    Why: the band is fitted on a variant (e.g. friction) whose residual need not contain 0, yet
+    the shipped certificate must also hold on the nominal plant itself (CartPole-v1, g = 0
+    exactly), the env users train on.  With 0 in the model-error set it holds there worst case,
+    and on the variant with the band's confidence.  (|μ| + βσ of :func:`band_upper` contains 0
+    already.)
+    """
+    g_lo, g_hi = band_interval(band, lo, hi, force, force_hi=force_hi, table=table)
+    return np.minimum(g_lo, 0.0), np.maximum(g_hi, 0.0)
+
+
 def band_upper_global(band: GPBand, lo, hi, force, force_hi=None, splits: int = 8,
                       rank: int | None = 32) -> np.ndarray:
     """(d,) one bound of ``|μ| + β σ`` over one box ``lo, hi`` (4,) × the force (point or interval).

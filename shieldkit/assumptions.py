@@ -79,6 +79,9 @@ def assumption(cfg: RunConfig, gp_meta: dict | None, *, certificate: str, decrea
         what = "friction residual" if cfg.gp.plant == "friction" else "model residual"
         statement = (f"{certificate} with probability >= {conf:g} under the GP model of the {what} "
                      f"(beta = {beta:.4g}, {gp_meta.get('beta_mode', 'band')}), for every {tail}")
+        if cfg.gp.plant == "friction":
+            statement += ("; on the nominal frictionless plant itself (g = 0) it holds worst case: the "
+                          "certified model-error set contains 0")
         prob = [f"GP band: |g - mu| <= beta sigma for the one-step model error g = x+ - F(x, u; p) of the "
                 f"{cfg.gp.plant} plant, enclosed as the interval mu -/+ beta sigma over each step's reachable box "
                 f"(plans: its midpoint moves the centre trajectory, its half width joins the error; the "

@@ -229,16 +229,18 @@ def band_model_error(band, signed: bool = True):
     to the workers); None for no band (the robust certificate).
 
     signed (the plan certificate): ``(g_lo, g_hi) = w(lo, hi, force)``, μ ∓ βσ enclosed over the
-    state box (shieldkit.safety.gp_enclosure.band_interval): the plans' centre trajectory takes
-    the drift, e_j the half width (safety/plan_bounds.py, ModelError).  Not signed (the one-step
-    table, which takes a symmetric bound only): |μ| + βσ (band_upper)."""
+    state box and joined with 0 (shieldkit.safety.gp_enclosure.band_interval_or_nominal: the
+    certificate holds on the nominal plant too, g = 0): the plans' centre trajectory takes the
+    drift, e_j the half width (safety/plan_bounds.py, ModelError).  Not signed (the one-step
+    table and the continuous certificate, which take a symmetric bound only): |μ| + βσ
+    (band_upper, which contains 0)."""
     if band is None:
         return None
     from functools import partial
 
-    from shieldkit.safety.gp_enclosure import band_interval, band_upper
+    from shieldkit.safety.gp_enclosure import band_interval_or_nominal, band_upper
 
-    return partial(band_interval if signed else band_upper, band)
+    return partial(band_interval_or_nominal if signed else band_upper, band)
 
 
 def _certify_common(cfg: RunConfig, band, signed: bool = True) -> dict:

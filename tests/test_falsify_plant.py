@@ -1,10 +1,10 @@
 """Falsification on the true plant with the unmodeled effect (friction), through the real shield.
 
-Known answers: a GP band fitted on the default-friction plant holds on that plant and is
-flagged on a plant with 10x the friction; a deliberately false k-step decrease claim is
+Known answers: a GP band fitted on the certified friction plant (Barto et al.'s constants, the
+shipped config's) holds on that plant and is flagged on a plant with 10x the friction; a deliberately false k-step decrease claim is
 flagged and the claim the plan certificate implies (V(x_k) <= c_n) is not; the friction
 plant driven by the backup, a random and an adversarial agent through ``ShieldFilter``
-(12 000 starts) has no termination and no decision outside the set.
+(10 000 starts each) has no termination and no decision outside the set.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from shieldkit.verify.falsify_plant import (
 )
 from shieldkit.verify.falsify_shield import falsify_shield
 
-DEFAULT = PlantUnderTest(0.01, 5e-4)
-TEN_X = PlantUnderTest(0.1, 5e-3)
+DEFAULT = PlantUnderTest(5e-4, 2e-6)  # the certified variant of the shipped config
+TEN_X = PlantUnderTest(5e-3, 2e-5)
 
 
 @pytest.fixture(scope="module")
@@ -36,14 +36,10 @@ def art(ART):  # noqa: N803
 
 @pytest.fixture(scope="module")
 def band(art):
-    """A GP band fitted on safe data of the default-friction plant (the GP stage's recipe, small)."""
-    from shieldkit.safety.data import collect_model_errors
-    from shieldkit.safety.gp import fit_gp_band
-
-    variant = {"friction_cart": 0.01, "friction_pole": 5e-4, "masspole": [0.08, 0.12],
-               "noise": [0, 0, 0.01, 0.01], "noise_seed": 0}
-    Z, _, G, _ = collect_model_errors(variant, art.K, 600, (art.P, art.c_n), seed=0)
-    return fit_gp_band(Z, G, feature_index=(1, 2, 3, 4), max_points=300, seed=0, n_restarts=0)
+    """The shipped artifact's own GP band, fitted on safe data of the certified friction plant."""
+    b = artifact_band(art)
+    assert b is not None  # the shipped plan artifact carries its band
+    return b
 
 
 def test_plant_under_test_is_the_nominal_step_without_friction_and_florian_with_it():
@@ -52,10 +48,10 @@ def test_plant_under_test_is_the_nominal_step_without_friction_and_florian_with_
     F = rng.choice([-10.0, 10.0], 64)
     pv = {"masspole": rng.uniform(0.08, 0.12, 64), "length": np.full(64, 0.5), "masscart": np.full(64, 1.0)}
     assert np.array_equal(PlantUnderTest().step(X, F, NOMINAL, pv), step(X, F, NOMINAL, **pv))
-    want = friction_step(X, F, 0.1, 5e-3, tau=0.02, gravity=9.8, **pv)
+    want = friction_step(X, F, 5e-3, 2e-5, tau=0.02, gravity=9.8, **pv)
     assert np.array_equal(TEN_X.step(X, F, NOMINAL, pv), want)
     assert not np.allclose(want, step(X, F, NOMINAL, **pv))
-    assert TEN_X.describe() == {"variant": "friction", "friction_cart": 0.1, "friction_pole": 5e-3}
+    assert TEN_X.describe() == {"variant": "friction", "friction_cart": 5e-3, "friction_pole": 2e-5}
 
 
 def test_plant_option_defaults_to_the_certified_variant_and_refuses_bad_input():
@@ -71,7 +67,6 @@ def test_plant_option_defaults_to_the_certified_variant_and_refuses_bad_input():
 
 
 def test_band_holds_on_its_plant_and_flags_ten_times_the_friction(art, band):
-    assert artifact_band(art) is None  # the default plan artifact carries no GP band: passed explicitly
     kw = dict(agent="backup", n_starts=1000, horizon=40, seed=1, band=band, n_band=2000)
     ok = falsify_shield(art, plant=DEFAULT, **kw)
     bad = falsify_shield(art, plant=TEN_X, **kw)
@@ -112,9 +107,9 @@ def test_decrease_check_flags_a_false_claim_and_passes_the_implied_one(art):
 @pytest.mark.parametrize(("agent", "noise_mode"), [("backup", "uniform"), ("random", "uniform"),
                                                    ("adversarial", "vertex")])
 def test_friction_plant_through_the_shield_has_no_termination_and_no_outside_decision(art, agent, noise_mode):
-    rep = falsify_shield(art, agent=agent, n_starts=4000, horizon=60, seed=3, noise_mode=noise_mode, plant=DEFAULT,
+    rep = falsify_shield(art, agent=agent, n_starts=10_000, horizon=60, seed=3, noise_mode=noise_mode, plant=DEFAULT,
                          decrease=(0.3 * art.c_n, 1.0 - 1 / 0.3))
-    assert rep.plant["variant"] == "friction" and rep.n_starts == 4000
+    assert rep.plant["variant"] == "friction" and rep.n_starts == 10_000
     assert rep.n_terminated == 0 and rep.n_decision_exits == 0 and rep.n_outside_decisions == 0
     assert rep.n_decrease_violations == 0 and rep.sound
     if agent != "backup":

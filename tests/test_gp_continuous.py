@@ -1,5 +1,5 @@
 """The GP band in the continuous (saturated-law) certificate (issue 8 §3): data at every force,
-the band in the one-step bound, and the artifact that says so."""
+the band in the one-step bound and in the shield's per-cell radius."""
 
 from __future__ import annotations
 
@@ -54,3 +54,9 @@ def test_the_continuous_certificate_adds_the_band_to_every_cell(stages):
     assert both.sum() > 100
     assert np.all(a[both] >= b[both]) and np.mean(a[both] > b[both]) > 0.5
     assert with_band.meta["c_n"] <= robust.meta["c_n"]
+    # the shield's per-cell radius takes the band too (over the cell ⊕ δ and every force): never
+    # smaller than the robust one, and still finite where the backup stays admissible for the shield
+    ra, rb = with_band.arrays["cell_radius"], robust.arrays["cell_radius"]
+    fa, fb = np.isfinite(ra), np.isfinite(rb)
+    assert fb.sum() > 100 and not np.any(fa & ~fb) and fa.sum() >= 0.9 * fb.sum()
+    assert np.all(ra[fa] >= rb[fa]) and np.any(ra[fa] > rb[fa])

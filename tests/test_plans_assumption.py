@@ -23,6 +23,7 @@ def test_gp_statement_names_the_confidence_the_variant_and_the_decrease():
     assert a["statement"].startswith("V(c_n) is invariant under the backup plans with probability >= 0.99 "
                                      "under the GP model of the friction residual")
     assert "every sensor noise within delta" in a["statement"] and a["decrease"] in a["statement"]
+    assert "on the nominal frictionless plant itself (g = 0) it holds worst case" in a["statement"]
     assert len(a["probabilistic"]) == 1 and "g is a sample of the fitted GP" in a["probabilistic"][0]
     assert not any("GP" in w for w in a["worst_case"])
     v = plant_variant(cfg, gp_used=True)

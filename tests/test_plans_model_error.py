@@ -265,12 +265,33 @@ def test_a_signed_drift_certifies_where_its_symmetric_bound_does_not():
 
 def test_the_pipeline_passes_the_signed_band_to_plans_and_the_symmetric_one_to_the_table():
     from shieldkit.offline import band_model_error
-    from shieldkit.safety.gp_enclosure import band_interval, band_upper
+    from shieldkit.safety.gp_enclosure import band_interval_or_nominal, band_upper
 
     band = object()
     assert band_model_error(None) is None
-    assert band_model_error(band).func is band_interval and band_model_error(band).args == (band,)
+    assert band_model_error(band).func is band_interval_or_nominal and band_model_error(band).args == (band,)
     assert band_model_error(band, signed=False).func is band_upper
+
+
+def test_the_plans_band_is_joined_with_zero_so_the_nominal_plant_is_covered():
+    """band_interval_or_nominal = the hull of band_interval and 0, exactly, on a fitted band whose
+    drift is one-signed somewhere (the friction residual): 0 is added where the band excludes it."""
+    from shieldkit.safety.data import collect_model_errors
+    from shieldkit.safety.gp import fit_gp_band
+    from shieldkit.safety.gp_enclosure import band_interval, band_interval_or_nominal
+
+    variant = {"friction_cart": 0.01, "friction_pole": 5e-4, "masspole": [0.08, 0.12],
+               "noise": [0, 0, 0.01, 0.01], "noise_seed": 0}
+    Z, _, G, _ = collect_model_errors(variant, np.array([2.0, 4.0, 50.0, 10.0]), 400, (PLAN_P, 0.2), seed=0)
+    band = fit_gp_band(Z, G, feature_index=(2, 3, 4, 5), max_points=120, seed=0, n_restarts=0)
+    rng = np.random.default_rng(1)
+    lo = rng.uniform(-0.2, 0.2, (64, 4)) + np.array([0.0, 0.3, 0.0, 0.0])  # x_dot > 0: one friction sign
+    hi = lo + 0.01
+    a, b = band_interval(band, lo, hi, 10.0)
+    a0, b0 = band_interval_or_nominal(band, lo, hi, 10.0)
+    assert np.array_equal(a0, np.minimum(a, 0.0)) and np.array_equal(b0, np.maximum(b, 0.0))
+    assert np.all(a0 <= 0.0) and np.all(b0 >= 0.0)
+    assert np.any((a > 0.0) | (b < 0.0))  # the band alone excludes g = 0 somewhere
 
 
 def test_the_float_entries_rounding_joins_e_exactly():

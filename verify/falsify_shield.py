@@ -167,7 +167,12 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     n = X.shape[0]
     pv = sample_params(params, box, n, rng)
     plant = PlantUnderTest() if plant is None else plant
-    band = artifact_band(art) if isinstance(band, str) and band == "artifact" else band
+    if isinstance(band, str) and band == "artifact":
+        # the certified model-error set is the band joined with 0 (gp_enclosure.band_interval_or_nominal,
+        # band_upper), so a frictionless plant (g = 0) is inside it by construction: no residual check
+        variant = dict(art.manifest.plant_variant or {})
+        nominal_covered = not plant.has_friction and variant.get("name") == "friction"
+        band = None if nominal_covered else artifact_band(art)
     checker = None if band is None else BandCheck(band, params, n_band, horizon, np.random.default_rng(seed + 7))
     decrease = artifact_decrease(art) if isinstance(decrease, str) and decrease == "artifact" else decrease
     if decrease is not None and not art.discrete:

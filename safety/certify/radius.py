@@ -14,9 +14,10 @@ from shieldkit.safety.certify.tables import _sub_params, cartpole_model
 from shieldkit.safety.intervals import cartpole_step_enclosure, param_dict
 
 
-def radius_raw(grid, flat, Ti, plo, phi, params, u_max, e_const, aPx):
+def radius_raw(grid, flat, Ti, plo, phi, params, u_max, e_const, aPx, w=None):
     """r = √(eᵀ|P|e) per cell, e = e_const + max over the parameter sub-boxes and u = ±u_max of the
-    interval enclosure of |f(x_c, u; p) − f_nom(x_c, u)| (outward rounding; no parameter sample)."""
+    interval enclosure of |f(x_c, u; p) − f_nom(x_c, u)| (outward rounding; no parameter sample)
+    + w, the (n, 4) additive model-error bound of each cell's true states over every u (or None)."""
     xc = grid.centers(flat) @ Ti.T
     n, ns = xc.shape[0], plo.shape[0]
     xx = np.repeat(xc, ns, axis=0)
@@ -28,7 +29,7 @@ def radius_raw(grid, flat, Ti, plo, phi, params, u_max, e_const, aPx):
         nlo, nhi = np.repeat(nlo, ns, axis=0), np.repeat(nhi, ns, axis=0)
         d = up(np.maximum(np.abs(thi - nlo), np.abs(nhi - tlo))).reshape(n, ns, 4)
         err = np.maximum(err, d.max(axis=1))
-    e = e_const + err
+    e = e_const + err if w is None else up(e_const + err + w)
     return up(np.sqrt(np.einsum("ni,ij,nj->n", e, aPx, e)) * (1 + SLACK))
 
 
@@ -46,6 +47,9 @@ class _RadiusJob:
     aPx: np.ndarray
     v_out: float
     c_n: float
+    model_error: object | None = None  # (lo, hi, f_lo, force_hi=f_hi) -> (n, 4) >= 0, state coordinates
+    hx: np.ndarray | None = None  # (4,) state-space half widths of a cell's bounding box
+    delta: np.ndarray | None = None  # (4,) measurement error bound (noise + float32 rounding)
 
 
 def _radius_chunk(job: _RadiusJob, flat):
@@ -63,7 +67,17 @@ def _radius_chunk(job: _RadiusJob, flat):
     r, ok, rel = np.full(n, np.inf), np.zeros(n, bool), np.zeros(n, bool)
     if live.size == 0:
         return r, ok, rel
-    rl = radius_raw(grid, live, job.Ti, job.plo, job.phi, job.params, job.u_max, job.e_const, job.aPx)
+    w = None
+    if job.model_error is not None:
+        # every true state of a measured cell: its bounding box ⊕ δ; every force the shield may pick
+        from shieldkit.safety.certify.models import _checked_error
+
+        xc = grid.centers(live) @ job.Ti.T
+        reach = up(job.hx + job.delta)
+        n_live = xc.shape[0]
+        w = _checked_error(job.model_error, xc - reach, xc + reach,
+                           (np.full(n_live, -job.u_max), np.full(n_live, job.u_max)))
+    rl = radius_raw(grid, live, job.Ti, job.plo, job.phi, job.params, job.u_max, job.e_const, job.aPx, w)
     # backup admissibility on cell ∩ {V <= v_out}
     req, U, D, dec, vmin, vmax = true_chunk(nctx, live)
     unom = np.minimum(U[:, 0], np.minimum(vmax, job.v_out) + D[:, 0])  # min(U_abs, V_max + D)
@@ -85,7 +99,8 @@ def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_para
     the float32 rounding), the second by its interval enclosure at the cell center over every
     parameter sub-box (u = ±u_max — it is affine in u, so |·| is largest at an end) and its
     variation over the cell, ≤ 2 Ā_var h_x (the constant entries of the Jacobian cancel), plus
-    the env's float64 rounding.  e = sum of them, r = √(eᵀ|P|e).
+    the env's float64 rounding, and ``model_error`` (the GP band |μ| + βσ) over the cell's box ⊕ δ
+    and the whole force range.  e = sum of them, r = √(eᵀ|P|e).
 
     The radius is kept finite only on cells where the certified backup u_b = clip(K x̂) is
     provably admissible for the shield, (‖f_nom(x̂, u_b)‖_P + r)² ≤ c_n for every x̂ of the cell
@@ -97,9 +112,6 @@ def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_para
     n_cells = grid.n_cells
     info = {}
     rad = np.full(n_cells, np.inf)
-    if model_error is not None:
-        info["cell_radius_note"] = "not computed with a model-error band (it is not affine in u); all inf"
-        return rad, info
     if not res.c_n > 0:
         return rad, info
     P = res.P
@@ -120,7 +132,7 @@ def continuous_radius(res, ctx, params, param_box, model_error, K, u_max, n_para
     nctx, _, _ = cartpole_model(P, grid, (0.0,), params, None, None, np.zeros(4), n_param, 0, kind="saturated",
                                K=K, u_max=u_max, T=T)
     job = _RadiusJob(nctx, Ti, ctx.plo, ctx.phi, params, float(u_max), e_noise + e_var + ctx.fp_env, aPx,
-                     float(v_out), float(res.c_n))
+                     float(v_out), float(res.c_n), model_error=model_error, hx=hx, delta=np.asarray(delta, float))
     flats = list(grid.chunks(split_jobs(n_cells, max(1, chunk_size // 4), n_workers)))
     n_adm = 0
     n_rel = 0
