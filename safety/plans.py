@@ -180,6 +180,7 @@ class PlanCertificate:
     decrease_tradeoff: dict = field(default_factory=dict)
     model_error: bool = False
     invariance_horizon: int = 0  # the invariance search's H (``horizon`` is the widest plan, ≥ it)
+    x_shift_max: float = 0.0  # s_max: V(c) + s·e₁ is certified for |s| ≤ s_max (shield_shift)
 
     @property
     def decrease_certified(self) -> bool:
@@ -232,7 +233,34 @@ class PlanCertificate:
                 "reset_box": self.reset_box, "reset_covered": self.reset_covered,
                 "c_0": self.c_0, "decrease_epsilon": self.decrease_epsilon,
                 "decrease_certified": self.decrease_certified, "decrease_tradeoff": self.decrease_tradeoff,
-                "model_error": self.model_error}
+                "model_error": self.model_error, "x_shift_max": self.x_shift_max}
+
+
+def _shift_bound(x_shift_max, params) -> float:
+    """The validated s_max: finite, ≥ 0 and below x_threshold (else no x room is left)."""
+    try:
+        xs = float(x_shift_max)
+    except (TypeError, ValueError):
+        raise ConfigError(f"x_shift_max: must be a number, got {x_shift_max!r}") from None
+    if not (np.isfinite(xs) and 0.0 <= xs < params.x_threshold):
+        raise ConfigError(f"x_shift_max: must be finite and in [0, x_threshold = {params.x_threshold:g}), got "
+                          f"{x_shift_max!r}")
+    return xs
+
+
+def _obs_rounding(c_cap, Pinv, noise, xs: float, x_bound: float) -> np.ndarray:
+    """(4,) bound of |x̂ − (x + n)| in the certificate's frame.
+
+    float32 observations: |obs − (x + n)| ≤ 2⁻²³ (|x| + δ), |x| ≤ S's box at c_cap, the x entry
+    at |x| ≤ s_max + S's x extent (the true x of V(c) + s·e₁).  With s_max > 0 the shield
+    computes fl(x̂ − s), which errs by ≤ 2⁻⁵³|x̂ − s| (round to nearest); |x̂ − s| ≤ the reduced
+    x bound + δ_x + the float32 term (the true x − s is in V(c), inside that bound), and
+    2⁻⁵²(…) keeps a factor 2 of margin."""
+    r = F32_REL * (np.sqrt(c_cap * np.diag(Pinv)) + noise)
+    if xs > 0:
+        r[0] = F32_REL * (xs + np.sqrt(c_cap * Pinv[0, 0]) + noise[0])
+        r[0] += 2.0**-52 * (x_bound + noise[0] + r[0])
+    return r
 
 
 def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_workers, ray_address, progress):
@@ -280,6 +308,7 @@ def certify_backup_plans(
     require_nonempty: bool = False, progress=None, n_fail_report: int = 10, max_split: int = 4,
     model_error: ModelError | None = None, decrease_epsilon: float = 0.05, decrease_c0: float | None = None,
     decrease_levels=(), decrease_split: int = 0, decrease_search_split: int = 0, decrease_horizon: int | None = None,
+    x_shift_max: float = 0.0,
 ) -> PlanCertificate:
     """Certify per-cell backup plans for V(c) (module docstring).
 
@@ -317,6 +346,11 @@ def certify_backup_plans(
             finer start-set splits its plan search also tries; decrease_split: the finer splits
             on which a plan's decrease figures are recomputed; decrease_horizon: the depth of its
             plan search (≥ horizon, ≤ 10; None: horizon).
+        x_shift_max: s_max ≥ 0 of the x-sliding certificate (:mod:`shieldkit.safety.shield_shift`):
+            x enters no dynamics, so the plans certified here with |x| ≤ x_threshold − s_max also
+            certify V(c) + s·e₁ for every |s| ≤ s_max, applied to x̂ − s·e₁.  The float32
+            observation rounding then sees |x| ≤ s_max + S's x extent, and the shield's own
+            fl(x̂ − s) adds ≤ 2⁻⁵³|x̂ − s| to the x noise.  0: the unshifted certificate.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)
@@ -349,17 +383,19 @@ def certify_backup_plans(
     if model_error is not None and not callable(model_error):
         raise ConfigError(f"model_error: must be a callable (lo, hi, force) -> (n, 4) or (lo, hi), or None, "
                           f"got {model_error!r}")
+    xs = _shift_bound(x_shift_max, params)
     T = resolve_transform(transform, P)
     Tm = np.eye(4) if T is None else T
     Tinv = np.linalg.inv(Tm)
     Pinv = np.linalg.inv(P)
     sbounds = cartpole_state_bounds(params)
+    sbounds[0] = params.x_threshold - xs  # the sliding frame: |x − s| ≤ x_threshold − s_max keeps |x| ≤ 2.4
     c_cap = constraint_level(P, sbounds)
     levels = [float(c)] if c is not None else [f * c_cap for f in level_fractions]
     if levels[0] > c_cap * (1 + 1e-12):
         raise ConfigError(f"c: {levels[0]:.4g} exceeds the constraint level {c_cap:.4g} (V(c) must fit X)")
     # float32 observation rounding: |obs − (x + n)| ≤ 2⁻²³ (|x| + δ), |x| ≤ S's box at c_cap
-    rounding = F32_REL * (np.sqrt(c_cap * np.diag(Pinv)) + noise) if float32_obs else np.zeros(4)
+    rounding = _obs_rounding(c_cap, Pinv, noise, xs, sbounds[0]) if float32_obs else np.zeros(4)
     # region of the derivative bounds: |θ| ≤ θ_max + margin, a θ̇ band around V(c_cap), the box
     th_max = params.theta_threshold
     th_valid = th_max + float(theta_margin)
@@ -369,6 +405,9 @@ def certify_backup_plans(
     H1, H3 = hessian_enclosure(deriv.dE, pidx)
     # the float floor must cover the two step roundings (center and env), bounded rigorously
     step_round = step_rounding_bound(th_valid, thd_max, forces, params, param_box)
+    # with s_max > 0 the env's own x⁺ = x + τẋ runs at |x| ≤ 2.4 while z lives in the shifted
+    # frame (|z_x| ≤ x_threshold − s_max): its rounding ≤ 2u(|x| + τ|ẋ|) ≤ 2⁻⁵²·2.5 ≈ 6e-16 at
+    # |ẋ| ≤ 5, far inside FP_FLOOR's absolute part 1e-12 (x enters no other row)
     if not 2 * step_round <= FP_FLOOR:
         raise CertificationError(f"float floor: the step's rounding {step_round:.3g} over the region exceeds half of "
                                  f"FP_FLOOR = {FP_FLOOR:g}; the per-step floor would not cover it")
@@ -382,7 +421,7 @@ def certify_backup_plans(
     # numbers only (stored as floats); the Hessian is an interval enclosure, no safety factor
     region = {"theta_max": th_max, "theta_valid": th_valid, "theta_dot_max": thd_max,
               "param_subboxes": int(n_param), "obs_rounding_max": float(rounding.max()), "slack": SLACK,
-              "step_rounding": step_round}
+              "step_rounding": step_round, "x_bound": float(sbounds[0])}
     tried = []
     result = None
     for lev in levels:
@@ -445,7 +484,7 @@ def certify_backup_plans(
     return PlanCertificate(P=P, transform=T, noise=noise, forces=forces, horizon=int(result["plan"].shape[1]), region=region,
                            levels_tried=tried, timing=timing, param_box={k: list(v) for k, v in (param_box or {}).items()},
                            decrease_epsilon=eps, model_error=model_error is not None, invariance_horizon=int(horizon),
-                           **result)
+                           x_shift_max=xs, **result)
 
 
 __all__ = ["PLAN_P", "PlanCertificate", "certify_backup_plans", "sequences"]
