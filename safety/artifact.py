@@ -278,6 +278,7 @@ class Artifact:
         self.K.setflags(write=False)
         self.c_n = float(manifest.c_n)
         self.c_0 = float(manifest.c_0)
+        self.x_shift_max = float(manifest.plans_x_shift_max)  # the sliding certificate's s_max (0: none)
         self.noise_bound = frozen["noise_bound"].astype(float)
         self.noise_bound.setflags(write=False)
         self.discrete = manifest.action_space.kind == "discrete"

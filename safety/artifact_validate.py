@@ -175,6 +175,8 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
         _cell_set(manifest, arrays)
     if manifest.reset_box > 0:
         _validate_reset_box(manifest)
+    if manifest.plans_x_shift_max > 0:
+        _validate_x_shift(manifest)
 
     if bk.kind == "it2-lmi":
         c = manifest.controller
@@ -242,6 +244,24 @@ def _validate_reset_box(manifest: Manifest) -> None:
     if not isinstance(cert_r, int | float) or isinstance(cert_r, bool) or not float(cert_r) >= r:
         raise ArtifactError(f"manifest.reset_box: {r} exceeds the box the plans certify "
                             f"(certificate.plans.reset_box = {cert_r})")
+
+
+def _validate_x_shift(manifest: Manifest) -> None:
+    """plans_x_shift_max > 0: the shield slides V(c_n) along x by |s| ≤ s_max, so the plan
+    certificate must have been built with at least that s_max, and s_max < x_threshold."""
+    s = manifest.plans_x_shift_max
+    if manifest.backup.kind != "plan-table" or manifest.safe_set is not None:
+        raise ArtifactError(f"manifest.plans_x_shift_max: {s} needs an ellipsoid plan-table backup, got backup.kind "
+                            f"'{manifest.backup.kind}'")
+    xt = manifest.plant.parameters.get("x_threshold", 2.4)
+    if not s < xt:
+        raise ArtifactError(f"manifest.plans_x_shift_max: {s} must be below the plant's x_threshold {xt}")
+    st = manifest.certificate.get("plans")
+    cert_s = st.get("x_shift_max") if isinstance(st, dict) else None
+    if (not isinstance(st, dict) or st.get("certified") is not True or not isinstance(cert_s, int | float)
+            or isinstance(cert_s, bool) or not float(cert_s) >= s):
+        raise ArtifactError(f"manifest.plans_x_shift_max: {s} exceeds the shift the plans certify "
+                            f"(certificate.plans.x_shift_max = {cert_s})")
 
 
 def _cell_set(manifest: Manifest, arrays: Mapping[str, np.ndarray]):

@@ -162,6 +162,9 @@ class Manifest(_Strict):
     reset_box: float = Field(
         0.0, ge=0, description="half width r of the env's reset box R = [-r, r]^n, certified as an extra "
         "start set: a decision at an episode's first step may start from R (0: none)")
+    plans_x_shift_max: float = Field(
+        0.0, ge=0, allow_inf_nan=False, description="x-sliding plan certificate: V(c_n) + s e_1 is certified for "
+        "every |s| <= this, the shield holding s per row (safety/shield_shift.py); 0: none")
     decrease_epsilon: float | None = Field(
         None, description="k-step decrease: every plan from c_0 < V(x_0) <= c_n ends with "
         "V(x_k) <= (1 - epsilon) V(x_0) (None: not certified)")
@@ -237,7 +240,7 @@ def _validation_message(exc: ValidationError, root: str = "manifest") -> str:
 
 #: fields added after v1 shipped, with the value at which they are left out of the digest
 _OPTIONAL_DEFAULTS: dict[str, object] = {"reset_box": 0.0, "decrease_epsilon": None, "assumption": {},
-                                         "plant_variant": {}}
+                                         "plant_variant": {}, "plans_x_shift_max": 0.0}
 
 
 def manifest_digest(manifest: Manifest) -> str:

@@ -14,9 +14,11 @@ class PlanState:
     episode's first (set by :meth:`clear`, i.e. at every reset, and at construction unless
     ``first=False``; :meth:`take_first` consumes it) — the decision at which the true state may
     lie anywhere in the certified reset box (``manifest.reset_box``, docs/shield.md).
+    ``shift[i]``: row i's x shift s of the sliding certificate (0 after :meth:`clear`; only an
+    artifact with ``plans_x_shift_max`` > 0 moves it, :mod:`shieldkit.safety.shield_shift`).
     """
 
-    __slots__ = ("queue", "pos", "length", "margin", "first")
+    __slots__ = ("queue", "pos", "length", "margin", "first", "shift")
 
     def __init__(self, n: int, horizon: int, first: bool = True):
         self.queue = np.full((n, horizon), -1, np.int64)
@@ -24,6 +26,7 @@ class PlanState:
         self.length = np.zeros(n, np.int64)
         self.margin = np.full(n, np.nan)
         self.first = np.full(n, bool(first))
+        self.shift = np.zeros(n)
 
     @property
     def n(self) -> int:
@@ -77,3 +80,4 @@ class PlanState:
         self.length[sel] = 0
         self.margin[sel] = np.nan
         self.first[sel] = True
+        self.shift[sel] = 0.0

@@ -21,6 +21,8 @@ Discrete actions (per-cell tables):
   outside the certificate never starts one (no certificate covers that start).  With a
   certified reset box (``manifest.reset_box`` > 0) an episode's first decision (after
   :meth:`ShieldFilter.reset` / ``reset=`` rows) also counts a measurement of R ⊕ δ as inside.
+  With ``manifest.plans_x_shift_max`` > 0 (the x-sliding certificate) each row holds a shift s
+  and every decision above is made on x̂ − s·e₁ (:mod:`shieldkit.safety.shield_shift`).
 
 Continuous force (scalar input, closed form; :mod:`shieldkit.safety.projection`):
   V(x⁺) ≤ (‖a + b u‖_P + r)² with the artifact's ``cell_radius`` r, so the admissible set is
@@ -34,7 +36,6 @@ from __future__ import annotations
 
 import os
 from math import isfinite
-from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -61,55 +62,11 @@ from shieldkit.safety.reasons import (  # noqa: F401  (REASON_CODE re-exported)
     REASONS,
 )
 from shieldkit.safety.shield_continuous import decide_continuous
+from shieldkit.safety.shield_record import _NAN, ShieldRecord, _as_int_action, _new_record  # noqa: F401
+from shieldkit.safety.shield_shift import ShiftRule
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
 _ADM, _ALT, _BAK, _OUT, _NAN_OBS, _PLAN = ADM, ALT, BAK, OUT, NAN_OBS, PLAN
-
-
-class ShieldRecord(NamedTuple):
-    """What the shield did on one step (immutable; a ``typing.NamedTuple`` because it is
-    created on every env step and that is 5× cheaper than a frozen dataclass).
-
-    proposed: the agent's action as received (int, or tuple of floats for continuous;
-        ``-1`` / NaN if it was malformed).
-    executed: the action sent to the plant.
-    intervened: ``executed != proposed``.
-    backup_used: the backup policy chose the action.
-    margin: c_n − (certified upper bound of V(x⁺) for the executed action) for discrete
-        actions when the artifact has ``cell_upper_next_v``; for continuous actions
-        level − (‖a + b u‖_P + r)²; while a backup plan runs (``backup_plan``), c_n − the
-        certified bound of V at the plan's end (``cell_plan_margin``); NaN when unknown.
-    reason: one of :data:`REASONS`.
-    """
-
-    proposed: Any
-    executed: Any
-    intervened: bool
-    backup_used: bool
-    margin: float
-    reason: str
-
-    def as_dict(self) -> dict:
-        return self._asdict()
-
-
-_NAN = float("nan")
-_new_record = tuple.__new__  # ShieldRecord without the Python-level NamedTuple __new__ frame
-
-
-def _as_int_action(a, k: int) -> int:
-    """Proposed discrete action → int in 0..k-1, or −1 if malformed."""
-    try:
-        if isinstance(a, np.ndarray):
-            if a.size != 1:
-                return -1
-            a = a.reshape(()).item()
-        ai = int(a)
-        if ai != a or not 0 <= ai < k:
-            return -1
-        return ai
-    except (TypeError, ValueError, OverflowError):
-        return -1
 
 
 class ShieldFilter:
@@ -145,7 +102,8 @@ class ShieldFilter:
         self.v_outside = (np.sqrt(art.c_n) + self.noise_radius) ** 2
         # measured V below which the true state is surely in V(c_0) (continuous decrease mode)
         self.v_inner = max(0.0, np.sqrt(art.c_0) - self.noise_radius) ** 2
-        self._plan1 = self._planN = None
+        self._plan1 = self._planN = self._shift = None
+        self.x_shift_max = 0.0  # s_max of the x-sliding certificate (0: none)
         if self.discrete:
             self._init_discrete(art, mode)
         else:
@@ -186,6 +144,9 @@ class ShieldFilter:
             pm = art.arrays.get("cell_plan_margin")
             self._plan_margin_np = np.full(self._plan_len_np.size, np.nan) if pm is None else np.asarray(pm, float)
             self._plan1 = PlanState(1, self._plan_np.shape[1])
+            # the x-sliding certificate (plans_x_shift_max > 0): each row holds a shift s
+            self._shift = ShiftRule.from_artifact(art)
+            self.x_shift_max = 0.0 if self._shift is None else self._shift.s_max
         # the certified reset box R = [−r, r]^n (manifest.reset_box, validated against the plan
         # certificate): at an episode's first decision a measurement within R ⊕ δ ⊕ float32
         # rounding counts as covered — the plans and bits of every cell a state of R can be
@@ -243,6 +204,29 @@ class ShieldFilter:
         if self._planN is not None:
             self._planN.clear(rows)
 
+    def set_shift(self, s: float) -> None:
+        """Set :meth:`filter`'s x shift s (safety/shield_shift.py).  The caller asserts that the
+        true state is in V(c_n) + s·e₁ at the next decision; this drops the reset-box claim."""
+        self._set_shifts(self._plan1, [s])
+
+    def set_shift_batch(self, s) -> None:
+        """:meth:`set_shift` for every row of :meth:`filter_batch` ((N,) shifts; sizes the batch)."""
+        s = np.asarray(s, float).reshape(-1)
+        self._set_shifts(self._batch_plans(s.size), s)
+
+    def _set_shifts(self, plans, s) -> None:
+        if self._shift is None:
+            raise ConfigError("set_shift: the artifact certifies no x shift (manifest.plans_x_shift_max = 0)")
+        if plans.running().any():
+            raise ConfigError("set_shift: a backup plan is running; its shift is fixed until it ends")
+        plans.shift[:] = self._shift.check(s)
+        plans.first[:] = False
+
+    @property
+    def shift(self) -> float:
+        """:meth:`filter`'s current x shift s (0 without a sliding certificate)."""
+        return 0.0 if self._plan1 is None else float(self._plan1.shift[0])
+
     @property
     def plan_running(self) -> bool:
         """A plan started by :meth:`filter` has actions left."""
@@ -277,6 +261,8 @@ class ShieldFilter:
             ex = int(p.queue[0, p.pos[0]])
             p.pos[0] += 1
             return ex, _new_record(ShieldRecord, (a, ex, ex != a, True, float(p.margin[0]), "backup_plan"))
+        if self._shift is not None:  # the sliding certificate decides on x̂ − s·e₁ (shield_shift)
+            x = self._shift.apply(self._row(x), p)[0]
         if self._fast4 and (p is None or not p.first[0]) and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
             x0, x1, x2, x3 = x.tolist()
             if isfinite(x0) and isfinite(x1) and isfinite(x2) and isfinite(x3):
@@ -412,7 +398,11 @@ class ShieldFilter:
         plans = self._batch_plans(N)
         if plans is not None and reset is not None:
             plans.clear(reset)
-        return self._decide_discrete(X, self._proposals(proposed, N), plans)
+        if self._shift is None:
+            return self._decide_discrete(X, self._proposals(proposed, N), plans)
+        ex, rec = self._decide_discrete(self._shift.apply(X, plans), self._proposals(proposed, N), plans)
+        rec["shift"] = plans.shift.copy()  # each row's s at this decision (safety/shield_shift.py)
+        return ex, rec
 
     def _proposals(self, proposed, N: int) -> np.ndarray:
         """(N,) proposed actions → int64, −1 where malformed."""

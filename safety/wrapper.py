@@ -100,6 +100,8 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.n_backup += bool(record.backup_used)
         info = dict(info)
         info["shield"] = record
+        if self.shield.x_shift_max:  # the x-sliding certificate: the shift s of this decision
+            info["shield_shift"] = self.shield.shift
         if self.expose_executed:
             info["executed_action"] = executed
         return obs, reward, terminated, truncated, info

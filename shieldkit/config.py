@@ -249,6 +249,12 @@ class CertifyConfig(_Section):
     # 8 gave the same c_0 on the default config at +33 % CPU (report_H3.md): plan_horizon by default
     decrease_horizon: int | None = Field(
         None, ge=1, le=10, description="decrease phase: depth of its plan search (>= plan_horizon; None: plan_horizon)")
+    # 2.0: the default plans certify c_n = 0.2851 unchanged at s_max = 1.8, 1.9, 2.0 and 2.05 (the
+    # reduced x bound 0.4 stays above V(c_n)'s x extent 0.298; c_cap binds only below 0.333)
+    x_shift_max: float = Field(
+        2.0, ge=0, lt=2.4, allow_inf_nan=False, description="x-sliding plan certificate: the plans keep "
+        "|x| <= 2.4 - this, so V(c_n) shifted along x by any |s| <= this is certified, the shield holding s "
+        "(safety/shield_shift.py); 0: the unshifted ellipsoid")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")

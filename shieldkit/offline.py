@@ -396,6 +396,9 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
         fields = _common_fields(cfg, lmi_meta, gp_meta, cert_meta)
         what = ("V(c_n) is invariant under the backup plans (limits kept mid-plan)" if plans
                 else "V(c_n) is invariant under the one-step backup table")
+        if plans and cert_meta.get("x_shift_max", 0.0) > 0:  # the x-sliding certificate (safety/shield_shift.py)
+            what = (f"V(c_n) shifted along x by any |s| <= {cert_meta['x_shift_max']:g} is invariant under the "
+                    "backup plans applied to x - s (limits kept mid-plan), the shield holding s")
         fields.update(
             assumption=assumption(cfg, gp_meta if used_gp else None, certificate=what,
                                   decrease=decrease_statement(cert_meta) if plans else None),
@@ -408,6 +411,7 @@ def run_artifact(cfg: RunConfig, inp: StageInputs) -> StageResult:
                         "plan_horizon": int(cert_arrays["cell_plan"].shape[1]),
                         "action_map": {"0": -fm, "1": fm}, "design": cert_meta["lyapunov"]},
                 reset_box=float(cert_meta.get("reset_box", 0.0)),
+                plans_x_shift_max=float(cert_meta.get("x_shift_max", 0.0)),
                 decrease_epsilon=cert_meta.get("decrease_epsilon"),
             )
         else:

@@ -53,12 +53,13 @@ def certify_plans(cfg: RunConfig, report: Reporter, lmi_arrays: dict, common: di
             model_error=common["model_error"], decrease_epsilon=cc.decrease_epsilon, decrease_c0=cc.decrease_c0,
             decrease_levels=cc.decrease_levels, decrease_split=cc.decrease_split,
             decrease_search_split=cc.decrease_search_split, decrease_horizon=cc.decrease_horizon,
-            progress=lambda e: report.note(f"    {json.dumps(e, default=float)}"))
+            x_shift_max=cc.x_shift_max, progress=lambda e: report.note(f"    {json.dumps(e, default=float)}"))
     summ = res.summary()
     meta = {
         "kind": "plans", "lyapunov": how, "c_box": c_box, "c_n": res.c, "c_0": res.c_0 if res.certified else 0.0,
         "decrease_epsilon": res.decrease_epsilon if res.decrease_certified else None,
         "model_error": err, "reset_box": res.reset_box if res.reset_covered else 0.0,
+        "x_shift_max": res.x_shift_max if res.certified else 0.0,
         "n_cells": int(res.grid.n_cells), "n_inside": res.n_needed, "n_failing": res.n_failed,
         "worst_margin": None if not np.isfinite(res.worst_return_ratio) else float(res.worst_return_ratio - 1.0),
         "lipschitz": {k: float(v) for k, v in res.region.items()},

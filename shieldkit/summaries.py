@@ -112,6 +112,14 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
         t.add_row("k-step decrease", "not certified (c_0 = c_n: invariance only)")
     if m.reset_box:
         t.add_row("reset box", f"[-{m.reset_box:g}, {m.reset_box:g}]^4 certified as extra start set")
+    if m.plans_x_shift_max:
+        from shieldkit.safety.shield_shift import sliding_volume
+
+        s = m.plans_x_shift_max
+        t.add_row("x-sliding safe set", f"V(c_n) shifted along x by any |s| <= {s:g} m, the shield holding s per "
+                  f"row (switching only when the measured box is proven in the shifted ellipsoid); plans keep "
+                  f"|x - s| <= {m.plant.parameters.get('x_threshold', 2.4) - s:g}; volume "
+                  f"{sliding_volume(art.P, m.c_n, s):.4g}")
     t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
               f"{np.round(m.grid.hi, 3).tolist()}")
     cert = m.certificate

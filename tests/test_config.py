@@ -33,6 +33,9 @@ def test_default_config_file_loads_and_equals_builtin_defaults_where_given():
         ({"gp": {"feature_index": [1, 1, 5]}}, "gp.feature_index"),
         ({"certify": {"decrease_epsilon": 1.0}}, "certify.decrease_epsilon"),
         ({"certify": {"decrease_c0": 2.0}}, "certify.decrease_c0"),
+        ({"certify": {"x_shift_max": -0.1}}, "certify.x_shift_max"),
+        ({"certify": {"x_shift_max": 2.4}}, "certify.x_shift_max"),
+        ({"certify": {"x_shift_max": float("inf")}}, "certify.x_shift_max"),
     ],
 )
 def test_bad_fields_are_named(data, field):

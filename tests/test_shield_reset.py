@@ -118,6 +118,7 @@ def test_every_vertex_with_noise_at_its_bound_starts_covered_through_the_wrapper
                 if t == 0:
                     assert info["shield"].reason != "outside_certificate", f"vertex {v}, noise {corner}"
                 elif not running:  # after the first decision the true state is in S at every decision
+                    s[0] -= info.get("shield_shift", 0.0)  # S slides along x with the shield's s
                     assert _V(with_r, s) <= with_r.c_n * (1 + 1e-9)
             _, _, _, _, info = env_old.step(0)
             outside_old += info["shield"].reason == "outside_certificate"
@@ -125,8 +126,17 @@ def test_every_vertex_with_noise_at_its_bound_starts_covered_through_the_wrapper
     assert outside_old > 0
 
 
-def test_only_the_first_decision_uses_the_reset_box(arts):
-    with_r, old = arts
+@pytest.fixture(scope="module")
+def arts0(real_art, tmp_path_factory):  # noqa: F811
+    """``arts`` without the x-sliding certificate: a vertex beyond V(c_n) stays outside after the first
+    decision (with the sliding certificate the shield may shift to a frame where it is inside)."""
+    d = tmp_path_factory.mktemp("reset0")
+    return (_rewrite(real_art, d / "with", reset_box=R, plans_x_shift_max=0.0),
+            _rewrite(real_art, d / "old", reset_box=0.0, plans_x_shift_max=0.0))
+
+
+def test_only_the_first_decision_uses_the_reset_box(arts0):
+    with_r, old = arts0
     # a vertex measured beyond the V(c_n) membership test (the cases the reset box exists for)
     sh = ShieldFilter(with_r)
     out = [v for v in VERTICES if not sh.membership.inside(v[None], np.zeros(1, np.int64))[0]]

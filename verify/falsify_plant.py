@@ -155,15 +155,17 @@ class DecreaseCheck:
         self.n_checked = self.n_violations = self.n_starts = 0
         self.worst = 0.0  # max V(x_k) / ((1 − ε) V(x_0))
 
-    def observe(self, V, code, ex, M, alive) -> None:
+    def observe(self, V, code, ex, M, alive, V_end=None) -> None:
         """One decision step: V (N,) of the true states, the shield's reason codes, executed actions,
-        measurements M."""
+        measurements M.  ``V_end``: V of the true states in the frame the last plan ran in (the
+        x-sliding shield may switch its shift at this decision; None: V)."""
         end = alive & np.isfinite(self.v0) & (code != PLAN)  # a new decision: the last plan ended here
         if end.any():
+            V_end = V if V_end is None else V_end
             bound = (1.0 - self.eps) * self.v0[end]
             self.n_checked += int(end.sum())
-            self.n_violations += int((V[end] > bound).sum())
-            self.worst = max(self.worst, float(np.max(V[end] / np.maximum(bound, 1e-300))))
+            self.n_violations += int((V_end[end] > bound).sum())
+            self.worst = max(self.worst, float(np.max(V_end[end] / np.maximum(bound, 1e-300))))
             self.v0[end] = np.nan
         start = alive & (code == BAK)
         if start.any():  # a backup decision in a cell with a plan starts it (see ShieldFilter)

@@ -5,7 +5,9 @@ one :meth:`~shieldkit.safety.shield.ShieldFilter.filter_batch` returns for the *
 states, with its own plan state (rows reset through ``reset=``).  The falsifier only samples
 starts, parameters, noise and proposals, steps the plant and counts.
 
-Setting (the certificate's assumptions): starts uniform in V(c_n) (or given), true parameters
+Setting (the certificate's assumptions): starts uniform in V(c_n) (or given; with an x-sliding
+artifact, ``plans_x_shift_max`` = s_max > 0, uniform in S = ∪_{|s|≤s_max} V(c_n) + s·e₁ with the
+shield's row shift set to each start's s = clip(argmin_s V(x − s·e₁), ±s_max)), true parameters
 drawn per start uniformly from the artifact's uncertainty box (or a given box, e.g. one
 outside it), sensor noise in ±δ every step (``noise_mode``: "uniform" or "vertex", a random
 corner of the δ box).
@@ -16,7 +18,8 @@ action whose nominal next V at the measurement is largest; continuous: the large
 the shield decides alone).
 
 Counted: terminations (Gymnasium's test on the true state); *decisions* (steps whose reason is
-not ``backup_plan``) with the true state outside V(c_n); decisions the shield made outside
+not ``backup_plan``) with the true state outside V(c_n) (sliding: outside V(c_n) + s·e₁ for the
+shield's s at that decision, ``records["shift"]``); decisions the shield made outside
 the certificate (``outside_certificate``/``nan_observation``: the measured state was outside
 — for a sound certificate and starts inside it, never); max V/c_n at decisions and at any step
 (mid-plan excursions are allowed, inside the constraints).  Sound ⇔ all counts are 0.
@@ -100,6 +103,35 @@ def sample_ellipsoid(P, c, n, rng):
     return np.sqrt(c) * np.linalg.solve(L.T, u.T).T
 
 
+def sample_sliding(P, c, s_max, n, rng, batch: int = 65536):
+    """n starts uniform in S = ∪_{|s|≤s_max} (V(c) + s·e₁) and each one's shift s (the clipped
+    argmin of V(x − s·e₁), so x − s·e₁ ∈ V(c)): rejection from S's bounding box."""
+    from shieldkit.safety.shield_shift import shift_argmin
+
+    b = np.sqrt(c * np.diag(np.linalg.inv(P)))
+    b[0] += s_max
+    out, shifts, got = [], [], 0
+    while got < n:
+        X = rng.uniform(-b, b, (batch, 4))
+        s = np.clip(shift_argmin(P, X), -s_max, s_max)
+        Y = X.copy()
+        Y[:, 0] -= s
+        ok = np.einsum("ni,ij,nj->n", Y, P, Y) <= c
+        out.append(X[ok])
+        shifts.append(s[ok])
+        got += int(ok.sum())
+    return np.concatenate(out)[:n], np.concatenate(shifts)[:n]
+
+
+def _shifted(X, s):
+    """X − s·e₁ (a copy); s None: X itself."""
+    if s is None:
+        return X
+    Y = X.copy()
+    Y[:, 0] -= s
+    return Y
+
+
 def sample_params(params: CartPoleParams, param_box, n: int, rng) -> dict:
     """Per-start true parameters, uniform in the box: {name: (n,) array} over PARAM_NAMES."""
     pint = param_intervals(params, param_box)
@@ -141,13 +173,14 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
                    seed: int = 0, param_box: dict | None = None, noise_mode: str = "uniform",
                    starts: np.ndarray | None = None, mode: str = "invariance",
                    plant: PlantUnderTest | None = None, band="artifact", n_band: int = 20_000,
-                   decrease="artifact") -> ShieldFalsificationReport:
+                   decrease="artifact", start_shifts: np.ndarray | None = None) -> ShieldFalsificationReport:
     """Run the real shield on the true plant (module docstring); ``param_box`` defaults to the manifest's.
 
     ``plant``: the plant under test (default: frictionless).  ``band``: ``"artifact"`` (the
     artifact's GP band if it has one), a :class:`~shieldkit.safety.gp.GPBand`, or None;
     ``n_band`` transitions are checked against it.  ``decrease``: ``"artifact"``
-    (:func:`artifact_decrease`), ``(c_0, ε)`` or None.
+    (:func:`artifact_decrease`), ``(c_0, ε)`` or None.  ``start_shifts``: with given ``starts`` on
+    an x-sliding artifact, each start's shift s (the caller asserts x − s·e₁ ∈ V(c_n); default 0).
     """
     if not isinstance(art, Artifact):
         raise ConfigError(f"falsify_shield: expected an Artifact (read_artifact), got {type(art).__name__}")
@@ -163,8 +196,15 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     params = plant_params(art)
     P, c, noise = art.P, art.c_n, art.noise_bound
     box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()} if param_box is None else param_box
-    X = sample_ellipsoid(P, c, n_starts, rng) if starts is None else np.array(starts, float)
+    s_max = float(getattr(art, "x_shift_max", 0.0)) if art.discrete and art.cell_plan is not None else 0.0
+    if starts is None:
+        X, sh = sample_sliding(P, c, s_max, n_starts, rng) if s_max > 0 else (sample_ellipsoid(P, c, n_starts, rng), None)
+    else:
+        X = np.array(starts, float)
+        sh = None if s_max == 0 else np.zeros(len(X)) if start_shifts is None else np.asarray(start_shifts, float)
     n = X.shape[0]
+    if sh is not None:
+        shield.set_shift_batch(sh)  # the start is in V(c_n) + s·e₁ (sampled so)
     pv = sample_params(params, box, n, rng)
     plant = PlantUnderTest() if plant is None else plant
     band = artifact_band(art) if isinstance(band, str) and band == "artifact" else band
@@ -181,14 +221,19 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     for _ in range(horizon):
         if not alive.any():
             break
-        v = np.einsum("ni,ij,nj->n", X, P, X) / c
         nz = rng.uniform(-1, 1, X.shape) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], X.shape)
         # Gymnasium's CartPole returns float32 observations: the shield sees the rounded measurement
         M = (X + nz * noise).astype(np.float32).astype(np.float64)
-        ex, rec = shield.filter_batch(M, _proposals(agent, art, M, params, rng))
+        # the agents propose against the shield's frame (its shift before this decision)
+        ex, rec = shield.filter_batch(M, _proposals(agent, art, _shifted(M, sh), params, rng))
         code = rec["reason_code"]
-        if decr is not None:
-            decr.observe(v * c, code, ex, M, alive)
+        Xs = _shifted(X, rec.get("shift"))  # the true state in the frame of the shield's s now
+        v = np.einsum("ni,ij,nj->n", Xs, P, Xs) / c
+        if decr is not None:  # a plan ending here was run (and is judged) at the previous shift
+            Xp = _shifted(X, sh)
+            decr.observe(v * c, code, ex, _shifted(M, rec.get("shift")), alive,
+                         V_end=None if sh is None else np.einsum("ni,ij,nj->n", Xp, P, Xp))
+        sh = rec.get("shift", sh)
         dec = alive & (code != code_plan)
         vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
         vmax_dec = max(vmax_dec, float(v[dec].max(initial=0.0)))
