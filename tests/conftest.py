@@ -39,7 +39,14 @@ def real_artifacts(tmp_path_factory) -> Path:
     env = os.environ.get("SHIELDKIT_E2E_ARTIFACT")
     if env:
         return Path(env).parent
-    return _build(tmp_path_factory.getbasetemp().parent / "e2e_real_artifacts")
+    # keyed on the config the build runs: a cached build of other defaults (another branch, an
+    # older default such as certify.x_shift_max = 0) is not reused
+    import hashlib
+
+    from shieldkit.config import parse_config
+
+    key = hashlib.sha256(parse_config({"gp": {"enabled": False}}).model_dump_json().encode()).hexdigest()[:12]
+    return _build(tmp_path_factory.getbasetemp().parent / f"e2e_real_artifacts_{key}")
 
 
 @pytest.fixture(scope="session")
