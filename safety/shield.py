@@ -262,7 +262,7 @@ class ShieldFilter:
             p.pos[0] += 1
             return ex, _new_record(ShieldRecord, (a, ex, ex != a, True, float(p.margin[0]), "backup_plan"))
         if self._shift is not None:  # the sliding certificate decides on x̂ − s·e₁ (shield_shift)
-            x = self._shift.apply(self._row(x), p)[0]
+            x = self._shift.apply1(x, p, self._row)
         if self._fast4 and (p is None or not p.first[0]) and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
             x0, x1, x2, x3 = x.tolist()
             if isfinite(x0) and isfinite(x1) and isfinite(x2) and isfinite(x3):

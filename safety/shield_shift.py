@@ -28,9 +28,11 @@ decision.  Setting it also drops the row's reset-box claim (that claim is about 
 
 from __future__ import annotations
 
+from math import isfinite
+
 import numpy as np
 
-from shieldkit.safety.plan_bounds import SLACK, fp_covered
+from shieldkit.safety.plan_bounds import FP_GAMMA, FP_TERMS, SLACK, fp_covered
 from shieldkit.synthesis.errors import ConfigError
 
 
@@ -49,6 +51,13 @@ class ShiftRule:
         self.s_max = float(s_max)
         self.noise = np.asarray(noise, float)
         self._row = self.P[0, 1:] / self.P[0, 0]
+        # the single-row path (plain Python floats, :meth:`apply1`)
+        self._Pt = tuple(tuple(float(v) for v in r) for r in self.P)
+        self._aPt = tuple(tuple(float(v) for v in r) for r in self.absP)
+        self._rowt = tuple(float(v) for v in self._row)
+        self._nt = tuple(float(v) for v in self.noise)
+        self._level = self.c_n * (1 - SLACK)
+        self._mag_max = 0.5 * SLACK * self.c_n / (FP_TERMS * FP_GAMMA)  # fp_covered's test, solved for mag
 
     @classmethod
     def from_artifact(cls, art) -> ShiftRule | None:
@@ -59,7 +68,8 @@ class ShiftRule:
 
     def candidate(self, X: np.ndarray) -> np.ndarray:
         """(N,) s* = clip(x̂₀ + P[0,1:]·x̂[1:] / P₀₀, ±s_max) for measured states X (N, 4)."""
-        return np.clip(X[:, 0] + X[:, 1:] @ self._row, -self.s_max, self.s_max)
+        r1, r2, r3 = self._rowt  # elementwise, in apply1's order (no BLAS dot): both paths agree bit for bit
+        return np.clip(X[:, 0] + (X[:, 1] * r1 + X[:, 2] * r2 + X[:, 3] * r3), -self.s_max, self.s_max)
 
     def error_box(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """(N, 4) r ≥ |(x − s) − y| for every true x consistent with the measurement X, Y = fl(X − s e₁).
@@ -103,6 +113,36 @@ class ShiftRule:
         Y = np.array(X, float, copy=True)
         Y[:, 0] = Y[:, 0] - plans.shift
         return Y
+
+    def apply1(self, x, plans, row):
+        """:meth:`apply` for :meth:`ShieldFilter.filter`'s row 0 (no plan running), in plain Python
+        for a finite 4-d ndarray (the same bound as :meth:`box_inside`: any summation order is
+        inside fp_covered's γ bound); other inputs take ``apply(row(x))``."""
+        if type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
+            xs = x.tolist()
+            if isfinite(xs[0]) and isfinite(xs[1]) and isfinite(xs[2]) and isfinite(xs[3]):
+                s = float(plans.shift[0])
+                if not plans.first[0]:
+                    s = self._switch1(xs, s)
+                    plans.shift[0] = s
+                return np.array((xs[0] - s, xs[1], xs[2], xs[3]))
+        return self.apply(row(x), plans)[0]
+
+    def _switch1(self, xs, s_cur: float) -> float:
+        p1, p2, p3 = self._rowt
+        s = xs[0] + (xs[1] * p1 + xs[2] * p2 + xs[3] * p3)
+        s = -self.s_max if s < -self.s_max else self.s_max if s > self.s_max else s
+        y = (xs[0] - s, xs[1], xs[2], xs[3])
+        r = [n + 2.0**-21 * (abs(v) + n) for v, n in zip(xs, self._nt, strict=True)]
+        r[0] += 2.0**-52 * abs(y[0])
+        a = [abs(v) + w for v, w in zip(y, r, strict=True)]
+        sup = mag = 0.0
+        for i in range(4):
+            Pi, Ai = self._Pt[i], self._aPt[i]
+            py = Pi[0] * y[0] + Pi[1] * y[1] + Pi[2] * y[2] + Pi[3] * y[3]
+            sup += y[i] * py + 2.0 * abs(py) * r[i] + r[i] * (Ai[0] * r[0] + Ai[1] * r[1] + Ai[2] * r[2] + Ai[3] * r[3])
+            mag += a[i] * (Ai[0] * a[0] + Ai[1] * a[1] + Ai[2] * a[2] + Ai[3] * a[3])
+        return s if sup <= self._level and mag <= self._mag_max else s_cur
 
     def check(self, s) -> np.ndarray:
         s = np.asarray(s, float)

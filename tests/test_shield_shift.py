@@ -274,3 +274,18 @@ def test_the_sampled_starts_cover_the_sliding_set(real_art):  # noqa: F811
     assert (np.abs(X[:, 0]) > 1.0).mean() > 0.4 and np.abs(X[:, 0]).max() > real_art.x_shift_max
     assert np.abs(X[:, 0]).max() <= real_art.x_shift_max + b0
     assert CartPoleParams().x_threshold > real_art.x_shift_max + b0  # S ⊆ R along x
+
+
+def test_the_single_row_rule_equals_the_batch_rule(real_art):  # noqa: F811
+    """apply1 (plain Python, filter's path) and update (numpy, filter_batch's) take the same switches,
+    also for measurements whose box is close to V(c_n)'s boundary."""
+    rule = ShiftRule.from_artifact(real_art)
+    rng = np.random.default_rng(4)
+    X, s = sample_sliding(real_art.P, real_art.c_n, real_art.x_shift_max, 4000, rng)
+    X = np.concatenate([X, X * 1.02, X * 0.99])  # inside, just outside, just inside
+    cur = rng.uniform(-1, 1, len(X))
+    batch = cur.copy()
+    rule.update(X, batch, np.ones(len(X), bool))
+    single = np.array([rule._switch1(x.tolist(), c) for x, c in zip(X, cur, strict=True)])
+    np.testing.assert_array_equal(single, batch)
+    assert 0.05 < float((batch == cur).mean()) < 0.95  # both outcomes occur
