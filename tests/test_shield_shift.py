@@ -289,3 +289,11 @@ def test_the_single_row_rule_equals_the_batch_rule(real_art):  # noqa: F811
     single = np.array([rule._switch1(x.tolist(), c) for x, c in zip(X, cur, strict=True)])
     np.testing.assert_array_equal(single, batch)
     assert 0.05 < float((batch == cur).mean()) < 0.95  # both outcomes occur
+
+
+def test_the_direct_plan_test_runs_shifted_starts(real_art):  # noqa: F811
+    from shieldkit.verify.falsify_plant import falsify_plan_decrease
+
+    r = falsify_plan_decrease(real_art, n_starts=5000, seed=2, noise_mode="vertex")
+    assert r["x_shift_max"] == real_art.x_shift_max > 0
+    assert r["sound"] and r["n_terminated"] == 0 and r["n_outside_set"] == 0 and r["n_without_plan"] == 0

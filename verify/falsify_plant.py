@@ -196,7 +196,10 @@ def falsify_plan_decrease(art, n_starts: int = 10_000, seed: int = 0, noise_mode
     each runs its measured cell's plan open loop on the true plant at a parameter vector drawn
     from the box.  Counted: mid-plan terminations, plan ends outside V(c_n), and plan ends with
     V(x_k) > (1 − ε) V(x_0); ``worst_ratio`` is max V(x_k) / ((1 − ε) V(x_0)) (≤ 1 when the claim
-    holds).  Returns a summary dict; ``sound`` is False on any of the three.
+    holds).  Returns a summary dict; ``sound`` is False on any of the three.  An x-sliding artifact
+    (``plans_x_shift_max`` = s_max > 0): each start is shifted along x by s (a third at ±s_max, the
+    rest uniform), measured at the shifted state, its plan chosen on fl(x̂ − s), its end judged
+    in V(c_n) + s·e₁ and its steps against |x| ≤ 2.4 itself.
     """
     from shieldkit.synthesis.errors import ConfigError
     from shieldkit.synthesis.plant import is_terminal
@@ -221,13 +224,22 @@ def falsify_plan_decrease(art, n_starts: int = 10_000, seed: int = 0, noise_mode
         X0 = np.concatenate([X0, X[(v > c_0) & (v <= c_n)]])
     X0 = X0[:n_starts]
     nz = rng.uniform(-1, 1, X0.shape) if noise_mode == "uniform" else rng.choice([-1.0, 1.0], X0.shape)
-    M = (X0 + nz * noise).astype(np.float32).astype(float)
+    pv = sample_params(params, box, n_starts, rng)
+    # an x-sliding artifact: each start shifted by s (a third at ±s_max, the rest uniform), measured
+    # as Gymnasium does at the shifted state, the plan chosen on fl(x̂ − s) as the shield does
+    s_max = float(getattr(art, "x_shift_max", 0.0))
+    sh = np.zeros(n_starts)
+    if s_max > 0:
+        sh = np.where(rng.random(n_starts) < 1 / 3, s_max * rng.choice([-1.0, 1.0], n_starts),
+                      rng.uniform(-s_max, s_max, n_starts))
+    e1 = np.eye(4)[0]
+    M = (X0 + sh[:, None] * e1 + nz * noise).astype(np.float32).astype(float)
+    M[:, 0] -= sh
     cell = art.cell_index(M)
     ok = cell >= 0
     L = np.where(ok, np.asarray(art.cell_plan_length)[np.maximum(cell, 0)], 0).astype(int)
     plan = np.asarray(art.cell_plan)[np.maximum(cell, 0)]
-    pv = sample_params(params, box, n_starts, rng)
-    X = X0.copy()
+    X = X0 + sh[:, None] * e1
     term = np.zeros(n_starts, bool)
     for j in range(int(L.max(initial=0))):
         run = (L > j) & ~term
@@ -235,7 +247,8 @@ def falsify_plan_decrease(art, n_starts: int = 10_000, seed: int = 0, noise_mode
         X = np.where(run[:, None], plant.step(X, f, params, pv), X)
         term |= run & is_terminal(X, params)
     v0 = np.einsum("ni,ij,nj->n", X0, P, X0)
-    vk = np.einsum("ni,ij,nj->n", X, P, X)
+    Xk = X - sh[:, None] * e1
+    vk = np.einsum("ni,ij,nj->n", Xk, P, Xk)
     has = L > 0
     bound = (1.0 - eps) * v0
     viol = has & ~term & (vk > bound)
@@ -245,5 +258,5 @@ def falsify_plan_decrease(art, n_starts: int = 10_000, seed: int = 0, noise_mode
             "n_outside_set": int(out.sum()), "n_violations": int(viol.sum()),
             "worst_ratio": float(np.max(np.where(has, vk / bound, 0.0))),
             "mean_ratio_vk_v0": float(np.mean((vk / v0)[has])) if has.any() else float("nan"),
-            "plan_lengths": {str(k): int((L == k).sum()) for k in range(1, int(L.max(initial=0)) + 1) if (L == k).any()},
+            "x_shift_max": s_max, "plan_lengths": {str(k): int((L == k).sum()) for k in range(1, int(L.max(initial=0)) + 1) if (L == k).any()},
             "sound": bool(has.all() and not term.any() and not out.any() and not viol.any())}
