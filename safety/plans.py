@@ -350,7 +350,8 @@ def certify_backup_plans(
             x enters no dynamics, so the plans certified here with |x| ≤ x_threshold − s_max also
             certify V(c) + s·e₁ for every |s| ≤ s_max, applied to x̂ − s·e₁.  The float32
             observation rounding then sees |x| ≤ s_max + S's x extent, and the shield's own
-            fl(x̂ − s) adds ≤ 2⁻⁵³|x̂ − s| to the x noise.  0: the unshifted certificate.
+            fl(x̂ − s) adds ≤ 2⁻⁵³|x̂ − s| to the x noise.  ``model_error`` must not read x
+            then (the GP band's features exclude it by default).  0: the unshifted certificate.
     """
     t0 = time.perf_counter()
     P = _check_P(P, 4)

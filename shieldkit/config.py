@@ -309,6 +309,14 @@ class RunConfig(_Section):
     falsify: FalsifyConfig = FalsifyConfig()
     train: TrainConfig = TrainConfig()
 
+    @model_validator(mode="after")
+    def _sliding_needs_dynamics_free_of_x(self):
+        # the x-sliding certificate rests on x entering no dynamics; a GP band fed x breaks that
+        if self.certify.x_shift_max > 0 and self.gp.enabled and 0 in self.gp.feature_index:
+            raise ValueError("certify.x_shift_max: the x-sliding certificate needs a model free of x, but the GP "
+                             "band reads x (gp.feature_index holds 0); set certify.x_shift_max = 0 or drop x")
+        return self
+
 
 def _format_errors(err: ValidationError, source: str) -> str:
     lines = []

@@ -36,6 +36,7 @@ def test_default_config_file_loads_and_equals_builtin_defaults_where_given():
         ({"certify": {"x_shift_max": -0.1}}, "certify.x_shift_max"),
         ({"certify": {"x_shift_max": 2.4}}, "certify.x_shift_max"),
         ({"certify": {"x_shift_max": float("inf")}}, "certify.x_shift_max"),
+        ({"gp": {"enabled": True, "feature_index": [0, 2, 3, 4]}}, "certify.x_shift_max"),
     ],
 )
 def test_bad_fields_are_named(data, field):
