@@ -253,6 +253,12 @@ class CertifyConfig(_Section):
     # 8 gave the same c_0 on the default config at +33 % CPU (report_H3.md): plan_horizon by default
     decrease_horizon: int | None = Field(
         None, ge=1, le=10, description="decrease phase: depth of its plan search (>= plan_horizon; None: plan_horizon)")
+    # 2.0: the default plans certify c_n = 0.2851 unchanged at s_max = 1.8, 1.9, 2.0 and 2.05 (the
+    # reduced x bound 0.4 stays above V(c_n)'s x extent 0.298; c_cap binds only below 0.333)
+    x_shift_max: float = Field(
+        2.0, ge=0, lt=2.4, allow_inf_nan=False, description="x-sliding plan certificate: the plans keep "
+        "|x| <= 2.4 - this, so V(c_n) shifted along x by any |s| <= this is certified, the shield holding s "
+        "(safety/shield_shift.py); 0: the unshifted ellipsoid")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
@@ -306,6 +312,14 @@ class RunConfig(_Section):
     certify: CertifyConfig = CertifyConfig()
     falsify: FalsifyConfig = FalsifyConfig()
     train: TrainConfig = TrainConfig()
+
+    @model_validator(mode="after")
+    def _sliding_needs_dynamics_free_of_x(self):
+        # the x-sliding certificate rests on x entering no dynamics; a GP band fed x breaks that
+        if self.certify.x_shift_max > 0 and self.gp.enabled and 0 in self.gp.feature_index:
+            raise ValueError("certify.x_shift_max: the x-sliding certificate needs a model free of x, but the GP "
+                             "band reads x (gp.feature_index holds 0); set certify.x_shift_max = 0 or drop x")
+        return self
 
 
 def _format_errors(err: ValidationError, source: str) -> str:
