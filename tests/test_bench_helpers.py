@@ -15,6 +15,7 @@ sys.path.insert(0, str(ROOT))  # bench/ is a top-level folder of the repo, not p
 from bench.bench_p6 import _judge, convergence_index  # noqa: E402
 from bench.bench_pipeline import CONFIG, derived_config, dump_toml  # noqa: E402
 from bench.bench_train import forward_flops, step_flops  # noqa: E402
+from bench.plan_levers import R_HALF, best_plan_ratio, swept_fraction  # noqa: E402
 
 
 @pytest.mark.parametrize("rates, expected", [
@@ -74,3 +75,27 @@ def test_rl_zoo_settings_of_the_peers():
     assert (ppo.gae_lambda, ppo.gamma, ppo.ent_coef) == (0.8, 0.98, 0.0)
     assert ppo.learning_rate(1.0) == pytest.approx(1e-3) and ppo.learning_rate(0.5) == pytest.approx(5e-4)
     assert ppo.clip_range(1.0) == pytest.approx(0.2)
+
+
+def test_swept_fraction_of_a_unit_ball_by_hand():
+    import numpy as np
+
+    vol_r = float(np.prod(2 * R_HALF))
+    # V(1) of P = I: the unit 4-ball (π²/2); its (ẋ, θ, θ̇) shadow the unit 3-ball (4π/3)
+    assert swept_fraction(np.eye(4), 1.0, 0.0) == pytest.approx(np.pi**2 / 2 / vol_r, rel=1e-12)
+    assert swept_fraction(np.eye(4), 1.0, 1.5) == pytest.approx((3.0 * 4 * np.pi / 3 + np.pi**2 / 2) / vol_r,
+                                                                rel=1e-12)
+
+
+def test_best_plan_ratio_one_step_is_the_better_push():
+    import numpy as np
+
+    from shieldkit.synthesis.plant import NOMINAL, step
+
+    P = np.diag([1.0, 1.0, 10.0, 1.0])
+    m = np.array([[0.1, 0.2, 0.05, -0.3], [0.0, -0.5, -0.1, 0.4]])
+    got = best_plan_ratio(P, 2.0, m, 1, np.zeros(4), (0.1,), 2.4)
+    want = np.min([[x @ P @ x / 2.0 for x in step(m, f, NOMINAL)] for f in (-10.0, 10.0)], axis=0)
+    assert got == pytest.approx(want, rel=1e-12)
+    # a state whose every push leaves |x| <= 0.05 has no plan
+    assert np.isinf(best_plan_ratio(P, 2.0, m[:1] + [0.0, 5.0, 0, 0], 1, np.zeros(4), (0.1,), 0.1)).all()
