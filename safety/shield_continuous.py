@@ -33,9 +33,9 @@ def _np_div(a, b, ok):
 
 # the operations _decision needs: numpy on arrays, math / builtins on floats
 _NP = SimpleNamespace(where=np.where, sqrt=np.sqrt, maximum=np.maximum, minimum=np.minimum,
-                      copysign=np.copysign, div=_np_div)
+                      copysign=np.copysign, div=_np_div, isfinite=np.isfinite)
 _PY = SimpleNamespace(where=lambda c, a, b: a if c else b, sqrt=math.sqrt, maximum=max, minimum=min,
-                      copysign=math.copysign, div=lambda a, b, ok: a / b if ok else 0.0)
+                      copysign=math.copysign, div=lambda a, b, ok: a / b if ok else 0.0, isfinite=math.isfinite)
 
 
 def _level(sf, v, xp):
@@ -49,8 +49,10 @@ def _level(sf, v, xp):
 def _decision(sf, xp, fin, inside, v, r, aPa, aPb, bPb, uh, finp, ub):
     """The closed-form decision on arrays (xp = _NP) or floats (xp = _PY) → (u, reason code, margin).
 
-    fin/inside: finite row / inside the certificate; v = V(x̂); r: the cell's radius; aPa, aPb, bPb:
-    the quadratic forms of x⁺_nom = a + b u; uh: the proposal (finp: finite); ub: the backup's force.
+    fin/inside: finite row / inside the certificate; v = V(x̂); r: the cell's radius (inf: no force
+    but the backup's is proven admissible in the cell, so the certified backup runs, reason
+    ``backup``); aPa, aPb, bPb: the quadratic forms of x⁺_nom = a + b u; uh: the proposal (finp:
+    finite); ub: the backup's force.
     """
     low, high = float(sf._low[0]), float(sf._high[0])
     level = _level(sf, v, xp)
@@ -67,15 +69,17 @@ def _decision(sf, xp, fin, inside, v, r, aPa, aPb, bPb, uh, finp, ub):
     hi = xp.minimum(xp.maximum(r1, r2), high)
     ok = inside & (rho >= 0) & (disc >= 0) & (lo <= hi) & fine
     u = xp.where(ok, xp.minimum(xp.maximum(target, lo), hi), ub)
-    code = _reason(xp, fin, inside, ok, finp, u == uh)
+    code = _reason(xp, fin, inside, ok, finp, u == uh, xp.isfinite(r))
     qv = xp.sqrt(xp.maximum(0.0, aPa + 2 * aPb * u + bPb * u * u))
     margin = xp.where(ok, level - (qv + r) ** 2, math.nan)
     return u, code, margin
 
 
-def _reason(xp, fin, inside, ok, finp, kept):
-    return xp.where(fin, xp.where(inside, xp.where(ok, xp.where(finp, xp.where(kept, ADM, ALT), BAK), QPF), OUT),
-                    NAN_OBS)
+def _reason(xp, fin, inside, ok, finp, kept, has_radius):
+    # inside a certified cell without a finite radius the backup is what the invariance
+    # certificate covers (docs/artifact.md): a decision inside the certificate, not outside it
+    return xp.where(fin, xp.where(inside, xp.where(ok, xp.where(finp, xp.where(kept, ADM, ALT), BAK),
+                                                   xp.where(has_radius, QPF, BAK)), OUT), NAN_OBS)
 
 
 def decide_continuous(sf, X, U):
@@ -95,7 +99,7 @@ def _decide_rows(sf, X, U):
     N = X.shape[0]
     fin, Xs, cell, c0 = sf._prepare(X)
     r = np.where(cell >= 0, sf._radius_np[c0], np.nan)
-    inside = sf._inside(Xs, fin, cell, np.isfinite(r))
+    inside = sf._inside(Xs, fin, cell, cell >= 0)
     P = art.P
     v = np.einsum("ni,ij,nj->n", Xs, P, Xs)
     a, b = cartpole_affine(Xs, sf._params)
@@ -121,7 +125,7 @@ def _decide_rows(sf, X, U):
                 ok[i] = True
                 # the solver's tolerance: a kept proposal is passed through unchanged
                 u[i] = uh[i] if finp[i] and abs(sol[0] - uh[i]) <= 1e-7 else sol[0]
-        code = _reason(_NP, fin, inside, ok, finp, u == uh)
+        code = _reason(_NP, fin, inside, ok, finp, u == uh, np.isfinite(r))
         qv = np.sqrt(np.maximum(0.0, aPa + 2 * aPb * u + bPb * u * u))
         margin = np.where(ok, level - (qv + r) ** 2, np.nan)
     ex = u[:, None]
@@ -187,7 +191,7 @@ class _OneRow:
             return None
         cell = self.cell(xs)
         r = self.radius[cell] if cell >= 0 else math.nan
-        inside = cell >= 0 and math.isfinite(r) and bool(self.inside_one(xs, cell))
+        inside = cell >= 0 and bool(self.inside_one(xs, cell))
         try:
             a, b = affine_terms(*xs, self.params, math)
         except OverflowError:  # finite but huge (θ̇² beyond float range): numpy's inf semantics decide it

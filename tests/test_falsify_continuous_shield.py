@@ -84,3 +84,31 @@ def test_affine_terms_on_floats_equal_the_array_form():
         np.testing.assert_allclose(a, A[i], rtol=1e-14, atol=1e-16)
         np.testing.assert_allclose(b, B[i], rtol=1e-12, atol=1e-16)
     assert B[:, 0].tolist() == [0.0] * 50 and B[:, 2].tolist() == [0.0] * 50
+
+
+def test_a_certified_cell_without_radius_runs_the_backup_inside_the_certificate(cont_art):
+    """cell_radius = inf (no proposal provably admissible) inside V(c_n): the certified backup clip(K x̂),
+    reason ``backup`` — a decision the invariance certificate covers, never ``outside_certificate``.
+    The shipped continuous artifact has such cells (7 398 of 65 536 finite radii); before this
+    fix the falsifier counted every decision in them as outside the certificate."""
+    rng = np.random.default_rng(11)
+    X = sample_ellipsoid(cont_art.P, cont_art.c_n, 20000, rng)
+    r = cont_art.arrays["cell_radius"][cont_art.cell_index(X)]  # grid coordinates T x
+    X = X[np.isinf(r)][:200]
+    assert X.shape[0] >= 50  # the case exists in the real artifact
+    U = rng.uniform(-10, 10, (X.shape[0], 1))
+    sh = ShieldFilter(cont_art)
+    exb, recb = sh.filter_batch(X, U)
+    assert set(recb["reason"]) == {"backup"}
+    np.testing.assert_array_equal(exb[:, 0], np.clip(X @ cont_art.K[0], -10.0, 10.0))
+    for i in range(0, X.shape[0], 10):  # the one-state float path agrees
+        ex, rec = sh.filter(X[i], U[i])
+        assert rec.reason == "backup" and ex[0] == pytest.approx(exb[i, 0], rel=1e-12, abs=1e-12)
+
+
+def test_falsify_the_continuous_shield_from_its_set_has_no_outside_decisions(cont_art):
+    from shieldkit.verify.falsify_shield import falsify_shield
+
+    res = falsify_shield(cont_art, n_starts=2000, horizon=200, seed=0, agent="random")
+    assert res.n_terminated == 0 and res.n_decision_exits == 0
+    assert res.n_outside_decisions == 0 and res.sound
