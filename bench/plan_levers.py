@@ -2,6 +2,7 @@
 
     .venv/bin/python -m bench.plan_levers            # PLAN_P at levels 0.8 / 0.9 / 1.0 x c_cap, H 7 / 9, δ on / off
     .venv/bin/python -m bench.plan_levers --quick    # 400 samples per row
+    .venv/bin/python -m bench.plan_levers --samples 3000 --out-name plan_levers_3000
 
 Why.  The shipped set S = ∪_{|s| ≤ s_max} V(c_n) + s·e₁ has volume 2·s_max·vol(shadow) + vol(V(c_n)),
 the shadow being V(c_n)'s (ẋ, θ, θ̇) projection.  With s_max = 2.0 it is 6.49 % of the reference
@@ -76,11 +77,13 @@ def boundary_samples(P, c, n, rng) -> np.ndarray:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="400 samples per row (default 1500)")
+    ap.add_argument("--quick", action="store_true", help="400 samples per row")
+    ap.add_argument("--samples", type=int, default=1500, help="boundary samples per row")
     ap.add_argument("--s-max", type=float, default=2.0, help="the sliding range s_max in m")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out-name", default=None, help="results file stem (default plan_levers)")
     a = ap.parse_args(argv)
-    n = 400 if a.quick else 1500
+    n = 400 if a.quick else a.samples
     params = NOMINAL
     x_bound = params.x_threshold - a.s_max
     c_cap = constraint_level(PLAN_P, {0: x_bound, 2: params.theta_threshold})
@@ -98,7 +101,7 @@ def main(argv=None) -> None:
                      "seconds": time.perf_counter() - t0})
         print(f"level {level:.2f} x c_cap, H {horizon}, dθ {dtheta:g}: S would be "
               f"{100 * rows[-1]['swept_fraction_of_R']:.2f} % of R; worst ratio {r.max():.3f}")
-    write_result("plan_levers_quick" if a.quick else "plan_levers",
+    write_result(a.out_name or ("plan_levers_quick" if a.quick else "plan_levers"),
                  {"P": "synthesis.plan_lyapunov.PLAN_P", "c_cap": c_cap, "s_max": a.s_max, "rows": rows})
 
 
