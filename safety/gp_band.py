@@ -27,7 +27,7 @@ from shieldkit.safety.gp_posterior import (
 from shieldkit.safety.gp_storage import band_arrays, band_fields_from_arrays, band_summary
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
-__all__ = ["GPBand"]
+__all__ = ["GPBand", "band_violations"]
 
 
 @dataclass(eq=False)
@@ -261,3 +261,25 @@ class GPBand:
         Raises ``ArtifactError`` naming a missing or malformed array.
         """
         return cls(**band_fields_from_arrays(arrays, prefix))
+
+
+def band_violations(band: GPBand, Z, residuals, per_output: bool = False) -> np.ndarray:
+    """Which observed transitions fall outside the band ``|g − μ(z)| <= β σ(z)`` pointwise.
+
+    Args:
+        Z: (N, 5) inputs ``[x, u]`` of the transitions (the force convention of the fit).
+        residuals: (N, d) observed model errors ``g = x⁺ − h(x, u)`` (the GP's targets).
+        per_output: return the (N, d) mask instead of its row-wise any.
+
+    Returns:
+        (N,) bool (or (N, d)): True where some output lies outside ``[μ − βσ, μ + βσ]``
+        (exact posterior, :meth:`GPBand.predict`; a pointwise check of data, not an enclosure).  A plant well beyond the fitted data
+        (e.g. 10× the friction) shows up as a large flagged fraction.
+    """
+    g = np.asarray(residuals, dtype=float)
+    z = np.asarray(Z, dtype=float)
+    if g.ndim != 2 or g.shape != (z.shape[0], band.n_outputs):
+        raise ConfigError(f"band_violations: residuals must be ({z.shape[0]}, {band.n_outputs}), got {g.shape}")
+    mu, sd = band.predict(z)
+    out = np.abs(g - mu) > band.beta * sd
+    return out if per_output else out.any(axis=1)

@@ -64,7 +64,7 @@ the analogous terms; exponents are clamped at −600 (no subnormals; a clamped v
 up, by < e⁻⁶⁰⁰ Σ|β|, also added).  Final combinations are rounded up with ``np.nextafter``.
 ``exact_zero`` outputs (μ = σ = 0 by the model's definition) give exactly 0.
 
-:func:`band_violations` is the pointwise check of observed transitions against the band.
+:func:`shieldkit.safety.gp_band.band_violations` is the pointwise check of observed transitions against the band.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ from shieldkit.safety.gp_posterior import OutputModel, eigen_weights
 from shieldkit.safety.interval_core import Interval, _dn, _up
 from shieldkit.synthesis.errors import ConfigError
 
-__all__ = ["band_interval", "band_upper", "band_upper_global", "band_violations", "mean_enclosure", "std_upper"]
+__all__ = ["band_interval", "band_upper", "band_upper_global", "mean_enclosure", "std_upper"]
 
 _U = 2.0**-53
 _G_PEAK = 2.0 * np.exp(-1.5) * (1 + 1e-15)  # max_u g(u), at u = 3
@@ -478,25 +478,3 @@ def band_upper_global(band: GPBand, lo, hi, force, force_hi=None, splits: int = 
     bhi = np.column_stack([edges[d][idx[:, d] + 1] for d in range(5)])
     # the last edge is the box's own end exactly (linspace), so the parts cover the box
     return band_upper(band, blo[:, :4], bhi[:, :4], blo[:, 4], bhi[:, 4], rank=rank).max(axis=0)
-
-
-def band_violations(band: GPBand, Z, residuals, per_output: bool = False) -> np.ndarray:
-    """Which observed transitions fall outside the band ``|g − μ(z)| <= β σ(z)`` pointwise.
-
-    Args:
-        Z: (N, 5) inputs ``[x, u]`` of the transitions (the force convention of the fit).
-        residuals: (N, d) observed model errors ``g = x⁺ − h(x, u)`` (the GP's targets).
-        per_output: return the (N, d) mask instead of its row-wise any.
-
-    Returns:
-        (N,) bool (or (N, d)): True where some output lies outside ``[μ − βσ, μ + βσ]``
-        (exact posterior, :meth:`GPBand.predict`).  A plant well beyond the fitted data
-        (e.g. 10× the friction) shows up as a large flagged fraction.
-    """
-    g = np.asarray(residuals, dtype=float)
-    z = np.asarray(Z, dtype=float)
-    if g.ndim != 2 or g.shape != (z.shape[0], band.n_outputs):
-        raise ConfigError(f"band_violations: residuals must be ({z.shape[0]}, {band.n_outputs}), got {g.shape}")
-    mu, sd = band.predict(z)
-    out = np.abs(g - mu) > band.beta * sd
-    return out if per_output else out.any(axis=1)

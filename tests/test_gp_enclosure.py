@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from shieldkit.safety.gp import GPBand, fit_gp_band
+from shieldkit.safety.gp_band import band_violations
 from shieldkit.safety.gp_enclosure import (
     band_upper,
     band_upper_global,
-    band_violations,
     mean_enclosure,
     std_upper,
 )

@@ -228,7 +228,7 @@ def test_held_out_coverage_of_the_uniform_band_on_the_friction_plant():
     also on the x_dot = 0 rows; the pointwise (bonferroni) β does not (the mass spread is not Gaussian)."""
     Z, G = _data(600, seed=11)
     Zh, Gh = _data(3000, seed=12)
-    from shieldkit.safety.gp_enclosure import band_violations
+    from shieldkit.safety.gp_band import band_violations
 
     b = fit_gp_band(Z, G, feature_index=FI, confidence=0.99, seed=0, n_restarts=0, max_points=300,
                     beta_mode="rkhs", rkhs_norm=10.0)

@@ -123,7 +123,7 @@ class BandCheck:
 def band_report(band, Z: np.ndarray, G: np.ndarray) -> dict:
     """Fraction of residuals G (N, 4) at Z (N, 5) outside |g − μ| ≤ β σ in some component
     (:func:`~shieldkit.safety.gp_enclosure.band_violations`); the largest |g − μ| / (β σ); the verdict."""
-    from shieldkit.safety.gp_enclosure import band_violations
+    from shieldkit.safety.gp_band import band_violations
 
     n = int(Z.shape[0])
     conf = float(band.confidence)
