@@ -45,7 +45,7 @@ def real_artifacts(tmp_path_factory) -> Path:
 
     from shieldkit.config import parse_config
 
-    key = hashlib.sha256(parse_config({"gp": {"enabled": False}}).model_dump_json().encode()).hexdigest()[:12]
+    key = hashlib.sha256(parse_config({}).model_dump_json().encode()).hexdigest()[:12]
     return _build(tmp_path_factory.getbasetemp().parent / f"e2e_real_artifacts_{key}")
 
 

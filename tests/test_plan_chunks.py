@@ -49,7 +49,7 @@ def test_row_matmul_rows_do_not_depend_on_the_row_count():
 def test_chunk_size_does_not_change_the_certificate():
     kw = dict(cells=6, horizon=4, param_box=BOX, noise=NOISE, level_fractions=(0.8,), max_split=1, n_workers=1)
     a = certify_backup_plans(np.array(PLAN_P), chunk_size=4096, **kw)
-    b = certify_backup_plans(np.array(PLAN_P), chunk_size=5, **kw)
+    b = certify_backup_plans(np.array(PLAN_P), chunk_size=97, **kw)  # ~14 chunks, sizes not dividing the cell count
     assert a.n_needed > 0
     for k, v in a.to_arrays().items():
         assert np.array_equal(v, b.to_arrays()[k]), k
