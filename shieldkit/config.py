@@ -112,11 +112,13 @@ class LQRConfig(_Section):
 class LyapunovConfig(_Section):
     """How P of the discrete certificate is chosen (DESIGN §7, item 2)."""
 
-    source: Literal["lqr", "search", "plan-search", "plan-fixed"] = Field(
+    source: Literal["lqr", "search", "plan-search", "plan-fixed", "plan-wide"] = Field(
         "plan-fixed",
         description="lqr: the sampled-loop LQR P; search: (1+1) search of LQR weights; plan-search: "
         "Nelder-Mead over a Cholesky factor of P for the pointwise one-step worst case; plan-fixed: "
-        "the stored result of such a search (safety.plans.PLAN_P, the plan certificate's default)",
+        "the stored result of such a search (safety.plans.PLAN_P, the plan certificate's default); plan-wide: "
+        "a stored P whose x-sliding set is larger (8.2 % of the reference box against 6.2 %) but certifies "
+        "no k-step decrease (synthesis.plan_lyapunov.PLAN_P_WIDE)",
     )
     search_budget: int = Field(30, ge=1, description="search: candidates; plan-search: Nelder-Mead iterations / 100")
 

@@ -175,14 +175,14 @@ def gp_consumed(cfg: RunConfig) -> bool:
 
 def _data_lyapunov(cfg: RunConfig, lmi_arrays: dict) -> tuple[np.ndarray, np.ndarray]:
     """(P, K) of the data collection: starts in V_P(c_box), the backup sign(K x) on the noisy
-    observation.  For the plans it is the plan certificate's own P (plan-fixed) or the
+    observation.  For the plans it is the plan certificate's own P (plan-fixed, plan-wide) or the
     sampled-loop LQR P the plan search starts from, so no search runs before the GP."""
     src = cfg.lyapunov.source
-    if src == "plan-fixed" and cfg.certify.discrete_backup == "plans":
-        from shieldkit.synthesis.plan_lyapunov import PLAN_P
+    from shieldkit.synthesis.plan_lyapunov import STORED_P
 
-        return np.array(PLAN_P), lmi_arrays["K_lqr"]
-    if src in ("plan-fixed", "plan-search", "lqr"):
+    if src in STORED_P and cfg.certify.discrete_backup == "plans":
+        return np.array(STORED_P[src]), lmi_arrays["K_lqr"]
+    if src in (*STORED_P, "plan-search", "lqr"):
         return lmi_arrays["P_lqr"], lmi_arrays["K_lqr"]
     P, K, _ = choose_lyapunov(cfg, lmi_arrays)
     return P, K

@@ -23,7 +23,7 @@ def certify_plans(cfg: RunConfig, report: Reporter, lmi_arrays: dict, common: di
     """
     from shieldkit.offline import choose_lyapunov
     from shieldkit.safety.plans import certify_backup_plans
-    from shieldkit.synthesis.plan_lyapunov import PLAN_P, select_plan_lyapunov
+    from shieldkit.synthesis.plan_lyapunov import STORED_P, select_plan_lyapunov
 
     cc = cfg.certify
     params = common["plant"]
@@ -34,10 +34,13 @@ def certify_plans(cfg: RunConfig, report: Reporter, lmi_arrays: dict, common: di
             P, rec = select_plan_lyapunov(P0, forces, params, common["param_box"], common["noise"],
                                           seed=cfg.seed, maxiter=100 * cfg.lyapunov.search_budget)
         how = {"source": "plan-search", "start": "sampled-loop LQR P", **rec}
-    elif cfg.lyapunov.source == "plan-fixed":
-        P = np.array(PLAN_P)
-        how = {"source": "plan-fixed", "how": "synthesis.plan_lyapunov.PLAN_P: stored result of an offline Nelder-Mead "
-               "search over a Cholesky factor of P (pointwise one-step worst case under noise and mass)"}
+    elif cfg.lyapunov.source in STORED_P:
+        P = np.array(STORED_P[cfg.lyapunov.source])
+        how = {"source": cfg.lyapunov.source, "how": {
+            "plan-fixed": "synthesis.plan_lyapunov.PLAN_P: stored result of an offline Nelder-Mead search over a "
+                          "Cholesky factor of P (pointwise one-step worst case under noise and mass)",
+            "plan-wide": "synthesis.plan_lyapunov.PLAN_P_WIDE: stored result of bench/plan_union.py --alone (random "
+                         "search for the x-sliding set's volume under a pointwise plan screen)"}[cfg.lyapunov.source]}
     else:
         P, K, how = choose_lyapunov(cfg, lmi_arrays)
     c_box = constraint_level(P, cartpole_state_bounds(params))

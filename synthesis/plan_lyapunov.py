@@ -1,7 +1,8 @@
 r"""P for the sampled two-action loop of the backup-plan certificate (a design step, not a proof).
 
 :data:`PLAN_P` is the stored result of :func:`select_plan_lyapunov` used by the default
-config (``lyapunov.source = "plan-fixed"``); ``"plan-search"`` runs the search.  The plan
+config (``lyapunov.source = "plan-fixed"``); :data:`PLAN_P_WIDE` trades the k-step decrease for
+a larger sliding set (``"plan-wide"``); ``"plan-search"`` runs the search.  The plan
 certificate (:mod:`shieldkit.safety.plans`) decides.
 """
 
@@ -30,6 +31,25 @@ PLAN_P = np.array([
     [3.784881527538948, 3.315262039243934, 9.243904415057797, 2.6322268146542545],
 ])
 PLAN_P.setflags(write=False)
+
+#: A wider P for the x-sliding plan set (``lyapunov.source = "plan-wide"``), found by
+#: ``bench/plan_union.py --alone`` (seed 1, 800 random-search proposals over the Cholesky factor
+#: from PLAN_P, maximizing the Monte Carlo volume of the sliding set inside R with a pointwise
+#: plan screen < 0.85 on 600 boundary states; 0.924 on 3 000 fresh ones).  Measured with the
+#: default config otherwise: c_n = 0.4226 (0.8 × c_box), 84 792 needed cells, 0 failing (GP band
+#: on; robust: 84 802, 0 failing); the sliding set is 8.21 % of R against PLAN_P's 6.21 % (end
+#: caps left out).  The price: no k-step decrease at ε ≥ 0.01 (c_0 = c_n; 0.90 c_n at ε = 0),
+#: where PLAN_P certifies c_0 = 0.892 c_n at ε = 0.02.  A design choice; the certificate decides.
+PLAN_P_WIDE = np.array([
+    [11.300642720145984, 5.6715781434024315, 17.150501439529304, 4.2683629422268075],
+    [5.6715781434024315, 4.49333443227885, 11.525926725602393, 3.493517694542998],
+    [17.150501439529304, 11.525926725602393, 45.894781573750585, 9.510884327751139],
+    [4.2683629422268075, 3.493517694542998, 9.510884327751139, 2.874641091182516],
+])
+PLAN_P_WIDE.setflags(write=False)
+
+#: the stored P of each ``lyapunov.source`` that names one
+STORED_P = {"plan-fixed": PLAN_P, "plan-wide": PLAN_P_WIDE}
 
 
 def _quad(P, x):

@@ -99,3 +99,22 @@ def test_best_plan_ratio_one_step_is_the_better_push():
     assert got == pytest.approx(want, rel=1e-12)
     # a state whose every push leaves |x| <= 0.05 has no plan
     assert np.isinf(best_plan_ratio(P, 2.0, m[:1] + [0.0, 5.0, 0, 0], 1, np.zeros(4), (0.1,), 0.1)).all()
+
+
+def test_plan_union_cholesky_params_round_trip_and_union_volume_by_hand():
+    import numpy as np
+
+    from bench.plan_union import SCALE, UnionVolume, cholesky_params
+    from shieldkit.synthesis.plan_lyapunov import PLAN_P, _chol_P
+
+    assert _chol_P(cholesky_params(np.array(PLAN_P)), SCALE) == pytest.approx(np.array(PLAN_P), rel=1e-12)
+    vol = UnionVolume(s_max=1.0, n=400_000, seed=0)
+    # P = I at c = 0.04: the shadow is the 3-ball of radius 0.2, inside R's (ẋ, θ, θ̇) box;
+    # ~2 000 of the samples fall in it (2.2 % standard error, the tolerance is 4.5 of those)
+    ball = vol.members(np.eye(4), 0.04)
+    want = 2.0 * 4 * np.pi / 3 * 0.2**3 / float(np.prod(2 * R_HALF))
+    assert vol.fraction(ball) == pytest.approx(want, rel=0.1)
+    # a union never has less volume than its members, and a set with itself is itself
+    other = vol.members(np.diag([1.0, 4.0, 1.0, 0.25]), 0.04)
+    assert vol.fraction(ball | other) >= max(vol.fraction(ball), vol.fraction(other))
+    assert vol.fraction(ball | ball) == vol.fraction(ball)

@@ -63,3 +63,18 @@ def test_the_gp_plant_variant_and_the_robust_switch():
     assert "friction_cart" not in nominal.variant((0.08, 0.12), (0, 0, 0, 0))
     assert cfg.gp.enabled is True  # the shipped certificates take the GP band
     assert parse_config({"gp": {"enabled": False}}).gp.enabled is False  # the robust certificate, one switch
+
+
+def test_plan_wide_names_its_stored_p_and_an_unknown_source_is_refused_by_field():
+    import numpy as np
+
+    from shieldkit.offline import _data_lyapunov
+    from shieldkit.synthesis.plan_lyapunov import PLAN_P, PLAN_P_WIDE
+
+    lmi = {"P_lqr": np.eye(4), "K_lqr": np.ones(4)}
+    wide = parse_config({"lyapunov": {"source": "plan-wide"}})
+    assert np.array_equal(_data_lyapunov(wide, lmi)[0], PLAN_P_WIDE)
+    assert np.array_equal(_data_lyapunov(parse_config({}), lmi)[0], PLAN_P)
+    assert np.all(np.linalg.eigvalsh(PLAN_P_WIDE) > 0) and np.array_equal(PLAN_P_WIDE, PLAN_P_WIDE.T)
+    with pytest.raises(ConfigError, match="lyapunov.source"):
+        parse_config({"lyapunov": {"source": "plan-huge"}})
