@@ -124,8 +124,12 @@ def main(argv=None) -> None:
     if a.start:
         import json
 
-        with open(a.start) as fh:
-            P_start = np.array(json.load(fh)["results"]["rows"][-1]["P"])
+        try:
+            with open(a.start) as fh:
+                P_start = np.array(json.load(fh)["results"]["rows"][-1]["P"], float).reshape(4, 4)
+            cholesky_params(P_start)
+        except (OSError, ValueError, KeyError, IndexError, TypeError, np.linalg.LinAlgError) as err:
+            raise SystemExit(f"--start {a.start}: not a plan_union result with an SPD 4x4 P in its last row ({err})") from None
     p0 = cholesky_params(P_start)
     for k in range(1, a.members + 1):
         t0 = time.perf_counter()

@@ -33,13 +33,15 @@ PLAN_P = np.array([
 PLAN_P.setflags(write=False)
 
 #: A wider P for the x-sliding plan set (``lyapunov.source = "plan-wide"``), found by
-#: ``bench/plan_union.py --alone`` (seed 1, 800 random-search proposals over the Cholesky factor
-#: from PLAN_P, maximizing the Monte Carlo volume of the sliding set inside R with a pointwise
-#: plan screen < 0.85 on 600 boundary states; 0.924 on 3 000 fresh ones).  Measured with the
-#: default config otherwise: c_n = 0.4226 (0.8 × c_box), 84 792 needed cells, 0 failing (GP band
-#: on; robust: 84 802, 0 failing); the sliding set is 8.66 % of R against PLAN_P's 6.49 % (10.11 %
-#: at 0.885 × c_box with plans of ≤ 8 steps, configs/cartpole_wide.toml).  The price: no k-step decrease at ε ≥ 0.01 (c_0 = c_n; 0.90 c_n at ε = 0),
-#: where PLAN_P certifies c_0 = 0.892 c_n at ε = 0.02.  A design choice; the certificate decides.
+#: ``python -m bench.plan_union --alone --members 1 --iters 800 --certify`` (seed 1: 800
+#: random-search proposals over the Cholesky factor from PLAN_P, maximizing the Monte Carlo
+#: volume of the sliding set inside R with a pointwise plan screen < 0.85 on 600 boundary states;
+#: 0.924 on 3 000 fresh ones).  Measured with the default config otherwise: c_n = 0.4226 (0.8 ×
+#: c_box), 84 792 needed cells, 0 failing (GP band on; robust: 84 802, 0 failing); the sliding
+#: set is 8.66 % of R against PLAN_P's 6.49 % (10.11 % at 0.885 × c_box with plans of ≤ 8 steps,
+#: configs/cartpole_wide.toml).  The price: no k-step decrease at ε ≥ 0.01 (c_0 = c_n; 0.90 c_n
+#: at ε = 0), where PLAN_P certifies c_0 = 0.892 c_n at ε = 0.02.  A design choice; the
+#: certificate decides.
 PLAN_P_WIDE = np.array([
     [11.300642720145984, 5.6715781434024315, 17.150501439529304, 4.2683629422268075],
     [5.6715781434024315, 4.49333443227885, 11.525926725602393, 3.493517694542998],
