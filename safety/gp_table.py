@@ -21,7 +21,10 @@ so the bound can be read from a table:
 The table needs features ⊆ (θ, θ̇, u, sgn ẋ) (raw x and ẋ are not features, so they do not
 enter); other bands always take the direct path.  :func:`tabulated_band_upper` builds the table
 lazily, once per band object (and once per worker process), over the training data's θ, θ̇
-range widened by ``widen`` and the distinct training forces (when there are at most 4).
+range widened by ``widen``: one table over the distinct training forces when there are at most 4,
+else one per queried point force (up to ``MAX_FORCE_TABLES``; the shipped band is trained on
+±10 N and continuous forces, and the plan certificate queries ±10 N only: its GP-band run took
+2.3× longer before these per-force tables, as every box took the direct path).
 """
 
 from __future__ import annotations
@@ -150,33 +153,62 @@ def build_table(band: GPBand, theta_range, theta_dot_range, forces, n_theta: int
     return BandTable(forces, et, ed, T, max_cells, force_free)
 
 
-def _auto_table(band: GPBand, widen: float = 0.5) -> BandTable | None:
+#: at most this many single-force tables per band (a band trained on continuous forces gets one per
+#: queried discrete force, e.g. ±10 N; other point forces take the direct path)
+MAX_FORCE_TABLES = 8
+
+
+def _table_spec(band: GPBand, widen: float = 0.5):
+    """(θ range, θ̇ range, training forces or None, force_free) of the band's tables, or None (none applies)."""
     cache = band.__dict__.setdefault("_table_cache", {})
-    if "auto" in cache:
-        return cache["auto"]
-    table = None
+    if "spec" in cache:
+        return cache["spec"]
+    spec = None
     if set(band.feature_index) <= _TABLE_FEATURES and band.input_dim == 5:
         fi = list(band.feature_index)
         raw = band.x_train * band.x_scale + band.x_mean  # the training features, raw units
         cols = {f: raw[:, k] for k, f in enumerate(fi)}
-        # the discrete forces (±10 N after the round trip); any tabulated value is sound, since a
-        # query is served only at a force exactly equal to one
-        u = np.unique(np.round(cols[4], 9)) if 4 in cols else np.array([0.0])
-        if u.size <= 4 and 2 in cols and 3 in cols:
+        if 2 in cols and 3 in cols:
             rng = []
             for f in (2, 3):
                 a, b = float(cols[f].min()), float(cols[f].max())
                 w = (b - a) * widen
                 rng.append((a - w, b + w))
-            table = build_table(band, rng[0], rng[1], u, force_free=4 not in cols)
-    cache["auto"] = table
-    return table
+            # the discrete training forces (±10 N after the round trip) share one table; with more
+            # (continuous-force data too) each queried force gets its own.  Any tabulated value is
+            # sound, since a query is served only at a force exactly equal to one
+            u = np.unique(np.round(cols[4], 9)) if 4 in cols else np.array([0.0])
+            spec = (rng[0], rng[1], u if u.size <= 4 else None, 4 not in cols)
+    cache["spec"] = spec
+    return spec
+
+
+def _auto_table(band: GPBand, force: float = 0.0, widen: float = 0.5) -> BandTable | None:
+    """The table that serves ``force``: one over the training forces when they are few (≤ 4), else
+    one per queried force (at most ``MAX_FORCE_TABLES``), built lazily once per band and process."""
+    spec = _table_spec(band, widen)
+    if spec is None:
+        return None
+    cache = band.__dict__["_table_cache"]
+    rt, rd, u, force_free = spec
+    if u is not None or force_free:
+        if "auto" not in cache:
+            cache["auto"] = build_table(band, rt, rd, np.array([0.0]) if u is None else u, force_free=force_free)
+        return cache["auto"]
+    key = ("force", float(force))
+    if key not in cache:
+        if sum(1 for k in cache if isinstance(k, tuple)) >= MAX_FORCE_TABLES:
+            return None
+        cache[key] = build_table(band, rt, rd, np.array([float(force)]))
+    return cache[key]
 
 
 def _tabulated(band: GPBand, lo, hi, force):
     """(μ_lo, μ_hi, σ_up) (n, d) each over the boxes via the table, or None (no table applies)."""
-    table = _auto_table(band)
-    if table is None or np.ndim(force) != 0:
+    if np.ndim(force) != 0:
+        return None
+    table = _auto_table(band, float(force))
+    if table is None:
         return None
     out, ok = table.lookup(lo, hi, float(force))
     d = band.n_outputs

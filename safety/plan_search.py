@@ -39,7 +39,8 @@ class ChunkPlans(NamedTuple):
     (n, k); ratio: bound of V at the plan's end / c (for a cell without a plan: the best bound
     seen, a diagnostic); vacuous: no sub-start meets S ∪ R; c0_need: the smallest c_0 of the
     k-step decrease at ε = ctx.decrease_eps for the chosen plan (inf: no plan); c0_grid (n, e):
-    the same at every ε of ``EPS_GRID``.
+    the same at every ε of ``EPS_GRID``; best (n, H): for a cell without a plan, the sequence
+    whose bound gave ``ratio`` (−1 padded; the next, finer split tries it first), else −1.
     """
 
     plan: np.ndarray
@@ -51,6 +52,7 @@ class ChunkPlans(NamedTuple):
     vacuous: np.ndarray
     c0_need: np.ndarray
     c0_grid: np.ndarray
+    best: np.ndarray
 
 
 class _Starts(NamedTuple):
@@ -136,15 +138,22 @@ def _node0(st: _Starts, sel, ns):
 
 
 def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
-    """Plans for the measured cells of ``job = (idx, split)``.
+    """Plans for the measured cells of ``job = (idx, split)`` or ``(idx, split, hint)``.
 
     Each cell's start set is split into sub-starts (:func:`_sub_starts`); the plan must work for
     every alive one.  The search is depth first, children scored before either is expanded: a
     cell takes the first plan that returns, and keeps looking below it (up to H) while that
     plan's c_0 need exceeds ``ctx.decrease_target``, taking any later returning plan whose need
     is smaller (``decrease_target = inf``: the first returning plan, no preference).
+
+    ``hint`` (n, H) −1 padded: a sequence per cell tried first, along one path (the previous,
+    coarser split's ``best``).  A hint that returns for every sub-start is the cell's plan, as
+    the search would have certified it (the same checks, node by node); the search then still
+    computes the cell's one-step bits and, while its need exceeds the decrease target, looks for
+    a better plan.  A hint only changes which returning plan is found first, and the cost.
     """
-    idx, split = job
+    idx, split = job[:2]
+    hint = job[2] if len(job) > 2 else None
     n = idx.size
     H, k = ctx.horizon, ctx.forces.size
     ns = ctx.S.shape[0]
@@ -159,6 +168,9 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     ratio = np.full(n, np.inf)
     need = np.full(n, np.inf)
     need_grid = np.full((n, len(EPS_GRID)), np.inf)
+    best = np.full((n, H), -1, np.int8)
+    if hint is not None:
+        _take_hints(ctx, st, np.asarray(hint, np.int8)[:, :H], plan, length, ratio, need, need_grid)
 
     def cell_all(flag, own):
         bad = np.zeros(n, bool)
@@ -208,7 +220,11 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
                     need[hit] = req_c[hit]
                     need_grid[hit] = grid_c[hit]
             miss = here[length[here] == 0]
-            ratio[miss] = np.minimum(ratio[miss], np.where(cell_all(v.box_ok, own)[miss], rr_c[miss], np.inf))
+            seen = np.where(cell_all(v.box_ok, own)[miss], rr_c[miss], np.inf)
+            imp = miss[seen < ratio[miss]]
+            best[imp] = -1
+            best[imp, : len(seq)] = seq
+            ratio[miss] = np.minimum(ratio[miss], seen)
             kids.append((seq, z1, MG1, e1, cell_all(v.box_ok, own)))
         for seq, z1, MG1, e1, box_c in kids:
             if len(seq) >= H:
@@ -228,7 +244,77 @@ def _plan_chunk(ctx: _PlanCtx, job) -> ChunkPlans:
     up1[bad_cell] = np.inf
     need[length == 0] = np.inf
     need_grid[length == 0] = np.inf
-    return ChunkPlans(plan, length, one, one_dec, up1, ratio, vacuous, need, need_grid)
+    best[length > 0] = -1
+    return ChunkPlans(plan, length, one, one_dec, up1, ratio, vacuous, need, need_grid, best)
+
+
+def _follow_plans(ctx: _PlanCtx, st: _Starts, sel, plans, L, eps_if_returning: bool = False, grid: bool = False):
+    """Advance the sub-starts ``sel`` (m,) of ``st`` along one plan each (``plans`` (m, H'), ``L`` (m,) ≥ 1 steps).
+
+    Returns per sub-start: ``ok`` (the true states in X and the region at every step, the end's
+    box check included), ``ret`` (ok and V(x_L) ≤ c, the search's return test), the end's ratio
+    and decrease need at ``ctx.decrease_eps`` (and at every ε of EPS_GRID if ``grid``, else None).
+    The same bounds, node by node, as the search's tree (:func:`_plan_chunk`).
+    """
+    m, k, ns = sel.size, ctx.forces.size, ctx.S.shape[0]
+    z, MG, e = _node0(st, sel, ns)
+    L = np.asarray(L, np.int64)
+    ok, ret = np.ones(m, bool), np.zeros(m, bool)
+    ratio, req = np.full(m, np.inf), np.full(m, np.inf)
+    req_grid = np.full((m, len(EPS_GRID)), np.inf) if grid else None
+    for j in range(int(L.max()) if m else 0):
+        for a in range(k):
+            r = np.flatnonzero((L > j) & (plans[:, j] == a) & ok)
+            if r.size == 0:
+                continue
+            z1, MG1, e1 = _step_node(st.ctx_sub, z[r], MG[r], e[r], a)
+            z[r], MG[r], e[r] = z1, MG1, e1
+            end = L[r] == j + 1
+            # the box / region check at every step (cheap); the full verdict at the plan's end
+            ok[r[~end]] &= _box_ok(st.ctx_sub, st.X[sel[r[~end]]], z1[~end], MG1[~end], e1[~end])
+            if end.any():
+                re = r[end]
+                v = _node_checks(st.ctx_sub, st.X[sel[re]], z1[end], MG1[end], e1[end], st.vmax0[sel[re]],
+                                 eps_if_returning=eps_if_returning)
+                ok[re] &= v.box_ok
+                ret[re] = v.return_ok & ok[re]
+                ratio[re] = v.ratio
+                vmaxd, vmind = st.vmaxd[sel[re]], st.vmind[sel[re]]
+                req[re] = decrease_requirement(v.increment, v.next_v, vmaxd, vmind, ctx.decrease_eps, ctx.c,
+                                               v.increment_eps)
+                if grid:
+                    req_grid[re] = np.column_stack([decrease_requirement(v.increment, v.next_v, vmaxd, vmind, eps,
+                                                                         ctx.c) for eps in EPS_GRID])
+    return ok, ret, ratio, req, req_grid
+
+
+def _take_hints(ctx: _PlanCtx, st: _Starts, hint, plan, length, ratio, need, need_grid) -> None:
+    """Try each cell's ``hint`` (n, H) along one path (:func:`_follow_plans`); where it returns for
+    every alive sub-start of the cell, it becomes the cell's plan (in place: plan, length, ratio,
+    need, need_grid; cells with a bad sub-start are left alone, as the search leaves them)."""
+    n = hint.shape[0]
+    hl = (hint >= 0).sum(axis=1)
+    sel = np.flatnonzero((hl[st.owner] > 0) & ~st.bad_cell[st.owner])
+    if sel.size == 0:
+        return
+    own = st.owner[sel]
+    ok, ret, rat, req, req_grid = _follow_plans(ctx, st, sel, hint[own], hl[own], eps_if_returning=True, grid=True)
+    fail = np.zeros(n, bool)
+    np.logical_or.at(fail, own, ~ret)
+    tried = np.zeros(n, bool)
+    tried[own] = True
+    got = np.flatnonzero(tried & ~fail)
+    if got.size == 0:
+        return
+    worst = np.full(n, -np.inf)
+    np.maximum.at(worst, own, rat)
+    w_req = np.full(n, -np.inf)
+    np.maximum.at(w_req, own, req)
+    w_grid = np.full((n, len(EPS_GRID)), -np.inf)
+    np.maximum.at(w_grid, own, req_grid)
+    plan[got] = hint[got]
+    length[got] = hl[got]
+    ratio[got], need[got], need_grid[got] = worst[got], w_req[got], w_grid[got]
 
 
 def _plan_decrease_need(ctx: _PlanCtx, job) -> np.ndarray:
@@ -243,7 +329,7 @@ def _plan_decrease_need(ctx: _PlanCtx, job) -> np.ndarray:
     that sub-start are not valid), and 0 when no sub-start meets S ∪ R.
     """
     idx, split, plan, length = job
-    n, k, ns = idx.size, ctx.forces.size, ctx.S.shape[0]
+    n = idx.size
     st = _sub_starts(ctx, idx, split)
     need = np.zeros(n)
     need[st.bad_cell] = np.inf
@@ -251,26 +337,7 @@ def _plan_decrease_need(ctx: _PlanCtx, job) -> np.ndarray:
     if sel.size == 0:
         return need
     own = st.owner[sel]
-    z, MG, e = _node0(st, sel, ns)
-    L = length[own].astype(np.int64)
-    ok = np.ones(sel.size, bool)
-    req = np.zeros(sel.size)
-    for j in range(int(L.max())):
-        for a in range(k):
-            r = np.flatnonzero((L > j) & (plan[own, j] == a) & ok)
-            if r.size == 0:
-                continue
-            z1, MG1, e1 = _step_node(st.ctx_sub, z[r], MG[r], e[r], a)
-            z[r], MG[r], e[r] = z1, MG1, e1
-            end = L[r] == j + 1
-            # the box / region check at every step (cheap); the full verdict at the plan's end
-            ok[r[~end]] &= _box_ok(st.ctx_sub, st.X[sel[r[~end]]], z1[~end], MG1[~end], e1[~end])
-            if end.any():
-                re = r[end]
-                v = _node_checks(st.ctx_sub, st.X[sel[re]], z1[end], MG1[end], e1[end], st.vmax0[sel[re]])
-                ok[re] &= v.box_ok
-                req[re] = decrease_requirement(v.increment, v.next_v, st.vmaxd[sel[re]], st.vmind[sel[re]],
-                                               ctx.decrease_eps, ctx.c, v.increment_eps)
+    ok, _, _, req, _ = _follow_plans(ctx, st, sel, plan[own], length[own])
     np.maximum.at(need, own, np.where(ok, req, np.inf))
     return need
 

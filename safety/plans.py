@@ -71,7 +71,9 @@ Everything is checked for every parameter sub-box, the worst case taken; every f
 comparison keeps the relative slack ``SLACK``.  No sampled constant or safety factor enters.
 Plans are found by iterative deepening over the 2 + 4 + … + 2^H sequences with
 the cells that already have a plan dropped, chunked over cells and mapped over
-:mod:`shieldkit.safety.backends`.
+:mod:`shieldkit.safety.backends`.  A cell left without a plan is re-searched on a finer split
+of its start set, trying first (along one path) the sequence whose bound came closest on the
+coarser split: the same checks, so only the cost and which returning plan is found change.
 """
 
 from __future__ import annotations
@@ -274,11 +276,15 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
            "ratio": np.full(n, np.nan), "need": np.full(n, np.inf), "need_grid": np.full((n, len(EPS_GRID)), np.inf)}
     plan, length, ratio, need = out["plan"], out["length"], out["ratio"], out["need"]
     todo = np.flatnonzero(needed)
+    # a cell left without a plan tries its best sequence of the coarser split first: one path
+    # instead of the whole tree, and that sequence usually returns on the finer split
+    hint = np.full((n, H), -1, np.int8)
     for split in _split_schedule(ctx.P, ctx.G, max_split):
         if todo.size == 0:
             break
         chunks = _cell_chunks(todo, chunk_size, split, n_workers)
-        parts = map_chunks(_plan_chunk, ctx, [(ch, split) for ch in chunks], backend, n_workers, ray_address)
+        parts = map_chunks(_plan_chunk, ctx, [(ch, split, hint[ch]) for ch in chunks], backend, n_workers,
+                           ray_address)
         for ch, r in zip(chunks, parts, strict=True):
             out["upper"][ch] = np.minimum(out["upper"][ch], r.upper_next_v)
             needed[ch[r.vacuous]] = False
@@ -292,6 +298,7 @@ def _certify_level(ctx: _PlanCtx, needed, max_split, chunk_size, backend, n_work
             out["one_dec"][ch] |= r.one_step_decrease
             none = length[ch] == 0
             ratio[ch[none]] = r.ratio[none]
+            hint[ch[none]] = r.best[none]
         todo = todo[needed[todo] & (length[todo] == 0)]
         if progress is not None:
             progress({"c": ctx.c, "split": [int(v) for v in split], "n_needed": int(needed.sum()),

@@ -145,3 +145,40 @@ def test_a_pickled_table_rebuilds_its_sparse_levels(band):
     hi = np.array([[0.0, 0.05, 0.06, 0.5], [0.0, 0.2, 0.01, 0.1]])
     for a, b in zip(t.lookup(lo, hi, 10.0), t2.lookup(lo, hi, 10.0), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def band_mixed_forces():
+    """Trained on ±10 N and continuous forces (the shipped band also serves the continuous variant)."""
+    from shieldkit.safety.friction import friction_step
+
+    rng = np.random.default_rng(7)
+    X = rng.uniform(-SPAN, SPAN, (200, 4))
+    u = np.where(rng.uniform(size=200) < 0.5, rng.choice([-10.0, 10.0], 200), rng.uniform(-10, 10, 200))
+    G = friction_step(X, u, 0.01, 5e-4) - plant.step(X, u)
+    return fit_gp_band(np.column_stack([X, u]), G, feature_index=(2, 3, 4, SIGN_X_DOT), confidence=0.95,
+                       seed=0, n_restarts=0, beta_mode="rkhs", rkhs_norm=10.0)
+
+
+def test_many_training_forces_get_one_table_per_queried_force(band_mixed_forces):
+    from shieldkit.safety.gp_table import MAX_FORCE_TABLES
+
+    b = band_mixed_forces
+    t = _auto_table(b, 10.0)
+    assert t is _auto_table(b, 10.0) and t.forces.tolist() == [10.0] and t is not _auto_table(b, -10.0)
+    rng = np.random.default_rng(8)
+    c = rng.uniform(-SPAN, SPAN, (30, 4))
+    w = rng.uniform(0, 1, (30, 4)) * np.array([0.2, 0.1, 0.03, 0.2])
+    lo, hi = c - w / 2, c + w / 2
+    got, ok = t.lookup(lo, hi, 10.0)
+    assert ok.mean() > 0.9  # the table serves these boxes (before: every box took the direct path)
+    U = band_upper(b, lo, hi, 10.0)
+    for i in range(30):
+        S = np.vstack([rng.uniform(lo[i], hi[i], (200, 4)), lo[i], hi[i]])
+        mu, sd = b.predict(np.column_stack([S, np.full(len(S), 10.0)]))
+        assert np.all(np.abs(mu) + b.beta * sd <= U[i])
+    # the cap: past MAX_FORCE_TABLES forces a new force takes the direct path, bit for bit
+    for f in np.linspace(-9.0, 9.0, MAX_FORCE_TABLES):
+        _auto_table(b, float(f))
+    assert _auto_table(b, 9.5) is None
+    np.testing.assert_array_equal(band_upper(b, lo, hi, 9.5), band_upper(b, lo, hi, 9.5, table=False))

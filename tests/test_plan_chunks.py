@@ -100,3 +100,42 @@ def _small_ctx():
                     NOISE, rounding), forces=np.array([-10.0, 10.0]), params=NOMINAL, S=S, pidx=pidx, rp=rp, H1=H1,
                     H3=H3, bound=bound, valid=np.array([np.inf, np.inf, 0.24, 2.8]),
                     sb=np.sqrt(c * np.diag(Pinv)), horizon=4)
+
+
+def test_a_hint_is_taken_only_where_the_search_would_certify_it():
+    """_plan_chunk with a hint: a hint equal to the search's own plan is taken with the same ratio and
+    need; a hint that misses S somewhere (checked against the search: its end ratio > 1) is not; the
+    one-step bits do not depend on hints; ``best`` names a sequence only for cells without a plan."""
+    from shieldkit.safety.plan_search import _plan_chunk
+
+    ctx = _small_ctx()
+    idx = np.arange(ctx.grid.n_cells)
+    split = (1,) * ctx.G.shape[1]
+    ref = _plan_chunk(ctx, (idx, split))
+    has = ref.length > 0
+    assert has.sum() > 20 and np.all(ref.best[has] == -1)
+    got = _plan_chunk(ctx, (idx, split, ref.plan))
+    assert np.array_equal(got.length, ref.length) and np.array_equal(got.plan, ref.plan)
+    np.testing.assert_array_equal(got.ratio[has], ref.ratio[has])
+    np.testing.assert_array_equal(got.c0_need[has], ref.c0_need[has])
+    np.testing.assert_array_equal(got.one_step, ref.one_step)
+    # a wrong hint: always push right for the whole horizon (fails for most cells: checked below)
+    wrong = np.full((idx.size, ctx.horizon), 1, np.int8)
+    bad = _plan_chunk(ctx, (idx, split, wrong))
+    took_wrong = np.all(bad.plan == wrong, axis=1)
+    alone = _plan_chunk(ctx, (idx, split, np.full((idx.size, ctx.horizon), -1, np.int8)))
+    assert np.array_equal(alone.length, ref.length)  # an empty hint changes nothing
+    # the all-right plan is taken only by cells for which the search's bounds certify it
+    from shieldkit.safety.plan_search import _follow_plans, _sub_starts
+
+    st = _sub_starts(ctx, idx, split)
+    sel = np.flatnonzero(~st.bad_cell[st.owner])
+    _, ret, _, _, _ = _follow_plans(ctx, st, sel, np.full((sel.size, ctx.horizon), 1, np.int8),
+                                    np.full(sel.size, ctx.horizon))
+    fails = np.zeros(idx.size, bool)
+    np.logical_or.at(fails, st.owner[sel], ~ret)
+    tried = np.zeros(idx.size, bool)
+    tried[st.owner[sel]] = True
+    assert 0 < took_wrong.sum() < has.sum()
+    assert np.array_equal(took_wrong, tried & ~fails)
+    assert np.array_equal(bad.one_step, ref.one_step)
