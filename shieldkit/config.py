@@ -117,8 +117,8 @@ class LyapunovConfig(_Section):
         description="lqr: the sampled-loop LQR P; search: (1+1) search of LQR weights; plan-search: "
         "Nelder-Mead over a Cholesky factor of P for the pointwise one-step worst case; plan-fixed: "
         "the stored result of such a search (safety.plans.PLAN_P, the plan certificate's default); plan-wide: "
-        "a stored P whose x-sliding set is larger (8.7 % of the reference box at plan level 0.8; 10.1 % at 0.885 "
-        "with plan_horizon 8, configs/cartpole_wide.toml; the default 6.5 %) but certifies no k-step decrease "
+        "a stored P whose x-sliding set is larger (8.7 % of the reference box at plan level 0.8; 11.3 % at 0.95 "
+        "with plan_horizon 10, configs/cartpole_wide.toml; the default 6.5 %) but certifies no k-step decrease "
         "(synthesis.plan_lyapunov.PLAN_P_WIDE)",
     )
     search_budget: int = Field(30, ge=1, description="search: candidates; plan-search: Nelder-Mead iterations / 100")

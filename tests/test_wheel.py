@@ -97,14 +97,14 @@ def test_wheel_installs_and_runs_from_another_directory(wheel_env, tmp_path):
     assert "hashes and schema verified" in r.stdout
 
 
-def test_the_wide_config_parses_to_plan_wide_at_0885_h8_and_is_packaged():
+def test_the_wide_config_parses_to_plan_wide_at_095_h10_and_is_packaged():
     from shieldkit.config import load_config
 
     path = default_config_path().parent / "cartpole_wide.toml"
     assert (REPO / "configs" / "cartpole_wide.toml").read_bytes() == path.read_bytes()
     cfg = load_config(path)
-    assert cfg.lyapunov.source == "plan-wide" and cfg.certify.plan_levels[0] == 0.885
-    assert cfg.certify.plan_horizon == 8
+    assert cfg.lyapunov.source == "plan-wide" and cfg.certify.plan_levels[0] == 0.95
+    assert cfg.certify.plan_horizon == 10 and cfg.certify.decrease_levels == ()
     # everything else is the default job's
     default = load_config(default_config_path())
     assert cfg.uncertainty == default.uncertainty and cfg.gp == default.gp and cfg.plant == default.plant
