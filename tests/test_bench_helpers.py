@@ -118,3 +118,10 @@ def test_plan_union_cholesky_params_round_trip_and_union_volume_by_hand():
     other = vol.members(np.diag([1.0, 4.0, 1.0, 0.25]), 0.04)
     assert vol.fraction(ball | other) >= max(vol.fraction(ball), vol.fraction(other))
     assert vol.fraction(ball | ball) == vol.fraction(ball)
+
+
+def test_plan_grid_refuses_an_unknown_config_by_name():
+    from bench.plan_grid import main
+
+    with pytest.raises(SystemExit, match=r"--configs: unknown \['nope'\]"):
+        main(["--configs", "default,nope", "--sizes", "4"])
