@@ -38,7 +38,7 @@ PLAN_P.setflags(write=False)
 #: volume of the sliding set inside R with a pointwise plan screen < 0.85 on 600 boundary states;
 #: 0.924 on 3 000 fresh ones).  Measured with the default config otherwise: c_n = 0.4226 (0.8 ×
 #: c_box), 84 792 needed cells, 0 failing (GP band on; robust: 84 802, 0 failing); the sliding
-#: set is 8.66 % of R against PLAN_P's 6.49 % (11.27 % at 0.95 × c_box with plans of ≤ 10 steps,
+#: set is 8.66 % of R against PLAN_P's 6.49 % (11.26 % at 0.95 × c_box with plans of ≤ 10 steps,
 #: configs/cartpole_wide.toml).  The price: no k-step decrease at ε ≥ 0.01 (c_0 = c_n; 0.90 c_n
 #: at ε = 0), where PLAN_P certifies c_0 = 0.892 c_n at ε = 0.02.  A design choice; the
 #: certificate decides.
