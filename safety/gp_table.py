@@ -195,6 +195,8 @@ def _auto_table(band: GPBand, force: float = 0.0, widen: float = 0.5) -> BandTab
         if "auto" not in cache:
             cache["auto"] = build_table(band, rt, rd, np.array([0.0]) if u is None else u, force_free=force_free)
         return cache["auto"]
+    if not np.isfinite(force):  # no table for a non-finite force (NaN keys never match): the direct path decides
+        return None
     key = ("force", float(force))
     if key not in cache:
         if sum(1 for k in cache if isinstance(k, tuple)) >= MAX_FORCE_TABLES:

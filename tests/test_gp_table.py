@@ -177,6 +177,7 @@ def test_many_training_forces_get_one_table_per_queried_force(band_mixed_forces)
         S = np.vstack([rng.uniform(lo[i], hi[i], (200, 4)), lo[i], hi[i]])
         mu, sd = b.predict(np.column_stack([S, np.full(len(S), 10.0)]))
         assert np.all(np.abs(mu) + b.beta * sd <= U[i])
+    assert _auto_table(b, float("nan")) is None  # builds nothing (a NaN key would never be found again)
     # the cap: past MAX_FORCE_TABLES forces a new force takes the direct path, bit for bit
     for f in np.linspace(-9.0, 9.0, MAX_FORCE_TABLES):
         _auto_table(b, float(f))
