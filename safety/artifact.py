@@ -258,6 +258,19 @@ class BackupAction(NamedTuple):
     fallback: np.ndarray
 
 
+def _layer(manifest: Manifest, arrays: Mapping[str, np.ndarray], art):
+    """The ``layer_*`` arrays, checked against the artifact's sliding plan core (ArtifactError)."""
+    from shieldkit.safety.plan_layer import PlanLayer
+    from shieldkit.synthesis.plant import CartPoleParams
+
+    if art.cell_plan is None or not art.x_shift_max > 0:
+        raise ArtifactError("array 'layer_plan': a recovery layer needs the x-sliding plan-table backup "
+                            "(manifest.plans_x_shift_max > 0)")
+    known = {f for f in CartPoleParams.__dataclass_fields__}
+    params = CartPoleParams(**{k: float(v) for k, v in manifest.plant.parameters.items() if k in known})
+    return PlanLayer.from_arrays(arrays, art.P, art.c_n, art.x_shift_max, params, art.n_actions, ArtifactError)
+
+
 class Artifact:
     """A validated artifact.  Arrays are read-only numpy arrays."""
 
@@ -302,6 +315,8 @@ class Artifact:
             self.action_dim = self.low.size
             self.cell_backup = None
             self.cell_plan = self.cell_plan_length = None
+        #: the recovery layer around the sliding core (safety/plan_layer.py), or None
+        self.layer = _layer(manifest, frozen, self) if "layer_plan" in frozen else None
         ss = manifest.safe_set
         #: the fibered cell set (FiberSet: .contains(x), .admissible(x̂)) or None (ellipsoid)
         self.cell_set = _cell_set(manifest, frozen) if ss is not None and ss.kind == "cells" else None

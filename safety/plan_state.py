@@ -16,9 +16,12 @@ class PlanState:
     lie anywhere in the certified reset box (``manifest.reset_box``, docs/shield.md).
     ``shift[i]``: row i's x shift s of the sliding certificate (0 after :meth:`clear`; only an
     artifact with ``plans_x_shift_max`` > 0 moves it, :mod:`shieldkit.safety.shield_shift`).
+    ``lost[i]``: row i's true state is not known to be in the core V(c_n) + s·e₁ (after an
+    ``outside_certificate`` decision, or set by the caller); its next decision takes the recovery
+    layer first (:mod:`shieldkit.safety.plan_layer`).  False after :meth:`clear`.
     """
 
-    __slots__ = ("queue", "pos", "length", "margin", "first", "shift")
+    __slots__ = ("queue", "pos", "length", "margin", "first", "shift", "lost")
 
     def __init__(self, n: int, horizon: int, first: bool = True):
         self.queue = np.full((n, horizon), -1, np.int64)
@@ -27,6 +30,7 @@ class PlanState:
         self.margin = np.full(n, np.nan)
         self.first = np.full(n, bool(first))
         self.shift = np.zeros(n)
+        self.lost = np.zeros(n, bool)
 
     @property
     def n(self) -> int:
@@ -81,3 +85,4 @@ class PlanState:
         self.margin[sel] = np.nan
         self.first[sel] = True
         self.shift[sel] = 0.0
+        self.lost[sel] = False

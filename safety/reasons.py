@@ -12,8 +12,9 @@ REASONS = (
     "qp_failed",  # continuous: empty admissible interval or solver failure -> backup
     "nan_observation",  # NaN/inf or malformed observation -> backup
     "backup_plan",  # plan-table artifact: a committed backup plan continues (measurement not used)
+    "layer_plan",  # recovery layer (safety/plan_layer.py): outside the core, a plan into it starts
 )
 REASON_CODE = {r: i for i, r in enumerate(REASONS)}
-ADM, ALT, BAK, OUT, QPF, NAN_OBS, PLAN = range(len(REASONS))
+ADM, ALT, BAK, OUT, QPF, NAN_OBS, PLAN, LAYER = range(len(REASONS))
 #: backup_used by reason code
-IS_BACKUP = np.array([False, False, True, True, True, True, True])
+IS_BACKUP = np.array([False, False, True, True, True, True, True, True])

@@ -23,6 +23,11 @@ Discrete actions (per-cell tables):
   :meth:`ShieldFilter.reset` / ``reset=`` rows) also counts a measurement of R ⊕ δ as inside.
   With ``manifest.plans_x_shift_max`` > 0 (the x-sliding certificate) each row holds a shift s
   and every decision above is made on x̂ − s·e₁ (:mod:`shieldkit.safety.shield_shift`).
+  With a recovery layer (``layer_*`` arrays, :mod:`shieldkit.safety.plan_layer`), a row that is
+  outside the certificate or *lost* (its true state not known to be in V(c_n) + s·e₁:
+  :meth:`ShieldFilter.mark_lost`, or an earlier ``outside_certificate`` decision) and measured
+  in a layer cell within its x range starts that cell's plan (``layer_plan``), run to its end;
+  the row's shift becomes s = x̂₀ + t, the core member the plan is certified to end in.
 
 Continuous force (scalar input, closed form; :mod:`shieldkit.safety.projection`):
   V(x⁺) ≤ (‖a + b u‖_P + r)² with the artifact's ``cell_radius`` r, so the admissible set is
@@ -55,6 +60,7 @@ from shieldkit.safety.reasons import (  # noqa: F401  (REASON_CODE re-exported)
     ALT,
     BAK,
     IS_BACKUP,
+    LAYER,
     NAN_OBS,
     OUT,
     PLAN,
@@ -66,7 +72,7 @@ from shieldkit.safety.shield_record import _NAN, ShieldRecord, _as_int_action, _
 from shieldkit.safety.shield_shift import ShiftRule
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
-_ADM, _ALT, _BAK, _OUT, _NAN_OBS, _PLAN = ADM, ALT, BAK, OUT, NAN_OBS, PLAN
+_ADM, _ALT, _BAK, _OUT, _NAN_OBS, _PLAN, _LAYER = ADM, ALT, BAK, OUT, NAN_OBS, PLAN, LAYER
 
 
 class ShieldFilter:
@@ -102,7 +108,7 @@ class ShieldFilter:
         self.v_outside = (np.sqrt(art.c_n) + self.noise_radius) ** 2
         # measured V below which the true state is surely in V(c_0) (continuous decrease mode)
         self.v_inner = max(0.0, np.sqrt(art.c_0) - self.noise_radius) ** 2
-        self._plan1 = self._planN = self._shift = None
+        self._plan1 = self._planN = self._shift = self._layer = None
         self.x_shift_max = 0.0  # s_max of the x-sliding certificate (0: none)
         if self.discrete:
             self._init_discrete(art, mode)
@@ -143,10 +149,13 @@ class ShieldFilter:
             self._plan_len_np = art.cell_plan_length.astype(np.int64)
             pm = art.arrays.get("cell_plan_margin")
             self._plan_margin_np = np.full(self._plan_len_np.size, np.nan) if pm is None else np.asarray(pm, float)
-            self._plan1 = PlanState(1, self._plan_np.shape[1])
             # the x-sliding certificate (plans_x_shift_max > 0): each row holds a shift s
             self._shift = ShiftRule.from_artifact(art)
             self.x_shift_max = 0.0 if self._shift is None else self._shift.s_max
+            self._layer = art.layer  # the recovery layer around the sliding core (None: none)
+            self._queue_h = self._plan_np.shape[1] if self._layer is None else max(
+                self._plan_np.shape[1], self._layer.plan.shape[1])
+            self._plan1 = PlanState(1, self._queue_h)
         # the certified reset box R = [−r, r]^n (manifest.reset_box, validated against the plan
         # certificate): at an episode's first decision a measurement within R ⊕ δ ⊕ float32
         # rounding counts as covered — the plans and bits of every cell a state of R can be
@@ -222,6 +231,26 @@ class ShieldFilter:
         plans.shift[:] = self._shift.check(s)
         plans.first[:] = False
 
+    def mark_lost(self) -> None:
+        """:meth:`filter`'s true state is not known to be in V(c_n) + s·e₁ (e.g. a start that is not
+        an env reset): its next decision takes the recovery layer first."""
+        self._mark_lost(self._plan1, None)
+
+    def mark_lost_batch(self, rows=None, n: int | None = None) -> None:
+        """:meth:`mark_lost` for ``rows`` (indices or mask; None = all) of :meth:`filter_batch`
+        (``n``: the batch size, when the batch is new)."""
+        plans = self._planN if n is None else self._batch_plans(int(n))
+        self._mark_lost(plans, rows)
+
+    def _mark_lost(self, plans, rows) -> None:
+        if self._layer is None:
+            raise ConfigError("mark_lost: the artifact has no recovery layer (layer_* arrays)")
+        if plans is None:
+            raise ConfigError("mark_lost_batch: give the batch size n before the first filter_batch call")
+        sel = slice(None) if rows is None else rows
+        plans.lost[sel] = True
+        plans.first[sel] = False  # a lost row's start is no reset: the reset-box claim does not hold
+
     @property
     def shift(self) -> float:
         """:meth:`filter`'s current x shift s (0 without a sliding certificate)."""
@@ -241,7 +270,7 @@ class ShieldFilter:
                 raise ConfigError(
                     f"filter_batch: the batch size changed from {self._planN.n} to {N} while backup plans "
                     "run; rows would inherit another row's plan. Call reset_batch() first.")
-            self._planN = PlanState(N, self._plan_np.shape[1])
+            self._planN = PlanState(N, self._queue_h)
         return self._planN
 
     # ------------------------------------------------------------------ one state
@@ -261,13 +290,18 @@ class ShieldFilter:
             ex = int(p.queue[0, p.pos[0]])
             p.pos[0] += 1
             return ex, _new_record(ShieldRecord, (a, ex, ex != a, True, float(p.margin[0]), "backup_plan"))
+        raw = x
         if self._shift is not None:  # the sliding certificate decides on x̂ − s·e₁ (shield_shift)
             x = self._shift.apply1(x, p, self._row)
-        if self._fast4 and (p is None or not p.first[0]) and type(x) is np.ndarray and x.shape == (4,) and x.dtype.kind in "fiub":
+        if (self._fast4 and (p is None or not (p.first[0] or p.lost[0])) and type(x) is np.ndarray
+                and x.shape == (4,) and x.dtype.kind in "fiub"):
             x0, x1, x2, x3 = x.tolist()
             if isfinite(x0) and isfinite(x1) and isfinite(x2) and isfinite(x3):
-                return self._decide4(x0, x1, x2, x3, a)
-        ex, rec = self._decide_discrete(self._row(x), np.array([a], np.int64), p)
+                out = self._decide4(x0, x1, x2, x3, a)
+                if out is not None:
+                    return out
+        ex, rec = self._decide_discrete(self._row(x), np.array([a], np.int64), p,
+                                        raw=None if self._layer is None else self._row(raw))
         return int(ex[0]), _new_record(ShieldRecord, (a, int(ex[0]), bool(rec["intervened"][0]), bool(
             rec["backup_used"][0]), float(rec["margin"][0]), REASONS[rec["reason_code"][0]]))
 
@@ -288,6 +322,8 @@ class ShieldFilter:
         else:
             t, inside = -1, False
         if not inside:
+            if self._layer is not None:  # the recovery layer decides (the reference path)
+                return None
             ex = t if t >= 0 else self._linear_action((x0, x1, x2, x3))
             m = _NAN if up is None or cell < 0 else self.c_n - up[cell * k + ex]
             return ex, _new_record(ShieldRecord, (a, ex, ex != a, True, m, "outside_certificate"))
@@ -400,7 +436,7 @@ class ShieldFilter:
             plans.clear(reset)
         if self._shift is None:
             return self._decide_discrete(X, self._proposals(proposed, N), plans)
-        ex, rec = self._decide_discrete(self._shift.apply(X, plans), self._proposals(proposed, N), plans)
+        ex, rec = self._decide_discrete(self._shift.apply(X, plans), self._proposals(proposed, N), plans, raw=X)
         rec["shift"] = plans.shift.copy()  # each row's s at this decision (safety/shield_shift.py)
         return ex, rec
 
@@ -441,8 +477,9 @@ class ShieldFilter:
             inside[inside] = self.membership.inside(X[inside], cell[inside])
         return inside
 
-    def _decide_discrete(self, X, a, plans: PlanState | None):
-        """The discrete decision (docs/shield.md, steps 1–5, then the plan state machine)."""
+    def _decide_discrete(self, X, a, plans: PlanState | None, raw=None):
+        """The discrete decision (docs/shield.md, steps 1–5, then the plan state machine); ``raw``:
+        the measurements before the x shift (the recovery layer reads x̂₀ itself)."""
         first = None if plans is None else plans.take_first()  # every row decides now
         if self._cells is not None:  # safe_set.kind = "cells" (safety/cells_shield.py)
             return decide_cells(self, X, a, plans)
@@ -473,14 +510,42 @@ class ShieldFilter:
         else:
             margin = np.full(N, np.nan)
         if plans is not None:
-            plans.override(ex, code, margin, _PLAN)  # a started plan runs to its end
+            run = plans.override(ex, code, margin, _PLAN)  # a started plan runs to its end
+            if self._layer is not None:
+                self._layer_decide(X if raw is None else raw, fin & ~run, ex, code, margin, plans)
             # a backup decision inside the certificate starts the cell's plan (never from outside)
             start = (code == _BAK) & (self._plan_len_np[c0] > 0) & (ex == self._plan_np[c0, 0])
             if start.any():
                 cs = c0[start]
-                plans.start(start, self._plan_np[cs], self._plan_len_np[cs], self._plan_margin_np[cs])
+                q = self._plan_np[cs]
+                if q.shape[1] < self._queue_h:  # the recovery layer's plans may be longer
+                    q = np.pad(q, ((0, 0), (0, self._queue_h - q.shape[1])), constant_values=-1)
+                plans.start(start, q, self._plan_len_np[cs], self._plan_margin_np[cs])
         backup = IS_BACKUP[code]
         return ex, self._records(a, ex, ex != a, backup, margin, code)
+
+    def _layer_decide(self, raw, free, ex, code, margin, plans: PlanState) -> None:
+        """Rows ``free`` (finite, no plan popped now) that are outside the certificate or lost take
+        the recovery layer: a covered measurement starts its cell's plan (in place: ex, code,
+        margin, the plan state and the row's shift); an uncovered one leaves the row lost."""
+        cand = free & ((code == _OUT) | plans.lost)
+        if not cand.any():
+            return
+        rows = np.flatnonzero(cand)
+        cell, s = self._layer.decide(raw[rows])
+        got = cell >= 0
+        r, cl = rows[got], cell[got]
+        if r.size:
+            H = self._queue_h
+            q = np.full((r.size, H), -1, np.int64)
+            q[:, : self._layer.plan.shape[1]] = self._layer.plan[cl]
+            ex[r], code[r], margin[r] = q[:, 0], _LAYER, np.nan
+            plans.start(r, q, self._layer.length[cl].astype(np.int64), np.full(r.size, np.nan))
+            plans.shift[r] = s[got]
+            plans.lost[r] = False
+        miss = rows[~got]
+        plans.lost[miss] = True
+        code[miss] = np.where(code[miss] == _NAN_OBS, _NAN_OBS, _OUT)
 
     def _decide_continuous(self, X, U):
         return decide_continuous(self, X, U)

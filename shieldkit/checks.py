@@ -82,6 +82,15 @@ def falsify_artifact(
                                  noise_mode=noise_mode, plant=pl, n_band=n_band)
         res[key] = rep.summary()
         flags += falsify_flags(agent, rep)
+    if not continuous and getattr(art, "layer", None) is not None:
+        # the recovery layer: starts uniform in its set T, every row lost, so the shield must find
+        # and run the layer plan into the sliding core itself (verify/falsify_shield.py)
+        for key, agent, noise_mode, sd in runs:
+            with report.step(f"shield from the recovery layer, {agent} agent: {n_starts:,} starts x {horizon} steps"):
+                rep = falsify_shield(art, agent=agent, n_starts=n_starts, horizon=horizon, seed=sd + 10,
+                                     param_box=box, noise_mode=noise_mode, plant=pl, n_band=n_band, start_set="layer")
+            res[f"layer_{key}"] = rep.summary()
+            flags += falsify_flags(f"{agent} (layer starts)", rep)
     if not continuous and artifact_decrease(art) is not None:
         # the stated k-step decrease, tested directly: one plan per true start in the annulus
         # c_0 < V <= c_n (the shield runs above start only a few hundred plans there per 10^4 episodes)

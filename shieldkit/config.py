@@ -262,6 +262,12 @@ class CertifyConfig(_Section):
         2.0, ge=0, lt=2.4, allow_inf_nan=False, description="x-sliding plan certificate: the plans keep "
         "|x| <= 2.4 - this, so V(c_n) shifted along x by any |s| <= this is certified, the shield holding s "
         "(safety/shield_shift.py); 0: the unshifted ellipsoid")
+    layer: bool = Field(False, description="also certify the recovery layer around the x-sliding plan set: "
+                        "plans from (xdot, theta, theta_dot) cells outside it into it (safety/plan_layer.py)")
+    layer_cells: tuple[int, int, int] = Field((40, 84, 80), description="layer grid cells over (xdot, theta, "
+                                             "theta_dot) in the reference box's shadow [+-2.0, +-theta_max, +-2.0]")
+    layer_horizon: int = Field(12, ge=1, le=16, description="longest layer plan (steps)")
+    layer_beam: int = Field(8, ge=1, le=64, description="plan prefixes the layer search keeps per cell and depth")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")
@@ -285,6 +291,13 @@ class CertifyConfig(_Section):
     def _levels(cls, v):
         if not v or any(not 0 < f <= 1 for f in v):
             raise ValueError(f"need one or more fractions in (0, 1], got {list(v)}")
+        return v
+
+    @field_validator("layer_cells")
+    @classmethod
+    def _layer_cells(cls, v):
+        if any(n < 1 or n > 1024 for n in v):
+            raise ValueError(f"every entry must be between 1 and 1024 cells, got {list(v)}")
         return v
 
     @field_validator("cells", "continuous_cells", "plan_cells")
@@ -322,6 +335,13 @@ class RunConfig(_Section):
         if self.certify.x_shift_max > 0 and self.gp.enabled and 0 in self.gp.feature_index:
             raise ValueError("certify.x_shift_max: the x-sliding certificate needs a model free of x, but the GP "
                              "band reads x (gp.feature_index holds 0); set certify.x_shift_max = 0 or drop x")
+        return self
+
+    @model_validator(mode="after")
+    def _layer_needs_the_sliding_plans(self):
+        if self.certify.layer and not (self.certify.discrete_backup == "plans" and self.certify.x_shift_max > 0):
+            raise ValueError("certify.layer: the recovery layer enters the x-sliding plan set; it needs "
+                             "certify.discrete_backup = 'plans' and certify.x_shift_max > 0")
         return self
 
 

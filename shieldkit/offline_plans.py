@@ -71,7 +71,25 @@ def certify_plans(cfg: RunConfig, report: Reporter, lmi_arrays: dict, common: di
         "plans": {k: v for k, v in summ.items() if k not in ("region",)},
     }
     arrays = {**res.to_arrays(), "K": np.atleast_2d(np.asarray(K, float))}
+    if cc.layer and res.certified and res.x_shift_max > 0:
+        layer = certify_recovery_layer(cfg, report, res, common)
+        meta["layer"] = layer.summary()
+        arrays.update(layer.to_arrays())
     return meta, arrays
+
+
+def certify_recovery_layer(cfg: RunConfig, report: Reporter, res, common: dict):
+    """The recovery layer (safety/plan_layer.py) into the certified sliding set of ``res``."""
+    from shieldkit.safety.plan_layer import certify_layer
+
+    cc, params = cfg.certify, common["plant"]
+    with report.step(f"recovery layer ({int(np.prod(cc.layer_cells)):,} cells, horizon {cc.layer_horizon})"):
+        return certify_layer(
+            res.P, res.c, res.x_shift_max, cells=cc.layer_cells, forces=(-params.force_mag, params.force_mag),
+            plant=params, param_box=common["param_box"], noise=common["noise"], horizon=cc.layer_horizon,
+            beam=cc.layer_beam, model_error=common["model_error"], backend=cc.backend, n_workers=cc.workers,
+            ray_address=cc.ray_address,
+            progress=lambda e: report.note(f"    layer: {e['cells']:,} of {e['of']:,} cells, {e['good']:,} with a plan"))
 
 
 def decrease_statement(meta: dict) -> str | None:

@@ -123,6 +123,21 @@ def sample_sliding(P, c, s_max, n, rng, batch: int = 65536):
     return np.concatenate(out)[:n], np.concatenate(shifts)[:n]
 
 
+def sample_layer(layer, n: int, rng, batch: int = 65536) -> np.ndarray:
+    """(n, 4) states uniform in T ∩ R (the layer's set, R the reference box), by rejection."""
+    th = layer.params.theta_threshold
+    lo, hi = np.array([-2.4, -2.0, -th, -2.0]), np.array([2.4, 2.0, th, 2.0])
+    out, got = [], 0
+    for _ in range(10_000):
+        X = rng.uniform(lo, hi, (batch, 4))
+        X = X[layer.contains(X)]
+        out.append(X)
+        got += len(X)
+        if got >= n:
+            return np.concatenate(out)[:n]
+    raise ConfigError("start_set='layer': the layer's set T holds (almost) no state of the reference box")
+
+
 def _shifted(X, s):
     """X − s·e₁ (a copy); s None: X itself."""
     if s is None:
@@ -173,7 +188,8 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
                    seed: int = 0, param_box: dict | None = None, noise_mode: str = "uniform",
                    starts: np.ndarray | None = None, mode: str = "invariance",
                    plant: PlantUnderTest | None = None, band="artifact", n_band: int = 20_000,
-                   decrease="artifact", start_shifts: np.ndarray | None = None) -> ShieldFalsificationReport:
+                   decrease="artifact", start_shifts: np.ndarray | None = None,
+                   start_set: str = "core") -> ShieldFalsificationReport:
     """Run the real shield on the true plant (module docstring); ``param_box`` defaults to the manifest's.
 
     ``plant``: the plant under test (default: frictionless).  ``band``: ``"artifact"`` (the
@@ -181,6 +197,10 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     ``n_band`` transitions are checked against it.  ``decrease``: ``"artifact"``
     (:func:`artifact_decrease`), ``(c_0, ε)`` or None.  ``start_shifts``: with given ``starts`` on
     an x-sliding artifact, each start's shift s (the caller asserts x − s·e₁ ∈ V(c_n); default 0).
+    ``start_set="layer"`` (an artifact with a recovery layer): starts uniform in the layer's set T ∩ R
+    (R the reference box), every row marked lost (:meth:`ShieldFilter.mark_lost_batch`: the shield
+    must find the layer itself); a ``layer_plan`` decision counts as an exit when the true state is
+    outside T, every other decision as before.
     """
     if not isinstance(art, Artifact):
         raise ConfigError(f"falsify_shield: expected an Artifact (read_artifact), got {type(art).__name__}")
@@ -190,6 +210,11 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
         raise ConfigError(f"noise_mode: expected 'uniform' or 'vertex', got {noise_mode!r}")
     if not art.c_n > 0:
         raise ConfigError("falsify: the certificate is empty (c_n = 0); nothing to falsify")
+    if start_set not in ("core", "layer"):
+        raise ConfigError(f"start_set: expected 'core' or 'layer', got {start_set!r}")
+    layer = getattr(art, "layer", None)
+    if start_set == "layer" and layer is None:
+        raise ConfigError("start_set='layer': the artifact has no recovery layer (layer_* arrays)")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     shield = ShieldFilter(art, mode=mode)
@@ -197,13 +222,17 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     P, c, noise = art.P, art.c_n, art.noise_bound
     box = {k: tuple(v) for k, v in art.manifest.uncertainty.items()} if param_box is None else param_box
     s_max = float(getattr(art, "x_shift_max", 0.0)) if art.discrete and art.cell_plan is not None else 0.0
-    if starts is None:
+    if start_set == "layer" and starts is None:
+        X, sh = sample_layer(layer, n_starts, rng), None
+    elif starts is None:
         X, sh = sample_sliding(P, c, s_max, n_starts, rng) if s_max > 0 else (sample_ellipsoid(P, c, n_starts, rng), None)
     else:
         X = np.array(starts, float)
         sh = None if s_max == 0 else np.zeros(len(X)) if start_shifts is None else np.asarray(start_shifts, float)
     n = X.shape[0]
-    if sh is not None:
+    if start_set == "layer":
+        shield.mark_lost_batch(None, n=n)  # no claim about the core: the shield must take the layer
+    elif sh is not None:
         shield.set_shift_batch(sh)  # the start is in V(c_n) + s·e₁ (sampled so)
     pv = sample_params(params, box, n, rng)
     plant = PlantUnderTest() if plant is None else plant
@@ -223,6 +252,7 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     n_term = n_exit = n_out = n_int = n_total = 0
     vmax_dec = vmax_any = 0.0
     code_plan, outside = REASON_CODE["backup_plan"], (REASON_CODE["outside_certificate"], REASON_CODE["nan_observation"])
+    code_layer = REASON_CODE["layer_plan"]
     for _ in range(horizon):
         if not alive.any():
             break
@@ -239,10 +269,13 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
             decr.observe(v * c, code, ex, _shifted(M, rec.get("shift")), alive,
                          V_end=None if sh is None else np.einsum("ni,ij,nj->n", Xp, P, Xp))
         sh = rec.get("shift", sh)
-        dec = alive & (code != code_plan)
-        vmax_any = max(vmax_any, float(v[alive].max(initial=0.0)))
+        lay = alive & (code == code_layer)  # a layer plan starts: certified for true states in T
+        dec = alive & (code != code_plan) & ~lay
+        vmax_any = max(vmax_any, float(v[alive & ~lay].max(initial=0.0)))
         vmax_dec = max(vmax_dec, float(v[dec].max(initial=0.0)))
         n_exit += int((v[dec] > 1.0).sum())
+        if lay.any():
+            n_exit += int((~layer.contains(X[lay])).sum())
         n_out += int(np.isin(code[dec], outside).sum())
         counts += np.bincount(code[alive], minlength=len(REASONS))
         n_int += int(rec["intervened"][alive].sum())
