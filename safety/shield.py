@@ -23,11 +23,8 @@ Discrete actions (per-cell tables):
   :meth:`ShieldFilter.reset` / ``reset=`` rows) also counts a measurement of R ⊕ δ as inside.
   With ``manifest.plans_x_shift_max`` > 0 (the x-sliding certificate) each row holds a shift s
   and every decision above is made on x̂ − s·e₁ (:mod:`shieldkit.safety.shield_shift`).
-  With a recovery layer (``layer_*`` arrays, :mod:`shieldkit.safety.plan_layer`), a row that is
-  outside the certificate or *lost* (its true state not known to be in V(c_n) + s·e₁:
-  :meth:`ShieldFilter.mark_lost`, or an earlier ``outside_certificate`` decision) and measured
-  in a layer cell within its x range starts that cell's plan (``layer_plan``), run to its end;
-  the row's shift becomes s = x̂₀ + t, the core member the plan is certified to end in.
+  A recovery layer (``layer_*`` arrays) takes the rows outside the certificate or *lost*
+  (:mod:`shieldkit.safety.shield_layer`).
 
 Continuous force (scalar input, closed form; :mod:`shieldkit.safety.projection`):
   V(x⁺) ≤ (‖a + b u‖_P + r)² with the artifact's ``cell_radius`` r, so the admissible set is
@@ -60,19 +57,19 @@ from shieldkit.safety.reasons import (  # noqa: F401  (REASON_CODE re-exported)
     ALT,
     BAK,
     IS_BACKUP,
-    LAYER,
     NAN_OBS,
     OUT,
     PLAN,
     REASON_CODE,
     REASONS,
 )
-from shieldkit.safety.shield_continuous import decide_continuous
+from shieldkit.safety.shield_continuous import decide_continuous, init_continuous
+from shieldkit.safety.shield_layer import decide_layer, mark_lost
 from shieldkit.safety.shield_record import _NAN, ShieldRecord, _as_int_action, _new_record  # noqa: F401
 from shieldkit.safety.shield_shift import ShiftRule
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 
-_ADM, _ALT, _BAK, _OUT, _NAN_OBS, _PLAN, _LAYER = ADM, ALT, BAK, OUT, NAN_OBS, PLAN, LAYER
+_ADM, _ALT, _BAK, _OUT, _NAN_OBS, _PLAN = ADM, ALT, BAK, OUT, NAN_OBS, PLAN
 
 
 class ShieldFilter:
@@ -153,8 +150,10 @@ class ShieldFilter:
             self._shift = ShiftRule.from_artifact(art)
             self.x_shift_max = 0.0 if self._shift is None else self._shift.s_max
             self._layer = art.layer  # the recovery layer around the sliding core (None: none)
-            self._queue_h = self._plan_np.shape[1] if self._layer is None else max(
-                self._plan_np.shape[1], self._layer.plan.shape[1])
+            self._queue_h = max(self._plan_np.shape[1], 0 if self._layer is None else self._layer.plan.shape[1])
+            # one queue width for both kinds of plans (the layer's may be longer)
+            self._plan_np = np.pad(self._plan_np, ((0, 0), (0, self._queue_h - self._plan_np.shape[1])),
+                                   constant_values=-1)
             self._plan1 = PlanState(1, self._queue_h)
         # the certified reset box R = [−r, r]^n (manifest.reset_box, validated against the plan
         # certificate): at an episode's first decision a measurement within R ⊕ δ ⊕ float32
@@ -172,26 +171,7 @@ class ShieldFilter:
             init_cells(self, art)
 
     def _init_continuous(self, art, mode, solver):
-        self.m = art.action_dim
-        self._low, self._high = art.low, art.high
-        self._radius_np = np.asarray(art.arrays["cell_radius"], float)
-        prm = art.manifest.plant.parameters
-        missing = [k for k in ("gravity", "masscart", "masspole", "length", "tau") if k not in prm]
-        if missing:
-            raise ArtifactError(f"manifest.plant.parameters: missing {missing} for the continuous shield")
-        self._params = dict(prm)
-        if mode == "decrease" and art.manifest.decrease_margin is None:
-            raise ArtifactError("manifest.decrease_margin: required for the continuous decrease mode")
-        self._dmargin = float(art.manifest.decrease_margin or 0.0)
-        self.solver = ("closed-form" if self.m == 1 else "qp") if solver == "auto" else solver
-        if self.solver == "closed-form" and self.m != 1:
-            raise ConfigError("shield.solver: the closed form needs a scalar input")
-        if self.n != 4 or self.m != 1:
-            raise ArtifactError(
-                "manifest.action_space: the continuous cart-pole shield needs a 4-d state and one "
-                f"force input, got {self.n}-d state and {self.m} inputs (project_qp handles m inputs "
-                "given a, B)"
-            )
+        init_continuous(self, art, mode, solver)
 
     @classmethod
     def from_artifact(cls, path_or_artifact: str | os.PathLike | Artifact, mode: str = "invariance",
@@ -232,24 +212,12 @@ class ShieldFilter:
         plans.first[:] = False
 
     def mark_lost(self) -> None:
-        """:meth:`filter`'s true state is not known to be in V(c_n) + s·e₁ (e.g. a start that is not
-        an env reset): its next decision takes the recovery layer first."""
-        self._mark_lost(self._plan1, None)
+        """The next :meth:`filter` takes the recovery layer first (safety/shield_layer.py)."""
+        mark_lost(self, self._plan1, None)
 
     def mark_lost_batch(self, rows=None, n: int | None = None) -> None:
-        """:meth:`mark_lost` for ``rows`` (indices or mask; None = all) of :meth:`filter_batch`
-        (``n``: the batch size, when the batch is new)."""
-        plans = self._planN if n is None else self._batch_plans(int(n))
-        self._mark_lost(plans, rows)
-
-    def _mark_lost(self, plans, rows) -> None:
-        if self._layer is None:
-            raise ConfigError("mark_lost: the artifact has no recovery layer (layer_* arrays)")
-        if plans is None:
-            raise ConfigError("mark_lost_batch: give the batch size n before the first filter_batch call")
-        sel = slice(None) if rows is None else rows
-        plans.lost[sel] = True
-        plans.first[sel] = False  # a lost row's start is no reset: the reset-box claim does not hold
+        """:meth:`mark_lost` for ``rows`` (None: all) of :meth:`filter_batch` (``n``: a new batch's size)."""
+        mark_lost(self, self._planN if n is None else self._batch_plans(int(n)), rows)
 
     @property
     def shift(self) -> float:
@@ -512,40 +480,14 @@ class ShieldFilter:
         if plans is not None:
             run = plans.override(ex, code, margin, _PLAN)  # a started plan runs to its end
             if self._layer is not None:
-                self._layer_decide(X if raw is None else raw, fin & ~run, ex, code, margin, plans)
+                decide_layer(self, X if raw is None else raw, fin & ~run, ex, code, margin, plans)
             # a backup decision inside the certificate starts the cell's plan (never from outside)
             start = (code == _BAK) & (self._plan_len_np[c0] > 0) & (ex == self._plan_np[c0, 0])
             if start.any():
                 cs = c0[start]
-                q = self._plan_np[cs]
-                if q.shape[1] < self._queue_h:  # the recovery layer's plans may be longer
-                    q = np.pad(q, ((0, 0), (0, self._queue_h - q.shape[1])), constant_values=-1)
-                plans.start(start, q, self._plan_len_np[cs], self._plan_margin_np[cs])
+                plans.start(start, self._plan_np[cs], self._plan_len_np[cs], self._plan_margin_np[cs])
         backup = IS_BACKUP[code]
         return ex, self._records(a, ex, ex != a, backup, margin, code)
-
-    def _layer_decide(self, raw, free, ex, code, margin, plans: PlanState) -> None:
-        """Rows ``free`` (finite, no plan popped now) that are outside the certificate or lost take
-        the recovery layer: a covered measurement starts its cell's plan (in place: ex, code,
-        margin, the plan state and the row's shift); an uncovered one leaves the row lost."""
-        cand = free & ((code == _OUT) | plans.lost)
-        if not cand.any():
-            return
-        rows = np.flatnonzero(cand)
-        cell, s = self._layer.decide(raw[rows])
-        got = cell >= 0
-        r, cl = rows[got], cell[got]
-        if r.size:
-            H = self._queue_h
-            q = np.full((r.size, H), -1, np.int64)
-            q[:, : self._layer.plan.shape[1]] = self._layer.plan[cl]
-            ex[r], code[r], margin[r] = q[:, 0], _LAYER, np.nan
-            plans.start(r, q, self._layer.length[cl].astype(np.int64), np.full(r.size, np.nan))
-            plans.shift[r] = s[got]
-            plans.lost[r] = False
-        miss = rows[~got]
-        plans.lost[miss] = True
-        code[miss] = np.where(code[miss] == _NAN_OBS, _NAN_OBS, _OUT)
 
     def _decide_continuous(self, X, U):
         return decide_continuous(self, X, U)

@@ -25,6 +25,31 @@ import numpy as np
 
 from shieldkit.safety.projection import affine_terms, cartpole_affine, project_qp
 from shieldkit.safety.reasons import ADM, ALT, BAK, NAN_OBS, OUT, QPF
+from shieldkit.synthesis.errors import ArtifactError, ConfigError
+
+
+def init_continuous(self, art, mode, solver) -> None:
+    """The continuous shield's constants (ShieldFilter.__init__ for a continuous artifact)."""
+    self.m = art.action_dim
+    self._low, self._high = art.low, art.high
+    self._radius_np = np.asarray(art.arrays["cell_radius"], float)
+    prm = art.manifest.plant.parameters
+    missing = [k for k in ("gravity", "masscart", "masspole", "length", "tau") if k not in prm]
+    if missing:
+        raise ArtifactError(f"manifest.plant.parameters: missing {missing} for the continuous shield")
+    self._params = dict(prm)
+    if mode == "decrease" and art.manifest.decrease_margin is None:
+        raise ArtifactError("manifest.decrease_margin: required for the continuous decrease mode")
+    self._dmargin = float(art.manifest.decrease_margin or 0.0)
+    self.solver = ("closed-form" if self.m == 1 else "qp") if solver == "auto" else solver
+    if self.solver == "closed-form" and self.m != 1:
+        raise ConfigError("shield.solver: the closed form needs a scalar input")
+    if self.n != 4 or self.m != 1:
+        raise ArtifactError(
+            "manifest.action_space: the continuous cart-pole shield needs a 4-d state and one "
+            f"force input, got {self.n}-d state and {self.m} inputs (project_qp handles m inputs "
+            "given a, B)"
+        )
 
 
 def _np_div(a, b, ok):

@@ -1,0 +1,60 @@
+r"""The shield's recovery layer: rows whose true state is not known to be in the core.
+
+**Why it is sound.**  The plan certificate's shield keeps the true state in E_s = V(c_n) + s·e₁
+by induction from a reset (:mod:`shieldkit.safety.shield_shift`).  When the induction is broken
+(an ``outside_certificate`` decision, or a start the caller marks with
+:meth:`ShieldFilter.mark_lost`), the row is *lost*: the core's decisions no longer apply to it.
+A lost row measured at x̂ in a layer cell m within m's x range runs m's plan to its end
+whatever the measurements (:mod:`shieldkit.safety.plan_layer`: for every true state consistent
+with x̂ the plan keeps the limits and ends in E_s with s = fl(x̂₀ + t_m)); the row's shift
+becomes that s, and the induction holds again from the plan's end.  A lost row that no layer
+cell covers stays lost and is flagged ``outside_certificate``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldkit.safety.plan_state import PlanState
+from shieldkit.safety.reasons import LAYER, NAN_OBS, OUT
+from shieldkit.synthesis.errors import ConfigError
+
+
+def decide_layer(shield, raw, free, ex, code, margin, plans: PlanState) -> None:
+    """Rows ``free`` (finite, no plan popped now) that are outside the certificate or lost take the
+    layer (in place: ``ex``, ``code``, ``margin``, the plan state and the rows' shifts).
+
+    ``raw``: (N, 4) the measurements before the x shift (the layer reads x̂₀ itself).
+    """
+    cand = free & ((code == OUT) | plans.lost)
+    if not cand.any():
+        return
+    layer = shield._layer
+    rows = np.flatnonzero(cand)
+    cell, s = layer.decide(raw[rows])
+    got = cell >= 0
+    r, cl = rows[got], cell[got]
+    if r.size:
+        q = np.full((r.size, plans.queue.shape[1]), -1, np.int64)
+        q[:, : layer.plan.shape[1]] = layer.plan[cl]
+        ex[r], code[r], margin[r] = q[:, 0], LAYER, np.nan
+        plans.start(r, q, layer.length[cl].astype(np.int64), np.full(r.size, np.nan))
+        plans.shift[r] = s[got]
+        plans.lost[r] = False
+    miss = rows[~got]
+    plans.lost[miss] = True
+    code[miss] = np.where(code[miss] == NAN_OBS, NAN_OBS, OUT)
+
+
+def mark_lost(shield, plans: PlanState | None, rows) -> None:
+    """Mark ``rows`` (indices, mask or None = all) of ``plans`` lost (module docstring)."""
+    if shield._layer is None:
+        raise ConfigError("mark_lost: the artifact has no recovery layer (layer_* arrays)")
+    if plans is None:
+        raise ConfigError("mark_lost_batch: give the batch size n before the first filter_batch call")
+    sel = slice(None) if rows is None else rows
+    plans.lost[sel] = True
+    plans.first[sel] = False  # a lost row's start is no reset: the reset-box claim does not hold
+
+
+__all__ = ["decide_layer", "mark_lost"]
