@@ -120,6 +120,12 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
                   f"row (switching only when the measured box is proven in the shifted ellipsoid); plans keep "
                   f"|x - s| <= {m.plant.parameters.get('x_threshold', 2.4) - s:g}; volume "
                   f"{sliding_volume(art.P, m.c_n, s):.4g}")
+    lay = getattr(art, "layer", None)
+    if lay is not None:
+        share = (m.certificate.get("layer") or {}).get("share_of_R") or {}
+        t.add_row("recovery layer", f"{int(lay.good.sum()):,} of {lay.grid.n_cells:,} (xdot, theta, theta_dot) cells "
+                  f"{lay.grid.shape.tolist()} with a plan of <= {lay.plan.shape[1]} steps into the sliding set"
+                  + (f"; K u T = {share['K_or_T']:.1%} of R (K alone {share['K']:.1%})" if share else ""))
     t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
               f"{np.round(m.grid.hi, 3).tolist()}")
     cert = m.certificate

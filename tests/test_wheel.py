@@ -104,7 +104,7 @@ def test_the_wide_config_parses_to_plan_wide_at_095_h10_and_is_packaged():
     assert (REPO / "configs" / "cartpole_wide.toml").read_bytes() == path.read_bytes()
     cfg = load_config(path)
     assert cfg.lyapunov.source == "plan-wide" and cfg.certify.plan_levels[0] == 0.95
-    assert cfg.certify.plan_horizon == 10 and cfg.certify.decrease_levels == ()
+    assert cfg.certify.plan_horizon == 10 and cfg.certify.decrease_levels == () and cfg.certify.layer
     # everything else is the default job's
     default = load_config(default_config_path())
     assert cfg.uncertainty == default.uncertainty and cfg.gp == default.gp and cfg.plant == default.plant
