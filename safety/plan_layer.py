@@ -40,7 +40,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from typing import NamedTuple
+
 from shieldkit.safety.backends import map_chunks
+from shieldkit.safety.cells import box_counts, prefix_sums
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
@@ -70,6 +73,9 @@ class PlanLayer:
         plan: (cells, H) int8 actions, −1 padded; length: (cells,) int8 (0: no plan).
         shift: (cells,) float64 t of the cell's plan (NaN: no plan).
         drift: (cells, 2) enclosure [lo, hi] of x_j − x̂₀ over the plan's steps (m).
+        level: (cells,) int8, 0: no plan, 1: the plan ends in the core, k ≥ 2: every measurement of
+            its end lies in a cell of a lower level, within that cell's x range.
+        xrange: (cells, 2) the x̂₀ interval [lo, hi] for which the cell's plan is certified.
         P, c: the core V(c); x_shift_max: s_max of the core's slide.
         drift_bound: B, the search's cap on |x_j − x̂₀| (m); each cell's own enclosure is ``drift``.
         noise: (4,) δ + the float32 rounding of the observation (the start sets' noise box).
@@ -80,6 +86,8 @@ class PlanLayer:
     length: np.ndarray
     shift: np.ndarray
     drift: np.ndarray
+    level: np.ndarray
+    xrange: np.ndarray
     P: np.ndarray
     c: float
     x_shift_max: float
@@ -94,12 +102,8 @@ class PlanLayer:
 
     def x_range(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The x̂₀ interval [lo, hi] (per cell) for which the cell's plan is certified (lo > hi: none)."""
-        xt = self.params.x_threshold * (1 - SLACK)
-        t, d = self.shift[cells], self.drift[cells]
-        # x_j = x̂₀ + (x_j − x̂₀) ∈ x̂₀ + drift must keep |x_j| ≤ x_threshold; the end shift |s| ≤ s_max
-        lo = np.maximum(-xt - d[:, 0], -self.x_shift_max * (1 - SLACK) - t)
-        hi = np.minimum(xt - d[:, 1], self.x_shift_max * (1 - SLACK) - t)
-        return np.where(self.good[cells], lo, np.inf), np.where(self.good[cells], hi, -np.inf)
+        g = self.good[cells]
+        return np.where(g, self.xrange[cells, 0], np.inf), np.where(g, self.xrange[cells, 1], -np.inf)
 
     def decide(self, X) -> tuple[np.ndarray, np.ndarray]:
         """For measured states X (N, 4): the cell (−1: not covered) and the core shift s = fl(x̂₀ + t)."""
@@ -162,7 +166,8 @@ class PlanLayer:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The artifact's ``layer_*`` arrays (docs/artifact.md), readable with numpy alone."""
         return {**self.grid.to_arrays("layer_grid_"), "layer_plan": self.plan, "layer_length": self.length,
-                "layer_shift": self.shift, "layer_drift": self.drift, "layer_P": self.P, "layer_noise": self.noise,
+                "layer_shift": self.shift, "layer_drift": self.drift, "layer_level": self.level,
+                "layer_xrange": self.xrange, "layer_P": self.P, "layer_noise": self.noise,
                 "layer_core": np.array([self.c, self.x_shift_max, self.drift_bound, self.params.x_threshold])}
 
     @classmethod
@@ -171,7 +176,7 @@ class PlanLayer:
         """Read and check the ``layer_*`` arrays against the artifact's core (P, c_n, s_max) and
         plant; any inconsistency raises ``error`` naming the array."""
         need = ["layer_grid_lo", "layer_grid_hi", "layer_grid_shape", "layer_plan", "layer_length", "layer_shift",
-                "layer_drift", "layer_P", "layer_noise", "layer_core"]
+                "layer_drift", "layer_level", "layer_xrange", "layer_P", "layer_noise", "layer_core"]
         missing = [k for k in need if k not in arrays]
         if missing:
             raise error(f"layer: arrays {missing} are missing")
@@ -185,11 +190,13 @@ class PlanLayer:
         plan, length = np.asarray(arrays["layer_plan"]), np.asarray(arrays["layer_length"])
         shift, drift = np.asarray(arrays["layer_shift"]), np.asarray(arrays["layer_drift"])
         core, noise = np.asarray(arrays["layer_core"]), np.asarray(arrays["layer_noise"])
+        level, xrange = np.asarray(arrays["layer_level"]), np.asarray(arrays["layer_xrange"])
         if plan.ndim != 2 or plan.shape[0] != n or plan.dtype.kind != "i":
             raise error(f"array 'layer_plan': expected ({n}, H) integers, got {plan.shape} {plan.dtype}")
         H = plan.shape[1]
         for name, a, shape, kind in (("layer_length", length, (n,), "i"), ("layer_shift", shift, (n,), "f"),
                                      ("layer_drift", drift, (n, 2), "f"), ("layer_core", core, (4,), "f"),
+                                     ("layer_level", level, (n,), "i"), ("layer_xrange", xrange, (n, 2), "f"),
                                      ("layer_noise", noise, (4,), "f"), ("layer_P", arrays["layer_P"], (4, 4), "f")):
             if a.shape != shape or a.dtype.kind != kind:
                 raise error(f"array '{name}': expected shape {shape} of kind '{kind}', got {a.shape} {a.dtype}")
@@ -201,17 +208,78 @@ class PlanLayer:
         if np.any(inside & ((p < 0) | (p >= n_actions))) or np.any(~inside & (p != -1)):
             raise error(f"array 'layer_plan': actions must lie in 0..{n_actions - 1} within the length, -1 after it")
         good = L > 0
-        if not (np.all(np.isfinite(shift[good])) and np.all(np.isfinite(drift[good]))
+        lv = level.astype(np.int64)
+        one = lv == 1
+        if np.any(lv < 0) or np.any((lv > 0) != good):
+            raise error("array 'layer_level': must be >= 1 exactly where a cell has a plan, 0 elsewhere")
+        if not (np.all(np.isfinite(shift[one])) and np.all(np.isfinite(drift[good]))
                 and np.all(drift[good, 0] <= drift[good, 1])):
-            raise error("arrays 'layer_shift', 'layer_drift': a cell with a plan needs a finite shift and drift lo <= hi")
+            raise error("arrays 'layer_shift', 'layer_drift': a level-1 plan needs a finite shift, every plan a "
+                        "finite drift with lo <= hi")
         c, s_lay, B, xt = (float(v) for v in core)
+        xr = xrange[good]
+        xs = xt * (1 - SLACK)
+        own = (xr[:, 0] >= -xs - drift[good, 0]) & (xr[:, 1] <= xs - drift[good, 1]) & (xr[:, 0] <= xr[:, 1])
+        cr = core_xrange(shift[one], drift[one], s_lay, xt)
+        if not (np.all(own) and np.all(xrange[one, 0] >= cr[:, 0]) and np.all(xrange[one, 1] <= cr[:, 1])):
+            raise error("array 'layer_xrange': a cell's x range must be non-empty and keep its plan's drift inside "
+                        "the track (level 1: and its end shift within the layer's s_max)")
         if not np.array_equal(np.asarray(arrays["layer_P"], float), np.asarray(P, float)) or c != float(c_n):
             raise error("array 'layer_P' / 'layer_core': the layer was certified for another core than the artifact's "
                         "P and c_n")
         if not (0 < s_lay <= float(s_max) and xt == float(params.x_threshold) and 0 < B):
             raise error(f"array 'layer_core': its shift bound {s_lay} must be in (0, plans_x_shift_max = {s_max}] and "
                         f"its x_threshold {xt} the plant's {params.x_threshold}")
-        return cls(grid, plan, length, shift, drift, np.asarray(P, float), c, s_lay, B, noise, params)
+        return cls(grid, plan, length, shift, drift, level, xrange, np.asarray(P, float), c, s_lay, B, noise, params)
+
+
+def core_xrange(shift, drift, s_max: float, x_threshold: float) -> np.ndarray:
+    """(n, 2) the x̂₀ range of level-1 plans: x̂₀ + drift keeps |x_j| ≤ x_threshold, the end shift
+    |x̂₀ + t| ≤ s_max (both shrunk by the relative slack)."""
+    xt = x_threshold * (1 - SLACK)
+    lo = np.maximum(-xt - drift[:, 0], -s_max * (1 - SLACK) - shift)
+    hi = np.minimum(xt - drift[:, 1], s_max * (1 - SLACK) - shift)
+    return np.column_stack([lo, hi])
+
+
+class _Target(NamedTuple):
+    """The cells of the lower levels (a level-k search's target): prefix sums of ``good`` over the
+    grid, their x ranges, and the measurement error bound (4,) of an end state."""
+
+    S: np.ndarray
+    xrange: np.ndarray
+    nobs: np.ndarray
+
+
+def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis):
+    """(ok (m,), x̂₀ range (m, 2)): every measurement of every end state lies in a target cell whose x
+    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included)."""
+    g = ctx.grid
+    rad = np.abs(MGs).sum(-1) + es
+    lo, hi = (zs - rad).min(axis=1), (zs + rad).max(axis=1)
+    pad = FP_FLOOR * (1 + np.abs(lo) + np.abs(hi))  # the hull's own rounding, outward
+    lo, hi = lo - target.nobs - pad, hi + target.nobs + pad
+    shape = g.shape.astype(np.int64)
+    il = np.floor((lo[:, 1:] - g.lo) / g.spacing).astype(np.int64)
+    ih = np.floor((hi[:, 1:] - g.lo) / g.spacing).astype(np.int64)
+    ok = np.all(il >= 0, axis=1) & np.all(ih < shape, axis=1) & np.all(ih - il < 6, axis=1)
+    il, ih = np.clip(il, 0, shape - 1), np.clip(ih, 0, shape - 1)
+    vol = np.prod(ih - il + 1, axis=1)
+    ok &= box_counts(target.S, il, ih) == vol
+    xl, xh = np.full(lo.shape[0], -np.inf), np.full(lo.shape[0], np.inf)
+    w = int((ih - il).max(initial=0)) + 1 if ok.any() else 1
+    for off in np.ndindex(*(w,) * 3):
+        ijk = il + np.array(off)
+        inside = np.all(ijk <= ih, axis=1)
+        flat = np.ravel_multi_index(tuple(np.minimum(ijk, shape - 1).T), tuple(shape))
+        xl = np.where(inside, np.maximum(xl, target.xrange[flat, 0]), xl)
+        xh = np.where(inside, np.minimum(xh, target.xrange[flat, 1]), xh)
+    xt = ctx.params.x_threshold * (1 - SLACK)
+    # x̂'₀ = x̂₀ + x_end,rel + (measurement error) must lie in [xl, xh]; and the plan's own x limits
+    rng = np.column_stack([np.maximum(xl - lo[:, 0], -xt - dlos), np.minimum(xh - hi[:, 0], xt - dhis)])
+    rng[:, 0] += SLACK * (1 + np.abs(rng[:, 0]))
+    rng[:, 1] -= SLACK * (1 + np.abs(rng[:, 1]))
+    return ok & (rng[:, 0] <= rng[:, 1]), rng
 
 
 def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -220,9 +288,10 @@ def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
     return zb[:, 0] + zb[:, 1:] @ P[0, 1:] / P[0, 0]
 
 
-def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int):
-    """Plans for the cells with start centres ``xc`` (n, 4) (relative x = 0): (plan (n, H),
-    length (n,), shift (n,), drift (n, 2))."""
+def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | None = None):
+    """Plans for the cells with start centres ``xc`` (n, 4) (relative x = 0), ending in the core
+    (``target`` None) or in the target's cells: (plan (n, H), length (n,), shift (n,), drift (n, 2),
+    x̂₀ range (n, 2); NaN where no plan, shift NaN for a target plan)."""
     n, H, k = xc.shape[0], ctx.horizon, ctx.forces.size
     ns = ctx.S.shape[0]
     G = ctx.G
@@ -233,6 +302,7 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int):
     length = np.zeros(n, np.int8)
     shift = np.full(n, np.nan)
     drift = np.full((n, 2), np.nan)
+    xrange = np.full((n, 2), np.nan)
     ok0 = np.all(np.abs(xc) + np.abs(G).sum(-1) <= ctx.valid, axis=1)
     cell = np.flatnonzero(ok0)
     pref = np.zeros((cell.size, 0), np.int8)
@@ -260,7 +330,11 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int):
         et = es.copy()
         et[..., 0] += 2 * U64 * np.abs(zt[..., 0])  # the translation's own rounding
         v = _node_checks(ctx, xc[cells], zt, MGs, et, vmax0[cells])
-        ret = box & (v.next_v <= ctx.c * (1 - SLACK))
+        if target is None:
+            ret = box & (v.next_v <= ctx.c * (1 - SLACK))
+        else:
+            into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis)
+            ret = box & into
         # each cell takes its first certified row (rows are ordered by the beam's rank within an action)
         hit = np.flatnonzero(ret)
         if hit.size:
@@ -268,8 +342,11 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int):
             rows = hit[first]
             plan[cid, :depth] = prefs[rows]
             length[cid] = depth
-            shift[cid] = t[rows]
             drift[cid, 0], drift[cid, 1] = dlos[rows], dhis[rows]
+            if target is None:
+                shift[cid] = t[rows]
+            else:
+                xrange[cid] = xr[rows]
         live = box & (length[cells] == 0)
         if depth == H or not live.any():
             break
@@ -282,20 +359,20 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int):
         keep = order[rank < beam]
         cell, pref, z, MG, e = cells[keep], prefs[keep], zs[keep], MGs[keep], es[keep]
         dlo, dhi = dlos[keep], dhis[keep]
-    return plan, length, shift, drift
+    return plan, length, shift, drift, xrange
 
 
 def _layer_job(ctx: _PlanCtx, job):
-    idx, beam = job
+    idx, beam, target = job
     xc = np.column_stack([np.zeros(idx.size), ctx.grid.centers(idx)])
-    return _layer_chunk(ctx, xc, beam)
+    return _layer_chunk(ctx, xc, beam, target)
 
 
 def certify_layer(
     P, c: float, x_shift_max: float, cells=(20, 42, 40), box=None, forces=(-10.0, 10.0),
     plant: CartPoleParams = NOMINAL, param_box=None, noise=(0.0, 0.0, 0.01, 0.01), horizon: int = 10,
     drift_bound: float = 2.4, beam: int = 8, model_error: ModelError | None = None, theta_dot_max: float = 3.2,
-    theta_margin: float = 0.03, chunk_size: int = 2048, backend: str = "local", n_workers: int = 2,
+    theta_margin: float = 0.03, levels: int = 1, chunk_size: int = 2048, backend: str = "local", n_workers: int = 2,
     ray_address: str | None = None, progress=None,
 ) -> PlanLayer:
     """Certify layer plans into the sliding core K (module docstring).
@@ -305,6 +382,7 @@ def certify_layer(
         cells: cells per axis of the (ẋ, θ, θ̇) grid over ``box`` ((3, 2); default: ẋ, θ̇ in ±2.0,
             θ in ±θ_max — the reference box R's shadow).
         horizon: longest plan (steps); drift_bound: B (m); beam: prefixes kept per cell and depth.
+        levels: 1: plans into the core only; k > 1: then plans into the cells of the lower levels.
         model_error: the plan certificate's additive model error (the GP band), None: robust.
         theta_dot_max: the derivative bounds' |θ̇| region (plans whose true states leave it fail).
     """
@@ -348,21 +426,42 @@ def certify_layer(
     length = np.zeros(n, np.int8)
     shift = np.full(n, np.nan)
     drift = np.full((n, 2), np.nan)
-    chunks = [np.arange(s0, min(n, s0 + chunk_size)) for s0 in range(0, n, chunk_size)]
-    # rounds of 4 chunks per worker, so that progress shows
-    per = 4 * max(1, int(n_workers))
-    for r0 in range(0, len(chunks), per):
-        part = chunks[r0:r0 + per]
-        outs = map_chunks(_layer_job, ctx, [(idx, int(beam)) for idx in part], backend, n_workers, ray_address)
-        for idx, (p, L, t, d) in zip(part, outs, strict=True):
-            plan[idx], length[idx], shift[idx], drift[idx] = p, L, t, d
-        if progress is not None:
-            progress({"cells": int(part[-1][-1] + 1), "of": int(n), "good": int((length > 0).sum())})
-    stats = {"n_cells": int(n), "good": int((length > 0).sum()), "horizon": int(horizon), "beam": int(beam),
-             "seconds": time.perf_counter() - t0,
+    level = np.zeros(n, np.int8)
+    xrange = np.full((n, 2), np.nan)
+    nobs = noise + rounding  # |x̂ − x| of an end state's measurement (inside the grid box, |x̂₀| ≤ 2.4)
+    history = []
+    todo = np.arange(n)
+    for lev in range(1, int(levels) + 1):
+        good = level > 0
+        target = None if lev == 1 else _Target(prefix_sums(good.reshape(tuple(grid.shape))), xrange.copy(), nobs)
+        chunks = [todo[s0:s0 + chunk_size] for s0 in range(0, todo.size, chunk_size)]
+        # rounds of 4 chunks per worker, so that progress shows
+        per = 4 * max(1, int(n_workers))
+        for r0 in range(0, len(chunks), per):
+            part = chunks[r0:r0 + per]
+            outs = map_chunks(_layer_job, ctx, [(idx, int(beam), target) for idx in part], backend, n_workers,
+                              ray_address)
+            for idx, (p, L, t, d, xr) in zip(part, outs, strict=True):
+                if lev == 1:
+                    xr = core_xrange(t, d, float(x_shift_max), params.x_threshold)
+                got = (L > 0) & (xr[:, 0] <= xr[:, 1])  # an empty x range certifies nothing
+                g = idx[got]
+                plan[g], length[g], drift[g], xrange[g], level[g] = p[got], L[got], d[got], xr[got], lev
+                shift[g] = t[got]
+            if progress is not None:
+                progress({"level": lev, "cells": int(part[-1][-1] + 1), "of": int(n), "good": int((level > 0).sum())})
+        new = int((level == lev).sum())
+        history.append(new)
+        todo = todo[level[todo] == 0]
+        if new == 0 or todo.size == 0:
+            break
+    length[level == 0] = 0
+    plan[level == 0] = -1
+    stats = {"n_cells": int(n), "good": int((level > 0).sum()), "horizon": int(horizon), "beam": int(beam),
+             "seconds": time.perf_counter() - t0, "new_per_level": history,
              "lengths": np.bincount(length, minlength=int(horizon) + 1)[1:].tolist()}
-    return PlanLayer(grid, plan, length, shift, drift, P, float(c), float(x_shift_max), float(drift_bound),
-                     noise + rounding, params, stats)
+    return PlanLayer(grid, plan, length, shift, drift, level, xrange, P, float(c), float(x_shift_max),
+                     float(drift_bound), noise + rounding, params, stats)
 
 
 __all__ = ["PlanLayer", "certify_layer"]

@@ -7,8 +7,10 @@ by induction from a reset (:mod:`shieldkit.safety.shield_shift`).  When the indu
 A lost row measured at x̂ in a layer cell m within m's x range runs m's plan to its end
 whatever the measurements (:mod:`shieldkit.safety.plan_layer`: for every true state consistent
 with x̂ the plan keeps the limits and ends in E_s with s = fl(x̂₀ + t_m)); the row's shift
-becomes that s, and the induction holds again from the plan's end.  A lost row that no layer
-cell covers stays lost and is flagged ``outside_certificate``.
+becomes that s, and the induction holds again from the plan's end.  A plan of a higher level ends
+with every measurement in a cell of a lower level: the row stays lost and its next decision takes
+that cell's plan, so within ``level`` plans it is in the core.  A lost row that no layer cell
+covers stays lost and is flagged ``outside_certificate``.
 """
 
 from __future__ import annotations
@@ -39,8 +41,10 @@ def decide_layer(shield, raw, free, ex, code, margin, plans: PlanState) -> None:
         q[:, : layer.plan.shape[1]] = layer.plan[cl]
         ex[r], code[r], margin[r] = q[:, 0], LAYER, np.nan
         plans.start(r, q, layer.length[cl].astype(np.int64), np.full(r.size, np.nan))
-        plans.shift[r] = s[got]
-        plans.lost[r] = False
+        # a level-1 plan ends in the core at s = x̂₀ + t; a higher level's in lower-level cells: still lost
+        to_core = layer.level[cl] == 1
+        plans.shift[r[to_core]] = s[got][to_core]
+        plans.lost[r] = ~to_core
     miss = rows[~got]
     plans.lost[miss] = True
     code[miss] = np.where(code[miss] == NAN_OBS, NAN_OBS, OUT)

@@ -14,7 +14,7 @@ from shieldkit.config import parse_config
 from shieldkit.safety.artifact import read_artifact, write_artifact
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.plan_bounds import SLACK
-from shieldkit.safety.plan_layer import PlanLayer, _row_shift, certify_layer
+from shieldkit.safety.plan_layer import PlanLayer, _row_shift, certify_layer, core_xrange
 from shieldkit.safety.shield import ShieldFilter
 from shieldkit.synthesis.errors import ArtifactError, ConfigError
 from shieldkit.synthesis.plant import NOMINAL, step
@@ -34,7 +34,10 @@ def _hand_layer(shift=0.5, drift=(-0.1, 0.3)):
     sh[0] = shift
     dr = np.full((8, 2), np.nan)
     dr[0] = drift
-    return PlanLayer(grid, plan, length, sh, dr, np.eye(4), 1.0, 2.0, 2.4, np.zeros(4))
+    level = (length > 0).astype(np.int8)
+    xr = np.full((8, 2), np.nan)
+    xr[0] = core_xrange(sh[:1], dr[:1], 2.0, 2.4)[0]
+    return PlanLayer(grid, plan, length, sh, dr, level, xr, np.eye(4), 1.0, 2.0, 2.4, np.zeros(4))
 
 
 def test_the_shift_minimises_V_at_the_mean_end_centre():
@@ -61,8 +64,8 @@ def test_x_range_by_hand_and_the_decision():
 
 def test_contains_needs_every_measurement_covered():
     lay = _hand_layer()
-    lay = PlanLayer(lay.grid, lay.plan, lay.length, lay.shift, lay.drift, lay.P, 1.0, 2.0, 2.4,
-                    np.array([0.0, 0.0, 0.01, 0.01]))
+    lay = PlanLayer(lay.grid, lay.plan, lay.length, lay.shift, lay.drift, lay.level, lay.xrange, lay.P, 1.0, 2.0,
+                    2.4, np.array([0.0, 0.0, 0.01, 0.01]))
     # cell 0 is x_dot in [-1, 0], theta in [-0.1, 0], theta_dot in [-1, 0]
     inside = np.array([[0.0, -0.5, -0.05, -0.5]])
     near_edge = np.array([[0.0, -0.5, -0.005, -0.5]])  # theta + 0.01 reaches the next cell (no plan)
@@ -199,3 +202,30 @@ def test_the_layer_config_needs_the_sliding_plans():
     cfg = parse_config({"certify": {"layer": True}})
     assert cfg.certify.layer and cfg.certify.layer_cells == (40, 84, 80)
     assert SLACK > 0
+
+
+def test_a_higher_level_plan_leaves_the_row_lost(real_art, small_layer, tmp_path):  # noqa: F811
+    """A level-2 cell (hand-made: its plan ends in lower-level cells, not in the core) starts its plan
+    but sets no shift: the row stays lost, and its next decision takes the layer again."""
+    a = small_layer.to_arrays()
+    free = int(np.flatnonzero(a["layer_length"] == 0)[0])
+    for k, v in (("layer_plan", np.r_[1, 0, -1, -1, -1, -1, -1, -1]), ("layer_length", 2), ("layer_level", 2),
+                 ("layer_drift", (-0.1, 0.1)), ("layer_xrange", (-1.0, 1.0))):
+        a[k] = a[k].copy()
+        a[k][free] = v
+    art = _with_layer(real_art, small_layer, tmp_path / "l2", a)
+    y = art.layer.grid.centers(np.array([free]))[0]
+    x = np.r_[0.5, y]
+    assert art.layer.decide(x[None])[0][0] == free
+    sh = ShieldFilter(art)
+    sh.mark_lost()
+    ex, rec = sh.filter(x, 0)
+    assert (ex, rec.reason) == (1, "layer_plan") and sh.shift == 0.0
+    assert sh.filter(x, 0)[1].reason == "backup_plan"
+    assert sh._plan1.lost[0]  # still lost: the next decision takes the layer again
+    assert sh.filter(x, 0)[1].reason == "layer_plan"
+    bad = dict(a)
+    bad["layer_xrange"] = a["layer_xrange"].copy()
+    bad["layer_xrange"][free] = (-2.39, 1.0)  # past the track with the plan's drift -0.1
+    with pytest.raises(ArtifactError, match="layer_xrange"):
+        _with_layer(real_art, small_layer, tmp_path / "l2bad", bad)
