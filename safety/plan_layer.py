@@ -37,10 +37,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
-
-from typing import NamedTuple
 
 from shieldkit.safety.backends import map_chunks
 from shieldkit.safety.cells import box_counts, prefix_sums
