@@ -70,7 +70,9 @@ def one(artifact: Path, cells, horizon: int, workers: int, out: Path, save: Path
 
 
 def decision_cost(art_dir: Path, n: int = 20_000) -> dict:
-    """µs per single-row ``filter`` call: a row in the core, and a lost row starting a layer plan."""
+    """µs per single-row ``filter`` call: a row in the core (consecutive calls, no plan running), and a
+    lost row starting a layer plan (each call after ``reset`` + ``mark_lost``, whose own cost is
+    measured alone and subtracted)."""
     from shieldkit.safety.artifact import read_artifact
     from shieldkit.safety.shield import ShieldFilter
     from shieldkit.verify.falsify_shield import sample_layer
@@ -78,21 +80,26 @@ def decision_cost(art_dir: Path, n: int = 20_000) -> dict:
     art = read_artifact(art_dir)
     rng = np.random.default_rng(0)
     X = sample_layer(art.layer, n, rng).astype(np.float32).astype(np.float64)
-    out = {}
     sh = ShieldFilter(art)
-    core = np.zeros((n, 4)) + rng.uniform(-0.02, 0.02, (n, 4))
+    core = (np.zeros((n, 4)) + rng.uniform(-0.01, 0.01, (n, 4))).astype(np.float32).astype(np.float64)
+    sh.filter(core[0], 0)
     t = time.perf_counter()
     for x in core:
-        sh.filter(x, 0)
+        if not sh.plan_running:
+            sh.filter(x, 0)
+    core_us = (time.perf_counter() - t) / n * 1e6
+    t = time.perf_counter()
+    for _ in X:
         sh.reset()
-    out["core_us"] = (time.perf_counter() - t) / n * 1e6
+        sh.mark_lost()
+    base = time.perf_counter() - t
     t = time.perf_counter()
     for x in X:
+        sh.reset()
         sh.mark_lost()
         sh.filter(x, 0)
-        sh.reset()
-    out["lost_layer_us"] = (time.perf_counter() - t) / n * 1e6
-    return out
+    lost_us = (time.perf_counter() - t - base) / n * 1e6
+    return {"core_us": core_us, "lost_layer_us": lost_us, "n": n}
 
 
 def figure(art, path: Path) -> None:
@@ -129,10 +136,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--artifact", type=Path, required=True, help="discrete x-sliding plan artifact directory")
     ap.add_argument("--horizon", type=int, default=12, help="longest layer plan (steps)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cost-only", action="store_true", help="only re-measure the decision cost (--artifact with a layer)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json-out", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--save", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.cost_only:  # re-measure the decision cost on an artifact that has a layer, into the stored result
+        path = ROOT / "bench" / "results" / "layer_grid.json"
+        out = json.loads(path.read_text())["results"]
+        out["decision_cost"] = decision_cost(a.artifact)
+        print(write_result("layer_grid", out))
+        return out
     if a.one:
         one(a.artifact, tuple(int(v) for v in a.one.split(",")), a.horizon, a.workers, a.json_out, a.save)
         return {}
