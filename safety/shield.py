@@ -238,7 +238,7 @@ class ShieldFilter:
                 raise ConfigError(
                     f"filter_batch: the batch size changed from {self._planN.n} to {N} while backup plans "
                     "run; rows would inherit another row's plan. Call reset_batch() first.")
-            self._planN = PlanState(N, self._queue_h)
+            self._planN = PlanState(N, self._plan_np.shape[1])  # padded to the layer's plans too
         return self._planN
 
     # ------------------------------------------------------------------ one state

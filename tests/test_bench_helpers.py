@@ -125,3 +125,10 @@ def test_plan_grid_refuses_an_unknown_config_by_name():
 
     with pytest.raises(SystemExit, match=r"--configs: unknown \['nope'\]"):
         main(["--configs", "default,nope", "--sizes", "4"])
+
+
+def test_layer_grid_refuses_an_artifact_without_the_sliding_plans(CONT):  # noqa: N803
+    from bench.layer_grid import main
+
+    with pytest.raises(SystemExit, match="not a discrete x-sliding plan artifact"):
+        main(["--artifact", str(CONT)])
