@@ -57,10 +57,14 @@ from shieldkit.safety.plan_bounds import (
     _PlanCtx,
     _start_generators,
     _step_node_all,
+    fp_covered,
     step_rounding_bound,
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
+
+#: the vertex bound (:func:`_vertex_bound`) is tried on rows whose cheaper bound of V / c is below this
+VERTEX_RATIO = 1.5
 
 
 @dataclass(frozen=True)
@@ -281,6 +285,39 @@ def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis):
     return ok & (rng[:, 0] <= rng[:, 1]), rng
 
 
+#: vertices of the generator cube, per generator count (the vertex bound's table)
+_VERTS: dict[int, np.ndarray] = {}
+
+
+def _vertex_bound(ctx: _PlanCtx, z, MG, e, block: int = 2048) -> np.ndarray:
+    """(m,) bound of sup V(z + MG d + ε) over |d| ≤ 1, |ε| ≤ e, worst sub-box (z (m, s, 4)).
+
+    V is convex, so over the zonotope its norm ‖·‖_P peaks at a vertex y_v = z + MG d_v; with
+    ‖ε‖_P ≤ (eᵀ|P|e)^½ the bound is (max_v ‖y_v‖_P + (ẽᵀ|P|ẽ)^½)², ẽ = e plus the rounding of
+    forming y_v (≤ γ₁₆(|z| + |MG|1)).  Exact for the zonotope part, where the box sup of the
+    direct form counts every generator pair; inf where the float error is not covered."""
+    m, s_, _, q = MG.shape
+    if q > 10:  # 2^q vertices: beyond that the direct and absolute forms stand alone
+        return np.full(m, np.inf)
+    if q not in _VERTS:
+        _VERTS[q] = np.array(np.meshgrid(*[(-1.0, 1.0)] * q, indexing="ij")).reshape(q, -1).T.copy()
+    D = _VERTS[q]
+    out = np.empty(m)
+    P, aP = ctx.P, ctx.absP
+    g16 = 16 * U64 / (1 - 16 * U64)
+    for b0 in range(0, m, block):
+        zz, MM, ee = z[b0:b0 + block], MG[b0:b0 + block], e[b0:b0 + block]
+        Y = zz[:, :, None, :] + np.einsum("nsiq,vq->nsvi", MM, D)  # (n, s, V, 4)
+        vy = np.einsum("nsvi,ij,nsvj->nsv", Y, P, Y).max(axis=2)
+        a1 = np.abs(MM).sum(-1)
+        et = ee + g16 * (np.abs(zz) + a1)
+        r = np.sqrt(np.maximum(np.einsum("nsi,ij,nsj->ns", et, aP, et), 0.0))
+        bnd = (np.sqrt(np.maximum(vy, 0.0)) + r) ** 2
+        mag = np.einsum("nsi,ij,nsj->ns", np.abs(zz) + a1 + et, aP, np.abs(zz) + a1 + et)
+        out[b0:b0 + block] = np.where(fp_covered(mag, ctx.c), bnd, np.inf).max(axis=1)
+    return out
+
+
 def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(m,) the x translation that minimises V at the sub-box-mean end centre of each row (z (m, s, 4))."""
     zb = z.mean(axis=1)
@@ -329,8 +366,16 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
         et = es.copy()
         et[..., 0] += 2 * U64 * np.abs(zt[..., 0])  # the translation's own rounding
         v = _node_checks(ctx, xc[cells], zt, MGs, et, vmax0[cells])
+        rank = v.ratio
         if target is None:
             ret = box & (v.next_v <= ctx.c * (1 - SLACK))
+            # the exact vertex bound where the cheaper forms missed but came within a factor
+            close = np.flatnonzero(box & ~ret & (v.ratio < VERTEX_RATIO) & (length[cells] == 0))
+            if close.size:
+                vb = _vertex_bound(ctx, zt[close], MGs[close], et[close])
+                ret[close] = vb <= ctx.c * (1 - SLACK)
+                rank = rank.copy()
+                rank[close] = np.minimum(rank[close], vb / ctx.c)
         else:
             into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis)
             ret = box & into
@@ -351,7 +396,7 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
             break
         r = np.flatnonzero(live)
         # the beam: per cell, the rows with the smallest bound of V at the shifted end
-        order = r[np.lexsort((v.ratio[r], cells[r]))]
+        order = r[np.lexsort((rank[r], cells[r]))]
         cs = cells[order]
         start = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
         rank = np.arange(cs.size) - np.repeat(start, np.diff(np.r_[start, cs.size]))

@@ -229,3 +229,34 @@ def test_a_higher_level_plan_leaves_the_row_lost(real_art, small_layer, tmp_path
     bad["layer_xrange"][free] = (-2.39, 1.0)  # past the track with the plan's drift -0.1
     with pytest.raises(ArtifactError, match="layer_xrange"):
         _with_layer(real_art, small_layer, tmp_path / "l2bad", bad)
+
+
+def test_the_vertex_bound_is_exact_on_a_hand_zonotope_and_encloses_samples():
+    """P = diag(1, 2, 1, 1), z = (1, 0, 0, 0), generators (0.5, 0, 0, 0) and (0, 0.5, 0, 0), no ε: the
+    largest V on the zonotope is at the vertex (1.5, ±0.5): 2.25 + 0.5 = 2.75 (the direct form's
+    box sup counts |cross terms| and gives more)."""
+    from shieldkit.safety.plan_layer import _vertex_bound
+
+    P = np.diag([1.0, 2.0, 1.0, 1.0])
+    z = np.array([[[1.0, 0.0, 0.0, 0.0]]])
+    MG = np.zeros((1, 1, 4, 2))
+    MG[0, 0, 0, 0], MG[0, 0, 1, 1] = 0.5, 0.5
+    e = np.zeros((1, 1, 4))
+
+    class Ctx:
+        pass
+
+    ctx = Ctx()
+    ctx.P, ctx.absP, ctx.c = P, np.abs(P), 3.0
+    b = _vertex_bound(ctx, z, MG, e)[0]
+    assert b == pytest.approx(2.75, rel=1e-12) and b >= 2.75
+    # with an error box e the bound grows by the norm of e and still encloses dense samples
+    e2 = np.full((1, 1, 4), 0.01)
+    b2 = _vertex_bound(ctx, z, MG, e2)[0]
+    rng = np.random.default_rng(0)
+    d = rng.uniform(-1, 1, (20000, 2))
+    d[::2] = np.sign(d[::2])  # half of them at the vertices, where V peaks
+    eps = rng.uniform(-0.01, 0.01, (20000, 4))
+    eps[::4] = 0.01 * np.sign(eps[::4])
+    X = z[0, 0] + d @ MG[0, 0].T + eps
+    assert b2 >= np.einsum("ni,ij,nj->n", X, P, X).max() > 2.75
