@@ -203,6 +203,8 @@ class PlanLayer:
                                      ("layer_noise", noise, (4,), "f"), ("layer_P", arrays["layer_P"], (4, 4), "f")):
             if a.shape != shape or a.dtype.kind != kind:
                 raise error(f"array '{name}': expected shape {shape} of kind '{kind}', got {a.shape} {a.dtype}")
+        if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
+            raise error("array 'layer_noise': the noise box must be finite and >= 0")
         L = length.astype(np.int64)
         if L.size and (L.min() < 0 or L.max() > H):
             raise error(f"array 'layer_length': lengths must lie in 0..{H}")

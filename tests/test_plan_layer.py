@@ -111,10 +111,11 @@ def test_sampled_true_trajectories_stay_inside_the_certified_enclosures(small_la
     assert v.max() <= lay.c
 
 
-def _with_layer(art, layer, path, arrays_over=None):
+def _with_layer(art, layer, path, arrays_over=None, **field_over):
     fields = json.loads(art.manifest.model_dump_json())
     for k in ("arrays", "integrity", "created"):
         fields.pop(k, None)
+    fields.update(field_over)
     arrays = {**dict(art.arrays), **layer.to_arrays(), **(arrays_over or {})}
     write_artifact(path, arrays, created=None, **fields)
     return read_artifact(path)
@@ -144,6 +145,13 @@ def test_an_inconsistent_layer_is_refused_naming_the_array(real_art, small_layer
     arrays = small_layer.to_arrays()
     with pytest.raises(ArtifactError, match=name):
         _with_layer(real_art, small_layer, tmp_path / "bad", {name: bad(arrays)})
+
+
+def test_a_layer_needs_the_sliding_plan_table(real_art, small_layer, tmp_path):  # noqa: F811
+    with pytest.raises(ArtifactError, match="plans_x_shift_max"):
+        _with_layer(real_art, small_layer, tmp_path / "noslide", plans_x_shift_max=0.0)
+    with pytest.raises(ArtifactError, match="layer_noise"):
+        _with_layer(real_art, small_layer, tmp_path / "nan", {"layer_noise": np.full(4, np.nan)})
 
 
 def test_a_lost_row_takes_the_layer_plan_then_the_core(layer_art):
