@@ -37,13 +37,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 
 from shieldkit.safety.backends import map_chunks
-from shieldkit.safety.cells import box_counts, prefix_sums
+from shieldkit.safety.cells import prefix_sums
 from shieldkit.safety.grid import Grid
+from shieldkit.safety.layer_bounds import VERTEX_RATIO, _into_target, _Target, _vertex_bound  # noqa: F401
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
     F32_REL,
@@ -57,14 +57,10 @@ from shieldkit.safety.plan_bounds import (
     _PlanCtx,
     _start_generators,
     _step_node_all,
-    fp_covered,
     step_rounding_bound,
 )
 from shieldkit.synthesis.errors import CertificationError, ConfigError
 from shieldkit.synthesis.plant import NOMINAL, CartPoleParams
-
-#: the vertex bound (:func:`_vertex_bound`) is tried on rows whose cheaper bound of V / c is below this
-VERTEX_RATIO = 1.5
 
 
 @dataclass(frozen=True)
@@ -245,79 +241,6 @@ def core_xrange(shift, drift, s_max: float, x_threshold: float) -> np.ndarray:
     lo = np.maximum(-xt - drift[:, 0], -s_max * (1 - SLACK) - shift)
     hi = np.minimum(xt - drift[:, 1], s_max * (1 - SLACK) - shift)
     return np.column_stack([lo, hi])
-
-
-class _Target(NamedTuple):
-    """The cells of the lower levels (a level-k search's target): prefix sums of ``good`` over the
-    grid, their x ranges, and the measurement error bound (4,) of an end state."""
-
-    S: np.ndarray
-    xrange: np.ndarray
-    nobs: np.ndarray
-
-
-def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis):
-    """(ok (m,), x̂₀ range (m, 2)): every measurement of every end state lies in a target cell whose x
-    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included)."""
-    g = ctx.grid
-    rad = np.abs(MGs).sum(-1) + es
-    lo, hi = (zs - rad).min(axis=1), (zs + rad).max(axis=1)
-    pad = FP_FLOOR * (1 + np.abs(lo) + np.abs(hi))  # the hull's own rounding, outward
-    lo, hi = lo - target.nobs - pad, hi + target.nobs + pad
-    shape = g.shape.astype(np.int64)
-    il = np.floor((lo[:, 1:] - g.lo) / g.spacing).astype(np.int64)
-    ih = np.floor((hi[:, 1:] - g.lo) / g.spacing).astype(np.int64)
-    ok = np.all(il >= 0, axis=1) & np.all(ih < shape, axis=1) & np.all(ih - il < 6, axis=1)
-    il, ih = np.clip(il, 0, shape - 1), np.clip(ih, 0, shape - 1)
-    vol = np.prod(ih - il + 1, axis=1)
-    ok &= box_counts(target.S, il, ih) == vol
-    xl, xh = np.full(lo.shape[0], -np.inf), np.full(lo.shape[0], np.inf)
-    w = int((ih - il).max(initial=0)) + 1 if ok.any() else 1
-    for off in np.ndindex(*(w,) * 3):
-        ijk = il + np.array(off)
-        inside = np.all(ijk <= ih, axis=1)
-        flat = np.ravel_multi_index(tuple(np.minimum(ijk, shape - 1).T), tuple(shape))
-        xl = np.where(inside, np.maximum(xl, target.xrange[flat, 0]), xl)
-        xh = np.where(inside, np.minimum(xh, target.xrange[flat, 1]), xh)
-    xt = ctx.params.x_threshold * (1 - SLACK)
-    # x̂'₀ = x̂₀ + x_end,rel + (measurement error) must lie in [xl, xh]; and the plan's own x limits
-    rng = np.column_stack([np.maximum(xl - lo[:, 0], -xt - dlos), np.minimum(xh - hi[:, 0], xt - dhis)])
-    rng[:, 0] += SLACK * (1 + np.abs(rng[:, 0]))
-    rng[:, 1] -= SLACK * (1 + np.abs(rng[:, 1]))
-    return ok & (rng[:, 0] <= rng[:, 1]), rng
-
-
-#: vertices of the generator cube, per generator count (the vertex bound's table)
-_VERTS: dict[int, np.ndarray] = {}
-
-
-def _vertex_bound(ctx: _PlanCtx, z, MG, e, block: int = 2048) -> np.ndarray:
-    """(m,) bound of sup V(z + MG d + ε) over |d| ≤ 1, |ε| ≤ e, worst sub-box (z (m, s, 4)).
-
-    V is convex, so over the zonotope its norm ‖·‖_P peaks at a vertex y_v = z + MG d_v; with
-    ‖ε‖_P ≤ (eᵀ|P|e)^½ the bound is (max_v ‖y_v‖_P + (ẽᵀ|P|ẽ)^½)², ẽ = e plus the rounding of
-    forming y_v (≤ γ₁₆(|z| + |MG|1)).  Exact for the zonotope part, where the box sup of the
-    direct form counts every generator pair; inf where the float error is not covered."""
-    m, s_, _, q = MG.shape
-    if q > 10:  # 2^q vertices: beyond that the direct and absolute forms stand alone
-        return np.full(m, np.inf)
-    if q not in _VERTS:
-        _VERTS[q] = np.array(np.meshgrid(*[(-1.0, 1.0)] * q, indexing="ij")).reshape(q, -1).T.copy()
-    D = _VERTS[q]
-    out = np.empty(m)
-    P, aP = ctx.P, ctx.absP
-    g16 = 16 * U64 / (1 - 16 * U64)
-    for b0 in range(0, m, block):
-        zz, MM, ee = z[b0:b0 + block], MG[b0:b0 + block], e[b0:b0 + block]
-        Y = zz[:, :, None, :] + np.einsum("nsiq,vq->nsvi", MM, D)  # (n, s, V, 4)
-        vy = np.einsum("nsvi,ij,nsvj->nsv", Y, P, Y).max(axis=2)
-        a1 = np.abs(MM).sum(-1)
-        et = ee + g16 * (np.abs(zz) + a1)
-        r = np.sqrt(np.maximum(np.einsum("nsi,ij,nsj->ns", et, aP, et), 0.0))
-        bnd = (np.sqrt(np.maximum(vy, 0.0)) + r) ** 2
-        mag = np.einsum("nsi,ij,nsj->ns", np.abs(zz) + a1 + et, aP, np.abs(zz) + a1 + et)
-        out[b0:b0 + block] = np.where(fp_covered(mag, ctx.c), bnd, np.inf).max(axis=1)
-    return out
 
 
 def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
