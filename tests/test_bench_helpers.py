@@ -132,3 +132,10 @@ def test_layer_grid_refuses_an_artifact_without_the_sliding_plans(CONT):  # noqa
 
     with pytest.raises(SystemExit, match="not a discrete x-sliding plan artifact"):
         main(["--artifact", str(CONT)])
+
+
+def test_layer_pointwise_refuses_a_horizon_it_cannot_enumerate():
+    from bench.layer_pointwise import main
+
+    with pytest.raises(SystemExit, match="--horizon"):
+        main(["--horizon", "20", "--n", "10"])
