@@ -202,6 +202,21 @@ def validate_artifact(manifest: Manifest, arrays: Mapping[str, np.ndarray]) -> N
             raise ArtifactError(f"manifest.controller.premise_index: must be in 0..{n - 1}")
 
 
+def check_plan_arrays(plan: np.ndarray, length: np.ndarray, k: int, plan_name: str, length_name: str,
+                      error=ArtifactError) -> np.ndarray:
+    """A plan table (cells, H) of ``k`` actions, −1 padded after ``length`` (cells,) ∈ 0..H; returns
+    the lengths as int64, or raises ``error`` naming the array."""
+    H = plan.shape[1]
+    L = length.astype(np.int64)
+    if L.size and (L.min() < 0 or L.max() > H):
+        raise error(f"array '{length_name}': lengths must lie in 0..{H}")
+    inside = np.arange(H)[None, :] < L[:, None]
+    p = plan.astype(np.int64)
+    if np.any(inside & ((p < 0) | (p >= k))) or np.any(~inside & (p != -1)):
+        raise error(f"array '{plan_name}': actions must lie in 0..{k - 1} within the plan length and be -1 after it")
+    return L
+
+
 def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.ndarray, cells: int, k: int) -> None:
     """plan-table: cell_plan (cells, H) int, −1 padded after cell_plan_length actions; the table
     action is the plan's first action; a cell has a plan iff it has a table action."""
@@ -212,14 +227,8 @@ def _validate_plans(bk: BackupSpec, arrays: Mapping[str, np.ndarray], tb: np.nda
     length = _require(None, arrays, "cell_plan_length", "the per-cell plan lengths")
     _expect_shape("cell_plan", plan, (cells, H), "i")
     _expect_shape("cell_plan_length", length, (cells,), "i")
-    L = length.astype(np.int64)
-    if L.size and (L.min() < 0 or L.max() > H):
-        raise ArtifactError(f"array 'cell_plan_length': lengths must lie in 0..{H}")
-    inside = np.arange(H)[None, :] < L[:, None]
+    L = check_plan_arrays(plan, length, k, "cell_plan", "cell_plan_length")
     p = plan.astype(np.int64)
-    if np.any(inside & ((p < 0) | (p >= k))) or np.any(~inside & (p != -1)):
-        raise ArtifactError(
-            f"array 'cell_plan': actions must lie in 0..{k - 1} within the plan length and be -1 after it")
     has = L > 0
     if "cell_plan_margin" in arrays:
         _expect_shape("cell_plan_margin", arrays["cell_plan_margin"], (cells,), "f")

@@ -192,7 +192,6 @@ class PlanLayer:
         level, xrange = np.asarray(arrays["layer_level"]), np.asarray(arrays["layer_xrange"])
         if plan.ndim != 2 or plan.shape[0] != n or plan.dtype.kind != "i":
             raise error(f"array 'layer_plan': expected ({n}, H) integers, got {plan.shape} {plan.dtype}")
-        H = plan.shape[1]
         for name, a, shape, kind in (("layer_length", length, (n,), "i"), ("layer_shift", shift, (n,), "f"),
                                      ("layer_drift", drift, (n, 2), "f"), ("layer_core", core, (4,), "f"),
                                      ("layer_level", level, (n,), "i"), ("layer_xrange", xrange, (n, 2), "f"),
@@ -201,13 +200,9 @@ class PlanLayer:
                 raise error(f"array '{name}': expected shape {shape} of kind '{kind}', got {a.shape} {a.dtype}")
         if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
             raise error("array 'layer_noise': the noise box must be finite and >= 0")
-        L = length.astype(np.int64)
-        if L.size and (L.min() < 0 or L.max() > H):
-            raise error(f"array 'layer_length': lengths must lie in 0..{H}")
-        inside = np.arange(H)[None, :] < L[:, None]
-        p = plan.astype(np.int64)
-        if np.any(inside & ((p < 0) | (p >= n_actions))) or np.any(~inside & (p != -1)):
-            raise error(f"array 'layer_plan': actions must lie in 0..{n_actions - 1} within the length, -1 after it")
+        from shieldkit.safety.artifact_validate import check_plan_arrays
+
+        L = check_plan_arrays(plan, length, n_actions, "layer_plan", "layer_length", error)
         good = L > 0
         lv = level.astype(np.int64)
         one = lv == 1
