@@ -24,9 +24,12 @@ class _Target(NamedTuple):
     nobs: np.ndarray
 
 
-def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis):
+def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis, max_span: int = 6):
     """(ok (m,), x̂₀ range (m, 2)): every measurement of every end state lies in a target cell whose x
-    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included)."""
+    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included).
+
+    ``max_span``: rows whose measured end box spans more cells than this along an axis fail (a cap
+    on the x-range scan's cost, not a soundness limit)."""
     g = ctx.grid
     rad = np.abs(MGs).sum(-1) + es
     lo, hi = (zs - rad).min(axis=1), (zs + rad).max(axis=1)
@@ -35,18 +38,23 @@ def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis):
     shape = g.shape.astype(np.int64)
     il = np.floor((lo[:, 1:] - g.lo) / g.spacing).astype(np.int64)
     ih = np.floor((hi[:, 1:] - g.lo) / g.spacing).astype(np.int64)
-    ok = np.all(il >= 0, axis=1) & np.all(ih < shape, axis=1) & np.all(ih - il < 6, axis=1)
+    ok = np.all(il >= 0, axis=1) & np.all(ih < shape, axis=1) & np.all(ih - il < max_span, axis=1)
     il, ih = np.clip(il, 0, shape - 1), np.clip(ih, 0, shape - 1)
     vol = np.prod(ih - il + 1, axis=1)
     ok &= box_counts(target.S, il, ih) == vol
-    xl, xh = np.full(lo.shape[0], -np.inf), np.full(lo.shape[0], np.inf)
-    w = int((ih - il).max(initial=0)) + 1 if ok.any() else 1
-    for off in np.ndindex(*(w,) * 3):
-        ijk = il + np.array(off)
-        inside = np.all(ijk <= ih, axis=1)
-        flat = np.ravel_multi_index(tuple(np.minimum(ijk, shape - 1).T), tuple(shape))
-        xl = np.where(inside, np.maximum(xl, target.xrange[flat, 0]), xl)
-        xh = np.where(inside, np.minimum(xh, target.xrange[flat, 1]), xh)
+    xl, xh = np.full(lo.shape[0], np.nan), np.full(lo.shape[0], np.nan)  # NaN: no range (not ok)
+    r = np.flatnonzero(ok)  # the scan only for the rows whose box is all target cells
+    if r.size:
+        jl, jh = il[r], ih[r]
+        sl, sh = np.full(r.size, -np.inf), np.full(r.size, np.inf)
+        # the scan's width per axis: the widest of these rows
+        for off in np.ndindex(*(int(v) for v in (jh - jl).max(axis=0) + 1)):
+            ijk = jl + np.array(off)
+            inside = np.all(ijk <= jh, axis=1)
+            flat = np.ravel_multi_index(tuple(np.minimum(ijk, shape - 1).T), tuple(shape))
+            sl = np.where(inside, np.maximum(sl, target.xrange[flat, 0]), sl)
+            sh = np.where(inside, np.minimum(sh, target.xrange[flat, 1]), sh)
+        xl[r], xh[r] = sl, sh
     xt = ctx.params.x_threshold * (1 - SLACK)
     # x̂'₀ = x̂₀ + x_end,rel + (measurement error) must lie in [xl, xh]; and the plan's own x limits
     rng = np.column_stack([np.maximum(xl - lo[:, 0], -xt - dlos), np.minimum(xh - hi[:, 0], xt - dhis)])
