@@ -36,14 +36,16 @@ certified plan (the shortest found).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from shieldkit.safety.backends import map_chunks
 from shieldkit.safety.cells import prefix_sums
 from shieldkit.safety.grid import Grid
+from shieldkit.safety.layer_arrays import core_xrange, read_layer_arrays
 from shieldkit.safety.layer_bounds import VERTEX_RATIO, _into_target, _Target, _vertex_bound  # noqa: F401
+from shieldkit.safety.layer_steps import STEP_MAX_SPAN, certify_steps
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
     F32_REL,
@@ -94,10 +96,18 @@ class PlanLayer:
     noise: np.ndarray
     params: CartPoleParams = NOMINAL
     stats: dict = field(default_factory=dict)
+    step_xrange: np.ndarray | None = None  # (cells, k, 2) I(m, a): one T step (safety/layer_steps.py)
 
     @property
     def good(self) -> np.ndarray:
         return self.length > 0
+
+    def step_admissible(self, cells: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """(N, k) bool: action a is admissible in T at good cell ``cells`` for measured x̂₀ ``x0``
+        (:mod:`shieldkit.safety.layer_steps`); needs ``step_xrange``."""
+        iv = self.step_xrange[cells]  # (N, k, 2), NaN: none (every comparison False)
+        x0 = np.asarray(x0, float)[:, None]
+        return (x0 >= iv[..., 0]) & (x0 <= iv[..., 1])
 
     def x_range(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The x̂₀ interval [lo, hi] (per cell) for which the cell's plan is certified (lo > hi: none)."""
@@ -167,76 +177,15 @@ class PlanLayer:
         return {**self.grid.to_arrays("layer_grid_"), "layer_plan": self.plan, "layer_length": self.length,
                 "layer_shift": self.shift, "layer_drift": self.drift, "layer_level": self.level,
                 "layer_xrange": self.xrange, "layer_P": self.P, "layer_noise": self.noise,
-                "layer_core": np.array([self.c, self.x_shift_max, self.drift_bound, self.params.x_threshold])}
+                "layer_core": np.array([self.c, self.x_shift_max, self.drift_bound, self.params.x_threshold]),
+                **({} if self.step_xrange is None else {"layer_step_xrange": self.step_xrange})}
 
     @classmethod
     def from_arrays(cls, arrays, P, c_n: float, s_max: float, params: CartPoleParams, n_actions: int,
                     error=ConfigError) -> PlanLayer:
         """Read and check the ``layer_*`` arrays against the artifact's core (P, c_n, s_max) and
-        plant; any inconsistency raises ``error`` naming the array."""
-        need = ["layer_grid_lo", "layer_grid_hi", "layer_grid_shape", "layer_plan", "layer_length", "layer_shift",
-                "layer_drift", "layer_level", "layer_xrange", "layer_P", "layer_noise", "layer_core"]
-        missing = [k for k in need if k not in arrays]
-        if missing:
-            raise error(f"layer: arrays {missing} are missing")
-        try:
-            grid = Grid.from_arrays(arrays, "layer_grid_")
-        except ConfigError as e:
-            raise error(f"array 'layer_grid_*': {e}") from None
-        if grid.dim != 3:
-            raise error(f"array 'layer_grid_shape': the layer grid is 3-d (xdot, theta, theta_dot), got {grid.dim}")
-        n = grid.n_cells
-        plan, length = np.asarray(arrays["layer_plan"]), np.asarray(arrays["layer_length"])
-        shift, drift = np.asarray(arrays["layer_shift"]), np.asarray(arrays["layer_drift"])
-        core, noise = np.asarray(arrays["layer_core"]), np.asarray(arrays["layer_noise"])
-        level, xrange = np.asarray(arrays["layer_level"]), np.asarray(arrays["layer_xrange"])
-        if plan.ndim != 2 or plan.shape[0] != n or plan.dtype.kind != "i":
-            raise error(f"array 'layer_plan': expected ({n}, H) integers, got {plan.shape} {plan.dtype}")
-        for name, a, shape, kind in (("layer_length", length, (n,), "i"), ("layer_shift", shift, (n,), "f"),
-                                     ("layer_drift", drift, (n, 2), "f"), ("layer_core", core, (4,), "f"),
-                                     ("layer_level", level, (n,), "i"), ("layer_xrange", xrange, (n, 2), "f"),
-                                     ("layer_noise", noise, (4,), "f"), ("layer_P", arrays["layer_P"], (4, 4), "f")):
-            if a.shape != shape or a.dtype.kind != kind:
-                raise error(f"array '{name}': expected shape {shape} of kind '{kind}', got {a.shape} {a.dtype}")
-        if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
-            raise error("array 'layer_noise': the noise box must be finite and >= 0")
-        from shieldkit.safety.artifact_validate import check_plan_arrays
-
-        L = check_plan_arrays(plan, length, n_actions, "layer_plan", "layer_length", error)
-        good = L > 0
-        lv = level.astype(np.int64)
-        one = lv == 1
-        if np.any(lv < 0) or np.any((lv > 0) != good):
-            raise error("array 'layer_level': must be >= 1 exactly where a cell has a plan, 0 elsewhere")
-        if not (np.all(np.isfinite(shift[one])) and np.all(np.isfinite(drift[good]))
-                and np.all(drift[good, 0] <= drift[good, 1])):
-            raise error("arrays 'layer_shift', 'layer_drift': a level-1 plan needs a finite shift, every plan a "
-                        "finite drift with lo <= hi")
-        c, s_lay, B, xt = (float(v) for v in core)
-        xr = xrange[good]
-        xs = xt * (1 - SLACK)
-        own = (xr[:, 0] >= -xs - drift[good, 0]) & (xr[:, 1] <= xs - drift[good, 1]) & (xr[:, 0] <= xr[:, 1])
-        cr = core_xrange(shift[one], drift[one], s_lay, xt)
-        if not (np.all(own) and np.all(xrange[one, 0] >= cr[:, 0]) and np.all(xrange[one, 1] <= cr[:, 1])):
-            raise error("array 'layer_xrange': a cell's x range must be non-empty and keep its plan's drift inside "
-                        "the track (level 1: and its end shift within the layer's s_max)")
-        if not np.array_equal(np.asarray(arrays["layer_P"], float), np.asarray(P, float)) or c != float(c_n):
-            raise error("array 'layer_P' / 'layer_core': the layer was certified for another core than the artifact's "
-                        "P and c_n")
-        if not (0 < s_lay <= float(s_max) and xt == float(params.x_threshold) and 0 < B):
-            raise error(f"array 'layer_core': its shift bound {s_lay} must be in (0, plans_x_shift_max = {s_max}] and "
-                        f"its x_threshold {xt} the plant's {params.x_threshold}")
-        return cls(grid, plan, length, shift, drift, level, xrange, np.asarray(P, float), c, s_lay, B, noise, params)
-
-
-def core_xrange(shift, drift, s_max: float, x_threshold: float) -> np.ndarray:
-    """(n, 2) the x̂₀ range of level-1 plans: x̂₀ + drift keeps |x_j| ≤ x_threshold, the end shift
-    |x̂₀ + t| ≤ s_max (both shrunk by the relative slack)."""
-    xt = x_threshold * (1 - SLACK)
-    lo = np.maximum(-xt - drift[:, 0], -s_max * (1 - SLACK) - shift)
-    hi = np.minimum(xt - drift[:, 1], s_max * (1 - SLACK) - shift)
-    return np.column_stack([lo, hi])
-
+        plant; any inconsistency raises ``error`` naming the array (:mod:`shieldkit.safety.layer_arrays`)."""
+        return cls(**read_layer_arrays(arrays, P, c_n, s_max, params, n_actions, error))
 
 def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(m,) the x translation that minimises V at the sub-box-mean end centre of each row (z (m, s, 4))."""
@@ -283,11 +232,11 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
         t = _row_shift(ctx.P, zs)
         zt = zs.copy()
         zt[..., 0] -= t[:, None]
-        et = es.copy()
-        et[..., 0] += 2 * U64 * np.abs(zt[..., 0])  # the translation's own rounding
-        v = _node_checks(ctx, xc[cells], zt, MGs, et, vmax0[cells])
-        rank = v.ratio
         if target is None:
+            et = es.copy()
+            et[..., 0] += 2 * U64 * np.abs(zt[..., 0])  # the translation's own rounding
+            v = _node_checks(ctx, xc[cells], zt, MGs, et, vmax0[cells])
+            rank = v.ratio
             ret = box & (v.next_v <= ctx.c * (1 - SLACK))
             # the exact vertex bound where the cheaper forms missed but came within a factor
             close = np.flatnonzero(box & ~ret & (v.ratio < VERTEX_RATIO) & (length[cells] == 0))
@@ -297,8 +246,10 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
                 rank = rank.copy()
                 rank[close] = np.minimum(rank[close], vb / ctx.c)
         else:
-            into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis)
+            into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis, max_span=STEP_MAX_SPAN)
             ret = box & into
+            # the beam's rank only (no bound): V at the shifted end centres, the core being T's thickest part
+            rank = np.einsum("nsi,ij,nsj->ns", zt, ctx.P, zt).max(axis=1) / ctx.c
         # each cell takes its first certified row (rows are ordered by the beam's rank within an action)
         hit = np.flatnonzero(ret)
         if hit.size:
@@ -336,8 +287,9 @@ def certify_layer(
     P, c: float, x_shift_max: float, cells=(20, 42, 40), box=None, forces=(-10.0, 10.0),
     plant: CartPoleParams = NOMINAL, param_box=None, noise=(0.0, 0.0, 0.01, 0.01), horizon: int = 10,
     drift_bound: float = 2.4, beam: int = 8, model_error: ModelError | None = None, theta_dot_max: float = 3.2,
-    theta_margin: float = 0.03, levels: int = 1, chunk_size: int = 2048, backend: str = "local", n_workers: int = 2,
-    ray_address: str | None = None, progress=None,
+    theta_margin: float = 0.03, levels: int = 1, level_horizon: int | None = None, steps: bool = True,
+    chunk_size: int = 2048, backend: str = "local",
+    n_workers: int = 2, ray_address: str | None = None, progress=None,
 ) -> PlanLayer:
     """Certify layer plans into the sliding core K (module docstring).
 
@@ -347,6 +299,10 @@ def certify_layer(
             θ in ±θ_max — the reference box R's shadow).
         horizon: longest plan (steps); drift_bound: B (m); beam: prefixes kept per cell and depth.
         levels: 1: plans into the core only; k > 1: then plans into the cells of the lower levels.
+        level_horizon: the longest plan of the levels k > 1 (default ``horizon``; shorter is cheaper:
+            a plan into cells of T needs fewer steps than one into K).
+        steps: also certify the one-step moves inside T (:mod:`shieldkit.safety.layer_steps`), so
+            that the shield lets the agent roam in K ∪ T; False: T is a recovery set only.
         model_error: the plan certificate's additive model error (the GP band), None: robust.
         theta_dot_max: the derivative bounds' |θ̇| region (plans whose true states leave it fail).
     """
@@ -395,6 +351,9 @@ def certify_layer(
     nobs = noise + rounding  # |x̂ − x| of an end state's measurement (inside the grid box, |x̂₀| ≤ 2.4)
     history = []
     todo = np.arange(n)
+    if level_horizon is not None and not 1 <= int(level_horizon) <= int(horizon):
+        raise ConfigError(f"layer level_horizon: must be in 1..horizon ({horizon}), got {level_horizon}")
+    ctx_up = ctx if level_horizon is None else replace(ctx, horizon=int(level_horizon))
     for lev in range(1, int(levels) + 1):
         good = level > 0
         target = None if lev == 1 else _Target(prefix_sums(good.reshape(tuple(grid.shape))), xrange.copy(), nobs)
@@ -403,9 +362,10 @@ def certify_layer(
         per = 4 * max(1, int(n_workers))
         for r0 in range(0, len(chunks), per):
             part = chunks[r0:r0 + per]
-            outs = map_chunks(_layer_job, ctx, [(idx, int(beam), target) for idx in part], backend, n_workers,
-                              ray_address)
+            outs = map_chunks(_layer_job, ctx if lev == 1 else ctx_up, [(idx, int(beam), target) for idx in part],
+                              backend, n_workers, ray_address)
             for idx, (p, L, t, d, xr) in zip(part, outs, strict=True):
+                p = np.pad(p, ((0, 0), (0, int(horizon) - p.shape[1])), constant_values=-1)
                 if lev == 1:
                     xr = core_xrange(t, d, float(x_shift_max), params.x_threshold)
                 got = (L > 0) & (xr[:, 0] <= xr[:, 1])  # an empty x range certifies nothing
@@ -421,11 +381,19 @@ def certify_layer(
             break
     length[level == 0] = 0
     plan[level == 0] = -1
+    step_xrange = None
+    if steps:
+        t1 = time.perf_counter()
+        step_xrange = certify_steps(ctx, level > 0, xrange, nobs, chunk_size, backend, n_workers, ray_address)
+        n_adm = (~np.isnan(step_xrange[..., 0])).sum(axis=1)
+        step_stats = {"cells_with_a_step": int((n_adm > 0).sum()),
+                      "cells_with_every_step": int((n_adm == ctx.forces.size).sum()),
+                      "steps_seconds": time.perf_counter() - t1}
     stats = {"n_cells": int(n), "good": int((level > 0).sum()), "horizon": int(horizon), "beam": int(beam),
              "seconds": time.perf_counter() - t0, "new_per_level": history,
-             "lengths": np.bincount(length, minlength=int(horizon) + 1)[1:].tolist()}
+             "lengths": np.bincount(length, minlength=int(horizon) + 1)[1:].tolist(), **(step_stats if steps else {})}
     return PlanLayer(grid, plan, length, shift, drift, level, xrange, P, float(c), float(x_shift_max),
-                     float(drift_bound), noise + rounding, params, stats)
+                     float(drift_bound), noise + rounding, params, stats, step_xrange)
 
 
-__all__ = ["PlanLayer", "certify_layer"]
+__all__ = ["PlanLayer", "certify_layer", "core_xrange"]

@@ -13,8 +13,10 @@ REASONS = (
     "nan_observation",  # NaN/inf or malformed observation -> backup
     "backup_plan",  # plan-table artifact: a committed backup plan continues (measurement not used)
     "layer_plan",  # recovery layer (safety/plan_layer.py): outside the core, a plan into it starts
+    "layer_admissible",  # proposal kept: its one step stays in the layer T (safety/layer_steps.py)
+    "layer_alternative",  # in T, the proposal's step is not certified: another action's is
 )
 REASON_CODE = {r: i for i, r in enumerate(REASONS)}
-ADM, ALT, BAK, OUT, QPF, NAN_OBS, PLAN, LAYER = range(len(REASONS))
+ADM, ALT, BAK, OUT, QPF, NAN_OBS, PLAN, LAYER, LADM, LALT = range(len(REASONS))
 #: backup_used by reason code
-IS_BACKUP = np.array([False, False, True, True, True, True, True, True])
+IS_BACKUP = np.array([False, False, True, True, True, True, True, True, False, False])

@@ -78,9 +78,10 @@ def test_contains_needs_every_measurement_covered():
 def small_layer(real_art):  # noqa: F811
     """A coarse robust layer (parameter box only, no GP band) into the real sliding plan set."""
     # a box around the default core's shadow (extents 1.27, 0.187, 1.69): its cells are fine enough
+    # steps=False: T as a recovery set only (the step tests use step_layer below)
     return certify_layer(real_art.P, real_art.c_n, real_art.x_shift_max, cells=(10, 24, 24),
                          box=[(-1.0, 1.0), (-0.12, 0.12), (-1.2, 1.2)], horizon=8, param_box=BOX, noise=NOISE,
-                         n_workers=1)
+                         steps=False, n_workers=1)
 
 
 def test_sampled_true_trajectories_stay_inside_the_certified_enclosures(small_layer):
