@@ -61,9 +61,9 @@ def episode_seed(seed: int, episode: int) -> int:
 
 def action_source(proposer: int, reason: str, plan_running: bool) -> int:
     """Map a shield reason to the step's action source (CONTRACTS §F)."""
-    if reason == "admissible":
+    if reason in ("admissible", "layer_admissible"):
         return proposer
-    if reason == "alternative":
+    if reason in ("alternative", "layer_alternative"):
         return _ALT
     if reason == "backup_plan" or plan_running:
         return _PLAN

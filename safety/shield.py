@@ -106,6 +106,7 @@ class ShieldFilter:
         # measured V below which the true state is surely in V(c_0) (continuous decrease mode)
         self.v_inner = max(0.0, np.sqrt(art.c_0) - self.noise_radius) ** 2
         self._plan1 = self._planN = self._shift = self._layer = None
+        self._layer_steps = False
         self.x_shift_max = 0.0  # s_max of the x-sliding certificate (0: none)
         if self.discrete:
             self._init_discrete(art, mode)
@@ -150,6 +151,7 @@ class ShieldFilter:
             self._shift = ShiftRule.from_artifact(art)
             self.x_shift_max = 0.0 if self._shift is None else self._shift.s_max
             self._layer = art.layer  # the recovery layer around the sliding core (None: none)
+            self._layer_steps = self._layer is not None and self._layer.step_xrange is not None
             self._queue_h = max(self._plan_np.shape[1], 0 if self._layer is None else self._layer.plan.shape[1])
             # one queue width for both kinds of plans (the layer's may be longer)
             self._plan_np = np.pad(self._plan_np, ((0, 0), (0, self._queue_h - self._plan_np.shape[1])),
@@ -299,6 +301,8 @@ class ShieldFilter:
         if a >= 0 and (bits >> a) & 1:
             return a, _new_record(ShieldRecord, (a, a, False, False, _NAN if up is None else
                                                  self.c_n - up[cell * k + a], "admissible"))
+        if self._layer_steps:  # the proposal may still be admissible in the layer T (the reference path)
+            return None
         if bits:
             cands = [i for i in range(k) if (bits >> i) & 1]
             if up is not None:  # best certified margin, ties → lowest index (argmin)
@@ -480,7 +484,7 @@ class ShieldFilter:
         if plans is not None:
             run = plans.override(ex, code, margin, _PLAN)  # a started plan runs to its end
             if self._layer is not None:
-                decide_layer(self, X if raw is None else raw, fin & ~run, ex, code, margin, plans)
+                decide_layer(self, X if raw is None else raw, fin & ~run, a, ex, code, margin, plans)
             # a backup decision inside the certificate starts the cell's plan (never from outside)
             start = (code == _BAK) & (self._plan_len_np[c0] > 0) & (ex == self._plan_np[c0, 0])
             if start.any():

@@ -11,6 +11,15 @@ becomes that s, and the induction holds again from the plan's end.  A plan of a 
 with every measurement in a cell of a lower level: the row stays lost and its next decision takes
 that cell's plan, so within ``level`` plans it is in the core.  A lost row that no layer cell
 covers stays lost and is flagged ``outside_certificate``.
+
+**Steps inside T** (an artifact with ``layer_step_xrange``, :mod:`shieldkit.safety.layer_steps`).
+At a measurement in a good cell m within its x range, action a is *admissible in T* when x̂₀ lies
+in I(m, a): every true successor then has every measurement covered by T again.  So K ∪ T is a set
+the agent may roam in: a lost row keeps an admissible proposal (``layer_admissible``), else takes
+another admissible action (``layer_alternative``, m's plan's first action first), else runs m's
+plan (``layer_plan``) back into the core.  A core row whose proposal the core does not admit
+(it would take an ``alternative`` or ``backup``) keeps it when it is admissible in T; the row is
+then lost (its true successor is in T, no longer known in E_s) until a plan brings it back.
 """
 
 from __future__ import annotations
@@ -18,23 +27,44 @@ from __future__ import annotations
 import numpy as np
 
 from shieldkit.safety.plan_state import PlanState
-from shieldkit.safety.reasons import LAYER, NAN_OBS, OUT
+from shieldkit.safety.reasons import ALT, BAK, LADM, LALT, LAYER, NAN_OBS, OUT
 from shieldkit.synthesis.errors import ConfigError
 
 
-def decide_layer(shield, raw, free, ex, code, margin, plans: PlanState) -> None:
+def decide_layer(shield, raw, free, a, ex, code, margin, plans: PlanState) -> None:
     """Rows ``free`` (finite, no plan popped now) that are outside the certificate or lost take the
-    layer (in place: ``ex``, ``code``, ``margin``, the plan state and the rows' shifts).
+    layer; with step intervals, core rows whose proposal ``a`` the core does not admit may take a
+    step into T (in place: ``ex``, ``code``, ``margin``, the plan state and the rows' shifts).
 
     ``raw``: (N, 4) the measurements before the x shift (the layer reads x̂₀ itself).
     """
-    cand = free & ((code == OUT) | plans.lost)
+    layer = shield._layer
+    steps = layer.step_xrange is not None
+    lost = free & ((code == OUT) | plans.lost)
+    cand = lost | (free & ((code == ALT) | (code == BAK))) if steps else lost
     if not cand.any():
         return
-    layer = shield._layer
     rows = np.flatnonzero(cand)
     cell, s = layer.decide(raw[rows])
     got = cell >= 0
+    todo = lost[rows]  # the rows the layer must decide (a core row keeps its decision unless it steps)
+    if steps and got.any():
+        g = np.flatnonzero(got)
+        adm = layer.step_admissible(cell[g], raw[rows[g], 0])  # (n, k)
+        ag = a[rows[g]]
+        keep = (ag >= 0) & adm[np.arange(g.size), np.maximum(ag, 0)]
+        first = layer.plan[cell[g], 0].astype(np.int64)
+        # another admissible action: the plan's first one if admissible, else the lowest index
+        alt = np.where(adm[np.arange(g.size), first], first, np.argmax(adm, axis=1))
+        use_alt = ~keep & adm.any(axis=1) & todo[g]
+        rk, ra = rows[g[keep]], rows[g[use_alt]]
+        ex[rk], code[rk], margin[rk] = a[rk], LADM, np.nan
+        ex[ra], code[ra], margin[ra] = alt[use_alt], LALT, np.nan
+        plans.lost[rk] = True  # a core row that steps into T is no longer known in E_s
+        todo[g[keep | use_alt]] = False
+    rows, cell, s, got = rows[todo], cell[todo], s[todo], got[todo]
+    if rows.size == 0:
+        return
     r, cl = rows[got], cell[got]
     if r.size:
         q = np.full((r.size, plans.queue.shape[1]), -1, np.int64)

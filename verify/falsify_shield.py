@@ -200,7 +200,8 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     ``start_set="layer"`` (an artifact with a recovery layer): starts uniform in the layer's set T ∩ R
     (R the reference box), every row marked lost (:meth:`ShieldFilter.mark_lost_batch`: the shield
     must find the layer itself); a ``layer_plan`` decision counts as an exit when the true state is
-    outside T, every other decision as before.
+    outside T, a step in T (``layer_admissible`` / ``layer_alternative``) when it is outside K ∪ T,
+    every other decision as before.
     """
     if not isinstance(art, Artifact):
         raise ConfigError(f"falsify_shield: expected an Artifact (read_artifact), got {type(art).__name__}")
@@ -253,6 +254,7 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
     vmax_dec = vmax_any = 0.0
     code_plan, outside = REASON_CODE["backup_plan"], (REASON_CODE["outside_certificate"], REASON_CODE["nan_observation"])
     code_layer = REASON_CODE["layer_plan"]
+    code_tstep = [REASON_CODE["layer_admissible"], REASON_CODE["layer_alternative"]]
     for _ in range(horizon):
         if not alive.any():
             break
@@ -270,12 +272,16 @@ def falsify_shield(art: Artifact, agent: str = "random", n_starts: int = 10_000,
                          V_end=None if sh is None else np.einsum("ni,ij,nj->n", Xp, P, Xp))
         sh = rec.get("shift", sh)
         lay = alive & (code == code_layer)  # a layer plan starts: certified for true states in T
-        dec = alive & (code != code_plan) & ~lay
-        vmax_any = max(vmax_any, float(v[alive & ~lay].max(initial=0.0)))
+        # a step in T (layer_steps.py): certified while the true state is in S = K ∪ T
+        tstep = alive & np.isin(code, code_tstep)
+        dec = alive & (code != code_plan) & ~lay & ~tstep
+        vmax_any = max(vmax_any, float(v[alive & ~lay & ~tstep].max(initial=0.0)))
         vmax_dec = max(vmax_dec, float(v[dec].max(initial=0.0)))
         n_exit += int((v[dec] > 1.0).sum())
         if lay.any():
             n_exit += int((~layer.contains(X[lay])).sum())
+        if tstep.any():
+            n_exit += int((~(layer.contains(X[tstep]) | layer.in_core(X[tstep]))).sum())
         n_out += int(np.isin(code[dec], outside).sum())
         counts += np.bincount(code[alive], minlength=len(REASONS))
         n_int += int(rec["intervened"][alive].sum())
