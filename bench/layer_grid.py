@@ -36,7 +36,7 @@ _PEAK = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
          "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
 
 
-def _layer(art, cells, horizon: int, workers: int):
+def _layer(art, cells, horizon: int, workers: int, levels: int = 1):
     from shieldkit.offline import band_model_error
     from shieldkit.safety.plan_layer import certify_layer
     from shieldkit.verify.falsify_plant import artifact_band
@@ -50,16 +50,17 @@ def _layer(art, cells, horizon: int, workers: int):
         params = CartPoleParams(**{k: float(v) for k, v in m.plant.parameters.items() if k in known})
     return certify_layer(art.P, art.c_n, art.x_shift_max, cells=cells, plant=params,
                          param_box={k: tuple(v) for k, v in m.uncertainty.items()}, noise=art.noise_bound,
-                         horizon=horizon, model_error=band_model_error(artifact_band(art)), n_workers=workers)
+                         horizon=horizon, levels=levels, model_error=band_model_error(artifact_band(art)),
+                         n_workers=workers)
 
 
-def one(artifact: Path, cells, horizon: int, workers: int, out: Path, save: Path | None) -> None:
+def one(artifact: Path, cells, horizon: int, workers: int, out: Path, save: Path | None, levels: int = 1) -> None:
     """The child: one layer, its summary to ``out`` (JSON) and its arrays to ``save`` (npz)."""
     from shieldkit.safety.artifact import read_artifact
 
     art = read_artifact(artifact)
     t0, c0 = time.perf_counter(), os.times()
-    lay = _layer(art, cells, horizon, workers)
+    lay = _layer(art, cells, horizon, workers, levels)
     c1 = os.times()
     row = {**lay.summary(), "wall_s": time.perf_counter() - t0,
            "cpu_s": (c1.user + c1.system + c1.children_user + c1.children_system)
@@ -99,7 +100,20 @@ def decision_cost(art_dir: Path, n: int = 20_000) -> dict:
         sh.mark_lost()
         sh.filter(x, 0)
     lost_us = (time.perf_counter() - t - base) / n * 1e6
-    return {"core_us": core_us, "lost_layer_us": lost_us, "n": n}
+    out = {"core_us": core_us, "lost_layer_us": lost_us, "n": n}
+    lay = art.layer
+    if lay.step_xrange is not None:  # a lost row in T whose proposal is admissible there (no plan starts)
+        cell, _ = lay.decide(X)
+        A = np.argmax(lay.step_admissible(np.maximum(cell, 0), X[:, 0]), axis=1)
+        ok = (cell >= 0) & lay.step_admissible(np.maximum(cell, 0), X[:, 0]).any(axis=1)
+        Xs, As = X[ok], A[ok]
+        t = time.perf_counter()
+        for x, a in zip(Xs, As, strict=True):
+            sh.reset()
+            sh.mark_lost()
+            sh.filter(x, int(a))
+        out["lost_step_us"] = (time.perf_counter() - t - base * Xs.shape[0] / n) / max(Xs.shape[0], 1) * 1e6
+    return out
 
 
 def figure(art, path: Path) -> None:
@@ -136,6 +150,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--artifact", type=Path, required=True, help="discrete x-sliding plan artifact directory")
     ap.add_argument("--horizon", type=int, default=12, help="longest layer plan (steps)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--levels", type=int, default=3, help="layer levels (plans into lower levels' cells)")
     ap.add_argument("--cost-only", action="store_true", help="only re-measure the decision cost (--artifact with a layer)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json-out", type=Path, default=None, help=argparse.SUPPRESS)
@@ -148,7 +163,7 @@ def main(argv=None) -> dict:
         print(write_result("layer_grid", out))
         return out
     if a.one:
-        one(a.artifact, tuple(int(v) for v in a.one.split(",")), a.horizon, a.workers, a.json_out, a.save)
+        one(a.artifact, tuple(int(v) for v in a.one.split(",")), a.horizon, a.workers, a.json_out, a.save, a.levels)
         return {}
     from shieldkit.safety.artifact import read_artifact
 
@@ -163,7 +178,7 @@ def main(argv=None) -> dict:
             save = tmp / "mid.npz" if i == 1 else None
             cmd = [sys.executable, "-c", _PEAK, sys.executable, "-m", "bench.layer_grid", "--artifact",
                    str(a.artifact), "--one", ",".join(map(str, cells)), "--horizon", str(a.horizon),
-                   "--workers", str(a.workers), "--json-out", str(js)] + (["--save", str(save)] if save else [])
+                   "--workers", str(a.workers), "--levels", str(a.levels), "--json-out", str(js)] + (["--save", str(save)] if save else [])
             res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=False)
             if res.returncode != 0:
                 raise SystemExit(f"layer at {cells}: {res.stderr[-2000:]}")
@@ -183,6 +198,7 @@ def main(argv=None) -> dict:
         cost = decision_cost(tmp / "art")
         figure(read_artifact(tmp / "art"), ROOT / "bench" / "results" / "layer_slices.png")
     out = {"artifact": str(a.artifact), "c_n": art.c_n, "x_shift_max": art.x_shift_max, "horizon": a.horizon,
+           "levels": a.levels,
            "rows": rows, "decision_cost": cost}
     print(write_result("layer_grid", out))
     return out

@@ -268,6 +268,11 @@ class CertifyConfig(_Section):
                                              "theta_dot) in the reference box's shadow [+-2.0, +-theta_max, +-2.0]")
     layer_horizon: int = Field(12, ge=1, le=16, description="longest layer plan (steps)")
     layer_beam: int = Field(8, ge=1, le=64, description="plan prefixes the layer search keeps per cell and depth")
+    layer_levels: int = Field(1, ge=1, le=4, description="1: layer plans end in the core; k > 1: then plans ending "
+                              "in the lower levels' cells, for the cells still without one")
+    layer_steps: bool = Field(True, description="also certify one-step moves inside the layer T "
+                              "(safety/layer_steps.py), so the agent may roam in K u T; false: T is a recovery "
+                              "set only")
     cells: tuple[int, int, int, int] = (24, 24, 24, 24)
     refine: int = Field(1, ge=0, le=3)
     continuous: bool = Field(True, description="also certify the continuous-force saturated LMI law")

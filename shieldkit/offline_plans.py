@@ -87,8 +87,8 @@ def certify_recovery_layer(cfg: RunConfig, report: Reporter, res, common: dict):
         return certify_layer(
             res.P, res.c, res.x_shift_max, cells=cc.layer_cells, forces=(-params.force_mag, params.force_mag),
             plant=params, param_box=common["param_box"], noise=common["noise"], horizon=cc.layer_horizon,
-            beam=cc.layer_beam, model_error=common["model_error"], backend=cc.backend, n_workers=cc.workers,
-            ray_address=cc.ray_address,
+            beam=cc.layer_beam, levels=cc.layer_levels, steps=cc.layer_steps, model_error=common["model_error"],
+            backend=cc.backend, n_workers=cc.workers, ray_address=cc.ray_address,
             progress=lambda e: report.note(f"    layer: {e['cells']:,} of {e['of']:,} cells, {e['good']:,} with a plan"))
 
 

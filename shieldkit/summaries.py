@@ -126,6 +126,13 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
         t.add_row("recovery layer", f"{int(lay.good.sum()):,} of {lay.grid.n_cells:,} (xdot, theta, theta_dot) cells "
                   f"{lay.grid.shape.tolist()} with a plan of <= {lay.plan.shape[1]} steps into the sliding set"
                   + (f"; K u T = {share['K_or_T']:.1%} of R (K alone {share['K']:.1%})" if share else ""))
+        if lay.step_xrange is not None:
+            n_adm = (~np.isnan(lay.step_xrange[..., 0])).sum(axis=1)
+            t.add_row("  steps inside T", f"{int((n_adm > 0).sum()):,} cells with a certified one-step move inside T "
+                      f"({int((n_adm == lay.step_xrange.shape[1]).sum()):,} with every "
+                      "action): the agent may roam in K u T")
+        else:
+            t.add_row("  steps inside T", "none: T is a recovery set only (the agent roams in K)")
     t.add_row("grid", f"{m.grid.shape} cells over {np.round(m.grid.lo, 3).tolist()} .. "
               f"{np.round(m.grid.hi, 3).tolist()}")
     cert = m.certificate
