@@ -24,25 +24,34 @@ class _Target(NamedTuple):
     nobs: np.ndarray
 
 
-def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis, max_span: int = 6):
-    """(ok (m,), x̂₀ range (m, 2)): every measurement of every end state lies in a target cell whose x
-    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included).
-
-    ``max_span``: rows whose measured end box spans more cells than this along an axis fail (a cap
-    on the x-range scan's cost, not a soundness limit)."""
-    g = ctx.grid
+def _end_box(nobs, zs, MGs, es):
+    """(lo, hi) (m, 4): the hull of every measurement of every end state (rows (m, s, ...)), the
+    hull's own rounding outward; x relative to x̂₀."""
     rad = np.abs(MGs).sum(-1) + es
     lo, hi = (zs - rad).min(axis=1), (zs + rad).max(axis=1)
-    pad = FP_FLOOR * (1 + np.abs(lo) + np.abs(hi))  # the hull's own rounding, outward
-    lo, hi = lo - target.nobs - pad, hi + target.nobs + pad
-    shape = g.shape.astype(np.int64)
-    il = np.floor((lo[:, 1:] - g.lo) / g.spacing).astype(np.int64)
-    ih = np.floor((hi[:, 1:] - g.lo) / g.spacing).astype(np.int64)
+    pad = FP_FLOOR * (1 + np.abs(lo) + np.abs(hi))
+    return lo - nobs - pad, hi + nobs + pad
+
+
+def _end_cells(grid, lo, hi, max_span: int):
+    """(ok (m,), il (m, 3), ih (m, 3)): the grid index box of each end box's (ẋ, θ, θ̇) part; not ok
+    where it leaves the grid or spans ``max_span`` or more cells along an axis (a cap on the x-range
+    scan's cost, not a soundness limit).  Target-independent: a level search may cache it."""
+    shape = grid.shape.astype(np.int64)
+    il = np.floor((lo[:, 1:] - grid.lo) / grid.spacing).astype(np.int64)
+    ih = np.floor((hi[:, 1:] - grid.lo) / grid.spacing).astype(np.int64)
     ok = np.all(il >= 0, axis=1) & np.all(ih < shape, axis=1) & np.all(ih - il < max_span, axis=1)
-    il, ih = np.clip(il, 0, shape - 1), np.clip(ih, 0, shape - 1)
+    return ok, np.clip(il, 0, shape - 1), np.clip(ih, 0, shape - 1)
+
+
+def _target_query(ctx: _PlanCtx, target: _Target, ok, il, ih, xlo, xhi, dlos, dhis):
+    """(ok (m,), x̂₀ range (m, 2)): rows whose index box [il, ih] is all target cells, and the x̂₀
+    range for which every end measurement (x̂₀ + [xlo, xhi]) lies in each covered cell's x range
+    and the plan's own drift [dlos, dhis] keeps |x| ≤ x_threshold."""
+    shape = ctx.grid.shape.astype(np.int64)
     vol = np.prod(ih - il + 1, axis=1)
-    ok &= box_counts(target.S, il, ih) == vol
-    xl, xh = np.full(lo.shape[0], np.nan), np.full(lo.shape[0], np.nan)  # NaN: no range (not ok)
+    ok = ok & (box_counts(target.S, il, ih) == vol)
+    xl, xh = np.full(ok.shape[0], np.nan), np.full(ok.shape[0], np.nan)  # NaN: no range (not ok)
     r = np.flatnonzero(ok)  # the scan only for the rows whose box is all target cells
     if r.size:
         jl, jh = il[r], ih[r]
@@ -57,10 +66,18 @@ def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis, max_sp
         xl[r], xh[r] = sl, sh
     xt = ctx.params.x_threshold * (1 - SLACK)
     # x̂'₀ = x̂₀ + x_end,rel + (measurement error) must lie in [xl, xh]; and the plan's own x limits
-    rng = np.column_stack([np.maximum(xl - lo[:, 0], -xt - dlos), np.minimum(xh - hi[:, 0], xt - dhis)])
+    rng = np.column_stack([np.maximum(xl - xlo, -xt - dlos), np.minimum(xh - xhi, xt - dhis)])
     rng[:, 0] += SLACK * (1 + np.abs(rng[:, 0]))
     rng[:, 1] -= SLACK * (1 + np.abs(rng[:, 1]))
     return ok & (rng[:, 0] <= rng[:, 1]), rng
+
+
+def _into_target(ctx: _PlanCtx, target: _Target, zs, MGs, es, dlos, dhis, max_span: int = 6):
+    """(ok (m,), x̂₀ range (m, 2)): every measurement of every end state lies in a target cell whose x
+    range holds it, for the x̂₀ of the returned range (the rows' own drift limits included)."""
+    lo, hi = _end_box(target.nobs, zs, MGs, es)
+    ok, il, ih = _end_cells(ctx.grid, lo, hi, max_span)
+    return _target_query(ctx, target, ok, il, ih, lo[:, 0], hi[:, 0], dlos, dhis)
 
 
 #: vertices of the generator cube, per generator count (the vertex bound's table)
@@ -96,4 +113,4 @@ def _vertex_bound(ctx: _PlanCtx, z, MG, e, block: int = 2048) -> np.ndarray:
     return out
 
 
-__all__ = ["VERTEX_RATIO", "_Target", "_into_target", "_vertex_bound"]
+__all__ = ["VERTEX_RATIO", "_Target", "_end_box", "_end_cells", "_into_target", "_target_query", "_vertex_bound"]

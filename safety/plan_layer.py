@@ -44,7 +44,15 @@ from shieldkit.safety.backends import map_chunks
 from shieldkit.safety.cells import prefix_sums
 from shieldkit.safety.grid import Grid
 from shieldkit.safety.layer_arrays import core_xrange, read_layer_arrays
-from shieldkit.safety.layer_bounds import VERTEX_RATIO, _into_target, _Target, _vertex_bound  # noqa: F401
+from shieldkit.safety.layer_bounds import (  # noqa: F401
+    VERTEX_RATIO,
+    _end_box,
+    _end_cells,
+    _into_target,
+    _Target,
+    _vertex_bound,
+)
+from shieldkit.safety.layer_levels import collect_candidates, level_pass
 from shieldkit.safety.layer_steps import STEP_MAX_SPAN, certify_steps
 from shieldkit.safety.lipschitz import global_derivative_bound, hessian_enclosure
 from shieldkit.safety.plan_bounds import (
@@ -193,10 +201,14 @@ def _row_shift(P: np.ndarray, z: np.ndarray) -> np.ndarray:
     return zb[:, 0] + zb[:, 1:] @ P[0, 1:] / P[0, 0]
 
 
-def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | None = None):
+def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | None = None, collect=None):
     """Plans for the cells with start centres ``xc`` (n, 4) (relative x = 0), ending in the core
     (``target`` None) or in the target's cells: (plan (n, H), length (n,), shift (n,), drift (n, 2),
-    x̂₀ range (n, 2); NaN where no plan, shift NaN for a target plan)."""
+    x̂₀ range (n, 2); NaN where no plan, shift NaN for a target plan).
+
+    ``collect`` (the end measurement error bound (4,)): certify nothing, walk the whole beam of the
+    target search (its rank does not depend on the target) and return, after the five arrays, every
+    row whose end box could enter a target (:func:`shieldkit.safety.layer_levels.collect_candidates`)."""
     n, H, k = xc.shape[0], ctx.horizon, ctx.forces.size
     ns = ctx.S.shape[0]
     G = ctx.G
@@ -216,6 +228,7 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
     e = np.zeros((cell.size, ns, 4))
     g1 = np.abs(G[0]).sum()
     dlo, dhi = np.full(cell.size, -g1), np.full(cell.size, g1)
+    found, n_rows = [], 0
     for depth in range(1, H + 1):
         if cell.size == 0:
             break
@@ -232,7 +245,7 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
         t = _row_shift(ctx.P, zs)
         zt = zs.copy()
         zt[..., 0] -= t[:, None]
-        if target is None:
+        if target is None and collect is None:
             et = es.copy()
             et[..., 0] += 2 * U64 * np.abs(zt[..., 0])  # the translation's own rounding
             v = _node_checks(ctx, xc[cells], zt, MGs, et, vmax0[cells])
@@ -246,8 +259,17 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
                 rank = rank.copy()
                 rank[close] = np.minimum(rank[close], vb / ctx.c)
         else:
-            into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis, max_span=STEP_MAX_SPAN)
-            ret = box & into
+            if collect is None:
+                into, xr = _into_target(ctx, target, zs, MGs, es, dlos, dhis, max_span=STEP_MAX_SPAN)
+                ret = box & into
+            else:
+                lo, hi = _end_box(collect, zs, MGs, es)
+                okc, il, ih = _end_cells(ctx.grid, lo, hi, STEP_MAX_SPAN)
+                sel = np.flatnonzero(box & okc)
+                found.append((cells[sel], n_rows + sel, depth, prefs[sel], il[sel].astype(np.int16),
+                              ih[sel].astype(np.int16), lo[sel, 0], hi[sel, 0], dlos[sel], dhis[sel]))
+                n_rows += cells.size
+                ret = np.zeros(cells.size, bool)
             # the beam's rank only (no bound): V at the shifted end centres, the core being T's thickest part
             rank = np.einsum("nsi,ij,nsj->ns", zt, ctx.P, zt).max(axis=1) / ctx.c
         # each cell takes its first certified row (rows are ordered by the beam's rank within an action)
@@ -274,7 +296,22 @@ def _layer_chunk(ctx: _PlanCtx, xc: np.ndarray, beam: int, target: _Target | Non
         keep = order[rank < beam]
         cell, pref, z, MG, e = cells[keep], prefs[keep], zs[keep], MGs[keep], es[keep]
         dlo, dhi = dlos[keep], dhis[keep]
+    if collect is not None:
+        return plan, length, shift, drift, xrange, found
     return plan, length, shift, drift, xrange
+
+
+def _search_level(ctx: _PlanCtx, todo, beam: int, target: _Target, chunk_size, backend, n_workers, ray_address):
+    """One level's search for the cells ``todo`` (the reference of the cached levels): (cells,
+    plans, lengths, drift lo, drift hi, x̂₀ ranges) of those that got a plan into ``target``."""
+    chunks = [todo[s0:s0 + chunk_size] for s0 in range(0, todo.size, chunk_size)]
+    outs = map_chunks(_layer_job, ctx, [(idx, beam, target) for idx in chunks], backend, n_workers, ray_address)
+    res = [(idx[L > 0], p[L > 0], L[L > 0], d[L > 0, 0], d[L > 0, 1], xr[L > 0])
+           for idx, (p, L, _, d, xr) in zip(chunks, outs, strict=True)]
+    if not res:
+        return (np.zeros(0, np.int64), np.zeros((0, ctx.horizon), np.int8), np.zeros(0, np.int8),
+                np.zeros(0), np.zeros(0), np.zeros((0, 2)))
+    return tuple(np.concatenate(col) for col in zip(*res, strict=True))
 
 
 def _layer_job(ctx: _PlanCtx, job):
@@ -288,7 +325,7 @@ def certify_layer(
     plant: CartPoleParams = NOMINAL, param_box=None, noise=(0.0, 0.0, 0.01, 0.01), horizon: int = 10,
     drift_bound: float = 2.4, beam: int = 8, model_error: ModelError | None = None, theta_dot_max: float = 3.2,
     theta_margin: float = 0.03, levels: int = 1, level_horizon: int | None = None, steps: bool = True,
-    chunk_size: int = 2048, backend: str = "local",
+    level_search: str = "cached", chunk_size: int = 2048, backend: str = "local",
     n_workers: int = 2, ray_address: str | None = None, progress=None,
 ) -> PlanLayer:
     """Certify layer plans into the sliding core K (module docstring).
@@ -301,6 +338,9 @@ def certify_layer(
         levels: 1: plans into the core only; k > 1: then plans into the cells of the lower levels.
         level_horizon: the longest plan of the levels k > 1 (default ``horizon``; shorter is cheaper:
             a plan into cells of T needs fewer steps than one into K).
+        level_search: "cached" (one walk of the levels' beam, then a query per level,
+            :mod:`shieldkit.safety.layer_levels`) or "per_level" (a search per level: the same
+            plans, slower; the reference the tests compare against).
         steps: also certify the one-step moves inside T (:mod:`shieldkit.safety.layer_steps`), so
             that the shield lets the agent roam in K ∪ T; False: T is a recovery set only.
         model_error: the plan certificate's additive model error (the GP band), None: robust.
@@ -349,36 +389,60 @@ def certify_layer(
     level = np.zeros(n, np.int8)
     xrange = np.full((n, 2), np.nan)
     nobs = noise + rounding  # |x̂ − x| of an end state's measurement (inside the grid box, |x̂₀| ≤ 2.4)
-    history = []
     todo = np.arange(n)
     if level_horizon is not None and not 1 <= int(level_horizon) <= int(horizon):
         raise ConfigError(f"layer level_horizon: must be in 1..horizon ({horizon}), got {level_horizon}")
     ctx_up = ctx if level_horizon is None else replace(ctx, horizon=int(level_horizon))
-    for lev in range(1, int(levels) + 1):
-        good = level > 0
-        target = None if lev == 1 else _Target(prefix_sums(good.reshape(tuple(grid.shape))), xrange.copy(), nobs)
-        chunks = [todo[s0:s0 + chunk_size] for s0 in range(0, todo.size, chunk_size)]
-        # rounds of 4 chunks per worker, so that progress shows
-        per = 4 * max(1, int(n_workers))
-        for r0 in range(0, len(chunks), per):
-            part = chunks[r0:r0 + per]
-            outs = map_chunks(_layer_job, ctx if lev == 1 else ctx_up, [(idx, int(beam), target) for idx in part],
-                              backend, n_workers, ray_address)
-            for idx, (p, L, t, d, xr) in zip(part, outs, strict=True):
-                p = np.pad(p, ((0, 0), (0, int(horizon) - p.shape[1])), constant_values=-1)
-                if lev == 1:
-                    xr = core_xrange(t, d, float(x_shift_max), params.x_threshold)
-                got = (L > 0) & (xr[:, 0] <= xr[:, 1])  # an empty x range certifies nothing
-                g = idx[got]
-                plan[g], length[g], drift[g], xrange[g], level[g] = p[got], L[got], d[got], xr[got], lev
-                shift[g] = t[got]
+    t_lev = time.perf_counter()
+    chunks = [todo[s0:s0 + chunk_size] for s0 in range(0, todo.size, chunk_size)]
+    per = 4 * max(1, int(n_workers))  # rounds of 4 chunks per worker, so that progress shows
+    for r0 in range(0, len(chunks), per):
+        part = chunks[r0:r0 + per]
+        outs = map_chunks(_layer_job, ctx, [(idx, int(beam), None) for idx in part], backend, n_workers,
+                          ray_address)
+        for idx, (p, L, t, d, _) in zip(part, outs, strict=True):
+            xr = core_xrange(t, d, float(x_shift_max), params.x_threshold)
+            got = (L > 0) & (xr[:, 0] <= xr[:, 1])  # an empty x range certifies nothing
+            g = idx[got]
+            plan[g, :p.shape[1]], length[g], drift[g], xrange[g], level[g] = p[got], L[got], d[got], xr[got], 1
+            shift[g] = t[got]
+        if progress is not None:
+            progress({"level": 1, "cells": int(part[-1][-1] + 1), "of": int(n), "good": int((level > 0).sum())})
+    history = [int((level == 1).sum())]
+    level_seconds = [round(time.perf_counter() - t_lev, 2)]
+    todo = todo[level[todo] == 0]
+    collect_s = 0.0
+    if level_search not in ("cached", "per_level"):
+        raise ConfigError(f"layer level_search: 'cached' or 'per_level', got {level_search!r}")
+    if int(levels) >= 2 and todo.size and history[0]:
+        # levels k >= 2: one walk of the target search's beam, then a prefix-sum query per level
+        # (safety/layer_levels.py); "per_level" searches again at each level, the reference it equals
+        t1 = time.perf_counter()
+        if level_search == "cached":
+            cand = collect_candidates(
+                ctx_up, todo, int(beam), nobs, chunk_size, backend, n_workers, ray_address,
+                None if progress is None else
+                (lambda done: progress({"level": 2, "cells": int(done), "of": int(todo.size),
+                                        "good": int((level > 0).sum())})))
+        collect_s = time.perf_counter() - t1
+        for lev in range(2, int(levels) + 1):
+            t_lev = time.perf_counter()
+            target = _Target(prefix_sums((level > 0).reshape(tuple(grid.shape))), xrange.copy(), nobs)
+            if level_search == "cached":
+                cand = cand.take(level[cand.cell] == 0)
+                rows, rng = level_pass(ctx_up, cand, target)
+                g, p, L, dl, dh = cand.cell[rows], cand.plan[rows], cand.length[rows], cand.dlo[rows], cand.dhi[rows]
+            else:
+                g, p, L, dl, dh, rng = _search_level(ctx_up, todo[level[todo] == 0], int(beam), target, chunk_size,
+                                                     backend, n_workers, ray_address)
+            plan[g, :p.shape[1]], length[g], level[g] = p, L, lev
+            drift[g, 0], drift[g, 1], xrange[g] = dl, dh, rng
+            history.append(int(g.size))
+            level_seconds.append(round(time.perf_counter() - t_lev, 2))
             if progress is not None:
-                progress({"level": lev, "cells": int(part[-1][-1] + 1), "of": int(n), "good": int((level > 0).sum())})
-        new = int((level == lev).sum())
-        history.append(new)
-        todo = todo[level[todo] == 0]
-        if new == 0 or todo.size == 0:
-            break
+                progress({"level": lev, "cells": int(n), "of": int(n), "good": int((level > 0).sum())})
+            if g.size == 0:
+                break
     length[level == 0] = 0
     plan[level == 0] = -1
     step_xrange = None
@@ -390,7 +454,8 @@ def certify_layer(
                       "cells_with_every_step": int((n_adm == ctx.forces.size).sum()),
                       "steps_seconds": time.perf_counter() - t1}
     stats = {"n_cells": int(n), "good": int((level > 0).sum()), "horizon": int(horizon), "beam": int(beam),
-             "seconds": time.perf_counter() - t0, "new_per_level": history,
+             "seconds": time.perf_counter() - t0, "new_per_level": history, "seconds_per_level": level_seconds,
+             "level_search_seconds": round(collect_s, 2),
              "lengths": np.bincount(length, minlength=int(horizon) + 1)[1:].tolist(), **(step_stats if steps else {})}
     return PlanLayer(grid, plan, length, shift, drift, level, xrange, P, float(c), float(x_shift_max),
                      float(drift_bound), noise + rounding, params, stats, step_xrange)

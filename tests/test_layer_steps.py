@@ -102,6 +102,19 @@ def test_level_two_plans_end_with_every_measurement_in_a_level_one_cell(step_lay
     assert first.contains(z).all()
 
 
+def test_cached_levels_equal_a_search_per_level(real_art):  # noqa: F811
+    """The levels k >= 2 from one walk of the beam and a query per level (safety/layer_levels.py)
+    are exactly the plans a search per level finds."""
+    kw = dict(cells=(16, 48, 32), box=[(-1.0, 1.0), (-0.12, 0.12), (-1.2, 1.2)], horizon=8, levels=3,
+              param_box=BOX, noise=NOISE, n_workers=1, steps=False)
+    a = certify_layer(real_art.P, real_art.c_n, real_art.x_shift_max, level_search="cached", **kw)
+    b = certify_layer(real_art.P, real_art.c_n, real_art.x_shift_max, level_search="per_level", **kw)
+    assert a.stats["new_per_level"] == b.stats["new_per_level"] and len(a.stats["new_per_level"]) >= 3
+    assert all(v > 0 for v in a.stats["new_per_level"][:3])
+    for f in ("plan", "length", "level", "xrange", "drift", "shift"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+
+
 def test_a_bad_step_interval_is_refused(real_art, step_layer, tmp_path):  # noqa: F811
     a = step_layer.to_arrays()
     bad = a["layer_step_xrange"].copy()
