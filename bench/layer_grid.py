@@ -2,8 +2,8 @@
 figure of slices beside the sliding ellipsoid (issue 13's table).
 
 Run: ``.venv/bin/python -m bench.layer_grid --artifact DIR`` (DIR: a discrete x-sliding plan
-artifact with its GP band, e.g. ``shieldkit synthesize -c configs/cartpole_wide.toml``; ~6 min on
-2 idle cores).  Writes ``bench/results/layer_grid.json`` and ``bench/results/layer_slices.png``.
+artifact with its GP band, e.g. the default ``artifacts/cartpole/discrete``; ~15 min on 2 idle
+cores).  Writes ``bench/results/layer_grid.json`` and ``bench/results/layer_slices.png``.
 
 For each grid over (ẋ, θ, θ̇) the layer is certified into the artifact's core (its P, c_n and
 s_max; the model error the artifact's GP band, as the pipeline does) in a child process, so the
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import write_result
+from shieldkit.config import CertifyConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = ((20, 42, 40), (40, 84, 80), (40, 168, 80))
@@ -150,7 +151,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--artifact", type=Path, required=True, help="discrete x-sliding plan artifact directory")
     ap.add_argument("--horizon", type=int, default=12, help="longest layer plan (steps)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--levels", type=int, default=3, help="layer levels (plans into lower levels' cells)")
+    ap.add_argument("--levels", type=int, default=CertifyConfig().layer_levels,
+                    help="layer levels (plans into lower levels' cells; default: the config's)")
     ap.add_argument("--cost-only", action="store_true", help="only re-measure the decision cost (--artifact with a layer)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--json-out", type=Path, default=None, help=argparse.SUPPRESS)

@@ -262,14 +262,16 @@ class CertifyConfig(_Section):
         2.0, ge=0, lt=2.4, allow_inf_nan=False, description="x-sliding plan certificate: the plans keep "
         "|x| <= 2.4 - this, so V(c_n) shifted along x by any |s| <= this is certified, the shield holding s "
         "(safety/shield_shift.py); 0: the unshifted ellipsoid")
-    layer: bool = Field(False, description="also certify the recovery layer around the x-sliding plan set: "
-                        "plans from (xdot, theta, theta_dot) cells outside it into it (safety/plan_layer.py)")
+    layer: bool = Field(True, description="also certify the layer of cells around the x-sliding plan set: "
+                        "plans from (xdot, theta, theta_dot) cells outside it into it (safety/plan_layer.py); "
+                        "skipped without that set unless set here")
     layer_cells: tuple[int, int, int] = Field((40, 84, 80), description="layer grid cells over (xdot, theta, "
                                              "theta_dot) in the reference box's shadow [+-2.0, +-theta_max, +-2.0]")
     layer_horizon: int = Field(12, ge=1, le=16, description="longest layer plan (steps)")
     layer_beam: int = Field(8, ge=1, le=64, description="plan prefixes the layer search keeps per cell and depth")
-    layer_levels: int = Field(1, ge=1, le=4, description="1: layer plans end in the core; k > 1: then plans ending "
-                              "in the lower levels' cells, for the cells still without one")
+    layer_levels: int = Field(32, ge=1, le=64, description="1: layer plans end in the core; k > 1: then plans "
+                              "ending in the lower levels' cells, for the cells still without one (stops early "
+                              "when a level adds none)")
     layer_steps: bool = Field(True, description="also certify one-step moves inside the layer T "
                               "(safety/layer_steps.py), so the agent may roam in K u T; false: T is a recovery "
                               "set only")
@@ -344,6 +346,9 @@ class RunConfig(_Section):
 
     @model_validator(mode="after")
     def _layer_needs_the_sliding_plans(self):
+        # on by default: without the sliding set it is skipped; asked for by name, it is refused
+        if "layer" not in self.certify.model_fields_set:
+            return self
         if self.certify.layer and not (self.certify.discrete_backup == "plans" and self.certify.x_shift_max > 0):
             raise ValueError("certify.layer: the recovery layer enters the x-sliding plan set; it needs "
                              "certify.discrete_backup = 'plans' and certify.x_shift_max > 0")

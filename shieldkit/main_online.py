@@ -54,9 +54,27 @@ def train_verify_report(cfg: RunConfig, artifact: Path, runs: Path = Path("runs"
     return out
 
 
+def safe_set_line(artifact: str | None) -> str | None:
+    """The certified discrete safe set's share of the reference box R, from the manifest's layer
+    stats (None when the artifact has no recovery layer)."""
+    if not artifact or not (Path(artifact) / "manifest.json").is_file():
+        return None
+    import json
+
+    layer = json.loads((Path(artifact) / "manifest.json").read_text()).get("certificate", {}).get("layer") or {}
+    share = layer.get("share_of_R") or {}
+    if "K_or_T" not in share:
+        return None
+    return (f"K u T = {100 * share['K_or_T']:.1f} % of R (the sliding set K {100 * share['K']:.1f} %, "
+            f"{layer['good']:,} layer cells of {layer['n_cells']:,})")
+
+
 def print_summary(online: dict, synth: dict, wall_s: float, console: Console) -> None:
     """The main job's last words: a few lines, then where the HTML report is."""
     t = Table(title="shieldkit run: summary", show_header=False)
+    safe = safe_set_line(synth.get("discrete", {}).get("artifact"))
+    if safe:
+        t.add_row("discrete safe set", safe)
     for kind in ("discrete", "continuous"):
         # every falsification of the artifact (backup, random and adversarial agents via the shield)
         runs = [v for v in synth.get(kind, {}).values() if isinstance(v, dict) and "n_terminated" in v]

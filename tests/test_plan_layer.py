@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 import pytest
-from test_shield import real_art  # noqa: F401  (the session fixture)
+from test_shield import core_art, real_art  # noqa: F401  (the session fixtures)
 
 from shieldkit.config import parse_config
 from shieldkit.safety.artifact import read_artifact, write_artifact
@@ -117,7 +117,8 @@ def _with_layer(art, layer, path, arrays_over=None, **field_over):
     for k in ("arrays", "integrity", "created"):
         fields.pop(k, None)
     fields.update(field_over)
-    arrays = {**dict(art.arrays), **layer.to_arrays(), **(arrays_over or {})}
+    base = {k: v for k, v in dict(art.arrays).items() if not k.startswith("layer_")}  # the default's own layer out
+    arrays = {**base, **(layer.to_arrays() if layer is not None else {}), **(arrays_over or {})}
     write_artifact(path, arrays, created=None, **fields)
     return read_artifact(path)
 
@@ -186,9 +187,10 @@ def test_a_lost_row_takes_the_layer_plan_then_the_core(layer_art):
     assert sh2.filter(far[0], 0)[1].reason == "outside_certificate"
 
 
-def test_mark_lost_needs_a_layer(real_art):  # noqa: F811
+def test_mark_lost_needs_a_layer(core_art):  # noqa: F811
+    assert core_art.layer is None
     with pytest.raises(ConfigError, match="recovery layer"):
-        ShieldFilter(real_art).mark_lost()
+        ShieldFilter(core_art).mark_lost()
 
 
 @pytest.mark.parametrize("agent,noise", [("backup", "uniform"), ("random", "uniform"), ("adversarial", "vertex")])
@@ -200,9 +202,9 @@ def test_falsify_from_the_layer_through_the_real_shield(layer_art, agent, noise)
     assert rep.reasons["layer_plan"] == 10_000  # every row found its layer plan once, then stayed in the core
 
 
-def test_falsify_refuses_layer_starts_without_a_layer(real_art):  # noqa: F811
+def test_falsify_refuses_layer_starts_without_a_layer(core_art):  # noqa: F811
     with pytest.raises(ConfigError, match="no recovery layer"):
-        falsify_shield(real_art, n_starts=10, horizon=5, start_set="layer")
+        falsify_shield(core_art, n_starts=10, horizon=5, start_set="layer")
 
 
 def test_the_layer_config_needs_the_sliding_plans():

@@ -681,6 +681,26 @@ def real_art(ART):
     return art
 
 
+def without_layer(art, path):
+    """``art`` re-written without its ``layer_*`` arrays: the sliding plan set alone."""
+    import json
+
+    fields = json.loads(art.manifest.model_dump_json())
+    for k in ("arrays", "integrity", "created"):
+        fields.pop(k, None)
+    write_artifact(path, {k: v for k, v in dict(art.arrays).items() if not k.startswith("layer_")}, created=None,
+                   **fields)
+    return read_artifact(path)
+
+
+@pytest.fixture(scope="session")
+def core_art(real_art, tmp_path_factory):
+    """The real discrete certificate without its layer of cells (the core's own decisions)."""
+    art = without_layer(real_art, tmp_path_factory.mktemp("core") / "a")
+    assert art.layer is None
+    return art
+
+
 def sampled_table_artifact(path, c=0.2, cells=SAMPLED_CELLS, noise=E2E_NOISE, box=E2E_BOX, n_samples=12, seed=0):
     """An *empirical* table (sampled worst case per cell), for closed-loop tests of the shield.
 
@@ -832,7 +852,8 @@ def test_adversarial_agent_never_terminates_under_shield(closed_loop_art):
     assert bare["mean_length"] < 50
 
 
-def test_real_certificate_tables_and_shield_agree(real_art):
+def test_real_certificate_tables_and_shield_agree(core_art):
+    real_art = core_art  # the core's decisions (with the layer, rows outside K take T's)
     cells = np.flatnonzero(real_art.arrays["cell_backup"] >= 0)
     assert cells.size > 0
     X = real_art.grid.centers(cells)

@@ -36,7 +36,10 @@ def _rewrite(art, path, **changes):
     for k in ("arrays", "integrity", "created"):
         fields.pop(k, None)
     fields.update(changes)
-    write_artifact(path, dict(art.arrays), created=None, **fields)
+    arrays = dict(art.arrays)
+    if changes.get("plans_x_shift_max", 1.0) == 0.0:  # no sliding set: no layer around it
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("layer_")}
+    write_artifact(path, arrays, created=None, **fields)
     return read_artifact(path)
 
 

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from test_shield import real_art  # noqa: F401  (the session fixture)
+from test_shield import core_art, real_art  # noqa: F401  (the session fixtures)
 from test_shield_plans import _arrays, _write
 
 from shieldkit.safety.artifact import read_artifact, write_artifact
@@ -206,8 +206,8 @@ def test_non_finite_shift_is_refused_on_read(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the shield
-def test_shield_shift_switches_holds_during_plans_and_resets(real_art):  # noqa: F811
-    art = real_art
+def test_shield_shift_switches_holds_during_plans_and_resets(core_art):  # noqa: F811
+    art = core_art  # the core's shift rule (with the layer, a row outside K takes T's plan)
     assert art.x_shift_max > 0
     sh = ShieldFilter(art)
     x = np.array([1.5, 0.0, 0.0, 0.0], np.float32)
