@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -122,6 +123,11 @@ class PlanLayer:
         g = self.good[cells]
         return np.where(g, self.xrange[cells, 0], np.inf), np.where(g, self.xrange[cells, 1], -np.inf)
 
+    @cached_property
+    def _x_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`x_range` of every cell, once (the arrays do not change after the read)."""
+        return self.x_range(np.arange(self.grid.n_cells))
+
     def decide(self, X) -> tuple[np.ndarray, np.ndarray]:
         """For measured states X (N, 4): the cell (−1: not covered) and the core shift s = fl(x̂₀ + t)."""
         X = np.atleast_2d(np.asarray(X, float))
@@ -142,13 +148,14 @@ class PlanLayer:
         shape = self.grid.shape.astype(np.int64)
         out &= np.all(span_lo >= 0, axis=1) & np.all(span_hi < shape, axis=1)
         span_lo, span_hi = np.clip(span_lo, 0, shape - 1), np.clip(span_hi, 0, shape - 1)
-        width = int((span_hi - span_lo).max(initial=0)) + 1
-        for off in np.ndindex(*(width,) * 3):
+        xl_all, xh_all = self._x_bounds
+        # the scan per axis: the noise box spans ~6 θ cells but only 1–2 in ẋ and θ̇
+        widths = (span_hi - span_lo).max(axis=0, initial=0) + 1 if X.shape[0] else np.ones(3, np.int64)
+        for off in np.ndindex(*(int(w) for w in widths)):
             ijk = span_lo + np.array(off)
             inside = np.all(ijk <= span_hi, axis=1)
             flat = np.ravel_multi_index(tuple(np.minimum(ijk, shape - 1).T), tuple(shape))
-            xl, xh = self.x_range(flat)
-            ok = (lo[:, 0] >= xl) & (hi[:, 0] <= xh)
+            ok = (lo[:, 0] >= xl_all[flat]) & (hi[:, 0] <= xh_all[flat])
             out &= ~inside | ok
         return out
 

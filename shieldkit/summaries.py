@@ -123,8 +123,10 @@ def inspect_artifact(path: Path, console: Console | None = None, as_json: bool =
     lay = getattr(art, "layer", None)
     if lay is not None:
         share = (m.certificate.get("layer") or {}).get("share_of_R") or {}
-        t.add_row("recovery layer", f"{int(lay.good.sum()):,} of {lay.grid.n_cells:,} (xdot, theta, theta_dot) cells "
+        top = int(lay.level.max()) if lay.good.any() else 0
+        t.add_row("layer of cells T", f"{int(lay.good.sum()):,} of {lay.grid.n_cells:,} (xdot, theta, theta_dot) cells "
                   f"{lay.grid.shape.tolist()} with a plan of <= {lay.plan.shape[1]} steps into the sliding set"
+                  + (f" (level 1) or into a lower level's cells (levels 2..{top})" if top > 1 else "")
                   + (f"; K u T = {share['K_or_T']:.1%} of R (K alone {share['K']:.1%})" if share else ""))
         if lay.step_xrange is not None:
             n_adm = (~np.isnan(lay.step_xrange[..., 0])).sum(axis=1)
