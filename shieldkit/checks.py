@@ -69,13 +69,14 @@ def falsify_artifact(
         if adversarial:  # starts on the boundary of V(c_n), worst noise vertex chosen greedily each step
             with report.step("backup law from the boundary, worst noise"):
                 res["adversarial"] = fz.falsify_saturated_linear(art, seed=seed + 1, start="shell", **law).summary()
-    # the shield users run, through ShieldFilter.filter_batch: the backup proposing, then a random
-    # and an adversarial agent (noise at the vertices of the δ box)
+    # the shield users run, through ShieldFilter.filter_batch: the backup proposing, then a random,
+    # an adversarial and a wrong-sign agent (noise at the vertices of the δ box for the last two)
     pre = "shield_" if continuous else ""
     runs = [(f"{pre}backup" if continuous else "falsification", "backup", "uniform", seed)]
     if adversarial:
         runs += [(f"{pre}random_agent", "random", "uniform", seed + 2),
-                 (f"{pre}adversarial", "adversarial", "vertex", seed + 1)]
+                 (f"{pre}adversarial", "adversarial", "vertex", seed + 1),
+                 (f"{pre}wrong_sign", "wrong-sign", "vertex", seed + 5)]
     for key, agent, noise_mode, sd in runs:
         with report.step(f"shield, {agent} agent: {n_starts:,} starts x {horizon} steps"):
             rep = falsify_shield(art, agent=agent, n_starts=n_starts, horizon=horizon, seed=sd, param_box=box,

@@ -195,7 +195,7 @@ def test_a_core_row_steps_into_T_only_when_the_core_would_override(step_art):
 
 
 @pytest.mark.parametrize("start_set", ["core", "layer"])
-@pytest.mark.parametrize("agent,noise", [("random", "uniform"), ("adversarial", "vertex")])
+@pytest.mark.parametrize("agent,noise", [("random", "uniform"), ("adversarial", "vertex"), ("wrong-sign", "vertex")])
 def test_falsify_with_steps_in_T_through_the_real_shield(step_art, start_set, agent, noise):
     rep = falsify_shield(step_art, agent=agent, n_starts=10_000, horizon=60, seed=6, noise_mode=noise,
                          start_set=start_set, band=None, decrease=None)

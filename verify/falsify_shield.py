@@ -46,7 +46,10 @@ from shieldkit.synthesis.plant import CartPoleParams, is_terminal, step
 from shieldkit.synthesis.validate import PARAM_NAMES, param_intervals
 from shieldkit.verify.falsify_plant import BandCheck, DecreaseCheck, PlantUnderTest, artifact_band
 
-AGENTS = ("random", "adversarial", "backup", "none")
+AGENTS = ("random", "adversarial", "wrong-sign", "backup", "none")
+#: the issue's untuned bang-bang law sign(K x̂) (survives from 67 % of R); "wrong-sign" proposes its
+#: opposite, the action that pushes the pole over
+BANG_BANG_K = np.array([2.0, 4.0, 50.0, 10.0])
 
 
 @dataclass(frozen=True)
@@ -162,6 +165,8 @@ def _proposals(agent, art, M, params, rng):
         if agent == "adversarial":
             vn = np.stack([np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, f, params) for f in art.forces)], 1)
             return vn.argmax(axis=1)
+        if agent == "wrong-sign":
+            return (M @ BANG_BANG_K < 0).astype(np.int64)  # action 1 pushes right: sign(Kx) > 0 wants it
         if agent == "backup":
             return art.backup_action(M).action
         return np.full(n, -1)
@@ -171,6 +176,8 @@ def _proposals(agent, art, M, params, rng):
     if agent == "adversarial":
         v = [np.einsum("ni,ij,nj->n", s, P, s) for s in (step(M, u, params) for u in (lo, hi))]
         return np.where(v[0] >= v[1], lo, hi)[:, None]
+    if agent == "wrong-sign":
+        return np.where(M @ BANG_BANG_K > 0, lo, hi)[:, None]
     if agent == "backup":
         return art.backup_action(M).action
     return np.full((n, 1), np.nan)
