@@ -1,4 +1,4 @@
-"""The recovery layer (safety/plan_layer.py) at three grid sizes, its shield decision cost, and a
+"""The layer of cells T (safety/plan_layer.py) at three grid sizes, its shield decision cost, and a
 figure of slices beside the sliding ellipsoid (issue 13's table).
 
 Run: ``.venv/bin/python -m bench.layer_grid --artifact DIR`` (DIR: a discrete x-sliding plan
@@ -140,7 +140,7 @@ def figure(art, path: Path) -> None:
     from matplotlib.patches import Patch
 
     fig.legend(handles=[Patch(color="#5b8e7d", label="sliding plan set K (ellipsoid)"),
-                        Patch(color="#f4a259", label="recovery layer T \\ K (cells)")], loc="upper center", ncol=2)
+                        Patch(color="#f4a259", label="layer of cells T \\ K (certified moves and plans)")], loc="upper center", ncol=2)
     fig.tight_layout(rect=(0, 0, 1, 0.92))
     fig.savefig(path, dpi=110)
     plt.close(fig)
