@@ -107,8 +107,9 @@ class PlanLayer:
     stats: dict = field(default_factory=dict)
     step_xrange: np.ndarray | None = None  # (cells, k, 2) I(m, a): one T step (safety/layer_steps.py)
 
-    @property
+    @cached_property
     def good(self) -> np.ndarray:
+        """(cells,) bool: the cells with a plan (once: a per-decision recount cost ~20 µs)."""
         return self.length > 0
 
     def step_admissible(self, cells: np.ndarray, x0: np.ndarray) -> np.ndarray:
