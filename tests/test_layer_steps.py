@@ -102,6 +102,48 @@ def test_level_two_plans_end_with_every_measurement_in_a_level_one_cell(step_lay
     assert first.contains(z).all()
 
 
+def test_target_query_equals_a_brute_force_loop():
+    """The level and step containment (prefix sums + the x-range scan) against a loop over the
+    cells of every index box, on a tiny 4 x 5 x 3 grid with random good cells and x ranges."""
+    from types import SimpleNamespace
+
+    from shieldkit.safety.cells import prefix_sums
+    from shieldkit.safety.grid import Grid
+    from shieldkit.safety.layer_bounds import _Target, _target_query
+    from shieldkit.safety.plan_bounds import SLACK
+    from shieldkit.synthesis.plant import NOMINAL
+
+    rng = np.random.default_rng(3)
+    grid = Grid(np.zeros(3), np.ones(3), np.array([4, 5, 3]))
+    good = rng.random(grid.n_cells) < 0.8
+    xr = np.sort(rng.uniform(-2.4, 2.4, (grid.n_cells, 2)), axis=1)
+    xr[~good] = np.nan
+    target = _Target(prefix_sums(good.reshape(4, 5, 3)), xr, np.zeros(4))
+    ctx = SimpleNamespace(grid=grid, params=NOMINAL)
+    m = 400
+    il = np.column_stack([rng.integers(0, n, m) for n in (4, 5, 3)])
+    ih = np.minimum(il + rng.integers(0, 3, (m, 3)), np.array([3, 4, 2]))
+    xlo, xhi = -rng.uniform(0, 0.3, m), rng.uniform(0, 0.3, m)
+    dlo, dhi = -rng.uniform(0, 1, m), rng.uniform(0, 1, m)
+    ok, got = _target_query(ctx, target, np.ones(m, bool), il, ih, xlo, xhi, dlo, dhi)
+    xt = NOMINAL.x_threshold * (1 - SLACK)
+    n_ok = 0
+    for r in range(m):
+        box = [np.ravel_multi_index((i, j, k), (4, 5, 3)) for i in range(il[r, 0], ih[r, 0] + 1)
+               for j in range(il[r, 1], ih[r, 1] + 1) for k in range(il[r, 2], ih[r, 2] + 1)]
+        if not good[box].all():
+            assert not ok[r]
+            continue
+        lo = max(xr[box, 0].max() - xlo[r], -xt - dlo[r])
+        hi = min(xr[box, 1].min() - xhi[r], xt - dhi[r])
+        lo, hi = lo + SLACK * (1 + abs(lo)), hi - SLACK * (1 + abs(hi))
+        assert ok[r] == (lo <= hi)
+        if ok[r]:
+            n_ok += 1
+            np.testing.assert_allclose(got[r], [lo, hi], rtol=0, atol=1e-15)
+    assert 0 < n_ok < m  # both outcomes occur
+
+
 def test_cached_levels_equal_a_search_per_level(real_art):  # noqa: F811
     """The levels k >= 2 from one walk of the beam and a query per level (safety/layer_levels.py)
     are exactly the plans a search per level finds."""

@@ -210,6 +210,9 @@ def test_falsify_refuses_layer_starts_without_a_layer(core_art):  # noqa: F811
 def test_the_layer_config_needs_the_sliding_plans():
     with pytest.raises(Exception, match="certify.layer"):
         parse_config({"certify": {"layer": True, "x_shift_max": 0.0}})
+    # on by default: without the sliding set it is skipped, not refused
+    assert parse_config({"certify": {"x_shift_max": 0.0}}).certify.layer
+    assert parse_config({"certify": {"discrete_backup": "table"}}).certify.discrete_backup == "table"
     cfg = parse_config({"certify": {"layer": True}})
     assert cfg.certify.layer and cfg.certify.layer_cells == (40, 84, 80)
     assert SLACK > 0
